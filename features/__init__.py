@@ -2,10 +2,10 @@
 
 Pure functions on numpy arrays; nothing here imports ``lio`` except ``lio.errors``.
 """
-from features.deskew import constant_velocity_poses, deskew_points, interpolate_poses, relative_poses
-from features.extraction import Features, curvature, extract_features, unreliable_mask
-from features.projection import OrganizedCloud, azimuth_columns, project
-from features.voxel import voxel_downsample
+from lio.features.deskew import constant_velocity_poses, deskew_points, interpolate_poses, relative_poses
+from lio.features.extraction import Features, curvature, extract_features, unreliable_mask
+from lio.features.projection import OrganizedCloud, azimuth_columns, project
+from lio.features.voxel import voxel_downsample
 
 __all__ = [
     "Features",

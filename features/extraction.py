@@ -19,8 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from features.projection import OrganizedCloud
-from features.voxel import voxel_downsample
+from lio.features.projection import OrganizedCloud
+from lio.features.voxel import voxel_downsample
 
 HALF_WINDOW = 5  # neighbours each side for curvature and suppression
 OCCLUSION_DEPTH_M = 0.3

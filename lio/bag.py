@@ -24,7 +24,7 @@ from rosbags.typesys.msg import normalize_msgtype
 
 from lio.config import LIOSAM_GPS_OFF_TOPIC, Sensor, Topics
 from lio.errors import BagError, TopicError
-from lio.pointcloud import decode_pointcloud2
+from lio.pointcloud import DecodeStats, decode_pointcloud2
 from lio.records import BagStats, GpsFix, GpsOdom, ImuSample, Scan
 
 log = logging.getLogger("lio")
@@ -43,9 +43,13 @@ ROS1_MAGIC = b"#ROSBAG V2.0\n"
 _READ_ERRORS = (AnyReaderError, apsw.Error, OSError, EOFError, struct.error, ValueError, RuntimeError, KeyError)
 
 
+def header_stamp_ns(header) -> int:
+    return int(header.stamp.sec) * 10**9 + int(header.stamp.nanosec)
+
+
 def ros_stamp_ns(header, record_ns: int) -> int:
     """Header stamp has precedence; a zero stamp (never set by the driver) falls back to record time."""
-    stamp = int(header.stamp.sec) * 10**9 + int(header.stamp.nanosec)
+    stamp = header_stamp_ns(header)
     return stamp if stamp != 0 else int(record_ns)
 
 
@@ -270,8 +274,15 @@ class _Db3Salvage:
         except apsw.Error as err:
             self._vfs.unregister()
             raise BagError(f"{folder}: database not readable even in recovery mode ({err}); {EXPECTED}") from None
-        counts = {t["topic_metadata"]["name"]: int(t.get("message_count", 0)) for t in meta.get("topics_with_message_count", [])}
         self._ids = {int(i): (name, typ) for i, name, typ in rows}
+        # The metadata's counts describe the whole recording; count what is really readable.
+        counts: dict[str, int] = {}
+        try:
+            for (topic_id,) in self._db.execute("SELECT topic_id FROM messages ORDER BY id"):
+                name = self._ids.get(int(topic_id), (None,))[0]
+                counts[name] = counts.get(name, 0) + 1
+        except apsw.Error:
+            pass
         self.topics = {name: (typ, counts.get(name, 0)) for name, typ in self._ids.values()}
         self.start_ns = int(meta.get("starting_time", {}).get("nanoseconds_since_epoch", 0))
         self.end_ns = self.start_ns + int(meta.get("duration", {}).get("nanoseconds", 0))
@@ -338,7 +349,10 @@ def open_source(path: str | Path):
     p = Path(path)
     if not p.exists():
         raise BagError(f"{p}: path does not exist; {EXPECTED}")
-    if p.is_file() and p.suffix in (".db3", ".mcap") and (p.parent / "metadata.yaml").is_file():
+    if p.is_file() and p.suffix in (".db3", ".mcap"):
+        if not (p.parent / "metadata.yaml").is_file():
+            raise BagError(f"{p}: a ROS2 {p.suffix} storage file without the bag folder's metadata.yaml; recreate it "
+                           f"with 'ros2 bag reindex {p.parent}' and pass the folder; {EXPECTED}")
         p = p.parent
     if p.is_file():
         with p.open("rb") as f:
@@ -383,6 +397,7 @@ class BagReader:
         self.path = Path(path)
         self.sensor = sensor
         self.stats = BagStats()
+        self.decode = DecodeStats()  # per-point findings of this reader's scans
         self._source = open_source(self.path)
         try:
             for note in self._source.notes:
@@ -507,20 +522,55 @@ class BagReader:
                        f"is not readable ({self._source.read_error})")
             self._source.read_error = None
 
+    def _repaired(self, reason: str, message: str) -> None:
+        self.stats.repaired[reason] = self.stats.repaired.get(reason, 0) + 1
+        if self.stats.repaired[reason] == 1:
+            self._warn(message)
+
+    def first_scan(self, start_s: float | None = None) -> Scan | None:
+        """The first decodable PointCloud2 from ``start_s`` (offset, s), for checks before a run;
+        None when there is none. Nothing is counted or warned: the run reads it again."""
+        topic = next(t for t, k in self._kind.items() if k == "scan")
+        start_ns = self._source.start_ns + int(round(start_s * 1e9)) if start_s else None
+        for _, msgtype, record_ns, data in self._source.raw([topic], start_ns, None):
+            try:
+                msg = self._source.deserialize(data, msgtype)
+            except Exception:  # noqa: BLE001 - the run counts and reports undecodable messages
+                continue
+            stamp_ns = header_stamp_ns(msg.header)
+            scan = decode_pointcloud2(msg, self.sensor, stamp_ns or int(record_ns), DecodeStats())
+            self._source.read_error = None
+            return scan
+        self._source.read_error = None
+        return None
+
     def _skip(self, reason: str, message: str | None = None) -> None:
         self.stats.skipped[reason] = self.stats.skipped.get(reason, 0) + 1
         if message and self.stats.skipped[reason] == 1:
             self._warn(message)
 
+    def _zero_stamp(self, kind: str, topic: str, what: str) -> None:
+        self._repaired(f"{kind}_zero_stamp", f"{topic}: header stamps are zero (the driver never set them): using the "
+                                         f"bag's record time instead, {what}; accuracy suffers from the recording "
+                                         "latency, fix the driver's stamps if you can")
+
     def _scan(self, msg, record_ns, topic, _):
-        scan = decode_pointcloud2(msg, self.sensor, ros_stamp_ns(msg.header, record_ns))
+        stamp_ns = header_stamp_ns(msg.header)
+        from_record = stamp_ns == 0
+        if from_record:
+            self._zero_stamp("scan", topic, "taken as the time of each sweep's last point")
+            stamp_ns = int(record_ns)
+        scan = decode_pointcloud2(msg, self.sensor, stamp_ns, self.decode, stamp_from_record=from_record)
         if len(scan) == 0:
             self._skip("scan_empty", f"PointCloud2 on {topic} at {record_ns * 1e-9:.3f} s has no finite points")
             return None
         return scan
 
     def _imu(self, msg, record_ns, topic, last_imu_ns):
-        stamp_ns = ros_stamp_ns(msg.header, record_ns)
+        stamp_ns = header_stamp_ns(msg.header)
+        if stamp_ns == 0:
+            self._zero_stamp("imu", topic, "taken as each sample's time")
+            stamp_ns = int(record_ns)
         last = last_imu_ns.get(topic)
         if last is not None and stamp_ns <= last:
             self._skip("imu_duplicate" if stamp_ns == last else "imu_backwards")

@@ -1,12 +1,15 @@
 """The ``lio`` command: run, info, simulate, demo, loops, eval, plot, view, config.
 
 Every command goes through ``main()``, which turns our own errors into one line on stderr
-and an exit code (2 for bad input, 130 for an interrupted run) instead of a traceback.
+and an exit code: 2 for bad input, 130 on SIGINT and 143 on SIGTERM at any moment (start-up
+and saving included), 1 for an internal error (``LIO_DEBUG=1`` shows its traceback).
 """
 from __future__ import annotations
 
 import json
 import logging
+import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -14,7 +17,8 @@ from typing import Optional
 
 import typer
 
-from lio.errors import BagError, LioError
+from lio import validate
+from lio.errors import BagError, Interrupted, LioError, OutputError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Offline LiDAR-inertial SLAM in the style of LIO-SAM: ROS bags in, maps and trajectories out.")
@@ -24,21 +28,17 @@ app.add_typer(config_app, name="config")
 log = logging.getLogger("lio")
 
 
-def _setup_logging(quiet: bool, log_file: Path | None = None) -> None:
-    log.setLevel(logging.DEBUG)
+def _setup_logging(quiet: bool) -> None:
+    """Warnings on stderr (errors only with --quiet); each run adds its own run.log handler."""
+    log.setLevel(logging.INFO)
     for h in list(log.handlers):
-        log.removeHandler(h)
-        h.close()  # a run.log of an earlier run in this process
+        if getattr(h, "_lio_console", False):
+            log.removeHandler(h)
     console = logging.StreamHandler(sys.stderr)
+    console._lio_console = True
     console.setLevel(logging.ERROR if quiet else logging.WARNING)
     console.setFormatter(logging.Formatter("%(levelname)s: %(message)s"))
     log.addHandler(console)
-    if log_file is not None:
-        log_file.parent.mkdir(parents=True, exist_ok=True)
-        fh = logging.FileHandler(log_file, mode="a", encoding="utf-8")
-        fh.setLevel(logging.INFO)
-        fh.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
-        log.addHandler(fh)
     log.propagate = False
 
 
@@ -102,20 +102,16 @@ def run(bag: Path = typer.Argument(..., help="ROS1 .bag file or ROS2 bag folder 
         quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar, errors only"),
         no_plots: bool = typer.Option(False, help="skip the PNG plots")) -> None:
     """Map a bag: poses, maps (PCD), plots and report.json in --out."""
-    from lio import export
     from lio.pipeline import Pipeline
 
-    # Inputs are checked before --out is created, so a typo leaves nothing behind.
+    # Every input is checked before --out is touched (the pipeline checks the bag and the folder).
+    validate.window(start, duration)
     if not bag.exists():
         raise BagError(f"{bag}: path does not exist; expected a ROS1 .bag file or a ROS2 bag folder")
-    if gt is not None and not gt.is_file():
-        raise LioError(f"--gt {gt} does not exist (expected a TUM trajectory file: 't x y z qx qy qz qw' per line)")
     cfg, notes = _load(config)
-    export.check_output_dir(out, overwrite)
-    _setup_logging(quiet, out / "run.log")
-    log.info("lio run %s --config %s --out %s", bag, config, out)
+    _setup_logging(quiet)
     with _Progress(quiet, start, duration) as progress:
-        result = Pipeline(cfg, progress=progress).run(bag, out, start_s=start, duration_s=duration, overwrite=True,
+        result = Pipeline(cfg, progress=progress).run(bag, out, start_s=start, duration_s=duration, overwrite=overwrite,
                                                       gt_path=gt, write_plots=not no_plots, notes=notes,
                                                       config_path=config)
     _print_summary(result, quiet)
@@ -124,9 +120,10 @@ def run(bag: Path = typer.Argument(..., help="ROS1 .bag file or ROS2 bag folder 
 def _print_summary(result, quiet: bool) -> None:
     r = result.report
     s = r["scans"]
+    t = result.timing
     lines = [f"mapped {s['mapped']} of {s['read']} scans into {r['keyframes']} keyframes "
-             f"({r.get('loops_accepted', 0)} loops closed) in {r.get('wall_time_s', 0):.1f} s"
-             + (f", {r['real_time_factor']:.1f}x real time" if r.get("real_time_factor") else "")]
+             f"({r.get('loops_accepted', 0)} loops closed) in {t.get('wall_time_s', 0):.1f} s"
+             + (f", {t['real_time_factor']:.1f}x real time" if t.get("real_time_factor") else "")]
     if s.get("skipped"):
         lines.append("skipped: " + ", ".join(f"{k} {v}" for k, v in s["skipped"].items()))
     if "evaluation" in r:
@@ -137,7 +134,9 @@ def _print_summary(result, quiet: bool) -> None:
         lines.append(f"vs ground truth: ATE RMSE {e['ate_rmse_m']:.3f} m, {drift}")
     for w in r.get("warnings", [])[:10]:
         lines.append(f"warning: {w}")
-    lines.append(f"results in {result.out_dir}/ (GlobalMap.pcd, poses.tum, report.json, trajectory.png)")
+    if result.out_dir is not None:
+        shown = [n for n in ("GlobalMap.pcd", "poses.tum", "report.json", "trajectory.png", "map.png") if n in result.files]
+        lines.append(f"results in {result.out_dir}/ ({', '.join(shown)}, ...; {len(result.files)} files)")
     for line in lines:
         log.info(line)  # the summary also goes to run.log
     if not quiet:
@@ -157,6 +156,30 @@ def info(bag: Path = typer.Argument(..., help="ROS1 .bag file or ROS2 bag folder
     typer.echo(format_info(bag_info(bag, cfg.topics if config else None, cfg.sensor)))
 
 
+SIM_NAMES = ("sim.bag", "sim_ros2", "gt_lidar.tum", "gt_imu.tum", "config.yaml", "metadata.json")
+SIM_MAX_DURATION_S = 3600.0
+SIM_MAX_LAPS = 50
+SIM_MAX_RINGS = 128
+SIM_MAX_COLUMNS = 4096
+
+
+def _simulate_staged(out: Path, overwrite: bool, **kwargs):
+    """Simulate into a staging folder inside ``out`` and move the set into place once complete:
+    an interrupted simulation leaves nothing, an earlier one is replaced only with --overwrite."""
+    from lio.outputs import ResultStage
+    from lio.sim import simulate as sim
+
+    stage = ResultStage(out, SIM_NAMES, overwrite)
+    stage.open()
+    try:
+        res = sim(stage.path, **kwargs)
+    except BaseException:
+        stage.discard()
+        raise
+    stage.commit()
+    return type(res)(**{k: (out / Path(v).name if isinstance(v, Path) else v) for k, v in vars(res).items()})
+
+
 @app.command()
 def simulate(out: Path = typer.Argument(..., help="output folder for the bag, ground truth and config"),
              profile: str = typer.Option("drive", help="walk | drive"),
@@ -169,23 +192,51 @@ def simulate(out: Path = typer.Argument(..., help="output folder for the bag, gr
              horizon_scan: int = typer.Option(1800, help="LiDAR columns"),
              six_axis: bool = typer.Option(False, help="IMU without orientation"),
              imu_rotated: bool = typer.Option(False, help="IMU mounted rotated relative to the LiDAR"),
-             no_gps: bool = typer.Option(False, help="no GPS topic")) -> None:
+             no_gps: bool = typer.Option(False, help="no GPS topic"),
+             overwrite: bool = typer.Option(False, help="replace an earlier simulation in OUT")) -> None:
     """Write a simulated bag with ground truth and a matching config."""
-    from tools.simulator import simulate as sim
-
     if profile not in ("walk", "drive"):
-        raise LioError(f"--profile must be walk or drive, got '{profile}'")
+        raise LioError(f"--profile must be walk or drive, got {validate.shown(profile)}")
     if format not in ("ros1", "ros2", "mcap"):
-        raise LioError(f"--format must be ros1, ros2 or mcap, got '{format}'")
+        raise LioError(f"--format must be ros1, ros2 or mcap, got {validate.shown(format)}")
     if layout not in ("velodyne", "ouster", "hesai", "xyzi"):
-        raise LioError(f"--layout must be velodyne, ouster, hesai or xyzi, got '{layout}'")
+        raise LioError(f"--layout must be velodyne, ouster, hesai or xyzi, got {validate.shown(layout)}")
+    validate.number("--seed", seed, lo=0, hi=2**32 - 1, integer=True)
+    validate.number("--duration", duration, lo=0.0, lo_open=True, hi=SIM_MAX_DURATION_S, unit="s")
+    validate.number("--laps", laps, lo=1, hi=SIM_MAX_LAPS, integer=True)
+    validate.number("--n-scan", n_scan, lo=1, hi=SIM_MAX_RINGS, integer=True)
+    validate.number("--horizon-scan", horizon_scan, lo=16, hi=SIM_MAX_COLUMNS, integer=True)
     t0 = time.perf_counter()
-    res = sim(out, profile=profile, seed=seed, duration_s=duration, laps=laps, fmt=format, layout=layout,
-              n_scan=n_scan, horizon_scan=horizon_scan, six_axis=six_axis, imu_rotated=imu_rotated, gps=not no_gps)
+    res = _simulate_staged(out, overwrite, profile=profile, seed=seed, duration_s=duration, laps=laps, fmt=format,
+                           layout=layout, n_scan=n_scan, horizon_scan=horizon_scan, six_axis=six_axis,
+                           imu_rotated=imu_rotated, gps=not no_gps)
     typer.echo(f"simulated {res.duration_s:.1f} s, {res.length_m:.0f} m ({profile}) in {time.perf_counter() - t0:.1f} s\n"
                f"  bag:          {res.bag_path}\n  ground truth: {res.gt_lidar_tum}\n  config:       {res.config_yaml}\n"
                f"run it with:  lio run {res.bag_path} --config {res.config_yaml} --out {Path(out) / 'run'} "
                f"--gt {res.gt_lidar_tum}")
+
+
+def _demo_data(out: Path, duration_s: float):
+    """The demo's simulated drive: reused when an earlier demo made the same one (data, data_2, ...)."""
+    from lio.sim import SimResult
+
+    k = 1
+    while True:
+        folder = out / ("data" if k == 1 else f"data_{k}")
+        meta_path = folder / "metadata.json"
+        if not folder.exists():
+            return _simulate_staged(folder, False, profile="drive", seed=0, duration_s=duration_s, fmt="ros1",
+                                    layout="velodyne")
+        try:
+            meta = json.loads(meta_path.read_text())
+            same = (meta.get("profile"), meta.get("seed"), meta.get("requested_duration_s")) == ("drive", 0, duration_s)
+        except (OSError, ValueError, AttributeError):
+            same = False
+        if same and all((folder / n).exists() for n in ("sim.bag", "gt_lidar.tum", "config.yaml")):
+            return SimResult(folder / "sim.bag", folder / "gt_lidar.tum", folder / "gt_imu.tum", meta_path,
+                             folder / "config.yaml", float(meta["duration_s"]), float(meta["length_m"]),
+                             int(meta["lidar"]["n_scans"]))
+        k += 1
 
 
 @app.command()
@@ -196,23 +247,21 @@ def demo(out: Path = typer.Option(Path("demo"), "--out", "-o", help="folder for 
     from lio import export
     from lio.config import load_config
     from lio.pipeline import Pipeline
-    from tools.simulator import simulate as sim
 
+    validate.number("--duration", duration, lo=5.0, hi=SIM_MAX_DURATION_S, unit="s")
     # A demo run again keeps the earlier results: run, run_2, run_3, ...
     run_dir, k = out / "run", 1
-    while (run_dir / "report.json").exists() or (run_dir / "run.log").exists():
+    while run_dir.exists() and any(os.path.lexists(run_dir / n) for n in export.RESULT_FILES):
         k += 1
         run_dir = out / f"run_{k}"
-    export.check_output_dir(run_dir, overwrite=False)
-    typer.echo(f"1/2 simulating a {duration:.0f} s drive through a town into {out}/ ...")
-    res = sim(out / "data", profile="drive", seed=0, duration_s=duration, fmt="ros1", layout="velodyne")
+    typer.echo(f"1/2 simulating a {duration:g} s drive through a town into {out}/ ...")
+    res = _demo_data(out, duration)
     cfg, notes = load_config(res.config_yaml)
-    _setup_logging(quiet, run_dir / "run.log")
+    _setup_logging(quiet)
     typer.echo(f"2/2 lio run {res.bag_path} --config {res.config_yaml} --out {run_dir} --gt {res.gt_lidar_tum}")
     with _Progress(quiet) as progress:
-        # The folder was checked above; run.log is ours, opened just now.
         result = Pipeline(cfg, progress=progress).run(res.bag_path, run_dir, gt_path=res.gt_lidar_tum,
-                                                      notes=notes, config_path=res.config_yaml, overwrite=True)
+                                                      notes=notes, config_path=res.config_yaml)
     _print_summary(result, quiet=False)
     typer.echo(f"maps:  {run_dir}/GlobalMap.pcd, CornerMap.pcd, SurfMap.pcd (open with `lio view {run_dir}`)\n"
                f"plots: {run_dir}/trajectory.png, map.png, elevation.png, timing.png")
@@ -230,10 +279,17 @@ def loops(bag: Path = typer.Argument(...),
     """Compare loop-closure methods on one bag: precision, recall, time per query, ATE."""
     from lio.loops_study import compare_loop_methods
 
+    chosen = [m.strip() for m in methods.split(",") if m.strip()]
+    if not chosen:
+        raise LioError(f"--methods {validate.shown(methods)} names no method; give some of radius, scancontext, "
+                       "both, none, comma-separated")
+    validate.number("--true-distance", true_distance, lo=0.0, lo_open=True, unit="m")
+    if not bag.exists():
+        raise BagError(f"{bag}: path does not exist; expected a ROS1 .bag file or a ROS2 bag folder")
     cfg, notes = _load(config)
     _setup_logging(quiet)
-    table = compare_loop_methods(bag, cfg, out, gt_path=gt, methods=[m.strip() for m in methods.split(",") if m.strip()],
-                                 overwrite=overwrite, quiet=quiet, true_distance_m=true_distance)
+    table = compare_loop_methods(bag, cfg, out, gt_path=gt, methods=chosen, overwrite=overwrite, quiet=quiet,
+                                 true_distance_m=true_distance, config_path=config)
     typer.echo(table)
 
 
@@ -245,26 +301,30 @@ def eval_cmd(gt: Path = typer.Argument(..., help="ground truth TUM"),
                                                            help="RPE segment length in metres (repeat for several; "
                                                                 "default 100)"),
              plot: Optional[Path] = typer.Option(None, "--plot", help="PNG of the aligned trajectories"),
-             json_out: Optional[Path] = typer.Option(None, "--json", help="write the metrics as JSON")) -> None:
+             json_out: Optional[Path] = typer.Option(None, "--json", help="write the metrics as JSON"),
+             overwrite: bool = typer.Option(False, help="replace existing --plot / --json files")) -> None:
     """Score a trajectory against ground truth with evo: ATE and relative error."""
-    from lio.evaluation import evaluate, format_metrics
+    from lio.evaluation import evaluate, format_metrics, load_tum
 
-    for p in (gt, est):
-        if not p.is_file():
-            raise LioError(f"{p} does not exist (expected a TUM trajectory file: 't x y z qx qy qz qw' per line)")
     if align not in ("se3", "sim3", "origin", "none"):
-        raise LioError(f"--align must be se3, sim3, origin or none, got '{align}'")
-    if segment is not None and any(not s_m > 0 for s_m in segment):
-        raise LioError(f"--segment must be positive metres, got {segment}")
-    metrics = evaluate(gt, est, align=align, segment_lengths_m=tuple(segment) if segment else (100.0,))
+        raise LioError(f"--align must be se3, sim3, origin or none, got {validate.shown(align)}")
+    for s_m in segment or []:
+        validate.number("--segment", s_m, lo=0.0, lo_open=True, unit="m")
+    validate.output_file("--plot", plot, overwrite)
+    validate.output_file("--json", json_out, overwrite)
+    gt_traj, est_traj = load_tum(gt, "ground truth"), load_tum(est, "estimate")
+    metrics = evaluate(gt_traj, est_traj, align=align, segment_lengths_m=tuple(segment) if segment else (100.0,))
     typer.echo(format_metrics(metrics))
     if plot is not None:
         from lio.evaluation import plot_errors
 
-        plot_errors(plot, gt, est, metrics, title_suffix=f"{est.name} vs {gt.name}")
+        plot_errors(plot, gt_traj, est_traj, metrics, title_suffix=f"{est.name} vs {gt.name}")
         typer.echo(f"plot: {plot}")
     if json_out is not None:
-        json_out.write_text(json.dumps(metrics, indent=2, default=float))
+        from lio.export import write_report
+
+        write_report(json_out, metrics)
+        typer.echo(f"metrics: {json_out}")
 
 
 @app.command()
@@ -279,10 +339,12 @@ def plot(out_dir: Path = typer.Argument(..., help="a folder written by lio run")
 @app.command()
 def view(out_dir: Path = typer.Argument(..., help="a folder written by lio run"),
          map_name: str = typer.Option("GlobalMap.pcd", "--map", help="which PCD to show"),
-         image: Optional[Path] = typer.Option(None, help="render to this PNG instead of opening a window")) -> None:
+         image: Optional[Path] = typer.Option(None, help="render to this PNG instead of opening a window"),
+         overwrite: bool = typer.Option(False, help="replace an existing --image file")) -> None:
     """Open the map in an Open3D window, or render an image when there is no display."""
     from lio.viewer import view_map
 
+    validate.output_file("--image", image, overwrite)
     typer.echo(view_map(out_dir, map_name, image))
 
 
@@ -297,35 +359,59 @@ def config_show(config: Optional[Path] = typer.Option(None, "--config", "-c")) -
 
 @config_app.command("convert")
 def config_convert(params: Path = typer.Argument(..., help="LIO-SAM params.yaml"),
-                   out: Optional[Path] = typer.Option(None, "--out", "-o", help="write here instead of stdout")) -> None:
+                   out: Optional[Path] = typer.Option(None, "--out", "-o", help="write here instead of stdout"),
+                   overwrite: bool = typer.Option(False, help="replace an existing --out file")) -> None:
     """Convert LIO-SAM's params.yaml into our native YAML."""
+    validate.output_file("--out", out, overwrite)
     cfg, notes = _load(params)
     text = "".join(f"# note: {n}\n" for n in notes) + f"# converted from {params}\n" + cfg.to_yaml()
     if out is None:
         typer.echo(text, nl=False)
         return
-    if out.exists():
-        raise LioError(f"{out} already exists; choose another --out (we never overwrite your files)")
-    out.write_text(text, encoding="utf-8")
+    try:
+        out.write_text(text, encoding="utf-8")
+    except OSError as exc:
+        raise OutputError(f"--out {out} cannot be written ({exc.strerror or exc})") from None
     typer.echo(f"wrote {out}")
 
 
+# --- exit codes ------------------------------------------------------------------------------
+
+_signals_received: list[int] = []
+
+
+def _on_signal(signum, frame) -> None:
+    """Until a run installs its own (graceful) handlers: stop now, and remember why."""
+    _signals_received.append(signum)
+    raise KeyboardInterrupt
+
+
+def _interrupted(signum: int) -> int:
+    typer.echo(f"lio: interrupted by {signal.Signals(signum).name}", err=True)
+    return 128 + signum
+
+
 def main(argv: list[str] | None = None) -> int:
+    _signals_received.clear()
     try:
-        app(args=argv, prog_name="lio", standalone_mode=False)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, _on_signal)
+    except ValueError:  # not the main thread (an embedding program): leave its handlers alone
+        pass
+    try:
+        rc = app(args=argv, prog_name="lio", standalone_mode=False)
+    except Interrupted as err:
+        typer.echo(f"lio: {err}", err=True)
+        return err.exit_code
     except LioError as err:
+        if _signals_received:  # e.g. a bag read cut short by Ctrl-C
+            return _interrupted(_signals_received[0])
         typer.echo(f"lio: error: {err}", err=True)
         return err.exit_code
-    except KeyboardInterrupt:
-        typer.echo("lio: interrupted", err=True)
-        return 130
     except typer.Exit as e:
-        return e.exit_code
-    except SystemExit as e:
-        return int(e.code or 0)
+        return _interrupted(_signals_received[0]) if _signals_received else e.exit_code
     except typer.Abort:
-        typer.echo("lio: aborted", err=True)
-        return 130
+        return _interrupted(_signals_received[0] if _signals_received else signal.SIGINT)
     except typer.TyperException as err:  # usage errors (typer vendors its own click)
         command = getattr(getattr(err, "ctx", None), "command_path", None)
         hint = f" (see `{command} --help`)" if command else ""
@@ -333,7 +419,20 @@ def main(argv: list[str] | None = None) -> int:
         if message.strip():  # empty after no_args_is_help, which has printed the help already
             typer.echo(f"lio: error: {' '.join(message.split())}{hint}", err=True)
         return int(getattr(err, "exit_code", 2))
-    return 0
+    except BaseException as exc:  # noqa: BLE001 - the last line of defence: no traceback for users
+        if _signals_received or isinstance(exc, KeyboardInterrupt):
+            # A signal during start-up can surface as another error (an import that failed half-way).
+            return _interrupted(_signals_received[0] if _signals_received else signal.SIGINT)
+        if isinstance(exc, SystemExit):
+            return int(exc.code or 0) if isinstance(exc.code, int) or exc.code is None else 1
+        if os.environ.get("LIO_DEBUG"):
+            raise
+        typer.echo(f"lio: internal error: {type(exc).__name__}: {' '.join(str(exc).split())[:300]} "
+                   "(a bug; please report it with the command line; LIO_DEBUG=1 shows the traceback)", err=True)
+        return 1
+    if _signals_received:
+        return _interrupted(_signals_received[0])
+    return rc if isinstance(rc, int) else 0
 
 
 if __name__ == "__main__":

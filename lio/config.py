@@ -11,21 +11,49 @@ closest valid key, and a bad value is an error that says why.
 from __future__ import annotations
 
 import difflib
+import math
+import os
+import typing
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
 from lio.errors import ConfigError
+from lio.validate import shown
 
 # LIO-SAM's default gpsTopic, meant to switch GPS off by naming a topic no bag has.
 LIOSAM_GPS_OFF_TOPIC = "odometry/gpsz"
 
 
+def _numeric(annotation) -> bool:
+    """The annotation is a number (int, float, or a tuple/list of them)."""
+    if annotation in (int, float):
+        return True
+    return any(_numeric(a) for a in typing.get_args(annotation) if a is not type(None))
+
+
+def _check_value(value: Any, annotation, where: str) -> None:
+    if isinstance(value, bool) and _numeric(annotation) and bool not in typing.get_args(annotation):
+        raise ValueError(f"must be a number, got the boolean {value}")
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ValueError(f"must be a finite number, got {value}")
+    if isinstance(value, (list, tuple)):
+        for v in value:
+            _check_value(v, annotation, where)
+
+
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_bool_numbers_no_nan(cls, value: Any, info: ValidationInfo) -> Any:
+        # pydantic reads `N_SCAN: true` as 1 and lets .nan through; neither is a setting.
+        _check_value(value, cls.model_fields[info.field_name].annotation, info.field_name)
+        return value
 
 
 class Topics(_Section):
@@ -72,6 +100,8 @@ def _as_rotation(value: Any, name: str) -> list[list[float]]:
         raise ValueError(f"{name} must be 9 numbers (3x3, row-major), got {value!r}") from None
     if m.size != 9:
         raise ValueError(f"{name} must have 9 numbers (3x3, row-major), got {m.size}")
+    if not np.isfinite(m).all():
+        raise ValueError(f"{name} must be 9 finite numbers, got {shown(value)}")
     m = m.reshape(3, 3)
     err = np.abs(m @ m.T - np.eye(3)).max()
     if err > 1e-2 or abs(np.linalg.det(m) - 1.0) > 1e-2:
@@ -299,7 +329,9 @@ def _validation_message(err: ValidationError, source: str, names: dict[tuple[str
         loc = tuple(str(x) for x in e["loc"])
         name = (names or {}).get(loc[:2]) or ".".join(loc)
         msg = e["msg"].removeprefix("Value error, ")
-        parts.append(f"{name}: {msg} (got {e.get('input')!r})" if "input" in e and not isinstance(e.get("input"), dict) else f"{name}: {msg}")
+        got = e.get("input")
+        parts.append(f"{name}: {msg} (got {shown(got)})" if "input" in e and not isinstance(got, dict) and "got" not in msg
+                     else f"{name}: {msg}")
     return f"{source}: invalid config: " + "; ".join(parts)
 
 
@@ -343,7 +375,17 @@ def from_liosam(params: dict, source: str = "params.yaml") -> tuple[Config, list
         cfg = Config.model_validate(nested)
     except ValidationError as err:
         raise ConfigError(_validation_message(err, source, names)) from None
-    return cfg, notes
+    return cfg, notes + _clamp_threads(cfg)
+
+
+def _clamp_threads(cfg: "Config") -> list[str]:
+    """numberOfCores beyond the machine's cores only slows a run down: clamp it, with a note."""
+    cores = os.cpu_count() or 1
+    if cfg.mapping.threads > cores:
+        note = f"mapping.threads (numberOfCores) {cfg.mapping.threads} is more than this machine's {cores} cores: using {cores}"
+        cfg.mapping.threads = cores
+        return [note]
+    return []
 
 
 def from_dict(data: Any, source: str = "<config>") -> tuple[Config, list[str]]:
@@ -361,9 +403,66 @@ def from_dict(data: Any, source: str = "<config>") -> tuple[Config, list[str]]:
         return cfg, notes
     _check_keys(data, Config, "", source)
     try:
-        return Config.model_validate(data), []
+        cfg = Config.model_validate(data)
     except ValidationError as err:
         raise ConfigError(_validation_message(err, source)) from None
+    return cfg, _clamp_threads(cfg)
+
+
+MAX_CONFIG_BYTES = 1 << 20  # a config is a few kB; LIO-SAM's params.yaml is 5 kB
+MAX_YAML_NODES = 100_000  # nodes after expanding aliases: a 364-byte "billion laughs" is billions
+
+
+class _ConfigLoader(yaml.SafeLoader):
+    """yaml.SafeLoader that refuses duplicate keys (YAML would silently keep the last)."""
+
+    def construct_mapping(self, node, deep=False):
+        seen: dict = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)
+            try:
+                hash(key)
+            except TypeError:
+                raise yaml.constructor.ConstructorError(None, None, "a mapping key must be a plain value",
+                                                        key_node.start_mark) from None
+            if key in seen:
+                raise ConfigError(f"duplicate key '{shown(key)[1:-1] if isinstance(key, str) else shown(key)}' at line "
+                                  f"{key_node.start_mark.line + 1} (first at line {seen[key] + 1}): remove one")
+            seen[key] = key_node.start_mark.line
+        return super().construct_mapping(node, deep=deep)
+
+
+def _expanded_size(node, memo: dict) -> int:
+    """Nodes in the document once every alias is expanded (memoised: linear in distinct nodes)."""
+    key = id(node)
+    if key in memo:
+        return memo[key]
+    memo[key] = 1  # a recursive structure counts once per cycle, then the limit catches it
+    if isinstance(node, yaml.SequenceNode):
+        size = 1 + sum(_expanded_size(child, memo) for child in node.value)
+    elif isinstance(node, yaml.MappingNode):
+        size = 1 + sum(_expanded_size(k, memo) + _expanded_size(v, memo) for k, v in node.value)
+    else:
+        size = 1
+    memo[key] = size
+    return size
+
+
+def load_yaml_text(text: str, source: str) -> Any:
+    """Parse one YAML document safely: bounded in size and in alias expansion, no duplicate keys."""
+    if len(text) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{source}: {len(text)} bytes is too large for a config file (limit {MAX_CONFIG_BYTES})")
+    loader = _ConfigLoader(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        if _expanded_size(node, {}) > MAX_YAML_NODES:
+            raise ConfigError(f"{source}: the YAML expands to more than {MAX_YAML_NODES} values through anchors and "
+                              "aliases (&name / *name); write the values out")
+        return loader.construct_document(node)
+    finally:
+        loader.dispose()
 
 
 def load_config(path: str | Path | None) -> tuple[Config, list[str]]:
@@ -374,12 +473,18 @@ def load_config(path: str | Path | None) -> tuple[Config, list[str]]:
     if not p.is_file():
         raise ConfigError(f"config file {p} does not exist (give --config with a YAML file, or see configs/)")
     try:
+        if p.stat().st_size > MAX_CONFIG_BYTES:
+            raise ConfigError(f"{p}: {p.stat().st_size} bytes is too large for a config file")
         text = p.read_text(encoding="utf-8")
-        data = yaml.safe_load(text)
+        data = load_yaml_text(text, str(p))
+    except ConfigError as err:
+        raise ConfigError(str(err) if str(err).startswith(str(p)) else f"{p}: {err}") from None
+    except OSError as err:
+        raise ConfigError(f"{p}: cannot be read ({err.strerror or err})") from None
     except UnicodeDecodeError as err:
         raise ConfigError(f"{p}: not a text file ({err.reason})") from None
     except yaml.YAMLError as err:
-        raise ConfigError(f"{p}: not valid YAML: {str(err).splitlines()[0]}") from None
+        raise ConfigError(f"{p}: not valid YAML: {str(err).splitlines()[0][:200]}") from None
     except RecursionError:
         raise ConfigError(f"{p}: YAML nested too deeply") from None
     return from_dict(data, str(p))

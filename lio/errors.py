@@ -37,7 +37,18 @@ class OutputError(LioError):
     """The output folder cannot be used: not writable, holds results, disk full."""
 
 
-class Interrupted(LioError):
-    """The run was stopped by SIGINT or SIGTERM after saving what was computed."""
+class TrajectoryError(LioError):
+    """A trajectory file (TUM, KITTI) cannot be read or scored: the message names the line."""
 
-    exit_code = 130
+
+class NothingMapped(LioError):
+    """The run read the bag but mapped no scan: a failed run, not an empty success."""
+
+
+class Interrupted(LioError):
+    """A command was stopped by SIGINT (exit 130) or SIGTERM (exit 143), after saving what it could."""
+
+    def __init__(self, message: str, signum: int = 2) -> None:
+        super().__init__(message)
+        self.signum = int(signum)
+        self.exit_code = 128 + self.signum

@@ -25,37 +25,48 @@ from typing import Sequence
 import numpy as np
 from evo.core import metrics, sync
 from evo.core.filters import FilterException
+from evo.core.geometry import GeometryException
 from evo.core.trajectory import PoseTrajectory3D
-from evo.tools import file_interface
 
-from lio.errors import LioError
+from lio.errors import LioError, TrajectoryError
+from lio.trajfile import read_tum, to_evo
 
 ALIGN_MODES = ("se3", "sim3", "none", "origin")
 
 
-def load_tum(path: str | os.PathLike) -> PoseTrajectory3D:
-    """A TUM file ("t x y z qx qy qz qw") as an evo trajectory."""
-    path = Path(path)
-    if not path.is_file():
-        raise LioError(f"trajectory file {path} does not exist")
-    return file_interface.read_tum_trajectory_file(str(path))
+MIN_POSES = 2
 
 
-def _as_trajectory(source: str | os.PathLike | PoseTrajectory3D) -> PoseTrajectory3D:
+def load_tum(path: str | os.PathLike, option: str = "") -> PoseTrajectory3D:
+    """A TUM file ("t x y z qx qy qz qw") as an evo trajectory, checked by lio.trajfile."""
+    stamps_ns, poses = read_tum(path, option, min_poses=MIN_POSES)
+    return to_evo(stamps_ns, poses)
+
+
+def _as_trajectory(source: str | os.PathLike | PoseTrajectory3D, option: str = "") -> PoseTrajectory3D:
     if isinstance(source, PoseTrajectory3D):
         return copy.deepcopy(source)  # alignment transforms in place
-    return load_tum(source)
+    return load_tum(source, option)
 
 
 def _align(est: PoseTrajectory3D, gt: PoseTrajectory3D, align: str) -> None:
-    if align == "se3":
-        est.align(gt, correct_scale=False)
-    elif align == "sim3":
-        est.align(gt, correct_scale=True)
-    elif align == "origin":
-        est.align_origin(gt)
-    elif align != "none":
+    if align not in ALIGN_MODES:
         raise LioError(f"unknown alignment {align!r}; use one of {', '.join(ALIGN_MODES)}")
+    if align in ("se3", "sim3"):
+        for name, traj in (("ground truth", gt), ("estimate", est)):
+            spread = np.ptp(traj.positions_xyz, axis=0).max() if traj.num_poses else 0.0
+            if not spread > 1e-6:
+                raise TrajectoryError(f"the {name}'s matched positions are all the same point: an {align} alignment "
+                                      "needs motion; use --align origin or none")
+    try:
+        if align == "se3":
+            est.align(gt, correct_scale=False)
+        elif align == "sim3":
+            est.align(gt, correct_scale=True)
+        elif align == "origin":
+            est.align_origin(gt)
+    except (GeometryException, np.linalg.LinAlgError, ValueError) as exc:
+        raise TrajectoryError(f"aligning the estimate to the ground truth ({align}) failed: {exc}") from None
 
 
 def _rpe(gt: PoseTrajectory3D, est: PoseTrajectory3D, segment_m: float,
@@ -87,13 +98,18 @@ def _rpe(gt: PoseTrajectory3D, est: PoseTrajectory3D, segment_m: float,
 def associate(gt_path_or_traj, est_path_or_traj, align: str = "se3",
               max_diff_s: float = 0.01) -> tuple[PoseTrajectory3D, PoseTrajectory3D]:
     """Time-associate the two trajectories (evo) and align the estimate to the GT."""
-    gt = _as_trajectory(gt_path_or_traj)
-    est = _as_trajectory(est_path_or_traj)
+    gt = _as_trajectory(gt_path_or_traj, "ground truth")
+    est = _as_trajectory(est_path_or_traj, "estimate")
     try:
         gt, est = sync.associate_trajectories(gt, est, max_diff=max_diff_s)
-    except sync.SyncException as exc:
-        raise LioError(f"no estimated pose is within {max_diff_s} s of a GT pose: are both "
-                       f"files in ROS time (seconds)? ({exc})") from exc
+    except sync.SyncException:
+        raise TrajectoryError(f"no estimated pose is within {max_diff_s} s of a ground-truth pose (ground truth "
+                              f"{gt.timestamps[0]:.3f}..{gt.timestamps[-1]:.3f} s, estimate {est.timestamps[0]:.3f}.."
+                              f"{est.timestamps[-1]:.3f} s): are both files in ROS time (seconds) of the same run?"
+                              ) from None
+    if gt.num_poses < MIN_POSES:
+        raise TrajectoryError(f"only {gt.num_poses} estimated pose matches a ground-truth pose within {max_diff_s} s; "
+                              f"at least {MIN_POSES} needed")
     _align(est, gt, align)
     return gt, est
 
@@ -101,8 +117,8 @@ def associate(gt_path_or_traj, est_path_or_traj, align: str = "se3",
 def evaluate(gt_path_or_traj, est_path_or_traj, align: str = "se3", max_diff_s: float = 0.01,
              segment_lengths_m: Sequence[float] = (100.0,), rel_delta_tol: float = 0.1) -> dict:
     """ATE, RPE per segment length and end-to-end errors; see the module docstring."""
-    gt_raw = _as_trajectory(gt_path_or_traj)
-    est_raw = _as_trajectory(est_path_or_traj)
+    gt_raw = _as_trajectory(gt_path_or_traj, "ground truth")
+    est_raw = _as_trajectory(est_path_or_traj, "estimate")
     gt, est = associate(gt_raw, est_raw, align, max_diff_s)
 
     ape = metrics.APE(metrics.PoseRelation.translation_part)

@@ -4,7 +4,8 @@ PCD files follow LIO-SAM's save_map service so PCL tools and LIO-SAM users' scri
 binary PCD, PointXYZI for maps and the trajectory, PointXYZIRPYT for transformations.pcd.
 Poses are 4x4 ``T_map_lidar``; clouds handed in are in the LiDAR frame unless named ``_map``.
 Every file is written to a temporary name and moved into place, so an interrupted run never
-leaves a half-written file under a result name. We never delete anything in the output folder.
+leaves a half-written file under a result name; lio.outputs stages a run's files and moves
+them into --out as one set.
 """
 from __future__ import annotations
 
@@ -20,10 +21,10 @@ import numpy as np
 from evo.core import transformations as tf
 from pypcd4 import Encoding, PointCloud
 
-from features.voxel import voxel_downsample
-from lio.errors import OutputError
+from lio.trajfile import read_tum  # noqa: F401 - the reader of the files written here
 
 REPORT_FILE = "report.json"
+TIMING_FILE = "timing.json"
 CONFIG_FILE = "config.yaml"
 RUN_LOG_FILE = "run.log"
 GLOBAL_MAP_FILE = "GlobalMap.pcd"
@@ -40,15 +41,13 @@ LOOPS_SUMMARY_FILE = "loops_summary.json"
 SCANS_DIR = "Scans"
 PLOT_FILES = ("trajectory.png", "map.png", "elevation.png", "timing.png", "loops.png")
 
-# Every name a run may write into --out; check_output_dir refuses a folder holding any of them.
+# Every name a run may write into --out; lio.outputs refuses a folder holding any of them
+# without --overwrite, and with it replaces exactly these.
 RESULT_FILES: tuple[str, ...] = (
-    REPORT_FILE, CONFIG_FILE, RUN_LOG_FILE, GLOBAL_MAP_FILE, CORNER_MAP_FILE, SURF_MAP_FILE,
+    REPORT_FILE, TIMING_FILE, CONFIG_FILE, RUN_LOG_FILE, GLOBAL_MAP_FILE, CORNER_MAP_FILE, SURF_MAP_FILE,
     TRAJECTORY_PCD_FILE, TRANSFORMATIONS_PCD_FILE, TUM_FILE, KEYFRAMES_TUM_FILE,
     ODOMETRY_TUM_FILE, KITTI_FILE, G2O_FILE, LOOPS_SUMMARY_FILE, SCANS_DIR, *PLOT_FILES,
 )
-
-_PROBE_NAME = ".lio_write_probe"
-
 
 # ---------------------------------------------------------------------------------------------
 # Atomic writes
@@ -141,48 +140,24 @@ def _to_map(T_map_lidar: np.ndarray, xyz_lidar: np.ndarray) -> np.ndarray:
     return xyz_lidar @ T_map_lidar[:3, :3].T + T_map_lidar[:3, 3]
 
 
-def _stack_in_map(keyframe_poses: np.ndarray, clouds: Sequence[np.ndarray],
-                  intensities: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    if len(clouds) != len(keyframe_poses) or len(intensities) != len(keyframe_poses):
-        raise ValueError(f"{len(keyframe_poses)} poses but {len(clouds)} clouds and "
-                         f"{len(intensities)} intensity arrays")
-    if len(clouds) == 0:
-        return np.empty((0, 3)), np.empty(0, dtype=np.float32)
-    xyz = np.concatenate([_to_map(T, c) for T, c in zip(keyframe_poses, clouds)], axis=0)
-    inten = np.concatenate([np.asarray(i, dtype=np.float32).reshape(-1) for i in intensities])
-    return xyz, inten
-
-
-def _downsample(xyz: np.ndarray, intensity: np.ndarray, leaf_m: float):
-    if leaf_m <= 0.0 or len(xyz) == 0:
-        return xyz, intensity
-    out_xyz, out_intensity = voxel_downsample(xyz, intensity, leaf_m)
-    return np.asarray(out_xyz, dtype=np.float64), np.asarray(out_intensity, dtype=np.float32)
-
-
-def write_map_files(out_dir: str | os.PathLike, keyframe_poses: np.ndarray,
-                    corner_clouds: Sequence[np.ndarray], corner_intensity: Sequence[np.ndarray],
-                    surf_clouds: Sequence[np.ndarray], surf_intensity: Sequence[np.ndarray],
-                    stamps_s: np.ndarray, map_resolution_m: float = 0.0) -> dict[str, Path]:
-    """LIO-SAM's save_map: the keyframes' features in their optimised poses, and the poses.
-
-    ``keyframe_poses`` are (N,4,4) T_map_lidar; feature clouds are in each keyframe's LiDAR
-    frame. Corner and surface maps are voxelised separately at ``map_resolution_m`` (0 keeps
-    every point); GlobalMap is their union. Returns {file name: path}.
+def write_map_files(out_dir: str | os.PathLike, keyframe_poses: np.ndarray, stamps_s: np.ndarray,
+                    corner_map: tuple[np.ndarray, np.ndarray], surf_map: tuple[np.ndarray, np.ndarray]
+                    ) -> dict[str, Path]:
+    """LIO-SAM's save_map: the corner and surface maps (map frame, as the run built them:
+    ``RunResult.corner_map``/``surf_map``), their union as GlobalMap, and the keyframe poses
+    (``keyframe_poses`` (N,4,4) T_map_lidar, ``stamps_s`` their ROS times). Returns {name: path}.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     poses = np.asarray(keyframe_poses, dtype=np.float64).reshape(-1, 4, 4)
-    corner_xyz, corner_i = _downsample(*_stack_in_map(poses, corner_clouds, corner_intensity),
-                                       map_resolution_m)
-    surf_xyz, surf_i = _downsample(*_stack_in_map(poses, surf_clouds, surf_intensity),
-                                   map_resolution_m)
+    (corner_xyz, corner_i), (surf_xyz, surf_i) = corner_map, surf_map
     paths = {
         CORNER_MAP_FILE: write_pcd_xyzi(out_dir / CORNER_MAP_FILE, corner_xyz, corner_i),
         SURF_MAP_FILE: write_pcd_xyzi(out_dir / SURF_MAP_FILE, surf_xyz, surf_i),
         GLOBAL_MAP_FILE: write_pcd_xyzi(out_dir / GLOBAL_MAP_FILE,
-                                        np.concatenate([corner_xyz, surf_xyz]),
-                                        np.concatenate([corner_i, surf_i])),
+                                        np.concatenate([np.asarray(corner_xyz).reshape(-1, 3),
+                                                        np.asarray(surf_xyz).reshape(-1, 3)]),
+                                        np.concatenate([np.ravel(corner_i), np.ravel(surf_i)])),
         TRAJECTORY_PCD_FILE: write_trajectory_pcd(out_dir / TRAJECTORY_PCD_FILE, poses[:, :3, 3]),
         TRANSFORMATIONS_PCD_FILE: write_transformations_pcd(
             out_dir / TRANSFORMATIONS_PCD_FILE, poses[:, :3, 3],
@@ -220,16 +195,6 @@ def _stamp_text(stamp_ns: int) -> str:
     return f"{sign}{s}.{ns:09d}"
 
 
-def _parse_stamp_ns(text: str) -> int:
-    """Seconds as written in a TUM file -> integer nanoseconds, without float rounding."""
-    if any(c in text for c in "eE"):
-        return int(round(float(text) * 1e9))
-    sign = -1 if text.startswith("-") else 1
-    whole, _, frac = text.lstrip("+-").partition(".")
-    frac = (frac + "000000000")[:9]
-    return sign * (int(whole or "0") * 1_000_000_000 + int(frac))
-
-
 def write_tum(path: str | os.PathLike, stamps_ns: np.ndarray, poses: np.ndarray) -> Path:
     """TUM file "t x y z qx qy qz qw"; t in seconds with all nine decimals of the stamp."""
     path = Path(path)
@@ -245,23 +210,6 @@ def write_tum(path: str | os.PathLike, stamps_ns: np.ndarray, poses: np.ndarray)
                      f"{qx:.9f} {qy:.9f} {qz:.9f} {qw:.9f}\n")
     _write_text_atomic(path, "".join(lines))
     return path
-
-
-def read_tum(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
-    """Read a TUM file: (stamps_ns (N,) int64, poses (N,4,4))."""
-    stamps, poses = [], []
-    for line in Path(path).read_text().splitlines():
-        parts = line.split()
-        if not parts or parts[0].startswith("#"):
-            continue
-        if len(parts) != 8:
-            raise ValueError(f"{path}: expected 8 values per line, got {len(parts)}: {line!r}")
-        x, y, z, qx, qy, qz, qw = (float(v) for v in parts[1:])
-        T = tf.quaternion_matrix([qw, qx, qy, qz])  # normalises the quaternion
-        T[:3, 3] = (x, y, z)
-        stamps.append(_parse_stamp_ns(parts[0]))
-        poses.append(T)
-    return np.array(stamps, dtype=np.int64), np.array(poses).reshape(-1, 4, 4)
 
 
 def write_kitti(path: str | os.PathLike, poses: np.ndarray) -> Path:
@@ -339,39 +287,6 @@ def write_report(path: str | os.PathLike, report: dict) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     _write_text_atomic(path, json.dumps(_json_safe(report), indent=2, allow_nan=False) + "\n")
     return path
-
-
-# ---------------------------------------------------------------------------------------------
-# Output folder
-# ---------------------------------------------------------------------------------------------
-def check_output_dir(out_dir: str | os.PathLike, overwrite: bool) -> None:
-    """Make sure ``out_dir`` can take a run's results, before any processing starts.
-
-    Creates it if missing; refuses one holding earlier results unless ``overwrite``; checks it
-    is writable with a probe file. Nothing is ever deleted: overwrite only lets a run replace
-    the files it writes itself.
-    """
-    out_dir = Path(out_dir)
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except (FileExistsError, NotADirectoryError) as exc:
-        raise OutputError(f"output folder {out_dir} cannot be created: a file is in the way "
-                          f"({exc.strerror}); choose another --out") from exc
-    except OSError as exc:
-        raise OutputError(f"output folder {out_dir} cannot be created ({exc.strerror}); "
-                          f"choose another --out") from exc
-    existing = [name for name in RESULT_FILES if (out_dir / name).exists()]
-    if existing and not overwrite:
-        shown = ", ".join(existing[:4]) + (", ..." if len(existing) > 4 else "")
-        raise OutputError(f"output folder {out_dir} already holds results ({shown}); use "
-                          f"--overwrite to replace them, or choose another --out")
-    probe = out_dir / _PROBE_NAME
-    try:
-        probe.write_bytes(b"lio")
-        probe.unlink()
-    except OSError as exc:
-        raise OutputError(f"output folder {out_dir} is not writable ({exc.strerror}); "
-                          f"fix its permissions or choose another --out") from exc
 
 
 def free_space_mb(out_dir: str | os.PathLike) -> float:

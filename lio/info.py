@@ -52,17 +52,32 @@ def bag_info(path: str | Path, topics: Topics | None = None, sensor: Sensor | No
         times: dict[str, list[int]] = {t: [] for t in src.topics}
         layout, acc_norms, acc_vectors, has_quat = None, [], [], []
         stop_ns = src.start_ns + int(SAMPLE_S * 1e9)
+        undecodable = 0
         for topic, msgtype, t_ns, data in src.raw(list(src.topics), src.start_ns, stop_ns):
             times[topic].append(t_ns)
-            if topic == pc and layout is None:
-                layout = _layout(src.deserialize(data, msgtype), topic)
-            elif topic == imu and (not acc_norms or t_ns - times[imu][0] < IMU_WINDOW_S * 1e9):
+            if topic not in (pc, imu) or (topic == pc and layout is not None) or \
+                    (topic == imu and acc_norms and t_ns - times[imu][0] >= IMU_WINDOW_S * 1e9):
+                continue
+            try:
                 msg = src.deserialize(data, msgtype)
+            except Exception:  # noqa: BLE001 - rosbags raises several types for a corrupt message
+                undecodable += 1
+                continue
+            if topic == pc:
+                layout = _layout(msg, topic)
+            else:
                 a = msg.linear_acceleration
+                if not np.isfinite([a.x, a.y, a.z]).all():  # the run drops such samples too
+                    continue
                 acc_norms.append(float(np.linalg.norm([a.x, a.y, a.z])))
                 acc_vectors.append((a.x, a.y, a.z))
                 q = msg.orientation
                 has_quat.append(msg.orientation_covariance[0] != -1 and any((q.x, q.y, q.z, q.w)))
+        if src.read_error:
+            src.notes.append(f"the bag is not readable past {SAMPLE_S:g} s or less ({src.read_error})")
+            src.read_error = None
+        if undecodable:
+            src.notes.append(f"{undecodable} messages in the first {SAMPLE_S:g} s are not decodable")
         rows = []
         for name, (typ, count) in sorted(src.topics.items()):
             t = np.asarray(times[name], dtype=np.float64) * 1e-9
@@ -97,12 +112,19 @@ def _gps_summary(src, topic: str) -> dict:
     status, cov_diag, n = Counter(), [], 0
     msgtype = src.topics[topic][0]
     for _, typ, _, data in src.raw([topic]):
-        msg = src.deserialize(data, typ)
+        try:
+            msg = src.deserialize(data, typ)
+        except Exception:  # noqa: BLE001 - a corrupt GPS message: the run skips it as well
+            continue
         if typ == NAVSATFIX:
             status[int(msg.status.status)] += 1
             cov_diag.append(np.asarray(msg.position_covariance, dtype=float).reshape(3, 3).diagonal())
+            if not np.isfinite(cov_diag[-1]).all():
+                cov_diag.pop()
         else:
             cov_diag.append(np.asarray(msg.pose.covariance, dtype=float).reshape(6, 6).diagonal()[:3])
+            if not np.isfinite(cov_diag[-1]).all():
+                cov_diag.pop()
         n += 1
         if n >= GPS_SAMPLE:
             break

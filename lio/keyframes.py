@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from features.voxel import voxel_downsample
+from lio.features.voxel import voxel_downsample
 from lio.config import Mapping
 from lio.registration import LocalMap, rpy_from_rotation
 
@@ -81,6 +81,22 @@ class _KeyedVoxels:
 
 def _to_map(T_map_lidar: np.ndarray, xyz_lidar: np.ndarray) -> np.ndarray:
     return np.asarray(xyz_lidar, dtype=np.float64) @ T_map_lidar[:3, :3].T + T_map_lidar[:3, 3]
+
+
+def assemble_map(poses: np.ndarray, clouds_lidar, intensities, leaf_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Keyframe clouds (LiDAR frame) moved into the map by their poses (K,4,4), concatenated and
+    voxelised at ``leaf_m`` (0 keeps every point): LIO-SAM's save_map content, built once per run.
+    Returns (xyz (N,3) float32 map frame, intensity (N,) float32)."""
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    if len(clouds_lidar) != len(poses) or len(intensities) != len(poses):
+        raise ValueError(f"{len(poses)} poses but {len(clouds_lidar)} clouds and {len(intensities)} intensity arrays")
+    if len(poses) == 0:
+        return np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
+    xyz = np.concatenate([_to_map(T, c) for T, c in zip(poses, clouds_lidar)])
+    inten = np.concatenate([np.asarray(i, dtype=np.float32).reshape(-1) for i in intensities])
+    if leaf_m > 0 and len(xyz):
+        xyz, inten = voxel_downsample(xyz, inten, leaf_m)
+    return xyz.astype(np.float32), np.asarray(inten, dtype=np.float32)
 
 
 def _voxelise(xyz: np.ndarray, leaf_m: float) -> np.ndarray:

@@ -74,19 +74,33 @@ def score_loops(report: dict, kf_stamps_ns: np.ndarray, gt_stamps_ns: np.ndarray
     }
 
 
+SUMMARY_NAMES = ("loops.png", "loops_summary.json")
+
+
 def compare_loop_methods(bag, cfg: Config, out: Path, *, gt_path=None, methods=("radius", "scancontext", "both"),
                          overwrite: bool = False, quiet: bool = False,
-                         true_distance_m: float = TRUE_LOOP_DISTANCE_M) -> str:
-    from lio import plots
+                         true_distance_m: float = TRUE_LOOP_DISTANCE_M, config_path=None) -> str:
+    from lio import export, outputs, plots, validate
     from lio.evaluation import evaluate
-    from lio.export import read_tum, write_report
+    from lio.export import write_report
     from lio.pipeline import Pipeline
+    from lio.trajfile import read_tum
 
     for m in methods:
         if m not in ("radius", "scancontext", "both", "none"):
-            raise LioError(f"unknown loop method '{m}': use radius, scancontext, both or none")
+            raise LioError(f"unknown loop method {validate.shown(m)}: use radius, scancontext, both or none")
+    if len(set(methods)) != len(methods):
+        raise LioError(f"--methods names a method twice: {', '.join(methods)}")
     out = Path(out)
-    gt = read_tum(gt_path) if gt_path is not None else None
+    # Everything checked before the first run: a folder that would be refused after an hour of
+    # mapping is refused now.
+    gt = read_tum(gt_path, "--gt", min_poses=2) if gt_path is not None else None
+    outputs.check_folder(out, SUMMARY_NAMES, overwrite)
+    for method in methods:
+        outputs.check_folder(out / method, export.RESULT_FILES, overwrite)
+        validate.not_an_output({"--gt": gt_path, "--config": config_path, "the bag": bag}, out / method,
+                               export.RESULT_FILES)
+    validate.not_an_output({"--gt": gt_path, "--config": config_path}, out, SUMMARY_NAMES)
     rows, edges = [], []
     positions = None
     for method in methods:
@@ -97,11 +111,12 @@ def compare_loop_methods(bag, cfg: Config, out: Path, *, gt_path=None, methods=(
         res = Pipeline(c).run(bag, out / method, overwrite=overwrite, gt_path=gt_path, write_plots=False,
                               config_path=f"config with loop.method={method}")
         rep = res.report
-        rec_times = [r["verify_time_s"] for r in rep.get("loops", [])]
+        rec_times = res.timing.get("loop_verify_times_s", [])
+        query_times = res.timing.get("loop_query_times_s", [])
         row = {"method": method, "keyframes": rep["keyframes"], "queries": len(set(rep.get("loop_queries", []))),
                "accepted": sum(1 for r in rep.get("loops", []) if r["accepted"]),
                "candidates_verified": len(rep.get("loops", [])),
-               "query_ms": 1e3 * float(np.mean(rep.get("loop_query_times_s", [np.nan]) or [np.nan])),
+               "query_ms": 1e3 * float(np.mean(query_times)) if query_times else float("nan"),
                "verify_ms": 1e3 * float(np.mean(rec_times)) if rec_times else float("nan")}
         if gt is not None:
             row.update(score_loops(rep, res.keyframe_stamps_ns, gt[0], gt[1], c.loop.time_diff_s, true_distance_m))

@@ -27,36 +27,39 @@ from pathlib import Path
 
 import numpy as np
 
-from factors.gps import GpsFactorizer
-from factors.imu import ImuNoise, ImuPreintegrator
-from factors.imu_init import (
+from lio.factors.gps import GpsFactorizer
+from lio.factors.imu import ImuNoise, ImuPreintegrator
+from lio.factors.imu_init import (
     check_gravity_direction,
     check_imu_units,
     detect_standstill,
     gravity_alignment,
     orientation_from_imu,
 )
-from factors.loop import loop_factor
-from factors.odometry import ODOMETRY_SIGMAS, PRIOR_SIGMAS, between_factor, prior_factor
-from features.deskew import constant_velocity_poses, deskew_points
-from features.extraction import extract_features
-from features.projection import project
-from features.voxel import voxel_downsample
+from lio.factors.loop import loop_factor
+from lio.factors.odometry import ODOMETRY_SIGMAS, PRIOR_SIGMAS, between_factor, prior_factor
+from lio.features.deskew import constant_velocity_poses, deskew_points
+from lio.features.extraction import extract_features
+from lio.features.projection import project
+from lio.features.voxel import voxel_downsample
 from lio.bag import BagReader
 from lio.config import Config
-from lio.errors import Interrupted, OutputError, SensorError
+from lio import outputs, validate
+from lio.errors import ConfigError, Interrupted, NothingMapped, OutputError, SensorError
+from lio.trajfile import read_tum
 from lio.graph import PoseGraph
-from lio.keyframes import Keyframe, KeyframeStore
+from lio.keyframes import Keyframe, KeyframeStore, assemble_map
 from lio.records import GpsFix, GpsOdom, ImuSample, Scan
 from lio.registration import blend_with_imu, register_scan, rotation_from_rpy, rpy_from_rotation
-from loop.detector import LoopDetector, LoopRecord
-from loop.icp import build_submap, loop_noise_sigmas, relative_loop_pose, verify_loop
-from loop.icp import verify_loop as align_scans  # the same coarse-to-fine ICP, for the first two scans
+from lio.loop.detector import LoopDetector, LoopRecord
+from lio.loop.icp import build_submap, loop_noise_sigmas, relative_loop_pose, verify_loop
+from lio.loop.icp import verify_loop as align_scans  # the same coarse-to-fine ICP, for the first two scans
 
 log = logging.getLogger("lio")
 
 STARTUP_IMU_S = 0.5  # IMU collected before the first scan is mapped: unit checks, attitude
 IMU_LEAD_S = 0.5  # IMU read before --start
+PREFLIGHT_MAX_RING_BEYOND = 0.05  # share of a first scan's points with ring >= N_SCAN that is a config error
 # A 9-axis orientation whose gravity is this far off the accelerometer's at rest is not trusted.
 # (20 deg: a wrong extrinsicRPY is typically a 90 or 180 deg axis error, while a "standstill" the
 # IMU alone detects may be a steady acceleration of a few m/s^2, which tilts gravity by 10-15 deg.)
@@ -109,6 +112,7 @@ class RunResult:
     out_dir: Path | None = None
     files: dict[str, str] = field(default_factory=dict)
     loops: list[LoopRecord] = field(default_factory=list)
+    timing: dict = field(default_factory=dict)  # wall-clock measurements (timing.json)
 
 
 class Timers:
@@ -139,10 +143,13 @@ class _Clock:
 
 
 class _StopFlag:
-    """SIGINT/SIGTERM set a flag; the run stops at the next message and saves what it has."""
+    """SIGINT/SIGTERM only set a flag: the run stops at the next message, and saving, which
+    checks ``again`` between files, skips what is left of the optional outputs (plots) on a
+    second signal. Nothing is interrupted half-way through a file."""
 
     def __init__(self) -> None:
         self.signal: int | None = None
+        self.count = 0
         self._old: dict[int, object] = {}
 
     def __enter__(self) -> "_StopFlag":
@@ -153,15 +160,47 @@ class _StopFlag:
             self._old = {}
         return self
 
+    @property
+    def again(self) -> bool:
+        return self.count > 1
+
     def _handle(self, signum, frame) -> None:
-        if self.signal is not None:  # a second Ctrl-C: stop right away
-            raise KeyboardInterrupt
-        self.signal = signum
-        log.warning("%s received: finishing the current scan, then saving results", signal.Signals(signum).name)
+        self.count += 1
+        if self.signal is None:
+            self.signal = signum
+            log.warning("%s received: finishing the current scan, then saving results", signal.Signals(signum).name)
+        else:
+            log.warning("%s received again: saving only the essential files", signal.Signals(signum).name)
 
     def __exit__(self, *exc) -> None:
         for sig, old in self._old.items():
             signal.signal(sig, old)
+
+
+class _RunLog:
+    """run.log in the staging folder: INFO and above from the ``lio`` logger, for one run."""
+
+    def __init__(self, path: Path | None) -> None:
+        self.handler = None
+        if path is not None:
+            self.handler = logging.FileHandler(path, mode="w", encoding="utf-8")
+            self.handler.setLevel(logging.INFO)
+            self.handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+
+    def __enter__(self) -> "_RunLog":
+        if self.handler is not None:
+            if log.level == logging.NOTSET or log.level > logging.INFO:
+                self._old_level = log.level
+                log.setLevel(logging.INFO)
+            log.addHandler(self.handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.handler is not None:
+            log.removeHandler(self.handler)
+            self.handler.close()
+            if hasattr(self, "_old_level"):
+                log.setLevel(self._old_level)
 
 
 def _inv(T: np.ndarray) -> np.ndarray:
@@ -204,74 +243,124 @@ class Pipeline:
             duration_s: float | None = None, overwrite: bool = False, gt_path: str | Path | None = None,
             write_plots: bool = True, notes: list[str] | None = None,
             config_path: str | Path | None = None) -> RunResult:
-        """Map one bag. With ``out_dir``, every result file is written there (also when interrupted)."""
+        """Map one bag. With ``out_dir``, every result file is written there (also when interrupted).
+
+        Everything is checked before ``out_dir`` is touched: the options, the ground truth, the
+        bag and its topics, the first scan's fields. Results are staged inside ``out_dir`` and
+        moved into place as one set (``lio.outputs``). A run that maps nothing raises
+        ``NothingMapped`` and writes nothing; an interrupted one saves what it mapped, then
+        raises ``Interrupted``.
+        """
         from lio import export, results
 
+        validate.window(start_s, duration_s)
         out = Path(out_dir) if out_dir is not None else None
         if out is not None:
-            export.check_output_dir(out, overwrite)
+            outputs.check_folder(out, export.RESULT_FILES, overwrite)
+            validate.not_an_output({"--gt": gt_path, "--config": config_path, "the bag": bag_path}, out,
+                                   export.RESULT_FILES)
+        if gt_path is not None:
+            read_tum(gt_path, "--gt")  # a bad ground truth fails now, not after the run
+        wall0 = time.perf_counter()
         state = _RunState(self.config)
         state.report["bag"] = str(bag_path)
         state.report["config"] = str(config_path) if config_path is not None else "defaults"
         state.report["warnings"].extend(notes or [])
-        wall0 = time.perf_counter()
-        run_started_s = time.time()
+        stage = outputs.ResultStage(out, export.RESULT_FILES, overwrite) if out is not None else None
         interrupted = None
         error: Exception | None = None
         with _StopFlag() as stop:
-            try:
-                with BagReader(bag_path, self.config.topics, self.config.sensor) as reader:
-                    state.begin(reader)
-                    # IMU from a little before --start, so the first scan's sweep is covered.
-                    lead_s = min(IMU_LEAD_S, start_s) if start_s else 0.0
-                    if start_s:
-                        state.first_scan_s = reader.start_s + start_s
-                    if duration_s is not None:
-                        duration_s = duration_s + lead_s
-                    for msg in reader.messages(start_s=(start_s - lead_s) if start_s else start_s,
-                                               duration_s=duration_s, scan_gate=state.scan_gate):
-                        state.on_message(msg)
-                        if self.progress is not None and state.progressed():
-                            self.progress(state.bag_t_s, state.bag_start_s, state.bag_end_s,
-                                          state.progress_info(wall0))
-                        if stop.signal is not None:
-                            interrupted = stop.signal
-                            break
-                    state.finish(flush=interrupted is None)
-                    state.absorb_reader_stats(reader.stats)
-            except KeyboardInterrupt:
-                interrupted = signal.SIGINT
-            except SensorError:
-                raise
-            except Exception as exc:  # save what was computed, then re-raise
-                error = exc
-        wall = time.perf_counter() - wall0
-        state.report["wall_time_s"] = wall
-        state.report["bag_time_processed_s"] = max(state.bag_t_s - (state.bag_first_s if state.bag_first_s is not None else state.bag_t_s), 0.0)
-        state.report["real_time_factor"] = state.report["bag_time_processed_s"] / max(wall, 1e-9)
-        # ru_maxrss is in KiB on Linux: the high-water mark of the whole process, this run included.
-        state.report["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        if interrupted is not None:
-            state.report["interrupted"] = signal.Signals(interrupted).name
-        if error is not None:
-            state.report["error"] = f"{type(error).__name__}: {error}"
-        result = state.result()
-        if out is not None:
-            result.out_dir = out
-            try:
-                result.files = results.save_run(out, state, result, self.config, gt_path=gt_path,
-                                                write_plots=write_plots)
-            except OSError as exc:  # disk full, folder removed or made read-only during the run
-                saved = results.files_written_since(out, run_started_s)
-                raise OutputError(f"writing results to {out} failed ({exc.strerror or exc}); saved: "
-                                  f"{', '.join(saved) or 'nothing'}; free space or choose another --out") from exc
+            with BagReader(bag_path, self.config.topics, self.config.sensor) as reader:
+                validate.window(start_s, duration_s, reader.duration_s)
+                preflight(reader, self.config, start_s)
+                if stop.signal is not None:
+                    raise Interrupted(f"interrupted by {signal.Signals(stop.signal).name} before mapping started; "
+                                      "nothing was written", stop.signal)
+                if stage is not None:
+                    stage.open()
+                with _RunLog(stage.path / export.RUN_LOG_FILE if stage is not None else None):
+                    log.info("lio run %s --config %s --out %s", bag_path, config_path, out)
+                    try:
+                        state.begin(reader)
+                        # IMU from a little before --start, so the first scan's sweep is covered.
+                        lead_s = min(IMU_LEAD_S, start_s) if start_s else 0.0
+                        if start_s:
+                            state.first_scan_s = reader.start_s + start_s
+                        read_s = duration_s + lead_s if duration_s is not None else None
+                        for msg in reader.messages(start_s=(start_s - lead_s) if start_s else start_s,
+                                                   duration_s=read_s, scan_gate=state.scan_gate):
+                            state.on_message(msg)
+                            if self.progress is not None and state.progressed():
+                                self.progress(state.bag_t_s, state.bag_start_s, state.bag_end_s,
+                                              state.progress_info(wall0))
+                            if stop.signal is not None:
+                                interrupted = stop.signal
+                                break
+                        state.finish(flush=interrupted is None)
+                    except (SensorError, ConfigError) as exc:  # the data contradicts the config: no result
+                        if stage is not None:
+                            stage.discard()
+                        raise exc from None
+                    except Exception as exc:  # save what was computed, then re-raise
+                        error = exc
+                    state.absorb_reader_stats(reader)
+                    if interrupted is None and stop.signal is not None:
+                        interrupted = stop.signal
+                    if state.report["scans"]["mapped"] == 0:
+                        if stage is not None:
+                            stage.discard()
+                        if error is not None:
+                            raise error
+                        if interrupted is not None:
+                            raise Interrupted(f"interrupted by {signal.Signals(interrupted).name} before any scan "
+                                              "was mapped; nothing was written", interrupted)
+                        raise NothingMapped(state.nothing_mapped_reason())
+                    wall = time.perf_counter() - wall0
+                    timing = state.timing(wall)
+                    if interrupted is not None:
+                        state.report["interrupted"] = signal.Signals(interrupted).name
+                    if error is not None:
+                        state.report["error"] = f"{type(error).__name__}: {error}"
+                    result = state.result(timing)
+                    log.info("mapped %d of %d scans into %d keyframes, %d loops closed, in %.1f s (%.1fx real time)",
+                             state.report["scans"]["mapped"], state.report["scans"]["read"], len(state.store),
+                             state.report["loops_accepted"], wall, timing["real_time_factor"])
+                    if stage is not None:
+                        result.out_dir = out
+                        try:
+                            names = results.save_run(stage.path, state, result, self.config, gt_path=gt_path,
+                                                     write_plots=write_plots, skip_optional=lambda: stop.again)
+                        except OSError as exc:  # disk full, folder removed or made read-only during the run
+                            raise OutputError(f"writing results to {out} failed ({exc.strerror or exc}); saved: "
+                                              f"{', '.join(stage.written()) or 'nothing'} in {stage.path} (the "
+                                              f"earlier results in {out} are untouched); free space or choose another "
+                                              "--out") from exc
+                if stage is not None:
+                    committed = stage.commit()
+                    result.files = {name: str(out / name) for name in committed}
         if error is not None:
             raise error
         if interrupted is not None:
             where = f"; results for the part processed are in {out}" if out is not None else ""
             raise Interrupted(f"run interrupted by {signal.Signals(interrupted).name} at bag time "
-                              f"{state.bag_t_s - state.bag_start_s:.1f} s{where}")
+                              f"{state.bag_t_s - state.bag_start_s:.1f} s{where}", interrupted)
         return result
+
+
+def preflight(reader: BagReader, cfg: Config, start_s: float | None) -> None:
+    """Check the first scan in the window against the config before anything is written:
+    a ring field beyond N_SCAN maps nothing (LIO-SAM drops those points silently)."""
+    scan = reader.first_scan(start_s)
+    if scan is None:
+        return
+    n_scan = cfg.sensor.n_scan
+    valid = scan.ring[scan.ring < np.iinfo(np.uint16).max]
+    beyond = scan.ring >= n_scan
+    if len(scan) and "ring" not in scan.filled and beyond.mean() > PREFLIGHT_MAX_RING_BEYOND:
+        top = int(valid.max()) if len(valid) else -1
+        raise ConfigError(f"{100 * beyond.mean():.0f} % of the points of the first scan have a ring >= N_SCAN "
+                          f"({n_scan}); the ring field reaches {top}: set sensor.n_scan (LIO-SAM N_SCAN) to the "
+                          f"sensor's beam count, {top + 1} or more")
 
 
 class _RunState:
@@ -401,10 +490,65 @@ class _RunState:
                 "scans_per_s": self.report["scans"]["read"] / wall, "rtf": done / wall,
                 "loops": sum(1 for r in self.loops if r.accepted)}
 
-    def absorb_reader_stats(self, stats) -> None:
+    def absorb_reader_stats(self, reader: BagReader) -> None:
+        stats = reader.stats
         self.report["bag_stats"] = {"messages": dict(stats.messages), "skipped": dict(stats.skipped),
+                                    "repaired": dict(stats.repaired), "points": dict(reader.decode.counts),
                                     "truncated_at_s": stats.truncated_at_s}
+        measured = reader.decode.measured()
+        if measured:
+            self.report["sensor_measured"] = measured
         self.report["warnings"].extend(stats.warnings)
+        self.report["warnings"].extend(reader.decode.warnings)
+
+    def effective_config(self) -> Config:
+        """The run's config with what was measured from the data (field of view, spin) filled in,
+        so config.yaml reproduces the run without the caller's config being changed."""
+        cfg = self.cfg.model_copy(deep=True)
+        measured = self.report.get("sensor_measured", {})
+        if "vertical_fov_deg" in measured:
+            cfg.sensor.vertical_fov_deg = tuple(measured["vertical_fov_deg"])
+        if "spin" in measured:
+            cfg.sensor.spin = measured["spin"]
+        return cfg
+
+    def nothing_mapped_reason(self) -> str:
+        """Why no scan was mapped, with what to change, for the NothingMapped error."""
+        scans = self.report["scans"]
+        bag_skipped = self.report.get("bag_stats", {}).get("skipped", {})
+        reasons = {**{k: v for k, v in bag_skipped.items() if k.startswith("scan")}, **scans["skipped"]}
+        read = scans["read"] + bag_skipped.get("scan_empty", 0)
+        if read == 0:
+            return ("no scan was mapped: no PointCloud2 message in the part of the bag read (check --start and "
+                    f"--duration, and that topics.pointcloud '{self.cfg.topics.pointcloud}' has messages: "
+                    "`lio info BAG`)")
+        shown = ", ".join(f"{k} {v}" for k, v in sorted(reasons.items(), key=lambda kv: -kv[1])) or "none"
+        top = max(reasons, key=reasons.get) if reasons else ""
+        hints = {
+            "few_features": "too few LOAM features per scan: check sensor.n_scan / horizon_scan (N_SCAN, "
+                            "Horizon_SCAN), lidarMinRange / lidarMaxRange and the ring field (`lio info BAG`)",
+            "before_imu": "the IMU never started: check topics.imu and its stamps against the LiDAR's",
+            "scan_empty": "the clouds have no usable points (non-finite, zero or beyond lidarMaxRange)",
+            "velocity_bootstrap": "the bag holds a single usable scan",
+        }
+        hint = next((h for k, h in hints.items() if top.startswith(k)), "see report reasons above")
+        return f"no scan was mapped: {read} scans read, skipped: {shown}; {hint}"
+
+    def timing(self, wall_s: float) -> dict:
+        """Wall-clock measurements of this run (timing.json): they differ between reruns, so they
+        are kept out of report.json, which a rerun reproduces byte for byte."""
+        processed = max(self.bag_t_s - (self.bag_first_s if self.bag_first_s is not None else self.bag_t_s), 0.0)
+        return {
+            "wall_time_s": wall_s,
+            "bag_time_processed_s": processed,
+            "real_time_factor": processed / max(wall_s, 1e-9),
+            # ru_maxrss is in KiB on Linux: the high-water mark of the whole process, this run included.
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "time_per_stage_s": dict(self.timers.total_s),
+            "loop_query_times_s": list(self.loop_query_times_s),
+            "loop_verify_times_s": [r.verify_time_s for r in self.loops],
+            "per_scan_ms": self.timers.per_scan_ms,
+        }
 
     # -- IMU ---------------------------------------------------------------------------
 
@@ -823,35 +967,33 @@ class _RunState:
 
     def _map_cloud(self, kind: str, kf_poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Every keyframe's features of one kind in its optimised pose, voxelised at
-        output.map_resolution_m when set: the CornerMap/SurfMap content, for the Python API."""
-        xyz = [getattr(kf, f"{kind}_lidar").astype(np.float64) @ T[:3, :3].T + T[:3, 3]
-               for kf, T in zip(self.store, kf_poses)]
-        inten = [getattr(kf, f"{kind}_intensity") for kf in self.store]
-        if not xyz:
-            return np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
-        pts, i = np.concatenate(xyz), np.concatenate(inten)
-        if self.cfg.output.map_resolution_m > 0:
-            pts, i = voxel_downsample(pts, i, self.cfg.output.map_resolution_m)
-        return pts.astype(np.float32), np.asarray(i, dtype=np.float32)
+        output.map_resolution_m when set: CornerMap/SurfMap, built once for export, plots and API."""
+        return assemble_map(kf_poses, [getattr(kf, f"{kind}_lidar") for kf in self.store],
+                            [getattr(kf, f"{kind}_intensity") for kf in self.store], self.cfg.output.map_resolution_m)
 
-    def result(self) -> RunResult:
+    def result(self, timing: dict) -> RunResult:
         kf_poses = self.store.poses() if len(self.store) else np.zeros((0, 4, 4))
         stamps = np.array([p.stamp_ns for p in self.scan_poses], dtype=np.int64)
         poses = np.array([kf_poses[p.keyframe] @ p.T_kf_scan for p in self.scan_poses]).reshape(-1, 4, 4)
         kf_stamps = np.array([kf.stamp_ns for kf in self.store], dtype=np.int64)
         self.report["keyframes"] = len(self.store)
         self.report["scans"]["skipped_total"] = sum(self.report["scans"]["skipped"].values())
-        self.report["time_per_stage_s"] = dict(self.timers.total_s)
         if self.preint is not None:
             acc_b, gyr_b = self.preint.bias
             self.report["imu"]["final_bias"] = {"acc": np.asarray(acc_b).tolist(), "gyr": np.asarray(gyr_b).tolist()}
         self.report["gps"] = dict(self.gps.counts) if self.gps_enabled else {"enabled": False}
-        self.report["loops"] = [dict(vars(r), T_match_query=self.loop_rel_poses[k].tolist())
-                                if k in self.loop_rel_poses else dict(vars(r)) for k, r in enumerate(self.loops)]
+        self.report["loops"] = [_loop_entry(r, self.loop_rel_poses.get(k)) for k, r in enumerate(self.loops)]
         self.report["loop_queries"] = list(self.loop_queries)
-        self.report["loop_query_times_s"] = list(self.loop_query_times_s)
         self.report["loops_accepted"] = sum(1 for r in self.loops if r.accepted)
         return RunResult(stamps_ns=stamps, poses=poses, keyframe_stamps_ns=kf_stamps, keyframe_poses=kf_poses,
                          odometry_keyframe_poses=self.odometry_poses(),
                          corner_map=self._map_cloud("corner", kf_poses), surf_map=self._map_cloud("surf", kf_poses),
-                         report=self.report, loops=list(self.loops))
+                         report=self.report, loops=list(self.loops), timing=timing)
+
+
+def _loop_entry(record: LoopRecord, T_match_query: np.ndarray | None) -> dict:
+    """A loop record for report.json: what was decided, without the wall-clock times (timing.json)."""
+    entry = {k: v for k, v in vars(record).items() if k not in ("query_time_s", "verify_time_s")}
+    if T_match_query is not None:
+        entry["T_match_query"] = T_match_query.tolist()
+    return entry

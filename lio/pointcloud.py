@@ -24,13 +24,39 @@ INTENSITY_NAMES = ("intensity", "i")
 RING_NAMES = ("ring", "channel", "line", "laser_id")
 TIME_NAMES = ("time", "t", "timestamp", "offset_time")
 
-_warned: set[str] = set()
 
+class DecodeStats:
+    """What decoding found over one run: counts per reason, warnings given once, and the
+    values measured from the data (field of view, spin) instead of written into the config.
 
-def _warn_once(key: str, message: str) -> None:
-    if key not in _warned:
-        _warned.add(key)
-        log.warning(message)
+    One instance per run (the bag reader owns it), so a second run in the same process warns
+    again and starts from the configured sensor.
+    """
+
+    def __init__(self) -> None:
+        self.counts: dict[str, int] = {}
+        self.warnings: list[str] = []
+        self._warned: set[str] = set()
+        self.vertical_fov_deg: tuple[float, float] | None = None  # measured when the configured one is wrong
+        self.spin: str | None = None  # measured from the azimuth step when times are derived
+
+    def count(self, reason: str, n: int = 1) -> None:
+        if n:
+            self.counts[reason] = self.counts.get(reason, 0) + int(n)
+
+    def warn_once(self, key: str, message: str) -> None:
+        if key not in self._warned:
+            self._warned.add(key)
+            self.warnings.append(message)
+            log.warning(message)
+
+    def measured(self) -> dict:
+        out = {}
+        if self.vertical_fov_deg is not None:
+            out["vertical_fov_deg"] = [round(v, 3) for v in self.vertical_fov_deg]
+        if self.spin is not None:
+            out["spin"] = self.spin
+        return out
 
 
 def describe_fields(msg) -> str:
@@ -94,10 +120,9 @@ def relative_time_s(raw: np.ndarray, stamp_ns: int) -> np.ndarray:
     if raw.dtype.kind in "iu":
         return raw.astype(np.float64) * 1e-9  # integer times are nanoseconds (Ouster t, Livox offset_time)
     t = raw.astype(np.float64)
-    finite = t[np.isfinite(t)]
     # Relative times stay within one scan period (< 1 s). Larger values are absolute ROS times
     # (Hesai, RoboSense): subtract the stamp in two parts to keep float64 precision.
-    if finite.size and np.abs(finite).max() >= 1.0 and stamp_ns > 10**9:
+    if _is_absolute(t, stamp_ns):
         sec, nsec = divmod(int(stamp_ns), 10**9)
         return (t - sec) - nsec * 1e-9
     return t
@@ -108,24 +133,31 @@ FOV_OUTSIDE_MAX = 0.02  # share of points beyond the configured vertical FOV tha
 POINT_TIME_MAX_OFFSET_S = 1.0  # point times further from the header stamp are on another clock
 
 
-def _checked_times(t_rel_s: np.ndarray) -> np.ndarray | None:
+def _checked_times(t_rel_s: np.ndarray, stats: DecodeStats) -> np.ndarray | None:
     """Point times that can serve for deskew, or None to derive them from azimuth instead."""
     if len(t_rel_s) < 10:
         return t_rel_s
     lo, hi = float(np.min(t_rel_s)), float(np.max(t_rel_s))
     if hi - lo <= 0.0 or hi - lo > POINT_TIME_MAX_OFFSET_S:
-        _warn_once("time_span", f"per-point times span {hi - lo:.3g} s, not one sweep: derived from azimuth instead")
+        stats.count("scans_time_field_unusable")
+        stats.warn_once("time_span", f"per-point times span {hi - lo:.3g} s, not one sweep: derived from azimuth instead")
         return None
     if abs(float(np.median(t_rel_s))) > POINT_TIME_MAX_OFFSET_S:
         # PTP or GPS time on the LiDAR, UTC on the header (or the reverse): keep the spacing.
-        _warn_once("time_offset", f"per-point times lie {float(np.median(t_rel_s)):.1f} s from the header stamp "
-                                  "(another clock?): measured from the scan's first point instead")
+        stats.warn_once("time_offset", f"per-point times lie {float(np.median(t_rel_s)):.1f} s from the header stamp "
+                                       "(another clock?): measured from the scan's first point instead")
         return t_rel_s - lo
     return t_rel_s
 
 
-def rings_from_elevation(xyz: np.ndarray, sensor: Sensor) -> np.ndarray:
-    """Beam index from each point's elevation: nearest of beam_angles_deg, else N_SCAN even steps."""
+def rings_from_elevation(xyz: np.ndarray, sensor: Sensor, stats: DecodeStats | None = None) -> np.ndarray:
+    """Beam index from each point's elevation: nearest of beam_angles_deg, else N_SCAN even steps.
+
+    Without beam angles the rings span the configured vertical field of view; when most points
+    lie outside it (LIO-SAM's params.yaml has no field of view, and an HDL-64E spans -24.8..+2
+    deg), the field of view is measured from the first such scan and kept in ``stats`` for the
+    rest of the run (the report and the run's config.yaml show it). The config is not changed.
+    """
     elev_deg = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
     if sensor.beam_angles_deg is not None:
         angles = np.asarray(sensor.beam_angles_deg, dtype=np.float64)
@@ -134,45 +166,72 @@ def rings_from_elevation(xyz: np.ndarray, sensor: Sensor) -> np.ndarray:
         mids = 0.5 * (sorted_angles[1:] + sorted_angles[:-1])
         return order[np.searchsorted(mids, elev_deg)].astype(np.uint16)
     lo, hi = sensor.vertical_fov_deg
+    if stats is not None and stats.vertical_fov_deg is not None:
+        lo, hi = stats.vertical_fov_deg
     outside = np.mean((elev_deg < lo - FOV_MARGIN_DEG) | (elev_deg > hi + FOV_MARGIN_DEG)) if len(elev_deg) else 0.0
-    if outside > FOV_OUTSIDE_MAX and len(elev_deg) >= 100:
-        # LIO-SAM's params.yaml has no field of view; a sensor whose beams do not span the
-        # configured one (HDL-64E: -24.8..+2 deg) would pile beams into the end rings. Take it
-        # from this scan once, and keep it in the config (written to the run's config.yaml).
-        lo, hi = (float(v) for v in np.percentile(elev_deg, [0.05, 99.95]))
-        _warn_once("fov", f"{100 * outside:.0f} % of points lie outside vertical_fov_deg {list(sensor.vertical_fov_deg)}: "
-                          f"using [{lo:.1f}, {hi:.1f}] measured from the first scan (set sensor.vertical_fov_deg "
-                          "or beam_angles_deg to fix it)")
-        sensor.vertical_fov_deg = (lo, hi)
+    if outside > FOV_OUTSIDE_MAX and len(elev_deg) >= 100 and (stats is None or stats.vertical_fov_deg is None):
+        measured = tuple(float(v) for v in np.percentile(elev_deg, [0.05, 99.95]))
+        if measured[1] > measured[0]:
+            lo, hi = measured
+            if stats is not None:
+                stats.vertical_fov_deg = (lo, hi)
+                stats.warn_once("fov", f"{100 * outside:.0f} % of points lie outside vertical_fov_deg "
+                                       f"{list(sensor.vertical_fov_deg)}: using [{lo:.1f}, {hi:.1f}] measured from the "
+                                       "first scan (set sensor.vertical_fov_deg or beam_angles_deg to fix it)")
     step = (hi - lo) / max(sensor.n_scan - 1, 1)
     ring = np.rint((elev_deg - lo) / step)
     return np.clip(ring, 0, sensor.n_scan - 1).astype(np.uint16)
 
 
-def times_from_azimuth(xyz: np.ndarray, ring: np.ndarray, sensor: Sensor) -> np.ndarray:
-    """Per-point time (s) from the swept azimuth since the first point, for points in firing order.
-
-    Unwrapped per ring, because within one ring storage order is time order both for firing-order
-    clouds and for clouds stored ring by ring; each ring starts at its own first point's azimuth
-    offset from the first point of the scan.
-    """
-    n = len(xyz)
-    if n == 0:
-        return np.zeros(0, dtype=np.float64)
+def _unwrapped_ring_azimuth(xyz: np.ndarray, ring: np.ndarray):
+    """Per ring in storage order: the azimuth steps wrapped into [-pi, pi), and the sort."""
     az = np.arctan2(xyz[:, 1], xyz[:, 0]).astype(np.float64)
     order = np.argsort(ring, kind="stable")
     az_sorted, ring_sorted = az[order], ring[order]
     step = np.diff(az_sorted)
-    step = (step + np.pi) % (2 * np.pi) - np.pi  # wrap each step into [-pi, pi)
+    step = (step + np.pi) % (2 * np.pi) - np.pi
     new_ring = np.flatnonzero(ring_sorted[1:] != ring_sorted[:-1]) + 1
     step[new_ring - 1] = 0.0
+    return az, order, az_sorted, step, new_ring
+
+
+def spin_from_azimuth(xyz: np.ndarray, ring: np.ndarray) -> str | None:
+    """"cw" or "ccw" from the sign of the median azimuth step along each ring in storage order
+    (points in firing order turn with the sensor), None when the cloud is too small or unordered."""
+    if len(xyz) < 100:
+        return None
+    _, _, _, step, new_ring = _unwrapped_ring_azimuth(xyz, ring)
+    inner = np.ones(len(step), dtype=bool)
+    inner[new_ring - 1] = False
+    moving = step[inner & (np.abs(step) > 1e-6)]
+    if len(moving) < 50:
+        return None
+    negative = float(np.mean(moving < 0.0))
+    if negative > 0.8:
+        return "cw"
+    if negative < 0.2:
+        return "ccw"
+    return None
+
+
+def times_from_azimuth(xyz: np.ndarray, ring: np.ndarray, sensor: Sensor, spin: str | None = None) -> np.ndarray:
+    """Per-point time (s) from the swept azimuth since the first point, for points in firing order.
+
+    Unwrapped per ring, because within one ring storage order is time order both for firing-order
+    clouds and for clouds stored ring by ring; each ring starts at its own first point's azimuth
+    offset from the first point of the scan. ``spin`` overrides ``sensor.spin``.
+    """
+    n = len(xyz)
+    if n == 0:
+        return np.zeros(0, dtype=np.float64)
+    az, order, az_sorted, step, new_ring = _unwrapped_ring_azimuth(xyz, ring)
     cum = np.concatenate(([0.0], np.cumsum(step)))
     starts = np.concatenate(([0], new_ring))
     counts = np.diff(np.concatenate((starts, [n])))
     start_of = np.repeat(starts, counts)
     first_offset = (az_sorted[start_of] - az[0] + np.pi) % (2 * np.pi) - np.pi
     swept = cum - cum[start_of] + first_offset
-    if sensor.spin == "cw":  # clockwise seen from above: azimuth atan2(y, x) decreases with time
+    if (spin or sensor.spin) == "cw":  # clockwise seen from above: azimuth atan2(y, x) decreases with time
         swept = -swept
     t_sorted = np.clip(swept / (2 * np.pi), 0.0, 1.0) * sensor.scan_period_s
     t = np.empty(n, dtype=np.float64)
@@ -180,39 +239,91 @@ def times_from_azimuth(xyz: np.ndarray, ring: np.ndarray, sensor: Sensor) -> np.
     return t
 
 
-def decode_pointcloud2(msg, sensor: Sensor, stamp_ns: int) -> Scan:
-    """Decode one PointCloud2 (rosbags message object) into a Scan of finite points.
+def decode_pointcloud2(msg, sensor: Sensor, stamp_ns: int, stats: DecodeStats | None = None, *,
+                       stamp_from_record: bool = False) -> Scan:
+    """Decode one PointCloud2 (rosbags message object) into a Scan of usable points.
 
-    ``stamp_ns`` is the scan stamp the pipeline uses (header stamp, or record time when the
-    header stamp is zero); per-point ``t_rel_s`` is relative to it.
+    ``stamp_ns`` is the scan stamp (the header stamp); per-point ``t_rel_s`` is relative to it.
+    Each field is checked on its own: points with non-finite or all-zero xyz, or beyond
+    ``sensor.max_range_m``, are dropped (for every later consumer, counted in ``stats``); a
+    non-finite intensity becomes 0; non-finite or implausible point times make the whole
+    scan's times come from azimuth. ``stamp_from_record``: ``stamp_ns`` is the bag's record
+    time (the header stamp was zero), taken as the time of the sweep's last point.
     """
+    stats = stats if stats is not None else DecodeStats()
     points, roles = read_points(msg)
     xyz = np.stack([points["x"], points["y"], points["z"]], axis=1).astype(np.float64)
     filled = []
-    # Non-finite points, and (0,0,0), which Ouster and others publish for "no return".
-    keep = np.isfinite(xyz).all(axis=1) & np.any(xyz != 0.0, axis=1)
-    t_raw = relative_time_s(points["time"], stamp_ns) if "time" in roles else None
-    if t_raw is not None:
-        keep &= np.isfinite(t_raw)
-    if "intensity" in roles:
-        intensity = points["intensity"].astype(np.float32)
-        keep &= np.isfinite(intensity)
-    else:
-        intensity = np.zeros(len(points), dtype=np.float32)
-        filled.append("intensity")
+    finite = np.isfinite(xyz).all(axis=1)
+    # (0,0,0) is what Ouster and others publish for "no return".
+    keep = finite & np.any(xyz != 0.0, axis=1)
+    with np.errstate(over="ignore", invalid="ignore"):
+        range_m = np.linalg.norm(np.where(finite[:, None], xyz, 0.0), axis=1)
+    far = keep & ~(range_m <= sensor.max_range_m)
+    keep &= ~far
+    stats.count("points_nonfinite", int((~finite).sum()))
+    stats.count("points_zero", int((finite & ~np.any(xyz != 0.0, axis=1)).sum()))
+    stats.count("points_beyond_max_range", int(far.sum()))
     dropped = int(len(points) - keep.sum())
-    xyz, intensity = xyz[keep], intensity[keep]
-    if "ring" in roles:
-        ring = np.clip(points["ring"][keep].astype(np.int64), 0, np.iinfo(np.uint16).max).astype(np.uint16)
+    xyz = xyz[keep]
+    if "intensity" in roles:
+        intensity = points["intensity"][keep].astype(np.float64)
+        bad = ~np.isfinite(intensity)
+        if bad.any():
+            stats.count("intensity_nonfinite", int(bad.sum()))
+            stats.warn_once("intensity", "PointCloud2 has non-finite intensity values: set to 0 (points kept)")
+            intensity[bad] = 0.0
+        intensity = np.clip(intensity, -3.0e38, 3.0e38).astype(np.float32)
     else:
-        _warn_once("ring", f"PointCloud2 has no ring field: rings computed from elevation over N_SCAN={sensor.n_scan}")
-        ring = rings_from_elevation(xyz, sensor)
+        intensity = np.zeros(len(xyz), dtype=np.float32)
+        filled.append("intensity")
+    if "ring" in roles:
+        ring_raw = points["ring"][keep].astype(np.int64)
+        if len(ring_raw) and (ring_raw.min() < 0 or ring_raw.max() >= sensor.n_scan):
+            out_of_range = int(((ring_raw < 0) | (ring_raw >= sensor.n_scan)).sum())
+            stats.count("points_ring_out_of_range", out_of_range)
+            stats.warn_once("ring_range", f"PointCloud2 ring field spans {ring_raw.min()}..{ring_raw.max()} but "
+                                          f"N_SCAN is {sensor.n_scan}: points outside 0..{sensor.n_scan - 1} are not "
+                                          "mapped (set sensor.n_scan / N_SCAN to the sensor's beam count)")
+        # Out-of-range rings (negative included) become 65535, which projection never keeps.
+        ring_raw[ring_raw < 0] = np.iinfo(np.uint16).max
+        ring = np.minimum(ring_raw, np.iinfo(np.uint16).max).astype(np.uint16)
+    else:
+        stats.warn_once("ring", f"PointCloud2 has no ring field: rings computed from elevation over N_SCAN={sensor.n_scan}")
+        ring = rings_from_elevation(xyz, sensor, stats)
         filled.append("ring")
-    t_rel_s = _checked_times(t_raw[keep]) if t_raw is not None else None
+    t_rel_s, absolute = None, False
+    if "time" in roles:
+        raw_t = points["time"][keep]
+        t_raw = relative_time_s(raw_t, stamp_ns)
+        absolute = raw_t.dtype.kind == "f" and _is_absolute(raw_t, stamp_ns)
+        if not np.isfinite(t_raw).all():
+            stats.count("scans_time_nonfinite")
+            stats.warn_once("time_nan", "PointCloud2 has non-finite per-point times: that scan's times are derived "
+                                        "from azimuth (points kept)")
+        else:
+            t_rel_s = _checked_times(t_raw, stats)
     if t_rel_s is None:
-        _warn_once("time", "PointCloud2 has no usable per-point time field: times derived from azimuth for deskew")
-        t_rel_s = times_from_azimuth(xyz, ring, sensor)
+        stats.warn_once("time", "PointCloud2 has no usable per-point time field: times derived from azimuth for deskew")
+        spin = spin_from_azimuth(xyz, ring)
+        if spin is not None and spin != sensor.spin and stats.spin is None:
+            stats.warn_once("spin", f"the sensor spins {'counter-clockwise' if spin == 'ccw' else 'clockwise'} "
+                                    f"(from the azimuth step between points) but sensor.spin is '{sensor.spin}': "
+                                    f"using '{spin}' for point times")
+        if spin is not None and stats.spin is None:
+            stats.spin = spin
+        t_rel_s = times_from_azimuth(xyz, ring, sensor, stats.spin)
         filled.append("time")
+        absolute = False
+    if stamp_from_record and len(t_rel_s) and not absolute:
+        # The header stamp was zero: the message was recorded as its sweep ended, so the last
+        # point is put at the record time; point times keep their spacing from the new stamp.
+        stamp_ns = int(stamp_ns) - int(round(float(np.max(t_rel_s)) * 1e9))
     return Scan(stamp_ns=int(stamp_ns), frame_id=str(msg.header.frame_id), xyz=xyz.astype(np.float32),
-                intensity=intensity, ring=ring, t_rel_s=t_rel_s.astype(np.float32),
+                intensity=intensity, ring=ring, t_rel_s=np.asarray(t_rel_s, dtype=np.float64).astype(np.float32),
                 filled=tuple(filled), dropped_nonfinite=dropped)
+
+
+def _is_absolute(raw: np.ndarray, stamp_ns: int) -> bool:
+    finite = raw[np.isfinite(raw)].astype(np.float64)
+    return bool(finite.size and np.abs(finite).max() >= 1.0 and stamp_ns > 10**9)

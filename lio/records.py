@@ -84,5 +84,6 @@ class BagStats:
 
     messages: dict[str, int] = field(default_factory=dict)
     skipped: dict[str, int] = field(default_factory=dict)
+    repaired: dict[str, int] = field(default_factory=dict)  # messages used after a fix (zero stamps)
     warnings: list[str] = field(default_factory=list)
     truncated_at_s: float | None = None

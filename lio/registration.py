@@ -61,7 +61,7 @@ def rotation_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
 def rpy_from_rotation(R: np.ndarray) -> tuple[float, float, float]:
     """Inverse of ``rotation_from_rpy`` (pitch in [-pi/2, pi/2])."""
     roll = float(np.arctan2(R[2, 1], R[2, 2]))
-    pitch = float(np.arcsin(np.clip(-R[2, 0], -1.0, 1.0)))
+    pitch = float(np.arctan2(-R[2, 0], np.hypot(R[2, 1], R[2, 2])))  # exact where arcsin loses digits
     yaw = float(np.arctan2(R[1, 0], R[0, 0]))
     return roll, pitch, yaw
 

@@ -2,23 +2,49 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
 
+from lio import export
 from lio.errors import LioError
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise LioError(f"{path} is not readable JSON ({type(exc).__name__}: {str(exc)[:80]}); rerun `lio run` "
+                       "to write it again") from None
+    if not isinstance(data, dict):
+        raise LioError(f"{path} does not hold a run report (a JSON object expected)")
+    return data
+
+
+def read_map_xyz(path: Path) -> np.ndarray:
+    """x, y, z of a PCD written by `lio run` (pypcd4), (N,3) float64; a clear error otherwise."""
+    from pypcd4 import PointCloud
+
+    try:
+        cloud = PointCloud.from_path(path)
+        return np.column_stack([cloud.pc_data[k] for k in ("x", "y", "z")]).astype(np.float64)
+    except Exception as exc:  # noqa: BLE001 - pypcd4 raises many types for a damaged file
+        raise LioError(f"{path} is not a readable PCD with x y z fields ({type(exc).__name__}); rerun `lio run`") from None
 
 
 def replot(out_dir: Path) -> list[str]:
     from lio import plots
-    from lio.export import read_tum
-    from lio.results import _read_xyz
+    from lio.trajfile import read_tum
 
     out_dir = Path(out_dir)
-    kf_path, report_path = out_dir / "keyframes.tum", out_dir / "report.json"
+    kf_path, report_path = out_dir / export.KEYFRAMES_TUM_FILE, out_dir / export.REPORT_FILE
     if not kf_path.is_file() or not report_path.is_file():
         raise LioError(f"{out_dir} is not a folder written by `lio run` (no keyframes.tum / report.json)")
-    report = json.loads(report_path.read_text())
+    if not os.access(out_dir, os.W_OK | os.X_OK):
+        raise LioError(f"{out_dir} is not writable: the plots cannot be redrawn there")
+    report = _read_json(report_path)
+    timing = _read_json(out_dir / export.TIMING_FILE) if (out_dir / export.TIMING_FILE).is_file() else {}
     title = f"{Path(str(report.get('bag', ''))).name} — config {Path(str(report.get('config', 'defaults'))).name}"
     stamps_ns, poses = read_tum(kf_path)
     if len(poses) == 0:
@@ -26,20 +52,24 @@ def replot(out_dir: Path) -> list[str]:
     t = (np.asarray(stamps_ns) - stamps_ns[0]) * 1e-9
     xyz = poses[:, :3, 3]
     odom = None
-    if (out_dir / "odometry_keyframes.tum").is_file():
-        _, odom_poses = read_tum(out_dir / "odometry_keyframes.tum")
+    if (out_dir / export.ODOMETRY_TUM_FILE).is_file():
+        _, odom_poses = read_tum(out_dir / export.ODOMETRY_TUM_FILE)
         odom = odom_poses[:, :3, 3] if len(odom_poses) == len(poses) else None
-    edges = [(r["query"], r["match"], r["method"]) for r in report.get("loops", []) if r.get("accepted")]
+    loops = report.get("loops", [])
+    edges = [(r["query"], r["match"], r["method"]) for r in loops if isinstance(r, dict) and r.get("accepted")
+             and all(k in r for k in ("query", "match", "method")) and 0 <= r["query"] < len(xyz)
+             and 0 <= r["match"] < len(xyz)]
     written = []
     plots.plot_trajectory(out_dir / "trajectory.png", xyz, t, loop_edges=edges, odom_positions=odom, title_suffix=title)
     written.append(str(out_dir / "trajectory.png"))
     plots.plot_elevation(out_dir / "elevation.png", t, xyz[:, 2], title_suffix=title)
     written.append(str(out_dir / "elevation.png"))
-    if report.get("timing_per_scan_ms"):
-        plots.plot_timing(out_dir / "timing.png", None, report["timing_per_scan_ms"], title_suffix=title)
+    per_scan = timing.get("timing_per_scan_ms")
+    if isinstance(per_scan, dict) and per_scan:
+        plots.plot_timing(out_dir / "timing.png", None, per_scan, title_suffix=title)
         written.append(str(out_dir / "timing.png"))
-    if (out_dir / "GlobalMap.pcd").is_file():
-        pts = _read_xyz(out_dir / "GlobalMap.pcd")
+    if (out_dir / export.GLOBAL_MAP_FILE).is_file():
+        pts = read_map_xyz(out_dir / export.GLOBAL_MAP_FILE)
         if len(pts):
             plots.plot_map(out_dir / "map.png", pts, title_suffix=title)
             written.append(str(out_dir / "map.png"))

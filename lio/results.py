@@ -13,6 +13,7 @@ import numpy as np
 
 from lio import export
 from lio.config import Config
+from lio.errors import LioError
 
 log = logging.getLogger("lio")
 
@@ -25,45 +26,40 @@ def _title(report: dict) -> str:
     return f"{bag} — config {cfg}"
 
 
-def save_run(out: Path, state, result, config: Config, *, gt_path=None, write_plots: bool = True) -> dict[str, str]:
+def save_run(out: Path, state, result, config: Config, *, gt_path=None, write_plots: bool = True,
+             skip_optional=lambda: False) -> dict[str, str]:
+    """Write every result file into ``out`` (the staging folder). ``skip_optional()`` is asked
+    before the evaluation and the plots: True (a second Ctrl-C) leaves them out."""
     files: dict[str, str] = {}
     out.mkdir(parents=True, exist_ok=True)
     report = result.report
     try:
         files.update(_save_poses(out, state, result))
         files.update(_save_maps(out, state, result, config))
-        (out / "config.yaml").write_text(config.to_yaml(), encoding="utf-8")
-        files["config"] = str(out / "config.yaml")
-        report["timing_per_scan_ms"] = timing_per_scan(state.timers.per_scan_ms)  # `lio plot` redraws from it
-        if gt_path is not None and len(result.stamps_ns) >= 2:
+        (out / export.CONFIG_FILE).write_text(state.effective_config().to_yaml(), encoding="utf-8")
+        files["config"] = str(out / export.CONFIG_FILE)
+        result.timing["timing_per_scan_ms"] = timing_per_scan(result.timing.pop("per_scan_ms", {}))
+        export.write_report(out / export.TIMING_FILE, result.timing)  # `lio plot` redraws timing.png from it
+        files["timing"] = str(out / export.TIMING_FILE)
+        if gt_path is not None and len(result.stamps_ns) >= 2 and not skip_optional():
             from lio.evaluation import evaluate
 
             try:
-                report["evaluation"] = evaluate(gt_path, out / "poses.tum")
-            except Exception as exc:  # a bad ground truth must not lose the run's results
+                report["evaluation"] = evaluate(gt_path, out / export.TUM_FILE)
+            except LioError as exc:  # a ground truth that does not fit the run must not lose its results
                 report["warnings"].append(f"evaluation against {gt_path} failed: {exc}")
         if write_plots and len(result.keyframe_poses):
-            files.update(_save_plots(out, state, result))
+            files.update(_save_plots(out, state, result, skip_optional))
+        if skip_optional():
+            report["warnings"].append("interrupted again while saving: evaluation and plots were left out")
     finally:
-        report["files"] = sorted(Path(p).name for p in files.values())
-        export.write_report(out / "report.json", report)
-        files["report"] = str(out / "report.json")
+        names = {Path(p).name for p in files.values()} | {export.REPORT_FILE}
+        if (out / export.RUN_LOG_FILE).exists():
+            names.add(export.RUN_LOG_FILE)
+        report["files"] = sorted(names)
+        export.write_report(out / export.REPORT_FILE, report)
+        files["report"] = str(out / export.REPORT_FILE)
     return files
-
-
-def files_written_since(out: Path, since_s: float) -> list[str]:
-    """Result files in ``out`` written at or after ``since_s`` (wall clock): what a failed save kept.
-
-    Files are moved into place whole (export writes atomically), so each one listed is complete.
-    """
-    names = []
-    for name in export.RESULT_FILES:
-        try:
-            if (out / name).stat().st_mtime >= since_s - 1.0:
-                names.append(name)
-        except OSError:
-            continue
-    return names
 
 
 def _save_poses(out: Path, state, result) -> dict[str, str]:
@@ -80,27 +76,17 @@ def _save_poses(out: Path, state, result) -> dict[str, str]:
 
 
 def _save_maps(out: Path, state, result, config: Config) -> dict[str, str]:
-    store = state.store
-    if len(store) == 0:
-        poses = np.zeros((0, 4, 4))
-    else:
-        poses = result.keyframe_poses
-    corner = [kf.corner_lidar for kf in store]
-    corner_i = [kf.corner_intensity for kf in store]
-    surf = [kf.surf_lidar for kf in store]
-    surf_i = [kf.surf_intensity for kf in store]
-    stamps_s = np.array([kf.stamp_ns * 1e-9 for kf in store])
-    paths = export.write_map_files(out, poses, corner, corner_i, surf, surf_i, stamps_s,
-                                   map_resolution_m=config.output.map_resolution_m)
+    stamps_s = result.keyframe_stamps_ns * 1e-9
+    paths = export.write_map_files(out, result.keyframe_poses, stamps_s, result.corner_map, result.surf_map)
     if config.output.save_scans and state.saved_scans:
         idx = sorted(state.saved_scans)
-        export.write_scans(out / "Scans", poses[idx], [state.saved_scans[k][0] for k in idx],
+        export.write_scans(out / export.SCANS_DIR, result.keyframe_poses[idx], [state.saved_scans[k][0] for k in idx],
                            [state.saved_scans[k][1] for k in idx])
-        paths["scans"] = str(out / "Scans")
+        paths[export.SCANS_DIR] = out / export.SCANS_DIR
     return {k: str(v) for k, v in paths.items()}
 
 
-def _save_plots(out: Path, state, result) -> dict[str, str]:
+def _save_plots(out: Path, state, result, skip_optional) -> dict[str, str]:
     from lio import plots
 
     files = {}
@@ -120,19 +106,19 @@ def _save_plots(out: Path, state, result) -> dict[str, str]:
                                                           odom_positions=odom, title_suffix=title),
         "elevation.png": lambda p: plots.plot_elevation(p, t_rel, kf_xyz[:, 2], title_suffix=title),
     }
-    gm = out / "GlobalMap.pcd"
-    if gm.exists():
-        xyz = _read_xyz(gm)
-        if len(xyz):
-            jobs["map.png"] = lambda p: plots.plot_map(p, xyz, title_suffix=title)
-    per_scan = result.report.get("timing_per_scan_ms") or {}
+    map_xyz = result.global_map[0]
+    if len(map_xyz):
+        jobs["map.png"] = lambda p: plots.plot_map(p, map_xyz, title_suffix=title)
+    per_scan = result.timing.get("timing_per_scan_ms") or {}
     if per_scan:
         jobs["timing.png"] = lambda p: plots.plot_timing(p, None, per_scan, title_suffix=title)
     for name, job in jobs.items():
+        if skip_optional():
+            break
         try:
             job(out / name)
             files[name] = str(out / name)
-        except Exception as exc:  # a plot must never cost the user the run
+        except Exception as exc:  # noqa: BLE001 - a plot must never cost the user the run
             result.report["warnings"].append(f"plot {name} failed: {exc}")
             log.warning("plot %s failed: %s", name, exc)
     return files
@@ -152,12 +138,3 @@ def timing_per_scan(per_scan_ms: dict[str, list[float]]) -> dict[str, list[float
     worked = table["deskew"] > 0 if "deskew" in table else np.ones(n, bool)
     ordered = sorted(table, key=lambda k: STAGE_ORDER.index(k) if k in STAGE_ORDER else len(STAGE_ORDER))
     return {k: np.round(table[k][worked], 3).tolist() for k in ordered}
-
-
-def _read_xyz(path: Path) -> np.ndarray:
-    import open3d as o3d
-
-    pcd = o3d.t.io.read_point_cloud(str(path))
-    if "positions" not in pcd.point:
-        return np.zeros((0, 3))
-    return pcd.point.positions.numpy()

@@ -1,6 +1,6 @@
 """loop: find revisits (LIO-SAM's radius search, Scan Context) and verify them by ICP."""
-from loop.detector import LoopCandidate, LoopDetector, LoopRecord
-from loop.icp import (
+from lio.loop.detector import LoopCandidate, LoopDetector, LoopRecord
+from lio.loop.icp import (
     LoopVerification,
     build_submap,
     loop_noise_sigmas,
@@ -8,8 +8,8 @@ from loop.icp import (
     scan_context_initial_correction,
     verify_loop,
 )
-from loop.radius import radius_candidates
-from loop.scan_context import (
+from lio.loop.radius import radius_candidates
+from lio.loop.scan_context import (
     Candidate,
     ScanContextDatabase,
     make_scan_context,

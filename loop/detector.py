@@ -14,9 +14,9 @@ from typing import Literal
 import numpy as np
 
 from lio.config import Loop
-from loop.icp import LoopVerification, scan_context_initial_correction
-from loop.radius import radius_candidates
-from loop.scan_context import ScanContextDatabase
+from lio.loop.icp import LoopVerification, scan_context_initial_correction
+from lio.loop.radius import radius_candidates
+from lio.loop.scan_context import ScanContextDatabase
 
 Method = Literal["radius", "scancontext"]
 

@@ -8,7 +8,9 @@ nearest target points, lower is better) ≤ historyKeyframeFitnessScore (0.3).
 A 30 m gate lets point-to-plane ICP pair points with unrelated surfaces, so we refine
 coarse-to-fine: the gate starts at ``max_correspondence_m`` (default 5 m) and shrinks to
 1 m and then 0.5 m (``FINE_SCHEDULE_M``), each stage (up to ``iterations`` iterations)
-starting where the last one ended.
+starting where the last one ended. The ICP is small_gicp's point-to-plane on one thread:
+Open3D's gives a different result on every call for the same input (measured: 8 calls, 8
+results), and a rerun must reproduce a run byte for byte.
 A loop is accepted only when all three hold:
   fitness_score (LIO-SAM's meaning, over correspondences within max_correspondence_m) ≤ 0.3,
   inlier RMSE at the finest gate ≤ max_rmse_m, and
@@ -24,15 +26,18 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import open3d as o3d
+import small_gicp
 from scipy.spatial import cKDTree
+
+from lio.features.voxel import voxel_downsample
 
 FINE_SCHEDULE_M = (1.0, 0.5)
 MIN_POINTS = 100  # below this an ICP fit says nothing
-NORMAL_RADIUS_FACTOR = 3.0  # normals from neighbours within 3 leaves
+NORMAL_NEIGHBOURS = 20  # target normals from the 20 nearest points (Open3D's max_nn before)
 SIGMA_MIN, SIGMA_MAX = 0.01, 1.0  # clamp of loop-factor sigmas (rad, m)
-
-_reg = o3d.pipelines.registration
+# Per-stage convergence: an update below 0.006 deg and 0.1 mm.
+CONVERGED_ROT_RAD = 1e-4
+CONVERGED_TRANS_M = 1e-4
 
 
 @dataclass
@@ -49,15 +54,12 @@ class LoopVerification:
     time_s: float = 0.0
 
 
-def _to_o3d(xyz: np.ndarray) -> o3d.geometry.PointCloud:
-    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(xyz, dtype=np.float64).reshape(-1, 3)))
-
-
 def voxelise(xyz: np.ndarray, leaf_m: float) -> np.ndarray:
-    """Centroid per voxel of side leaf_m (Open3D); leaf_m ≤ 0 returns the points unchanged."""
+    """Centroid per voxel of side leaf_m (lio.features.voxel); leaf_m <= 0 returns the points."""
+    xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
     if leaf_m <= 0.0:
-        return np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
-    return np.asarray(_to_o3d(xyz).voxel_down_sample(leaf_m).points)
+        return xyz
+    return voxel_downsample(xyz, np.zeros(len(xyz), dtype=np.float32), leaf_m)[0]
 
 
 def build_submap(keyframe_clouds_map: list[np.ndarray], leaf_m: float = 0.4) -> np.ndarray:
@@ -93,14 +95,15 @@ def relative_loop_pose(T_map_cand: np.ndarray, T_map_curr: np.ndarray, T_correct
     return np.linalg.inv(T_map_cand) @ (T_correction @ T_map_curr)
 
 
-def _centroid_frame(cloud: o3d.geometry.PointCloud) -> np.ndarray:
+def _centroid_frame(points: np.ndarray) -> np.ndarray:
     T = np.eye(4)
-    T[:3, 3] = np.asarray(cloud.points).mean(axis=0)
+    T[:3, 3] = points.mean(axis=0)
     return T
 
 
 def _point_to_plane_information(
-    aligned_map: np.ndarray, target: o3d.geometry.PointCloud, nn_index: np.ndarray, inlier: np.ndarray, T_map_body: np.ndarray
+    aligned_map: np.ndarray, target_xyz: np.ndarray, target_normals: np.ndarray, nn_index: np.ndarray,
+    inlier: np.ndarray, T_map_body: np.ndarray
 ) -> tuple[np.ndarray, int, float]:
     """(Σ JᵀJ, count, RMS residual m) of the point-to-plane fit, for a body perturbation T·Exp([ω, v]).
 
@@ -109,11 +112,11 @@ def _point_to_plane_information(
     """
     if not inlier.any():
         return np.zeros((6, 6)), 0, np.inf
-    residual_m = np.einsum("ij,ij->i", aligned_map[inlier] - np.asarray(target.points)[nn_index[inlier]],
-                           np.asarray(target.normals)[nn_index[inlier]])
+    normals = target_normals[nn_index[inlier]]
+    residual_m = np.einsum("ij,ij->i", aligned_map[inlier] - target_xyz[nn_index[inlier]], normals)
     R_t = T_map_body[:3, :3].T
     p_body = (aligned_map[inlier] - T_map_body[:3, 3]) @ R_t.T
-    n_body = np.asarray(target.normals)[nn_index[inlier]] @ R_t.T
+    n_body = normals @ R_t.T
     J = np.hstack([np.cross(p_body, n_body), n_body])
     return J.T @ J, int(inlier.sum()), float(np.sqrt(np.mean(residual_m**2)))
 
@@ -142,30 +145,39 @@ def verify_loop(
     """
     t0 = time.perf_counter()
     T_init = np.asarray(T_init_correction, dtype=np.float64)
-    source = _to_o3d(voxelise(source_xyz_map, leaf_m))
-    target = _to_o3d(target_xyz_map)
-    if len(source.points) < MIN_POINTS or len(target.points) < MIN_POINTS:
-        return _rejected(f"too few points (source {len(source.points)}, target {len(target.points)}, need {MIN_POINTS})", T_init, t0)
-    target.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=NORMAL_RADIUS_FACTOR * max(leaf_m, 0.2), max_nn=20))
+    source_xyz = voxelise(source_xyz_map, leaf_m)
+    target_xyz = np.ascontiguousarray(np.asarray(target_xyz_map, dtype=np.float64).reshape(-1, 3))
+    if len(source_xyz) < MIN_POINTS or len(target_xyz) < MIN_POINTS:
+        return _rejected(f"too few points (source {len(source_xyz)}, target {len(target_xyz)}, need {MIN_POINTS})",
+                         T_init, t0)
+    # One thread: small_gicp's parallel reductions sum in a run-dependent order.
+    target = small_gicp.PointCloud(target_xyz)
+    target_tree = small_gicp.KdTree(target, num_threads=1)
+    small_gicp.estimate_normals(target, target_tree, num_neighbors=NORMAL_NEIGHBOURS, num_threads=1)
+    source = small_gicp.PointCloud(source_xyz)
 
     schedule_m = [max_correspondence_m] + [d for d in FINE_SCHEDULE_M if d < max_correspondence_m]
-    criteria = _reg.ICPConvergenceCriteria(relative_fitness=1e-5, relative_rmse=1e-5, max_iteration=iterations)
     T = T_init
     for gate_m in schedule_m:
-        result = _reg.registration_icp(source, target, gate_m, T, _reg.TransformationEstimationPointToPlane(), criteria)
-        T = np.asarray(result.transformation)
-    overlap, rmse_m = float(result.fitness), float(result.inlier_rmse)
+        result = small_gicp.align(target, source, target_tree, T, registration_type="PLANE_ICP",
+                                  max_correspondence_distance=gate_m, num_threads=1, max_iterations=iterations,
+                                  rotation_epsilon=CONVERGED_ROT_RAD, translation_epsilon=CONVERGED_TRANS_M)
+        T = np.asarray(result.T_target_source, dtype=np.float64)
 
     # LIO-SAM's fitness score: mean squared nearest-target distance of the aligned source points
     # (PCL's getFitnessScore), over those within the coarse gate so far outliers do not dominate.
-    aligned = np.asarray(source.points) @ T[:3, :3].T + T[:3, 3]
-    nn_dist_m, nn_index = cKDTree(np.asarray(target.points)).query(aligned, k=1, distance_upper_bound=max_correspondence_m)
+    aligned = source_xyz @ T[:3, :3].T + T[:3, 3]
+    nn_dist_m, nn_index = cKDTree(target_xyz).query(aligned, k=1, distance_upper_bound=max_correspondence_m)
     inlier = np.isfinite(nn_dist_m)
     fitness_score = float(np.mean(nn_dist_m[inlier] ** 2)) if inlier.any() else np.inf
-
     fine_gate_m = schedule_m[-1]
-    T_map_source = T @ (T_map_source_est if T_map_source_est is not None else _centroid_frame(source))
-    information, num_corr, plane_rmse_m = _point_to_plane_information(aligned, target, nn_index, nn_dist_m <= fine_gate_m, T_map_source)
+    fine = nn_dist_m <= fine_gate_m
+    overlap = float(np.mean(fine))
+    rmse_m = float(np.sqrt(np.mean(nn_dist_m[fine] ** 2))) if fine.any() else np.inf
+
+    T_map_source = T @ (T_map_source_est if T_map_source_est is not None else _centroid_frame(source_xyz))
+    information, num_corr, plane_rmse_m = _point_to_plane_information(
+        aligned, target_xyz, np.asarray(target.normals())[:, :3], nn_index, fine, T_map_source)
 
     failures = []
     if not fitness_score <= fitness_threshold:

@@ -18,7 +18,7 @@ SHORT_S = 12.0
 
 
 def _simulate(root: Path, name: str, **kwargs):
-    from tools.simulator import simulate
+    from lio.sim import simulate
 
     return simulate(root / name, seed=kwargs.pop("seed", 7), **kwargs)
 

@@ -175,8 +175,14 @@ def test_imu_duplicates_backwards_and_orientation(tmp_path):
         assert reader.stats.skipped["gps_nan"] == 1
 
 
-def test_zero_header_stamp_falls_back_to_record_time(tmp_path):
+def test_zero_header_stamp_falls_back_to_record_time_at_the_sweep_end(tmp_path):
     bag = write_bag(tmp_path / "z.bag", "ros1", [("/points_raw", POINTCLOUD2, T0 + 7, _scan_msg(0, 0))])
     with BagReader(bag, TOPICS, SENSOR) as reader:
         (scan,) = list(reader.messages())
-    assert scan.stamp_ns == T0 + 7
+        stats = reader.stats
+    # The message was recorded as its sweep (point times 0..0.1 s) ended: the last point is at
+    # the record time, so the stamp is 0.1 s before it.
+    assert abs(scan.stamp_ns - (T0 + 7 - 100_000_000)) < 1_000  # float32 point times
+    assert abs(scan.stamp_ns + float(scan.t_rel_s.max()) * 1e9 - (T0 + 7)) < 1e3
+    assert stats.repaired == {"scan_zero_stamp": 1}
+    assert any("header stamps are zero" in w and "record time" in w for w in stats.warnings)

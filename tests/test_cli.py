@@ -25,7 +25,7 @@ from lio.export import read_tum
 VENV_BIN = Path(sys.executable).parent
 PARAMS = Path(__file__).parent / "data" / "liosam_params.yaml"
 RESULT_FILES = ("GlobalMap.pcd", "CornerMap.pcd", "SurfMap.pcd", "trajectory.pcd", "transformations.pcd",
-                "poses.tum", "poses_kitti.txt", "keyframes.tum", "pose_graph.g2o", "config.yaml", "report.json",
+                "poses.tum", "poses_kitti.txt", "keyframes.tum", "pose_graph.g2o", "config.yaml", "report.json", "timing.json",
                 "run.log")
 PLOTS = ("trajectory.png", "map.png", "elevation.png", "timing.png")
 
@@ -228,8 +228,10 @@ def test_run_report(drive_run):
     assert s["read"] == 120 and 0 < s["mapped"] <= s["read"]
     assert s["mapped"] + s["skipped_total"] == s["read"]
     assert report["keyframes"] >= 10
+    timing = json.loads((drive_run["out"] / "timing.json").read_text())
     for stage in ("deskew", "features", "registration"):
-        assert report["time_per_stage_s"][stage] > 0.0
+        assert timing["time_per_stage_s"][stage] > 0.0
+    assert "time_per_stage_s" not in report and "wall_time_s" not in report  # report.json is reproducible
     assert isinstance(report["warnings"], list)
     ev = report["evaluation"]
     assert 0.0 < ev["ate_rmse_m"] < 0.5 and ev["matched_poses"] == s["mapped"]

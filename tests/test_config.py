@@ -3,6 +3,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import os
+
 import numpy as np
 import pytest
 import yaml
@@ -28,7 +30,7 @@ def test_liosam_params_are_read_with_liosam_meaning():
     assert cfg.mapping.process_interval_s == pytest.approx(0.15)
     assert cfg.loop.fitness_score == pytest.approx(0.3)
     assert cfg.loop.search_num == 25
-    assert cfg.mapping.threads == 4
+    assert cfg.mapping.threads == min(4, os.cpu_count() or 1)  # clamped to the machine, with a note
     assert any("navsat" in n for n in notes)
     assert any("savePCDDirectory" in n for n in notes)
 

@@ -11,7 +11,7 @@ from evo.core import transformations as tf
 from pypcd4 import PointCloud
 
 from lio import export
-from lio.errors import OutputError
+from lio.keyframes import assemble_map
 
 
 def _header(path: Path) -> dict[str, str]:
@@ -117,8 +117,8 @@ def test_map_files_transform_voxelise_and_keep_intensity(tmp_path):
     surf_i = [np.array([10.0, 20.0]), np.array([1.0])]
     stamps_s = np.array([1700000000.0, 1700000001.5])
 
-    paths = export.write_map_files(tmp_path, poses, corner, corner_i, surf, surf_i, stamps_s,
-                                   map_resolution_m=0.5)
+    paths = export.write_map_files(tmp_path, poses, stamps_s, assemble_map(poses, corner, corner_i, 0.5),
+                                   assemble_map(poses, surf, surf_i, 0.5))
     assert set(paths) == {"GlobalMap.pcd", "CornerMap.pcd", "SurfMap.pcd", "trajectory.pcd",
                           "transformations.pcd"}
     assert all(name in export.RESULT_FILES for name in paths)
@@ -148,8 +148,8 @@ def test_map_without_resolution_keeps_every_point(tmp_path):
     poses = np.stack([np.eye(4)] * 3)
     clouds = [np.random.default_rng(k).uniform(0, 0.01, (50, 3)) for k in range(3)]
     inten = [np.full(50, k, dtype=np.float32) for k in range(3)]
-    paths = export.write_map_files(tmp_path, poses, clouds, inten, clouds, inten,
-                                   np.arange(3.0), map_resolution_m=0.0)
+    paths = export.write_map_files(tmp_path, poses, np.arange(3.0), assemble_map(poses, clouds, inten, 0.0),
+                                   assemble_map(poses, clouds, inten))
     assert PointCloud.from_path(paths["GlobalMap.pcd"]).points == 300
     assert PointCloud.from_path(paths["CornerMap.pcd"]).points == 150
 
@@ -165,13 +165,12 @@ def test_scans_are_written_in_map_frame(tmp_path):
 
 # ---- trajectories ---------------------------------------------------------------------------
 def test_tum_round_trip_keeps_nanoseconds(tmp_path):
-    stamps_ns = np.array([1700000000_123456789, 1700000000_000000001, 1700000001_999999999,
-                          5], dtype=np.int64)
+    stamps_ns = np.array([5, 1700000000_000000001, 1700000000_123456789, 1700000001_999999999], dtype=np.int64)
     poses = _random_poses(4)
     path = export.write_tum(tmp_path / "t.tum", stamps_ns, poses)
-    first = path.read_text().splitlines()[0].split()
+    first = path.read_text().splitlines()[2].split()
     assert first[0] == "1700000000.123456789"
-    assert path.read_text().splitlines()[3].split()[0] == "0.000000005"
+    assert path.read_text().splitlines()[0].split()[0] == "0.000000005"
     assert len(first) == 8
     q = np.array(first[4:], dtype=float)
     assert q[3] >= 0 and abs(np.linalg.norm(q) - 1.0) < 1e-8  # qx qy qz qw, w last
@@ -241,52 +240,6 @@ def test_report_is_numpy_safe_json(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["report.json"]  # no temp file left
 
 
-# ---- output folder --------------------------------------------------------------------------
-def test_check_output_dir_creates_missing_folder(tmp_path):
-    out = tmp_path / "a" / "b"
-    export.check_output_dir(out, overwrite=False)
-    assert out.is_dir() and list(out.iterdir()) == []
-
-
-def test_check_output_dir_refuses_results_unless_overwrite(tmp_path):
-    (tmp_path / "report.json").write_text("{}")
-    (tmp_path / "GlobalMap.pcd").write_text("x")
-    (tmp_path / "notes.txt").write_text("mine")
-    with pytest.raises(OutputError, match=r"already holds results \(.*report\.json.*GlobalMap"
-                                          r"\.pcd.*--overwrite"):
-        export.check_output_dir(tmp_path, overwrite=False)
-    export.check_output_dir(tmp_path, overwrite=True)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["GlobalMap.pcd", "notes.txt",
-                                                          "report.json"]
-    assert (tmp_path / "notes.txt").read_text() == "mine"
-
-
-def test_check_output_dir_accepts_folder_with_only_user_files(tmp_path):
-    (tmp_path / "bag_notes.md").write_text("keep")
-    export.check_output_dir(tmp_path, overwrite=False)
-    assert (tmp_path / "bag_notes.md").read_text() == "keep"
-
-
-def test_overwrite_replaces_only_our_files(tmp_path):
-    (tmp_path / "notes.txt").write_text("mine")
-    export.write_report(tmp_path / "report.json", {"run": 1})
-    export.check_output_dir(tmp_path, overwrite=True)
-    export.write_report(tmp_path / "report.json", {"run": 2})
-    assert json.loads((tmp_path / "report.json").read_text()) == {"run": 2}
-    assert (tmp_path / "notes.txt").read_text() == "mine"
-
-
-def test_check_output_dir_unwritable_folder(tmp_path):
-    blocker = tmp_path / "a_file"
-    blocker.write_text("not a folder")
-    # Fails for root too: no folder can be made under a regular file.
-    with pytest.raises(OutputError, match=str(blocker / "sub")):
-        export.check_output_dir(blocker / "sub", overwrite=False)
-    with pytest.raises(OutputError, match="a_file"):
-        export.check_output_dir(blocker, overwrite=True)
-    assert blocker.read_text() == "not a folder"
-
-
 def test_free_space_of_missing_folder_uses_parent(tmp_path):
     free = export.free_space_mb(tmp_path / "not" / "yet")
     assert free > 0.0
@@ -310,8 +263,8 @@ def test_g2o_file_loads_in_gtsam(tmp_path):
 
 
 def test_map_files_of_a_run_without_keyframes(tmp_path):
-    paths = export.write_map_files(tmp_path, np.zeros((0, 4, 4)), [], [], [], [], np.zeros(0),
-                                   map_resolution_m=0.4)
+    empty = assemble_map(np.zeros((0, 4, 4)), [], [], 0.4)
+    paths = export.write_map_files(tmp_path, np.zeros((0, 4, 4)), np.zeros(0), empty, empty)
     for path in paths.values():
         assert _header(path)["POINTS"] == "0"
     assert _header(paths["transformations.pcd"])["TYPE"] == "F F F F F F F F"

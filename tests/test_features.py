@@ -13,7 +13,7 @@ import pytest
 from scipy.linalg import expm
 from scipy.spatial.transform import Rotation
 
-from features import (
+from lio.features import (
     constant_velocity_poses,
     curvature,
     deskew_points,
@@ -24,7 +24,7 @@ from features import (
     unreliable_mask,
     voxel_downsample,
 )
-from features.projection import OrganizedCloud
+from lio.features.projection import OrganizedCloud
 
 N_SCAN = 16
 HORIZON_SCAN = 1800

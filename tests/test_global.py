@@ -8,8 +8,8 @@ import pytest
 import lio.pipeline as pipeline_mod
 from lio.evaluation import evaluate
 from lio.pipeline import Pipeline
-from loop.detector import LoopCandidate
-from loop.icp import LoopVerification
+from lio.loop.detector import LoopCandidate
+from lio.loop.icp import LoopVerification
 
 
 def _ate(result, gt_path, tmp_path, name) -> float:

@@ -7,8 +7,8 @@ import pymap3d
 import pytest
 from gtsam.symbol_shorthand import X
 
-from factors import odometry
-from factors.gps import (
+from lio.factors import odometry
+from lio.factors.gps import (
     EnuConverter,
     EnuMapAlignment,
     GpsFactorizer,

@@ -5,8 +5,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 import pytest
 
-from factors.imu import ImuNoise, ImuPreintegrator
-from factors.imu_init import (
+from lio.factors.imu import ImuNoise, ImuPreintegrator
+from lio.factors.imu_init import (
     check_gravity_direction,
     check_imu_units,
     detect_standstill,

@@ -13,18 +13,18 @@ import open3d as o3d
 import pytest
 from gtsam.symbol_shorthand import X
 
-from factors.loop import loop_factor
+from lio.factors.loop import loop_factor
 from lio.config import Loop, ScanContext
-from loop.detector import LoopDetector, LoopRecord
-from loop.icp import (
+from lio.loop.detector import LoopDetector, LoopRecord
+from lio.loop.icp import (
     build_submap,
     loop_noise_sigmas,
     relative_loop_pose,
     scan_context_initial_correction,
     verify_loop,
 )
-from loop.radius import radius_candidates
-from loop.scan_context import (
+from lio.loop.radius import radius_candidates
+from lio.loop.scan_context import (
     ScanContextDatabase,
     make_scan_context,
     ring_key,

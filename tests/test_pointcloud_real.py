@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from lio.config import Sensor
-from lio.pointcloud import decode_pointcloud2
+from lio.pointcloud import DecodeStats, decode_pointcloud2
 from tests.rosmsgs import make_pointcloud2
 
 STAMP_NS = 1_700_000_000_000_000_000
@@ -22,11 +22,14 @@ def test_hdl64_without_rings_under_liosam_defaults_gets_its_own_field_of_view():
     beams = np.linspace(-24.8, 2.0, 64)
     xyz, _ = _sweep(beams)
     sensor = Sensor(n_scan=64)  # LIO-SAM params have no field of view: the default is +-15 deg
+    stats = DecodeStats()
     scan = decode_pointcloud2(make_pointcloud2(xyz, {"intensity": np.ones(len(xyz))}, "xyzi", stamp_ns=STAMP_NS),
-                              sensor, STAMP_NS)
+                              sensor, STAMP_NS, stats)
     assert len(np.unique(scan.ring)) == 64
-    lo, hi = sensor.vertical_fov_deg
+    lo, hi = stats.vertical_fov_deg  # measured for the run, the config left as it was
     assert abs(lo + 24.8) < 0.3 and abs(hi - 2.0) < 0.3
+    assert sensor.vertical_fov_deg == (-15.0, 15.0)
+    assert stats.measured()["vertical_fov_deg"] == [round(lo, 3), round(hi, 3)]
 
 
 def test_absolute_point_times_on_another_clock_are_measured_from_the_first_point():

@@ -406,23 +406,33 @@ def base_bag_start_s(bag: Path) -> float:
         return reader.start_time * 1e-9
 
 
-def test_sigterm_in_subprocess_saves_results_and_exits_130(tmp_path, drive_bag):
+SIGTERM_AT_4S = """
+import os, signal, sys
+import lio.cli
+
+def sigterm_at_4s(self, bag_t_s, bag_start_s, bag_end_s, info):
+    if bag_t_s - bag_start_s > 4.0 and not getattr(self, "sent", False):
+        self.sent = True
+        os.kill(os.getpid(), signal.SIGTERM)
+
+lio.cli._Progress.__call__ = sigterm_at_4s
+sys.exit(lio.cli.main(sys.argv[1:]))
+"""
+
+
+def test_sigterm_in_subprocess_saves_results_and_exits_143(tmp_path, drive_bag):
+    # A real SIGTERM to a real process, sent at a fixed bag time so the test does not depend on speed.
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "lio.cli", "run", str(drive_bag.bag_path), "--config", str(drive_bag.config_yaml),
-           "--out", str(out), "--no-plots", "-q"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 60
-    while not (out / "run.log").exists() and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.05)
-    time.sleep(2.5)  # into the drive: some scans mapped, most of the 12 s bag still to go
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
-    assert "interrupted by SIGTERM" in err and "Traceback" not in err
+    cmd = [sys.executable, "-c", SIGTERM_AT_4S, "run", str(drive_bag.bag_path), "--config",
+           str(drive_bag.config_yaml), "--out", str(out), "--no-plots"]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 143, proc.stderr
+    assert "interrupted by SIGTERM" in proc.stderr and "Traceback" not in proc.stderr
     rep = report(out)
     assert rep["interrupted"] == "SIGTERM"
-    assert 0 < rep["scans"]["mapped"] < 60
+    assert 0 < rep["scans"]["mapped"] < 40
     assert len(tum_stamps_s(out)) == rep["scans"]["mapped"]
+    assert not [p for p in out.iterdir() if p.name.startswith(".lio-")]  # staging moved into place
 
 
 # --- output folder ------------------------------------------------------------------------------
@@ -436,18 +446,26 @@ def test_output_folder_not_usable_is_checked_before_processing(tmp_path, capsys,
     assert blocker.read_text() == "mine\n"
 
 
-def test_disk_full_while_saving_says_what_was_saved(tmp_path, capsys, base_bag, drive_bag, monkeypatch):
+def test_disk_full_while_saving_keeps_earlier_results_and_says_where_the_new_are(tmp_path, capsys, base_bag,
+                                                                                  drive_bag, monkeypatch):
     import lio.export
+
+    cfg = write_config(tmp_path, drive_bag)
+    out = tmp_path / "out"
+    rc, err = run(capsys, base_bag, cfg, out)
+    assert rc == 0, err
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
 
     def full(*args, **kwargs):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
     monkeypatch.setattr(lio.export, "write_map_files", full)
-    out = tmp_path / "out"
-    rc, err = run(capsys, base_bag, write_config(tmp_path, drive_bag), out)
+    rc, err = run(capsys, base_bag, cfg, out, "--overwrite")
     assert rc == 2
-    assert_one_line_error(err, str(out), "No space left on device", "poses.tum")
-    assert len(tum_stamps_s(out)) >= 20
+    assert_one_line_error(err, str(out), "No space left on device", "poses.tum", "untouched")
+    assert {p.name: p.read_bytes() for p in out.iterdir() if not p.name.startswith(".lio-")} == before
+    (staging,) = [p for p in out.iterdir() if p.name.startswith(".lio-staging-")]
+    assert str(staging) in err and len((staging / "poses.tum").read_text().splitlines()) >= 20
 
 
 def test_existing_results_need_overwrite_and_user_files_survive(tmp_path, capsys, base_bag, drive_bag):
@@ -466,15 +484,29 @@ def test_existing_results_need_overwrite_and_user_files_survive(tmp_path, capsys
     assert (out / "my_notes.txt").read_text() == "keep me\n"
 
 
-# --- determinism and memory record --------------------------------------------------------------
+# --- determinism ---------------------------------------------------------------------------------
 
-def test_same_bag_and_config_give_identical_poses(tmp_path, capsys, base_bag, drive_bag):
-    cfg = write_config(tmp_path, drive_bag)
+# Files that record this execution rather than its result: wall-clock times and log timestamps.
+MEASURED_FILES = {"run.log", "timing.json", "timing.png"}
+
+
+def test_same_bag_and_config_give_identical_files(tmp_path, capsys, base_bag, drive_bag):
+    def loops_soon(cfg):  # loop candidates within the 6 s cut, so ICP verification runs too
+        cfg.loop.time_diff_s = 1.0
+        cfg.loop.search_num = 2
+        cfg.output.save_scans = True
+
+    cfg = write_config(tmp_path, drive_bag, loops_soon)
     outs = [tmp_path / "a", tmp_path / "b"]
     for out in outs:
-        rc, err = run(capsys, base_bag, cfg, out)
-        assert rc == 0, err
-    first, second = ((o / "poses.tum").read_bytes() for o in outs)
-    assert len(first) > 1000 and first == second
-    rep = report(outs[0])
-    assert 50.0 < rep["peak_rss_mb"] < 8000.0
+        rc = main(["run", str(base_bag), "--config", str(cfg), "--out", str(out), "-q"])
+        assert rc == 0, capsys.readouterr().err
+
+    def files(out: Path) -> dict[str, bytes]:
+        return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+
+    first, second = files(outs[0]), files(outs[1])
+    assert first.keys() == second.keys() and "Scans/000000.pcd" in first and "map.png" in first
+    differ = [name for name in first if name not in MEASURED_FILES and first[name] != second[name]]
+    assert differ == []
+    assert report(outs[0])["loops"], "no loop candidate was verified: the test no longer covers loop ICP"

@@ -10,12 +10,12 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 from scipy.spatial.transform import Rotation
 
-from tools.simulator import EPOCH_NS, simulate
-from tools.simulator.gps import ORIGIN_LAT_LON_ALT
-from tools.simulator.imu import ROTATED_EXTRINSIC_ROT, ROTATED_EXTRINSIC_TRANS, ImuModel, simulate_imu
-from tools.simulator.lidar import LidarModel, render_scan
-from tools.simulator.trajectory import REST_S, Trajectory
-from tools.simulator.world import build_world
+from lio.sim import EPOCH_NS, simulate
+from lio.sim.gps import ORIGIN_LAT_LON_ALT
+from lio.sim.imu import ROTATED_EXTRINSIC_ROT, ROTATED_EXTRINSIC_TRANS, ImuModel, simulate_imu
+from lio.sim.lidar import LidarModel, render_scan
+from lio.sim.trajectory import REST_S, Trajectory
+from lio.sim.world import build_world
 
 G_WORLD = np.array([0.0, 0.0, -9.80511])
 

@@ -18,11 +18,12 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from lio.config import Config
-from tools.simulator import bagout, gps as gps_mod
-from tools.simulator.imu import GRAVITY_MPS2, ROTATED_EXTRINSIC_ROT, ROTATED_EXTRINSIC_TRANS, ImuModel, simulate_imu
-from tools.simulator.lidar import FRAME_IDS, LAYOUTS, SENSOR_TYPES, LidarModel, pack_points, point_fields, render_scan
-from tools.simulator.trajectory import PROFILES, REST_S, Trajectory
-from tools.simulator.world import CLASSES, build_world
+from lio.errors import LioError
+from lio.sim import bagout, gps as gps_mod
+from lio.sim.imu import GRAVITY_MPS2, ROTATED_EXTRINSIC_ROT, ROTATED_EXTRINSIC_TRANS, ImuModel, simulate_imu
+from lio.sim.lidar import FRAME_IDS, LAYOUTS, SENSOR_TYPES, LidarModel, pack_points, point_fields, render_scan
+from lio.sim.trajectory import PROFILES, REST_S, Trajectory
+from lio.sim.world import CLASSES, build_world
 
 __all__ = ["simulate", "SimResult", "EPOCH_NS"]
 
@@ -83,11 +84,13 @@ def simulate(out_dir, profile: str = "drive", seed: int = 0, duration_s: float |
              laps: float | None = None, fmt: str = "ros1", layout: str = "velodyne", n_scan: int = 16,
              horizon_scan: int = 1800, vfov_deg: tuple[float, float] = (-15.0, 15.0), imu_rate_hz: float = 200.0,
              six_axis: bool = False, imu_rotated: bool = False, gps: bool = True, gps_rate_hz: float = 5.0,
-             progress: Callable[[int, int], None] | None = None, noise: bool = True) -> SimResult:
+             progress: Callable[[int, int], None] | None = None, noise: bool = True,
+             overwrite: bool = False) -> SimResult:
     """Simulate a run and write bag, ground truth, metadata and config into out_dir.
 
     progress(done_scans, total_scans) is called after every scan. noise=False gives perfect
-    sensors (tests). An existing sim.bag / sim_ros2 in out_dir is replaced.
+    sensors (tests). An existing sim.bag / sim_ros2 in out_dir is an error unless ``overwrite``
+    (``lio simulate`` stages its files instead, see lio.cli).
     """
     if profile not in PROFILES:
         raise ValueError(f"profile must be one of {sorted(PROFILES)}, got {profile!r}")
@@ -115,6 +118,8 @@ def simulate(out_dir, profile: str = "drive", seed: int = 0, duration_s: float |
     imu_ns = EPOCH_NS + np.round(imu.t_s * 1e9).astype(np.int64)
 
     path = bagout.bag_path(out, fmt)
+    if path.exists() and not overwrite:
+        raise LioError(f"{path} already exists; pass overwrite=True to replace it")
     if path.is_dir():
         shutil.rmtree(path)
     elif path.exists():

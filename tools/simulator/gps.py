@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import pymap3d
 
-from tools.simulator.trajectory import Trajectory
+from lio.sim.trajectory import Trajectory
 
 ORIGIN_LAT_LON_ALT = (49.0, 8.4, 110.0)  # Karlsruhe-like; deg, deg, m (WGS84 ellipsoid)
 HORIZONTAL_SIGMA_M = 0.7

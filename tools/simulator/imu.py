@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from tools.simulator.trajectory import Trajectory
+from lio.sim.trajectory import Trajectory
 
 GRAVITY_MPS2 = 9.80511  # LIO-SAM's imuGravity
 # LIO-SAM walking dataset mounting: IMU x backward, z down relative to the LiDAR.

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from tools.simulator.trajectory import Trajectory
-from tools.simulator.world import CLASS_INTENSITY, World
+from lio.sim.trajectory import Trajectory
+from lio.sim.world import CLASS_INTENSITY, World
 
 LAYOUTS = ("velodyne", "ouster", "hesai", "xyzi")
 FRAME_IDS = {"velodyne": "velodyne", "ouster": "os_sensor", "hesai": "hesai_lidar", "xyzi": "velodyne"}

@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation
 from scipy.interpolate import make_interp_spline
 from scipy.ndimage import gaussian_filter1d, minimum_filter1d
 
-from tools.simulator.world import BLOCK_X_M, BLOCK_Y_M, Terrain
+from lio.sim.world import BLOCK_X_M, BLOCK_Y_M, Terrain
 
 REST_S = 3.0  # standstill at the start: lets a LIO initialise gravity and biases
 FD_STEP_S = 1e-3  # central-difference step for velocity, acceleration, angular rate

@@ -1,0 +1,109 @@
+"""Checks of command-line inputs, in one place: numeric options and the paths a command writes.
+
+Every check raises ``LioError`` (exit code 2) with a message naming the option, the value and
+what to give instead, and runs before any output is touched. Values are echoed shortened, so a
+hostile input cannot blow up the message.
+"""
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+from lio.errors import LioError, OutputError
+
+MAX_ECHO_CHARS = 60
+
+
+def shown(value: object) -> str:
+    """``repr(value)`` cut to MAX_ECHO_CHARS characters, for error messages."""
+    text = repr(value)
+    return text if len(text) <= MAX_ECHO_CHARS else text[: MAX_ECHO_CHARS - 3] + "..."
+
+
+def number(name: str, value: float | int | None, *, lo: float | None = None, hi: float | None = None,
+           lo_open: bool = False, unit: str = "", integer: bool = False) -> float | int | None:
+    """A finite number within [lo, hi] (``lo_open``: lo excluded), or None when not given."""
+    if value is None:
+        return None
+    unit_text = f" {unit}" if unit else ""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise LioError(f"{name} must be a number{unit_text}, got {shown(value)}")
+    if not math.isfinite(value):
+        raise LioError(f"{name} must be a finite number{unit_text}, got {value}")
+    if integer and int(value) != value:
+        raise LioError(f"{name} must be a whole number, got {value}")
+    below = lo is not None and (value <= lo if lo_open else value < lo)
+    above = hi is not None and value > hi
+    if below or above:
+        low = "" if lo is None else (f"> {lo:g}" if lo_open else f">= {lo:g}")
+        high = "" if hi is None else f"<= {hi:g}"
+        wanted = " and ".join(p for p in (low, high) if p)
+        raise LioError(f"{name} must be {wanted}{unit_text}, got {value:g}")
+    return int(value) if integer else value
+
+
+def window(start_s: float | None, duration_s: float | None, bag_duration_s: float | None = None) -> None:
+    """``--start`` and ``--duration`` (seconds): finite, start >= 0 and inside the bag, duration > 0."""
+    number("--start", start_s, lo=0.0, unit="s")
+    number("--duration", duration_s, lo=0.0, lo_open=True, unit="s")
+    if bag_duration_s is not None and start_s is not None and start_s >= bag_duration_s:
+        raise LioError(f"--start {start_s:g} s is at or past the end of the bag ({bag_duration_s:.3f} s long); "
+                       f"give a start below {bag_duration_s:.3f}")
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return a.resolve() == b.resolve()
+
+
+def not_an_output(inputs: dict[str, Path | None], out_dir: Path, written: tuple[str, ...]) -> None:
+    """Refuse an input that is one of the files a command would write into ``out_dir``.
+
+    ``inputs`` maps an option name (``--gt``) to its path; ``written`` are the names the
+    command writes (files or folders) in ``out_dir``. A run would replace such an input with
+    its own output (and, for ground truth, then score itself against itself).
+    """
+    out_dir = Path(out_dir)
+    for option, path in inputs.items():
+        if path is None:
+            continue
+        path = Path(path)
+        for name in written:
+            target = out_dir / name
+            if not target.exists():
+                continue
+            inside = target.is_dir() and not target.is_symlink() and _is_within(path, target)
+            if inside or _same_file(path, target):
+                raise LioError(f"{option} {path} is the run's own output {target}: --overwrite would replace it; "
+                               f"copy it out of {out_dir} or choose another --out")
+
+
+def _is_within(path: Path, folder: Path) -> bool:
+    try:
+        path.resolve().relative_to(folder.resolve())
+        return True
+    except ValueError:
+        return False
+
+
+def output_file(option: str, path: Path | None, overwrite: bool = False) -> Path | None:
+    """A file a command will write: its folder exists and is writable, and the file is new
+    unless ``overwrite``. Checked before the command computes anything."""
+    if path is None:
+        return None
+    path = Path(path)
+    if path.is_dir():
+        raise OutputError(f"{option} {path} is a folder; give a file name")
+    if path.exists() and not overwrite:
+        raise OutputError(f"{option} {path} already exists; choose another file or pass --overwrite "
+                          "(we never overwrite your files unasked)")
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise OutputError(f"{option} {path}: folder {folder} does not exist; create it or choose another path")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise OutputError(f"{option} {path}: folder {folder} is not writable; fix its permissions or choose "
+                          "another path")
+    return path
