@@ -489,7 +489,9 @@ class BagReader:
         start_ns = self._source.start_ns + int(round(start_s * 1e9)) if start_s is not None else None
         stop_ns = None
         if duration_s is not None:
-            stop_ns = (start_ns if start_ns is not None else self._source.start_ns) + int(round(duration_s * 1e9))
+            first_ns = start_ns if start_ns is not None else self._source.start_ns
+            if duration_s * 1e9 <= self._source.end_ns - first_ns:  # else: to the end of the bag
+                stop_ns = first_ns + int(round(duration_s * 1e9))
         last_imu_ns: dict[str, int] = {}
         last_record_ns = None
         for topic, msgtype, record_ns, data in self._source.raw(list(self._kind), start_ns, stop_ns):

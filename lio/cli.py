@@ -17,7 +17,7 @@ from typing import Optional
 
 import typer
 
-from lio import validate
+from lio import signals, validate
 from lio.errors import BagError, Interrupted, LioError, OutputError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -377,27 +377,15 @@ def config_convert(params: Path = typer.Argument(..., help="LIO-SAM params.yaml"
 
 # --- exit codes ------------------------------------------------------------------------------
 
-_signals_received: list[int] = []
-
-
-def _on_signal(signum, frame) -> None:
-    """Until a run installs its own (graceful) handlers: stop now, and remember why."""
-    _signals_received.append(signum)
-    raise KeyboardInterrupt
-
-
 def _interrupted(signum: int) -> int:
     typer.echo(f"lio: interrupted by {signal.Signals(signum).name}", err=True)
     return 128 + signum
 
 
-def main(argv: list[str] | None = None) -> int:
-    _signals_received.clear()
-    try:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, _on_signal)
-    except ValueError:  # not the main thread (an embedding program): leave its handlers alone
-        pass
+def main(argv: list[str] | None = None, install_handlers: bool = True) -> int:
+    if install_handlers:
+        signals.install()
+    _signals_received = signals.received
     try:
         rc = app(args=argv, prog_name="lio", standalone_mode=False)
     except Interrupted as err:
@@ -436,4 +424,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    signals.entry()

@@ -66,7 +66,9 @@ def _align(est: PoseTrajectory3D, gt: PoseTrajectory3D, align: str) -> None:
         elif align == "origin":
             est.align_origin(gt)
     except (GeometryException, np.linalg.LinAlgError, ValueError) as exc:
-        raise TrajectoryError(f"aligning the estimate to the ground truth ({align}) failed: {exc}") from None
+        raise TrajectoryError(f"aligning the estimate to the ground truth ({align}) failed: {exc} (a straight-line "
+                              "trajectory leaves the rotation about its axis open); use --align origin or none"
+                              ) from None
 
 
 def _rpe(gt: PoseTrajectory3D, est: PoseTrajectory3D, segment_m: float,

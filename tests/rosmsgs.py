@@ -134,3 +134,50 @@ def write_bag(path: str | Path, fmt: str, messages: list[tuple[str, str, int, ob
                 conns[(topic, msgtype)] = writer.add_connection(topic, msgtype, typestore=TYPESTORE)
             writer.write(conns[(topic, msgtype)], int(record_ns), serialize(msg, msgtype))
     return path
+
+
+# --- raw ROS1 message lists: read a bag, corrupt messages, write it again ----------------------
+
+# The simulated bags are ROS1 (noetic types: Header has seq). The builders above make ROS2
+# (humble) messages, whose ROS1 form lacks the seq; every message used here starts with its Header.
+NOETIC = get_typestore(Stores.ROS1_NOETIC)
+
+
+def read_raw(bag: str | Path, seconds: float | None = None) -> list[list]:
+    """[topic, msgtype, record_ns, raw ROS1 bytes] of a ROS1 bag's first ``seconds``, in record order."""
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([Path(bag)]) as reader:
+        stop = reader.start_time + int(seconds * 1e9) if seconds is not None else None
+        return [[c.topic, c.msgtype, int(t), bytes(raw)] for c, t, raw in reader.messages()
+                if stop is None or t < stop]
+
+
+def decode(raw: bytes, msgtype: str):
+    return NOETIC.deserialize_ros1(raw, msgtype)
+
+
+def encode(msg, msgtype: str) -> bytes:
+    return bytes(NOETIC.serialize_ros1(msg, msgtype))
+
+
+def encode_humble(msg, msgtype: str) -> bytes:
+    """ROS1 bytes of a message built above, with the Header's seq (0) put in front."""
+    return b"\0\0\0\0" + bytes(TYPESTORE.serialize_ros1(msg, msgtype))
+
+
+def write_raw(path: str | Path, msgs, fmt: str = "ros1") -> Path:
+    """Write [topic, msgtype, record_ns, raw ROS1 bytes] as a ROS1 bag or a ROS2 sqlite3 folder."""
+    path = Path(path)
+    if fmt == "ros1":
+        writer, store, convert = Writer1(path), NOETIC, lambda raw, typ: raw
+    else:  # rosbags' ROS1-to-CDR conversion drops the Header's seq
+        writer, store = Writer2(path, version=8, storage_plugin=StoragePlugin.SQLITE3), TYPESTORE
+        convert = lambda raw, typ: bytes(TYPESTORE.ros1_to_cdr(raw, typ))  # noqa: E731
+    conns = {}
+    with writer:
+        for topic, typ, record_ns, raw in msgs:
+            if topic not in conns:
+                conns[topic] = writer.add_connection(topic, typ, typestore=store)
+            writer.write(conns[topic], record_ns, convert(raw, typ))
+    return path

@@ -5,7 +5,7 @@ import numpy as np
 
 from lio.config import Sensor
 from lio.pointcloud import DecodeStats, decode_pointcloud2
-from tests.rosmsgs import make_pointcloud2
+from rosmsgs import make_pointcloud2
 
 STAMP_NS = 1_700_000_000_000_000_000
 

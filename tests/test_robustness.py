@@ -18,14 +18,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
-from rosbags.rosbag1 import Writer as Writer1
-from rosbags.rosbag2 import StoragePlugin
-from rosbags.rosbag2 import Writer as Writer2
-from rosbags.typesys import Stores, get_typestore
 
 from lio.cli import main
 from lio.config import load_config
-from rosmsgs import LAYOUTS, TYPESTORE, make_navsatfix, make_pointcloud2, make_pointcloud_raw
+from rosmsgs import (LAYOUTS, decode, encode, encode_humble, make_navsatfix, make_pointcloud2,
+                     make_pointcloud_raw, read_raw, write_raw)
 
 CUT_S = 6.0
 IMU_T, PC_T, GPS_T = "sensor_msgs/msg/Imu", "sensor_msgs/msg/PointCloud2", "sensor_msgs/msg/NavSatFix"
@@ -37,49 +34,13 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def base(drive_bag):
     """[topic, msgtype, record_ns, raw ROS1 bytes] of the drive's first CUT_S seconds, in record order."""
-    with AnyReader([drive_bag.bag_path]) as reader:
-        stop = reader.start_time + int(CUT_S * 1e9)
-        return [[c.topic, c.msgtype, int(t), bytes(raw)] for c, t, raw in reader.messages() if t < stop]
+    return read_raw(drive_bag.bag_path, CUT_S)
 
 
 @pytest.fixture(scope="module")
 def base_bag(base, tmp_path_factory):
     """The uncorrupted cut, written once (runs on it never modify it)."""
     return write_raw(tmp_path_factory.mktemp("base") / "base.bag", base)
-
-
-# The simulated bag is ROS1 (noetic types: Header has seq). tests/rosmsgs builds ROS2 (humble)
-# messages, whose ROS1 form lacks the seq; every message used here starts with its Header.
-NOETIC = get_typestore(Stores.ROS1_NOETIC)
-
-
-def decode(raw: bytes, msgtype: str):
-    return NOETIC.deserialize_ros1(raw, msgtype)
-
-
-def encode(msg, msgtype: str) -> bytes:
-    return bytes(NOETIC.serialize_ros1(msg, msgtype))
-
-
-def encode_humble(msg, msgtype: str) -> bytes:
-    """ROS1 bytes of a tests/rosmsgs message, with the Header's seq (0) put in front."""
-    return b"\0\0\0\0" + bytes(TYPESTORE.serialize_ros1(msg, msgtype))
-
-
-def write_raw(path: Path, msgs, fmt: str = "ros1") -> Path:
-    """Write [topic, msgtype, record_ns, raw ROS1 bytes] as a ROS1 bag or a ROS2 sqlite3 folder."""
-    if fmt == "ros1":
-        writer, store, convert = Writer1(path), NOETIC, lambda raw, typ: raw
-    else:  # rosbags' ROS1-to-CDR conversion drops the Header's seq
-        writer, store = Writer2(path, version=8, storage_plugin=StoragePlugin.SQLITE3), TYPESTORE
-        convert = lambda raw, typ: bytes(TYPESTORE.ros1_to_cdr(raw, typ))  # noqa: E731
-    conns = {}
-    with writer:
-        for topic, typ, record_ns, raw in msgs:
-            if topic not in conns:
-                conns[topic] = writer.add_connection(topic, typ, typestore=store)
-            writer.write(conns[topic], record_ns, convert(raw, typ))
-    return path
 
 
 def of_type(msgs, msgtype: str) -> list[int]:
@@ -416,7 +377,8 @@ def sigterm_at_4s(self, bag_t_s, bag_start_s, bag_end_s, info):
         os.kill(os.getpid(), signal.SIGTERM)
 
 lio.cli._Progress.__call__ = sigterm_at_4s
-sys.exit(lio.cli.main(sys.argv[1:]))
+import lio.signals
+lio.signals.entry()
 """
 
 

@@ -7,7 +7,7 @@ import pytest
 from lio.bag import BagReader
 from lio.config import Sensor, Topics
 from lio.records import Scan
-from tests.rosmsgs import make_imu, make_pointcloud2, write_bag
+from rosmsgs import make_imu, make_pointcloud2, write_bag
 
 T0_NS = 1_700_000_000_123_456_789
 

@@ -53,7 +53,7 @@ def _simulate(work: Path, profile: str, laps: int, seed: int, duration_s: float 
     tag = f"{profile}_laps{laps}_seed{seed}" + (f"_{duration_s:.0f}s" if duration_s else "")
     data = work / tag
     if not (data / "config.yaml").is_file():
-        cmd = [sys.executable, "-m", "lio.cli", "simulate", str(data), "--profile", profile, "--seed", str(seed)]
+        cmd = [sys.executable, "-m", "lio", "simulate", str(data), "--profile", profile, "--seed", str(seed)]
         cmd += ["--duration", str(duration_s)] if duration_s else ["--laps", str(laps)]
         print(f"simulating {tag} ...", flush=True)
         subprocess.run(cmd, check=True)
@@ -79,7 +79,7 @@ def run_case(case: Case, work: Path, laps: int, seed: int, duration_s: float | N
     out = work / "runs" / f"{data.name}_{case.name}"
     cfg_path = _case_config(data, case, work / "runs")
     bag = data / "sim.bag"
-    cmd = [sys.executable, "-m", "lio.cli", "run", str(bag), "--config", str(cfg_path), "--out", str(out),
+    cmd = [sys.executable, "-m", "lio", "run", str(bag), "--config", str(cfg_path), "--out", str(out),
            "--overwrite", "--quiet", "--no-plots"]
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True)

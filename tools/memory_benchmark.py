@@ -27,7 +27,7 @@ import psutil
 def _simulate(work: Path, minutes: float, laps: int | None, seed: int) -> Path:
     data = work / (f"drive_{minutes:g}min_seed{seed}" + (f"_laps{laps}" if laps else ""))
     if not (data / "config.yaml").is_file():
-        cmd = [sys.executable, "-m", "lio.cli", "simulate", str(data), "--profile", "drive", "--seed", str(seed),
+        cmd = [sys.executable, "-m", "lio", "simulate", str(data), "--profile", "drive", "--seed", str(seed),
                "--duration", str(60.0 * minutes)]
         if laps:
             cmd += ["--laps", str(laps)]
@@ -76,7 +76,7 @@ def _bag_offset(proc: psutil.Process, bag: Path) -> int | None:
 
 
 def measure(bag: Path, config: Path, out: Path, interval_s: float) -> dict:
-    cmd = [sys.executable, "-m", "lio.cli", "run", str(bag), "--config", str(config), "--out", str(out),
+    cmd = [sys.executable, "-m", "lio", "run", str(bag), "--config", str(config), "--out", str(out),
            "--overwrite", "--no-plots", "-q"]
     t_start = time.perf_counter()
     child = subprocess.Popen(cmd)

@@ -1,0 +1,4 @@
+"""``python -m lio``: the ``lio`` command."""
+from lio.signals import entry
+
+entry()

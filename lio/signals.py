@@ -1,0 +1,55 @@
+"""Exit codes for signals from the first line of the ``lio`` command on: 130 for SIGINT, 143
+for SIGTERM. Kept free of heavy imports so the handlers are in place before typer, numpy or
+gtsam start loading; a run replaces them with graceful ones (lio.pipeline) while it maps."""
+from __future__ import annotations
+
+import os
+import signal
+import sys
+
+received: list[int] = []
+
+
+def _on_signal(signum, frame) -> None:
+    received.append(signum)
+    raise KeyboardInterrupt
+
+
+def install() -> None:
+    received.clear()
+    try:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, _on_signal)
+    except ValueError:  # not the main thread (an embedding program): leave its handlers alone
+        pass
+
+
+def exit_now(rc: int) -> None:
+    """Leave with ``rc`` without Python's finalisation: a KeyboardInterrupt that passed through
+    a library's embedded Python code (pybind11's exec) makes CPython's exit re-raise SIGINT,
+    which would report death by signal instead of 130/143."""
+    import logging
+
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(rc)
+
+
+def entry() -> None:
+    """The console script and ``python -m lio``."""
+    install()
+    try:
+        from lio.cli import main
+    except BaseException:  # noqa: BLE001 - a signal while the program loads
+        if received:
+            sys.stderr.write(f"lio: interrupted by {signal.Signals(received[0]).name}\n")
+            exit_now(128 + received[0])
+        raise
+    rc = main(install_handlers=False)
+    if rc in (128 + signal.SIGINT, 128 + signal.SIGTERM):
+        exit_now(rc)
+    sys.exit(rc)
