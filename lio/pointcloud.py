@@ -278,7 +278,10 @@ def decode_pointcloud2(msg, sensor: Sensor, stamp_ns: int, stats: DecodeStats | 
         intensity = np.zeros(len(xyz), dtype=np.float32)
         filled.append("intensity")
     if "ring" in roles:
-        ring_raw = points["ring"][keep].astype(np.int64)
+        ring_values = points["ring"][keep]
+        if ring_values.dtype.kind == "f":  # a float ring field: NaN or absurd values are no ring
+            ring_values = np.where(np.isfinite(ring_values) & (np.abs(ring_values) < 65535), ring_values, 65535)
+        ring_raw = ring_values.astype(np.int64)
         if len(ring_raw) and (ring_raw.min() < 0 or ring_raw.max() >= sensor.n_scan):
             out_of_range = int(((ring_raw < 0) | (ring_raw >= sensor.n_scan)).sum())
             stats.count("points_ring_out_of_range", out_of_range)

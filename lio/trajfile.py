@@ -18,6 +18,7 @@ from lio.errors import TrajectoryError
 
 MAX_FILE_BYTES = 2 * 1024**3  # a TUM file this large is not a trajectory
 MIN_QUATERNION_NORM = 1e-6
+MAX_STAMP_NS = 9 * 10**18  # int64 nanoseconds reach 9.2e9 s (year 2262)
 TUM_HINT = "expected a TUM trajectory file: 't x y z qx qy qz qw' per line"
 
 
@@ -88,6 +89,8 @@ def read_tum(path: str | os.PathLike, option: str = "", min_poses: int = 1) -> t
         if np.linalg.norm(q) < MIN_QUATERNION_NORM:
             raise TrajectoryError(f"{where} line {number}: the quaternion (qx qy qz qw) is zero")
         stamp_ns = parse_stamp_ns(fields[0])
+        if abs(stamp_ns) > MAX_STAMP_NS:
+            raise TrajectoryError(f"{where} line {number}: time {fields[0][:30]} s is not a ROS time (seconds)")
         if stamps and stamp_ns <= stamps[-1]:
             raise TrajectoryError(f"{where} line {number}: time {fields[0]} is not after the previous line's; "
                                   "sort the file by time and drop duplicates")

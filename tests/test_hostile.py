@@ -594,7 +594,8 @@ def test_fuzz_pointcloud_values(names, types, n, specials, seed):
         if typ.startswith("f") and specials and n:
             v[rng.integers(0, n, len(specials))] = specials
         info = np.iinfo(typ) if typ[0] in "iu" else None
-        values[name] = np.clip(np.nan_to_num(v), info.min, info.max).astype(typ) if info else v.astype(typ)
+        with np.errstate(over="ignore"):  # float64 specials into float32 become inf: wanted
+            values[name] = np.clip(np.nan_to_num(v), info.min, info.max).astype(typ) if info else v.astype(typ)
     msg = make_pointcloud_raw(cols, off, values, n, stamp_ns=1_700_000_000 * 10**9)
     try:
         scan = decode_pointcloud2(msg, Sensor(), 1_700_000_000 * 10**9)
