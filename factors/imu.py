@@ -245,11 +245,16 @@ class ImuPreintegrator:
             v_out[k] = self._lidar_velocity(state, omega)
 
     # ---- correction --------------------------------------------------------------------
-    def correct(self, t_s: float, T_map_lidar, degenerate: bool = False) -> bool:
+    def correct(self, t_s: float, T_map_lidar, degenerate: bool = False,
+                weak_directions_map: np.ndarray | None = None) -> bool:
         """Fuse a mapped LiDAR pose; returns False when the preintegration had to reset.
 
         Not initialised yet: initialises here (velocity from the previous input pose if any).
-        A stamp at or before the state time is ignored.
+        A stamp at or before the state time is ignored. ``degenerate``: LIO-SAM's loose prior
+        (1.0 on every axis). With ``weak_directions_map`` (6,k), the pose perturbations
+        (map-frame rotation about the LiDAR, then translation) the scan did not constrain, only
+        those are loosened: a corridor's axis is left to the IMU while roll, pitch, yaw and the
+        cross-corridor position stay pinned, so gravity cannot leak into the free direction.
         """
         t_s = float(t_s)
         T_map_lidar = np.asarray(T_map_lidar, dtype=float)
@@ -276,7 +281,10 @@ class ImuPreintegrator:
                 gtsam.noiseModel.Diagonal.Sigmas(np.sqrt(pim.deltaTij()) * self._bias_walk),
             )
         )
-        noise = self._degenerate_noise if degenerate else self._correction_noise
+        if degenerate and weak_directions_map is not None and np.size(weak_directions_map):
+            noise = self._partly_degenerate_noise(T_map_lidar, np.asarray(weak_directions_map, float))
+        else:
+            noise = self._degenerate_noise if degenerate else self._correction_noise
         graph.add(gtsam.PriorFactorPose3(X(key), pose_imu, noise))
         guess = pim.predict(self._state, self._bias)
         values = gtsam.Values()
@@ -315,6 +323,23 @@ class ImuPreintegrator:
         self._last_input = (t_s, pose_imu.translation())
         self._prune(t_s)
         return True
+
+    def _partly_degenerate_noise(self, T_map_lidar: np.ndarray, weak_map: np.ndarray):
+        """Gaussian noise of the LiDAR pose prior, loose (DEGENERATE_SIGMAS) along ``weak_map``.
+
+        A map-frame perturbation (w, v) (R <- Exp(w) R, t <- t + v) is (R^T w, R^T v) in the
+        Pose3 tangent (rotation, translation) of the prior, to first order.
+        """
+        cov_map = np.diag(CORRECTION_SIGMAS**2)
+        for u in weak_map.T:
+            u = u / max(np.linalg.norm(u), 1e-12)
+            cov_map = cov_map + np.outer(u, u) * DEGENERATE_SIGMAS[0] ** 2
+        R = np.asarray(T_map_lidar, float)[:3, :3]
+        J = np.zeros((6, 6))
+        J[:3, :3] = R.T
+        J[3:, 3:] = R.T
+        cov = J @ cov_map @ J.T
+        return gtsam.noiseModel.Gaussian.Covariance(0.5 * (cov + cov.T))
 
     def _restart_window(self) -> None:
         # LIO-SAM restarts iSAM2 for speed, carrying the last key's marginals as priors.

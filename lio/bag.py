@@ -97,6 +97,10 @@ class _AnySource:
 
 
 PEEK_MAX_STAMP_OFFSET_NS = 60 * 10**9
+CLOCK_SAMPLE_S = 3.0  # bag seconds whose stamps and record times tell the sensors' clocks apart
+# IMU and LiDAR header clocks further apart than this (against the bag's record times) are on
+# different clocks: PTP on one, the host's on the other. Latency differences are milliseconds.
+CLOCK_OFFSET_MAX_S = 0.5
 
 
 def _peek_stamp_ns(data: bytes, record_ns: int, cdr: bool) -> int | None:
@@ -398,6 +402,7 @@ class BagReader:
         self.sensor = sensor
         self.stats = BagStats()
         self.decode = DecodeStats()  # per-point findings of this reader's scans
+        self.imu_clock_offset_ns = 0  # subtracted from IMU stamps (see measure_clock_offset)
         self._source = open_source(self.path)
         try:
             for note in self._source.notes:
@@ -529,6 +534,38 @@ class BagReader:
         if self.stats.repaired[reason] == 1:
             self._warn(message)
 
+    def measure_clock_offset(self, first: Scan | None, start_s: float | None = None) -> float | None:
+        """How far the IMU's header clock runs ahead of the LiDAR's, in seconds, from the bag's
+        record times (one host clock): IMU samples are recorded as they come, a scan as its
+        sweep ends. Beyond CLOCK_OFFSET_MAX_S the IMU stamps are moved onto the LiDAR clock for
+        the whole run (and a warning says so). Returns the offset, or None without both topics."""
+        imu = next((t for t, k in self._kind.items() if k == "imu"), None)
+        scan_topic = next(t for t, k in self._kind.items() if k == "scan")
+        if imu is None or first is None or len(first) == 0:
+            return None
+        sweep_ns = int(round(float(np.max(first.t_rel_s)) * 1e9))
+        start_ns = self._source.start_ns + int(round(start_s * 1e9)) if start_s else self._source.start_ns
+        lag = {imu: [], scan_topic: []}
+        cdr = self._source.storage != "ros1"
+        for topic, _, record_ns, data in self._source.raw([imu, scan_topic], start_ns,
+                                                          start_ns + int(CLOCK_SAMPLE_S * 1e9)):
+            stamp = _peek_stamp_ns(data, record_ns, cdr)
+            if stamp is None and len(data) >= 12 and (not cdr or data[1] == 1):
+                sec, nsec = struct.unpack_from("<II", data, 4)  # far from the record time: still a stamp
+                stamp = sec * 1_000_000_000 + nsec if nsec < 1_000_000_000 and sec else None
+            if stamp:
+                lag[topic].append(record_ns - stamp - (sweep_ns if topic == scan_topic else 0))
+        self._source.read_error = None
+        if len(lag[imu]) < 10 or len(lag[scan_topic]) < 2:
+            return None
+        offset_ns = int(np.median(lag[scan_topic]) - np.median(lag[imu]))
+        if abs(offset_ns) > CLOCK_OFFSET_MAX_S * 1e9:
+            self.imu_clock_offset_ns = offset_ns
+            self._warn(f"IMU header stamps run {offset_ns * 1e-9:+.3f} s from the LiDAR's (measured against the bag's "
+                       "record times): IMU times are moved onto the LiDAR clock for this run; synchronise the "
+                       "sensors' clocks (PTP, chrony) to make this unnecessary")
+        return offset_ns * 1e-9
+
     def first_scan(self, start_s: float | None = None) -> Scan | None:
         """The first decodable PointCloud2 from ``start_s`` (offset, s), for checks before a run;
         None when there is none. Nothing is counted or warned: the run reads it again."""
@@ -573,6 +610,8 @@ class BagReader:
         if stamp_ns == 0:
             self._zero_stamp("imu", topic, "taken as each sample's time")
             stamp_ns = int(record_ns)
+        else:
+            stamp_ns -= self.imu_clock_offset_ns
         last = last_imu_ns.get(topic)
         if last is not None and stamp_ns <= last:
             self._skip("imu_duplicate" if stamp_ns == last else "imu_backwards")

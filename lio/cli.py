@@ -193,10 +193,23 @@ def simulate(out: Path = typer.Argument(..., help="output folder for the bag, gr
              six_axis: bool = typer.Option(False, help="IMU without orientation"),
              imu_rotated: bool = typer.Option(False, help="IMU mounted rotated relative to the LiDAR"),
              no_gps: bool = typer.Option(False, help="no GPS topic"),
+             no_imu: bool = typer.Option(False, help="no IMU topic (LiDAR only)"),
+             rate_hz: float = typer.Option(10.0, "--rate-hz", help="LiDAR scans per second"),
+             vfov: tuple[float, float] = typer.Option((-15.0, 15.0), help="vertical field of view, degrees"),
+             spin: str = typer.Option("cw", help="cw | ccw, seen from above"),
+             imu_clock_offset: float = typer.Option(0.0, help="IMU header stamps this many seconds ahead"),
              overwrite: bool = typer.Option(False, help="replace an earlier simulation in OUT")) -> None:
     """Write a simulated bag with ground truth and a matching config."""
-    if profile not in ("walk", "drive"):
-        raise LioError(f"--profile must be walk or drive, got {validate.shown(profile)}")
+    if profile not in ("walk", "drive", "corridor"):
+        raise LioError(f"--profile must be walk, drive or corridor, got {validate.shown(profile)}")
+    if spin not in ("cw", "ccw"):
+        raise LioError(f"--spin must be cw or ccw, got {validate.shown(spin)}")
+    validate.number("--rate-hz", rate_hz, lo=1.0, hi=20.0, unit="Hz")
+    validate.number("--vfov", vfov[0], lo=-89.0, hi=89.0, unit="deg")
+    validate.number("--vfov", vfov[1], lo=-89.0, hi=89.0, unit="deg")
+    if not vfov[0] < vfov[1]:
+        raise LioError(f"--vfov must be LOWEST HIGHEST with lowest < highest, got {vfov[0]:g} {vfov[1]:g}")
+    validate.number("--imu-clock-offset", imu_clock_offset, lo=-3600.0, hi=3600.0, unit="s")
     if format not in ("ros1", "ros2", "mcap"):
         raise LioError(f"--format must be ros1, ros2 or mcap, got {validate.shown(format)}")
     if layout not in ("velodyne", "ouster", "hesai", "xyzi"):
@@ -209,7 +222,8 @@ def simulate(out: Path = typer.Argument(..., help="output folder for the bag, gr
     t0 = time.perf_counter()
     res = _simulate_staged(out, overwrite, profile=profile, seed=seed, duration_s=duration, laps=laps, fmt=format,
                            layout=layout, n_scan=n_scan, horizon_scan=horizon_scan, six_axis=six_axis,
-                           imu_rotated=imu_rotated, gps=not no_gps)
+                           imu_rotated=imu_rotated, gps=not no_gps, imu=not no_imu, lidar_rate_hz=rate_hz,
+                           vfov_deg=tuple(vfov), spin=spin, imu_clock_offset_s=imu_clock_offset)
     typer.echo(f"simulated {res.duration_s:.1f} s, {res.length_m:.0f} m ({profile}) in {time.perf_counter() - t0:.1f} s\n"
                f"  bag:          {res.bag_path}\n  ground truth: {res.gt_lidar_tum}\n  config:       {res.config_yaml}\n"
                f"run it with:  lio run {res.bag_path} --config {res.config_yaml} --out {Path(out) / 'run'} "

@@ -49,26 +49,24 @@ def _as_trajectory(source: str | os.PathLike | PoseTrajectory3D, option: str = "
     return load_tum(source, option)
 
 
-def _align(est: PoseTrajectory3D, gt: PoseTrajectory3D, align: str) -> None:
+def _align(est: PoseTrajectory3D, gt: PoseTrajectory3D, align: str) -> str:
+    """Align ``est`` to ``gt`` in place; returns the alignment used. Where evo finds se3/sim3
+    undetermined (a path along one straight line, or at rest), the first poses are aligned."""
     if align not in ALIGN_MODES:
         raise LioError(f"unknown alignment {align!r}; use one of {', '.join(ALIGN_MODES)}")
-    if align in ("se3", "sim3"):
-        for name, traj in (("ground truth", gt), ("estimate", est)):
-            spread = np.ptp(traj.positions_xyz, axis=0).max() if traj.num_poses else 0.0
-            if not spread > 1e-6:
-                raise TrajectoryError(f"the {name}'s matched positions are all the same point: an {align} alignment "
-                                      "needs motion; use --align origin or none")
     try:
-        if align == "se3":
-            est.align(gt, correct_scale=False)
-        elif align == "sim3":
-            est.align(gt, correct_scale=True)
-        elif align == "origin":
+        if align in ("se3", "sim3"):
+            try:  # evo fits before it transforms: a failed fit leaves est as it was
+                est.align(gt, correct_scale=align == "sim3")
+                return align
+            except GeometryException:
+                align = "origin"
+        if align == "origin":
             est.align_origin(gt)
     except (GeometryException, np.linalg.LinAlgError, ValueError) as exc:
-        raise TrajectoryError(f"aligning the estimate to the ground truth ({align}) failed: {exc} (a straight-line "
-                              "trajectory leaves the rotation about its axis open); use --align origin or none"
-                              ) from None
+        raise TrajectoryError(f"aligning the estimate to the ground truth ({align}) failed: {exc}; use --align "
+                              "none") from None
+    return align
 
 
 def _rpe(gt: PoseTrajectory3D, est: PoseTrajectory3D, segment_m: float,
@@ -98,8 +96,9 @@ def _rpe(gt: PoseTrajectory3D, est: PoseTrajectory3D, segment_m: float,
 
 
 def associate(gt_path_or_traj, est_path_or_traj, align: str = "se3",
-              max_diff_s: float = 0.01) -> tuple[PoseTrajectory3D, PoseTrajectory3D]:
-    """Time-associate the two trajectories (evo) and align the estimate to the GT."""
+              max_diff_s: float = 0.01, used: list | None = None) -> tuple[PoseTrajectory3D, PoseTrajectory3D]:
+    """Time-associate the two trajectories (evo) and align the estimate to the GT; the alignment
+    actually used is appended to ``used`` when given."""
     gt = _as_trajectory(gt_path_or_traj, "ground truth")
     est = _as_trajectory(est_path_or_traj, "estimate")
     try:
@@ -112,7 +111,9 @@ def associate(gt_path_or_traj, est_path_or_traj, align: str = "se3",
     if gt.num_poses < MIN_POSES:
         raise TrajectoryError(f"only {gt.num_poses} estimated pose matches a ground-truth pose within {max_diff_s} s; "
                               f"at least {MIN_POSES} needed")
-    _align(est, gt, align)
+    applied = _align(est, gt, align)
+    if used is not None:
+        used.append(applied)
     return gt, est
 
 
@@ -121,7 +122,8 @@ def evaluate(gt_path_or_traj, est_path_or_traj, align: str = "se3", max_diff_s: 
     """ATE, RPE per segment length and end-to-end errors; see the module docstring."""
     gt_raw = _as_trajectory(gt_path_or_traj, "ground truth")
     est_raw = _as_trajectory(est_path_or_traj, "estimate")
-    gt, est = associate(gt_raw, est_raw, align, max_diff_s)
+    used: list[str] = []
+    gt, est = associate(gt_raw, est_raw, align, max_diff_s, used)
 
     ape = metrics.APE(metrics.PoseRelation.translation_part)
     ape.process_data((gt, est))
@@ -131,8 +133,10 @@ def evaluate(gt_path_or_traj, est_path_or_traj, align: str = "se3", max_diff_s: 
     p_gt_raw = gt_raw.positions_xyz
     gap_est = float(np.linalg.norm(p_est_raw[-1] - p_est_raw[0]))
     gap_gt = float(np.linalg.norm(p_gt_raw[-1] - p_gt_raw[0]))
+    note = {} if used[0] == align else {"align_requested": align, "align_note": (
+        f"{align} alignment is undetermined for a path along a straight line (or at rest): first poses aligned")}
     return {
-        "align": align,
+        "align": used[0], **note,
         "matched_poses": int(gt.num_poses),
         "gt_poses": int(gt_raw.num_poses),
         "est_poses": int(est_raw.num_poses),
@@ -161,7 +165,7 @@ def _fmt(value, unit: str = "") -> str:
 def format_metrics(m: dict) -> str:
     """A plain-text table of the metrics from ``evaluate``."""
     rows = [
-        ("alignment", _fmt(m["align"])),
+        ("alignment", _fmt(m["align"]) + (f" ({m['align_note']})" if m.get("align_note") else "")),
         ("matched poses", f"{m['matched_poses']} (GT {m['gt_poses']}, estimate {m['est_poses']})"),
         ("GT path length", _fmt(m["gt_path_length_m"], " m")),
         ("ATE RMSE", _fmt(m["ate_rmse_m"], " m")),

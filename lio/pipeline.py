@@ -72,6 +72,12 @@ BOOTSTRAP_GATE_M = 6.0  # first ICP gate: 0.15-0.2 s at up to 30 m/s
 BOOTSTRAP_MAX_SPEED_M_S = 40.0
 BOOTSTRAP_REST_SPEED_M_S = 0.2  # slower than this between the first two scans counts as rest  # scans held while the IMU has not started; older ones are dropped  # a scan whose sweep the IMU has not covered after this long runs anyway
 DESKEW_POSE_SAMPLES = 11  # poses predicted across a sweep for deskew interpolation
+# LiDAR-only: a registration this far from the constant-velocity guess calls for a coarse ICP
+# first, and the sweep is deskewed again (at most twice) while its motion changes by more.
+COARSE_TRIGGER_M = 1.0
+COARSE_TRIGGER_RAD = np.deg2rad(5.0)
+DESKEW_REFINEMENTS = 2
+DESKEW_REFINE_M = 0.05
 SCAN_CONTEXT_LEAF_M = 0.5
 SAVED_SCAN_LEAF_M = 0.1
 # LIO-SAM gates loop ICP at 2 x historyKeyframeSearchRadius (30 m); point-to-plane ICP needs a
@@ -224,6 +230,22 @@ def _check_gyro_units_at_rest(acc_imu: np.ndarray, gyr_imu: np.ndarray) -> None:
             "(convert the IMU topic)")
 
 
+def _pose_change(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    """(translation m, rotation rad) between two poses."""
+    dT = _inv(T_a) @ T_b
+    angle = float(np.arccos(np.clip((np.trace(dT[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+    return float(np.linalg.norm(dT[:3, 3])), angle
+
+
+def _sweep_difference_m(T_a: np.ndarray, T_b: np.ndarray, range_m: float = 20.0) -> float:
+    """Largest displacement of a point at ``range_m`` between two deskew motions (K,4,4)."""
+    worst = 0.0
+    for A, B in zip(T_a, T_b):
+        moved_m, moved_rad = _pose_change(A, B)
+        worst = max(worst, moved_m + moved_rad * range_m)
+    return worst
+
+
 def _level(T_map_lidar: np.ndarray) -> np.ndarray:
     """Rotation taking LiDAR-frame vectors into a gravity-aligned frame with the LiDAR's yaw."""
     roll, pitch, _ = rpy_from_rotation(T_map_lidar[:3, :3])
@@ -351,6 +373,7 @@ def preflight(reader: BagReader, cfg: Config, start_s: float | None) -> None:
     """Check the first scan in the window against the config before anything is written:
     a ring field beyond N_SCAN maps nothing (LIO-SAM drops those points silently)."""
     scan = reader.first_scan(start_s)
+    reader.measure_clock_offset(scan, start_s)
     if scan is None:
         return
     n_scan = cfg.sensor.n_scan
@@ -415,6 +438,7 @@ class _RunState:
         self.loop_rel_poses: dict[int, np.ndarray] = {}
         self.last_loop_check_t = -np.inf
         self.sc_clouds: dict[int, np.ndarray] = {}
+        self.weak_translation = np.zeros((3, 3))  # sum over degenerate scans of their free directions
         self.saved_scans: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     # -- stream ------------------------------------------------------------------------
@@ -496,6 +520,8 @@ class _RunState:
                                     "repaired": dict(stats.repaired), "points": dict(reader.decode.counts),
                                     "truncated_at_s": stats.truncated_at_s}
         measured = reader.decode.measured()
+        if reader.imu_clock_offset_ns:
+            self.report["imu"]["clock_offset_s"] = reader.imu_clock_offset_ns * 1e-9
         if measured:
             self.report["sensor_measured"] = measured
         self.report["warnings"].extend(stats.warnings)
@@ -618,10 +644,15 @@ class _RunState:
         up = R0 @ acc_lidar_still.mean(axis=0)
         tilt_deg = float(np.degrees(np.arccos(np.clip(up[2] / max(np.linalg.norm(up), 1e-9), -1.0, 1.0))))
         self.report["imu"]["orientation_vs_gravity_deg"] = tilt_deg
-        if tilt_deg <= ORIENTATION_GRAVITY_MAX_DEG:
-            return R0
-        self.rpy_blend = False
+        # At rest the accelerometer levels the map better than an AHRS does (a 0.01 m/s^2 bias
+        # is 0.06 deg, an AHRS is off by tenths of a degree, and every 0.1 deg of tilt is
+        # 0.017 m/s^2 of false acceleration where scans cannot see the motion, as in a corridor):
+        # the orientation gives the heading only.
         R = rotation_from_rpy(0.0, 0.0, rpy_from_rotation(R0)[2]) @ gravity_alignment(acc_lidar_still)
+        if tilt_deg <= ORIENTATION_GRAVITY_MAX_DEG:
+            self.report["imu"]["attitude_from"] = "gravity at standstill, heading from the orientation (9-axis)"
+            return R
+        self.rpy_blend = False
         msg = (f"the IMU orientation, through extrinsicRPY, tilts gravity by {tilt_deg:.1f} deg at rest: "
                "extrinsicRPY likely disagrees with extrinsicRot (check both; LIO-SAM's walking dataset uses "
                "extrinsicRot [-1,0,0, 0,1,0, 0,0,-1] with extrinsicRPY [0,-1,0, 1,0,0, 0,0,1]). Roll and pitch are "
@@ -683,24 +714,12 @@ class _RunState:
                 self.preint.initialize(t0, self.T_init)
 
         # 1. motion over the sweep, in the frame of the LiDAR at the header stamp
+        t_lo = min(float(scan.t_rel_s.min()), 0.0)
+        t_hi = max(float(scan.t_rel_s.max()), 0.0)
+        times_rel = np.unique(np.concatenate([np.linspace(t_lo, t_hi, DESKEW_POSE_SAMPLES), [0.0]]))
         with _Clock(self.timers, "deskew"):
-            t_lo = min(float(scan.t_rel_s.min()), 0.0)
-            t_hi = max(float(scan.t_rel_s.max()), 0.0)
-            times_rel = np.unique(np.concatenate([np.linspace(t_lo, t_hi, DESKEW_POSE_SAMPLES), [0.0]]))
             T_guess, T_ref_pose = self._predict_sweep(t0, times_rel, first)
-            # As LIO-SAM: the range image is built from the raw ranges, then the kept points are deskewed.
-            cloud = project(scan.xyz, scan.intensity, scan.ring, n_scan=cfg.sensor.n_scan,
-                            horizon_scan=cfg.sensor.horizon_scan, min_range_m=cfg.sensor.min_range_m,
-                            max_range_m=cfg.sensor.max_range_m, downsample_rate=cfg.sensor.downsample_rate)
-            cloud.xyz = deskew_points(cloud.xyz.astype(np.float64), scan.t_rel_s[cloud.index], times_rel,
-                                      T_ref_pose).astype(np.float32)
-        # 2. features
-        with _Clock(self.timers, "features"):
-            feats = extract_features(cloud, edge_threshold=cfg.features.edge_threshold,
-                                     surf_threshold=cfg.features.surf_threshold,
-                                     surf_leaf_m=cfg.features.odometry_surf_leaf_m)
-            corner, corner_i = voxel_downsample(feats.corner_xyz, feats.corner_intensity, cfg.mapping.corner_leaf_m)
-            surf, surf_i = voxel_downsample(feats.surf_xyz, feats.surf_intensity, cfg.mapping.surf_leaf_m)
+        cloud, corner, corner_i, surf, surf_i = self._deskewed_features(scan, times_rel, T_ref_pose)
         if len(corner) <= cfg.features.edge_min_valid or len(surf) <= cfg.features.surf_min_valid:
             self._skip("few_features")
             if first:
@@ -709,24 +728,27 @@ class _RunState:
 
         # 3./4. scan-to-map
         degenerate = False
+        weak_directions = None
         if first:
             T = T_guess
         else:
             with _Clock(self.timers, "local_map"):
                 local_map = self.store.local_map(t0)
-            with _Clock(self.timers, "registration"):
-                res = register_scan(corner, surf, local_map, T_guess, max_iterations=cfg.mapping.max_iterations,
-                                    edge_min_valid=cfg.features.edge_min_valid,
-                                    surf_min_valid=cfg.features.surf_min_valid,
-                                    degeneracy_eigen_threshold=cfg.mapping.degeneracy_eigen_threshold,
-                                    threads=cfg.mapping.threads)
+            res = self._register(corner, surf, local_map, T_guess)
+            if not self.has_imu:
+                res, (cloud, corner, corner_i, surf, surf_i) = self._refine_lidar_only(
+                    scan, t0, times_rel, T_ref_pose, T_guess, res, local_map, (cloud, corner, corner_i, surf, surf_i))
             if res.ok:
                 T = blend_with_imu(res.T_map_lidar, self._imu_roll_pitch(t0), cfg.imu.rpy_weight,
                                    cfg.mapping.z_tolerance_m, cfg.mapping.rotation_tolerance_rad)
                 degenerate = res.degenerate
+                weak_directions = res.weak_directions
                 if degenerate:
                     self.report.setdefault("degenerate_scans", 0)
                     self.report["degenerate_scans"] += 1
+                    if weak_directions is not None:
+                        v = weak_directions[3:]  # translation part of each weak direction
+                        self.weak_translation += v @ v.T
             else:
                 self._skip(f"registration_failed:{res.reason}")
                 return
@@ -742,7 +764,8 @@ class _RunState:
                 self.last_T = T
         if self.has_imu:
             with _Clock(self.timers, "imu"):
-                ok = self.preint.correct(t0, _inv(self.T_map_odom) @ T, degenerate=degenerate)
+                ok = self.preint.correct(t0, _inv(self.T_map_odom) @ T, degenerate=degenerate,
+                                         weak_directions_map=weak_directions)
                 if not ok:
                     reason = self.preint.resets[-1][1] if self.preint.resets else "reset"
                     self.report["imu"]["resets"].append({"t_s": t0, "reason": reason})
@@ -754,6 +777,73 @@ class _RunState:
             return
         with _Clock(self.timers, "loop"):
             self._loop_closure(force=False)
+
+    def _deskewed_features(self, scan: Scan, times_rel: np.ndarray, T_ref_pose: np.ndarray):
+        """Range image, deskew by ``T_ref_pose`` (the sweep's poses at ``times_rel`` in the frame
+        at the header stamp), LOAM features and their voxelised corner and surface clouds."""
+        cfg = self.cfg
+        with _Clock(self.timers, "deskew"):
+            # As LIO-SAM: the range image is built from the raw ranges, then the kept points are deskewed.
+            cloud = project(scan.xyz, scan.intensity, scan.ring, n_scan=cfg.sensor.n_scan,
+                            horizon_scan=cfg.sensor.horizon_scan, min_range_m=cfg.sensor.min_range_m,
+                            max_range_m=cfg.sensor.max_range_m, downsample_rate=cfg.sensor.downsample_rate)
+            cloud.xyz = deskew_points(cloud.xyz.astype(np.float64), scan.t_rel_s[cloud.index], times_rel,
+                                      T_ref_pose).astype(np.float32)
+        with _Clock(self.timers, "features"):
+            feats = extract_features(cloud, edge_threshold=cfg.features.edge_threshold,
+                                     surf_threshold=cfg.features.surf_threshold,
+                                     surf_leaf_m=cfg.features.odometry_surf_leaf_m)
+            corner, corner_i = voxel_downsample(feats.corner_xyz, feats.corner_intensity, cfg.mapping.corner_leaf_m)
+            surf, surf_i = voxel_downsample(feats.surf_xyz, feats.surf_intensity, cfg.mapping.surf_leaf_m)
+        return cloud, corner, corner_i, surf, surf_i
+
+    def _register(self, corner, surf, local_map, T_guess):
+        cfg = self.cfg
+        with _Clock(self.timers, "registration"):
+            return register_scan(corner, surf, local_map, T_guess, max_iterations=cfg.mapping.max_iterations,
+                                 edge_min_valid=cfg.features.edge_min_valid, surf_min_valid=cfg.features.surf_min_valid,
+                                 degeneracy_eigen_threshold=cfg.mapping.degeneracy_eigen_threshold,
+                                 threads=cfg.mapping.threads)
+
+    def _refine_lidar_only(self, scan, t0, times_rel, T_ref_pose, T_guess, res, local_map, features):
+        """Without an IMU the guess and the deskew come from the last two poses' motion. When
+        the scans are far apart (a 2 Hz LiDAR, a sudden start) that motion is wrong by metres:
+        1. a guess the registration rejects, or moves by more than COARSE_TRIGGER_*, is replaced
+           by a coarse-to-fine ICP of the scan onto the local map, and registered again;
+        2. the sweep is deskewed again with the motion the registration found (up to
+           DESKEW_REFINEMENTS times, while it moves a point at 20 m by more than DESKEW_REFINE_M);
+           with the previous interval's motion, errors alternate from scan to scan."""
+        if self.last_T is None:
+            return res, features
+        moved_m, moved_rad = _pose_change(T_guess, res.T_map_lidar) if res.ok else (np.inf, np.inf)
+        if moved_m > COARSE_TRIGGER_M or moved_rad > COARSE_TRIGGER_RAD:
+            with _Clock(self.timers, "registration"):
+                cloud = features[0]
+                xyz = voxel_downsample(cloud.xyz.astype(np.float64), cloud.intensity, BOOTSTRAP_LEAF_M)[0]
+                source = xyz @ T_guess[:3, :3].T + T_guess[:3, 3]
+                target = np.concatenate([local_map.corner_xyz, local_map.surf_xyz])
+                v = align_scans(source, target, np.eye(4), max_correspondence_m=BOOTSTRAP_GATE_M,
+                                fitness_threshold=np.inf, max_rmse_m=self.cfg.loop.max_inlier_rmse_m,
+                                leaf_m=BOOTSTRAP_LEAF_M)
+            self.report["scans"]["coarse_alignments"] = self.report["scans"].get("coarse_alignments", 0) + 1
+            if v.accepted:
+                coarse = self._register(features[1], features[3], local_map, v.T_correction @ T_guess)
+                if coarse.ok:
+                    res = coarse
+        for _ in range(DESKEW_REFINEMENTS):
+            if not res.ok:
+                break
+            T_ref_new = self._constant_velocity_sweep(t0, times_rel, T_now=res.T_map_lidar)[1]
+            if _sweep_difference_m(T_ref_pose, T_ref_new) < DESKEW_REFINE_M:
+                break
+            T_ref_pose = T_ref_new
+            features = self._deskewed_features(scan, times_rel, T_ref_pose)
+            again = self._register(features[1], features[3], local_map, res.T_map_lidar)
+            self.report["scans"]["deskew_refinements"] = self.report["scans"].get("deskew_refinements", 0) + 1
+            if not again.ok:
+                break
+            res = again
+        return res, features
 
     def _bootstrap_velocity(self, scan: Scan, t0: float) -> bool:
         """A bag that starts while moving: LIO-SAM starts the IMU filter at zero velocity, and
@@ -831,11 +921,15 @@ class _RunState:
             return T_guess, T_ref
         return self._constant_velocity_sweep(t0, times_rel)
 
-    def _constant_velocity_sweep(self, t0: float, times_rel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """LiDAR-only motion prior: the last two mapped poses' motion, continued."""
+    def _constant_velocity_sweep(self, t0: float, times_rel: np.ndarray,
+                                 T_now: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """LiDAR-only motion prior: the last two mapped poses' motion, continued; with ``T_now``
+        (this scan's registered pose), the motion from the last mapped pose to it."""
         if self.last_T is None:
             return np.eye(4), np.repeat(np.eye(4)[None], len(times_rel), axis=0)
-        if self.prev_T is None:
+        if T_now is not None:
+            T_prev_curr, dt_prev = _inv(self.last_T) @ T_now, max(t0 - self.last_t, 1e-3)
+        elif self.prev_T is None:
             T_prev_curr, dt_prev = np.eye(4), 1.0
         else:
             T_prev_curr, dt_prev = _inv(self.prev_T) @ self.last_T, self.last_t - self.prev_t
@@ -958,6 +1052,29 @@ class _RunState:
 
     # -- results ---------------------------------------------------------------------------
 
+    def _report_degeneracy(self) -> None:
+        """Scans whose registration left a direction free (LIO-SAM's eigenvalue test): how many,
+        and the map-frame axis most often free. There the motion is the IMU's (or constant
+        velocity without one), and the map is only as long or short as that says."""
+        n = self.report.get("degenerate_scans", 0)
+        mapped = max(self.report["scans"]["mapped"], 1)
+        if not n:
+            return
+        entry = {"scans": n, "share": n / mapped}
+        values, vectors = np.linalg.eigh(self.weak_translation)
+        if values[-1] > 0:
+            axis = vectors[:, -1] * np.sign(vectors[np.argmax(np.abs(vectors[:, -1])), -1])
+            entry["free_translation_axis_map"] = np.round(axis, 3).tolist()
+        self.report["degeneracy"] = entry
+        if n / mapped > DEGENERATE_WARN_SHARE:
+            free = (f" along the map axis {entry['free_translation_axis_map']}" if "free_translation_axis_map" in entry
+                    else "")
+            source = "the IMU alone" if self.has_imu else "constant velocity alone"
+            self.report["warnings"].append(
+                f"{n} of {mapped} mapped scans were degenerate (too few surfaces facing some direction, as in a "
+                f"corridor or an open field): their motion{free} comes from {source}, so the map may be stretched "
+                "or shortened there")
+
     def odometry_poses(self) -> np.ndarray:
         poses, T = [], np.eye(4)
         for k, step in enumerate(self.odom_between):
@@ -978,6 +1095,7 @@ class _RunState:
         kf_stamps = np.array([kf.stamp_ns for kf in self.store], dtype=np.int64)
         self.report["keyframes"] = len(self.store)
         self.report["scans"]["skipped_total"] = sum(self.report["scans"]["skipped"].values())
+        self._report_degeneracy()
         if self.preint is not None:
             acc_b, gyr_b = self.preint.bias
             self.report["imu"]["final_bias"] = {"acc": np.asarray(acc_b).tolist(), "gyr": np.asarray(gyr_b).tolist()}
@@ -989,6 +1107,9 @@ class _RunState:
                          odometry_keyframe_poses=self.odometry_poses(),
                          corner_map=self._map_cloud("corner", kf_poses), surf_map=self._map_cloud("surf", kf_poses),
                          report=self.report, loops=list(self.loops), timing=timing)
+
+
+DEGENERATE_WARN_SHARE = 0.2  # share of mapped scans that were degenerate worth a warning
 
 
 def _loop_entry(record: LoopRecord, T_match_query: np.ndarray | None) -> dict:

@@ -116,6 +116,7 @@ class RegistrationResult:
     num_surf: int  # surface correspondences used in the last iteration
     reason: str
     eigenvalues: np.ndarray | None = None  # (6,) of JᵀJ at the first iteration, ascending
+    weak_directions: np.ndarray | None = None  # (6,k) map-frame perturbations (w, v) projected out
 
 
 # --- neighbourhood fits -------------------------------------------------------------------
@@ -335,6 +336,7 @@ def register_scan(
         if projector is None:
             eigenvalues, vectors = np.linalg.eigh(H)
             strong = vectors[:, eigenvalues >= degeneracy_eigen_threshold]
+            weak = vectors[:, eigenvalues < degeneracy_eigen_threshold]
             projector = strong @ strong.T
             degenerate = strong.shape[1] < 6
         delta = np.linalg.lstsq(H, -g, rcond=None)[0]
@@ -354,7 +356,8 @@ def register_scan(
     T[:3, :3] = u @ vt
     T[:3, 3] = t
     reason = "converged" if converged else f"not converged after {max_iterations} iterations"
-    return RegistrationResult(T, degenerate, iteration, converged, True, num_corner, num_surf, reason, eigenvalues)
+    return RegistrationResult(T, degenerate, iteration, converged, True, num_corner, num_surf, reason, eigenvalues,
+                              weak if degenerate else None)
 
 
 # --- LIO-SAM transformUpdate --------------------------------------------------------------

@@ -52,7 +52,12 @@ def view_map(out_dir: Path, map_name: str = "GlobalMap.pcd", image: Path | None 
     if not path.is_file():
         raise LioError(f"{path} does not exist; give a folder written by `lio run` (maps: GlobalMap.pcd, "
                        "CornerMap.pcd, SurfMap.pcd)")
-    pcd = _load_colored(path)
+    try:
+        pcd = _load_colored(path)
+    except LioError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - Open3D raises RuntimeError and others for a damaged file
+        raise LioError(f"{path} is not a readable PCD ({type(exc).__name__}); rerun `lio run`") from None
     has_display = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
     if image is None and has_display:
         import open3d as o3d
@@ -60,5 +65,9 @@ def view_map(out_dir: Path, map_name: str = "GlobalMap.pcd", image: Path | None 
         o3d.visualization.draw_geometries([pcd], window_name=f"lio view {path}")
         return f"showed {path}"
     image = image or Path(out_dir) / (Path(map_name).stem + "_view.png")
-    render_image(pcd, image)
+    try:
+        render_image(pcd, image)
+    except OSError as exc:
+        raise LioError(f"the image {image} cannot be written ({exc.strerror or exc}); give --image PATH in a "
+                       "writable folder") from None
     return f"no display: rendered {path} to {image}" if not has_display else f"rendered {path} to {image}"

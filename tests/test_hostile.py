@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import stat
@@ -410,7 +411,6 @@ BAD_TUM = {
     "zero_quaternion": GOOD_TUM.replace(" 0 0 0 1\n", " 0 0 0 0\n"),
     "duplicate_stamp": GOOD_TUM + GOOD_TUM.splitlines(keepends=True)[-1],
     "backwards": "".join(reversed(GOOD_TUM.splitlines(keepends=True))),
-    "constant_positions": "".join(f"{1700000000 + k}.5 1 1 1 0 0 0 1\n" for k in range(20)),
     "no_overlap": "".join(f"{1800000000 + k}.5 {k} 0 0 0 0 0 1\n" for k in range(20)),
     "text_in_stamp": GOOD_TUM + "abc 1 2 3 0 0 0 1\n", "huge_value": GOOD_TUM + "1700000099.0 1e400 0 0 0 0 0 1\n",
     "a_folder": None, "missing": None, "commas_bad": "1700000000.0,1,2\n",
@@ -431,6 +431,15 @@ def test_eval_malformed_trajectories(capsys, tmp_path, case):
     assert_user_error(rc, err)
     rc, _, err = lio(capsys, "eval", est, gt)  # the same file as ground truth
     assert_user_error(rc, err)
+
+
+def test_eval_of_a_robot_at_rest_aligns_the_first_poses(capsys, tmp_path):
+    gt, est = tmp_path / "gt.tum", tmp_path / "est.tum"
+    gt.write_text("".join(f"{1700000000 + k}.5 1 1 1 0 0 0 1\n" for k in range(20)))
+    est.write_text("".join(f"{1700000000 + k}.5 0 0 {0.01 * k} 0 0 0 1\n" for k in range(20)))
+    rc, out, err = lio(capsys, "eval", gt, est)
+    assert rc == 0, err
+    assert "origin" in out and "at rest" in out
 
 
 def test_eval_accepts_comments_and_commas_and_checks_its_outputs(capsys, tmp_path):
@@ -456,9 +465,9 @@ def test_eval_accepts_comments_and_commas_and_checks_its_outputs(capsys, tmp_pat
     rc, _, err = lio(capsys, "eval", gt, est, "--json", existing)
     assert_user_error(rc, err, "already exists", "--overwrite")
     assert existing.read_text() == "mine\n"
-    rc, _, err = lio(capsys, "eval", gt, est, "--json", existing, "--overwrite")
-    assert_user_error(rc, err, "straight-line", "--align origin")  # a line leaves se3 open
-    assert lio(capsys, "eval", gt, est, "--json", existing, "--overwrite", "--align", "origin")[0] == 0
+    rc, out, err = lio(capsys, "eval", gt, est, "--json", existing, "--overwrite")
+    assert rc == 0, err
+    assert "straight line" in out  # a line leaves se3 open: the first poses are aligned, and it says so
     assert "ate_rmse_m" in json.loads(existing.read_text())
 
 
@@ -624,3 +633,16 @@ def test_fuzz_config_loader(tmp_path_factory, data):
     except ConfigError:
         return
     assert isinstance(cfg, Config)
+
+
+def test_info_on_a_truncated_db3_counts_what_is_readable(capsys, tmp_path, cut):
+    bag = write_raw(tmp_path / "cut_ros2", cut, fmt="ros2")
+    db3 = next(bag.glob("*.db3"))
+    full = sum(1 for m in cut if m[1] == PC_T)
+    with db3.open("r+b") as f:
+        f.truncate(db3.stat().st_size // 2)
+    rc, out, err = lio(capsys, "info", bag)
+    assert rc == 0, err
+    line = next(ln for ln in out.splitlines() if "/points_raw" in ln and " msgs " in ln)
+    readable = int(re.search(r"(\d+) msgs ", line).group(1))
+    assert 0 < readable < full

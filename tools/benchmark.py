@@ -88,6 +88,7 @@ def run_case(case: Case, work: Path, laps: int, seed: int, duration_s: float | N
         return {"case": case.name, "error": (proc.stderr or proc.stdout).strip().splitlines()[-1:]}
     m = evaluate(data / "gt_lidar.tum", out / "poses.tum")
     report = json.loads((out / "report.json").read_text())
+    timing = json.loads((out / "timing.json").read_text())
     duration = float(meta.get("duration_s", 0.0))
     rpe = next((r for r in m.get("rpe", []) if r.get("segment_m") == 100.0), {})
     return {
@@ -95,7 +96,7 @@ def run_case(case: Case, work: Path, laps: int, seed: int, duration_s: float | N
         "rtf": duration / wall, "rel_err_pct": rpe.get("trans_pct"), "ate_rmse_m": m["ate_rmse_m"],
         "end_to_end_m": m["end_to_end_aligned_m"], "loops": report.get("loops_accepted", 0),
         "gps_factors": report.get("gps", {}).get("factors_added", 0),
-        "peak_rss_mb": report.get("peak_rss_mb"),
+        "peak_rss_mb": timing.get("peak_rss_mb"),
     }
 
 

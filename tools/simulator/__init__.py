@@ -23,7 +23,7 @@ from lio.sim import bagout, gps as gps_mod
 from lio.sim.imu import GRAVITY_MPS2, ROTATED_EXTRINSIC_ROT, ROTATED_EXTRINSIC_TRANS, ImuModel, simulate_imu
 from lio.sim.lidar import FRAME_IDS, LAYOUTS, SENSOR_TYPES, LidarModel, pack_points, point_fields, render_scan
 from lio.sim.trajectory import PROFILES, REST_S, Trajectory
-from lio.sim.world import CLASSES, build_world
+from lio.sim.world import CLASSES, build_corridor, build_world
 
 __all__ = ["simulate", "SimResult", "EPOCH_NS"]
 
@@ -69,7 +69,7 @@ def _config(layout: str, lidar: LidarModel, imu: ImuModel, gps: bool) -> Config:
     cfg.sensor.vertical_fov_deg = tuple(float(v) for v in lidar.vfov_deg)
     cfg.sensor.beam_angles_deg = [round(float(v), 9) for v in np.rad2deg(lidar.elevations_rad)]
     cfg.sensor.scan_period_s = lidar.period_s
-    cfg.sensor.spin = "cw"
+    cfg.sensor.spin = "cw"  # the Velodyne default a user's config has; a ccw sensor is detected
     cfg.sensor.max_range_m = lidar.max_range_m
     cfg.imu.acc_noise, cfg.imu.gyr_noise = imu.acc_noise, imu.gyr_noise
     cfg.imu.acc_bias_n, cfg.imu.gyr_bias_n = imu.acc_bias_n, imu.gyr_bias_n
@@ -85,12 +85,17 @@ def simulate(out_dir, profile: str = "drive", seed: int = 0, duration_s: float |
              horizon_scan: int = 1800, vfov_deg: tuple[float, float] = (-15.0, 15.0), imu_rate_hz: float = 200.0,
              six_axis: bool = False, imu_rotated: bool = False, gps: bool = True, gps_rate_hz: float = 5.0,
              progress: Callable[[int, int], None] | None = None, noise: bool = True,
-             overwrite: bool = False) -> SimResult:
+             overwrite: bool = False, lidar_rate_hz: float = 10.0, imu: bool = True,
+             imu_clock_offset_s: float = 0.0, spin: str = "cw") -> SimResult:
     """Simulate a run and write bag, ground truth, metadata and config into out_dir.
 
     progress(done_scans, total_scans) is called after every scan. noise=False gives perfect
     sensors (tests). An existing sim.bag / sim_ros2 in out_dir is an error unless ``overwrite``
-    (``lio simulate`` stages its files instead, see lio.cli).
+    (``lio simulate`` stages its files instead, see lio.cli). Degenerate but legal set-ups:
+    ``lidar_rate_hz`` (2 Hz scans far apart), ``imu=False`` (LiDAR only), ``imu_clock_offset_s``
+    (IMU header stamps on a clock that many seconds ahead of the LiDAR's), ``spin="ccw"``
+    (counter-clockwise sensor; the config still says cw), profile "corridor" (a featureless
+    hallway, degenerate along its axis).
     """
     if profile not in PROFILES:
         raise ValueError(f"profile must be one of {sorted(PROFILES)}, got {profile!r}")
@@ -98,17 +103,23 @@ def simulate(out_dir, profile: str = "drive", seed: int = 0, duration_s: float |
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     if not 100.0 <= imu_rate_hz <= 1000.0:
         raise ValueError(f"imu_rate_hz must be within 100-1000 Hz, got {imu_rate_hz}")
+    if not 1.0 <= lidar_rate_hz <= 20.0:
+        raise ValueError(f"lidar_rate_hz must be within 1-20 Hz, got {lidar_rate_hz}")
+    if spin not in ("cw", "ccw"):
+        raise ValueError(f"spin must be 'cw' or 'ccw', got {spin!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if laps is None and duration_s is None:
         laps = 1
-    world = build_world(seed)
+    world = build_corridor(seed) if profile == "corridor" else build_world(seed)
     traj = Trajectory(profile, world.terrain, seed, laps, duration_s)
-    lidar = LidarModel(n_scan=n_scan, horizon_scan=horizon_scan, vfov_deg=tuple(vfov_deg))
+    lidar = LidarModel(n_scan=n_scan, horizon_scan=horizon_scan, vfov_deg=tuple(vfov_deg), period_s=1.0 / lidar_rate_hz,
+                       spin=spin)
     imu_model = ImuModel(rate_hz=imu_rate_hz, noise=noise,
                          R_lidar_imu=ROTATED_EXTRINSIC_ROT if imu_rotated else np.eye(3),
                          t_lidar_imu=ROTATED_EXTRINSIC_TRANS if imu_rotated else np.zeros(3))
-    imu = simulate_imu(traj, imu_model, np.random.default_rng([seed, 4]))
+    imu_data = simulate_imu(traj, imu_model, np.random.default_rng([seed, 4]))
+    with_imu, imu = imu, imu_data
     fix = gps_mod.simulate_gps(traj, gps_rate_hz, np.random.default_rng([seed, 5])) if gps else None
 
     # Scans whose whole sweep lies within the run (the IMU covers every scan's end).
@@ -124,8 +135,9 @@ def simulate(out_dir, profile: str = "drive", seed: int = 0, duration_s: float |
         shutil.rmtree(path)
     elif path.exists():
         path.unlink()
-    _write_bag(path, fmt, layout, world, traj, lidar, imu, imu_model, fix, scan_ns, imu_ns, period_ns,
-               six_axis, noise, np.random.default_rng([seed, 3]), progress)
+    imu_stamp_offset_ns = int(round(imu_clock_offset_s * 1e9))
+    _write_bag(path, fmt, layout, world, traj, lidar, imu if with_imu else None, imu_model, fix, scan_ns, imu_ns,
+               period_ns, six_axis, noise, np.random.default_rng([seed, 3]), progress, imu_stamp_offset_ns)
 
     R_l, p_l = traj.pose((scan_ns - EPOCH_NS) * 1e-9)
     gt_lidar, gt_imu = out / "gt_lidar.tum", out / "gt_imu.tum"
@@ -143,7 +155,7 @@ def simulate(out_dir, profile: str = "drive", seed: int = 0, duration_s: float |
                   "max_grade": world.terrain.max_grade()},
         "lidar": {"layout": layout, "frame_id": FRAME_IDS[layout], "topic": bagout.POINTS_TOPIC,
                   "n_scan": n_scan, "horizon_scan": horizon_scan, "vfov_deg": list(vfov_deg),
-                  "scan_period_s": lidar.period_s, "spin": "cw", "max_range_m": lidar.max_range_m,
+                  "scan_period_s": lidar.period_s, "spin": spin, "max_range_m": lidar.max_range_m,
                   "range_sigma_m": lidar.range_sigma_m if noise else 0.0, "n_scans": n_scans,
                   "no_return": "dropped (unorganised cloud, height 1)", "ring0": "lowest beam",
                   "stamp": "sweep start; per-point time relative to it (hesai: absolute)"},
@@ -153,7 +165,8 @@ def simulate(out_dir, profile: str = "drive", seed: int = 0, duration_s: float |
                 "extrinsic_trans": imu_model.t_lidar_imu.tolist(), "gravity": GRAVITY_MPS2,
                 "acc_noise": imu_model.acc_noise, "gyr_noise": imu_model.gyr_noise,
                 "acc_bias_n": imu_model.acc_bias_n, "gyr_bias_n": imu_model.gyr_bias_n,
-                "initial_acc_bias": imu.acc_bias[0].tolist(), "initial_gyr_bias": imu.gyr_bias[0].tolist()},
+                "initial_acc_bias": imu.acc_bias[0].tolist(), "initial_gyr_bias": imu.gyr_bias[0].tolist(),
+                "in_bag": with_imu, "header_clock_offset_s": imu_clock_offset_s},
         "gps": None if fix is None else {
             "topic": bagout.GPS_TOPIC, "rate_hz": gps_rate_hz, "antenna": "at the LiDAR origin",
             "sigma_enu_m": [gps_mod.HORIZONTAL_SIGMA_M] * 2 + [gps_mod.VERTICAL_SIGMA_M],
@@ -164,7 +177,7 @@ def simulate(out_dir, profile: str = "drive", seed: int = 0, duration_s: float |
 
 
 def _write_bag(path, fmt, layout, world, traj, lidar, imu, imu_model, fix, scan_ns, imu_ns, period_ns,
-               six_axis, noise, rng, progress) -> None:
+               six_axis, noise, rng, progress, imu_stamp_offset_ns: int = 0) -> None:
     """Stream all messages in record-time order; scans are rendered one at a time."""
     fields, _ = point_fields(layout)
     frame_id = FRAME_IDS[layout]
@@ -172,17 +185,19 @@ def _write_bag(path, fmt, layout, world, traj, lidar, imu, imu_model, fix, scan_
     var_gyr = (imu_model.gyr_noise**2) * imu_model.rate_hz
     var_ori = None if six_axis else float(np.deg2rad(0.5) ** 2)
     gps_ns = np.zeros(0, np.int64) if fix is None else EPOCH_NS + np.round(fix.t_s * 1e9).astype(np.int64)
+    if imu is None:  # LiDAR only: no IMU topic in the bag
+        imu_ns = np.zeros(0, np.int64)
     # Events (record_ns, kind, index); scans sort after the IMU covering them, as real bags do.
     rec = np.concatenate([imu_ns + IMU_LATENCY_NS, gps_ns + GPS_LATENCY_NS, scan_ns + period_ns + SCAN_LATENCY_NS])
     kind = np.concatenate([np.zeros(len(imu_ns), int), np.ones(len(gps_ns), int), np.full(len(scan_ns), 2)])
     index = np.concatenate([np.arange(len(imu_ns)), np.arange(len(gps_ns)), np.arange(len(scan_ns))])
     order = np.lexsort((index, kind, rec))
-    bag = bagout.BagOut(path, fmt, gps=fix is not None)
+    bag = bagout.BagOut(path, fmt, gps=fix is not None, imu=imu is not None)
     try:
         for e in order:
             k, i, r = kind[e], int(index[e]), int(rec[e])
             if k == 0:
-                bag.imu(int(imu_ns[i]), r, imu.acc_imu[i], imu.gyr_imu[i], imu.quat_xyzw[i], var_acc, var_gyr, var_ori)
+                bag.imu(int(imu_ns[i]) + imu_stamp_offset_ns, r, imu.acc_imu[i], imu.gyr_imu[i], imu.quat_xyzw[i], var_acc, var_gyr, var_ori)
             elif k == 1:
                 bag.navsat(int(gps_ns[i]), r, fix.lat_deg[i], fix.lon_deg[i], fix.alt_m[i], fix.covariance,
                            gps_mod.COVARIANCE_TYPE_DIAGONAL_KNOWN, gps_mod.STATUS_FIX)

@@ -23,7 +23,7 @@ def bag_path(out_dir: Path, fmt: str) -> Path:
 
 
 class BagOut:
-    def __init__(self, path: Path, fmt: str, gps: bool):
+    def __init__(self, path: Path, fmt: str, gps: bool, imu: bool = True):
         if fmt not in FORMATS:
             raise ValueError(f"fmt must be one of {FORMATS}, got {fmt!r}")
         self.ros1 = fmt == "ros1"
@@ -38,8 +38,9 @@ class BagOut:
         self.T = T
         self.conn = {
             "points": self.writer.add_connection(POINTS_TOPIC, "sensor_msgs/msg/PointCloud2", typestore=self.ts),
-            "imu": self.writer.add_connection(IMU_TOPIC, "sensor_msgs/msg/Imu", typestore=self.ts),
         }
+        if imu:
+            self.conn["imu"] = self.writer.add_connection(IMU_TOPIC, "sensor_msgs/msg/Imu", typestore=self.ts)
         if gps:
             self.conn["gps"] = self.writer.add_connection(GPS_TOPIC, "sensor_msgs/msg/NavSatFix", typestore=self.ts)
         self.seq = {k: 0 for k in self.conn}

@@ -2,7 +2,8 @@
 
 Column c of a sweep fires at t_rel = c * period / horizon_scan and is measured from the true
 pose at that instant; all columns of one sweep are cast in a single call. The sensor spins
-clockwise seen from above like a Velodyne: azimuth starts behind (+pi) and decreases.
+clockwise seen from above like a Velodyne (azimuth starts behind, +pi, and decreases), or
+counter-clockwise with ``spin="ccw"`` (from -pi, increasing).
 Rays without a return (nothing within max_range) are dropped, for every layout: clouds are
 unorganised (height 1), points in firing order (column by column, rings ascending).
 Ring 0 is the lowest beam, in every layout.
@@ -44,6 +45,7 @@ class LidarModel:
     max_range_m: float = 100.0
     min_range_m: float = 0.3
     range_sigma_m: float = 0.02
+    spin: str = "cw"
 
     @property
     def elevations_rad(self) -> np.ndarray:
@@ -56,7 +58,8 @@ class LidarModel:
 
     @property
     def azimuths_rad(self) -> np.ndarray:
-        return np.pi - 2 * np.pi * np.arange(self.horizon_scan) / self.horizon_scan
+        sweep = 2 * np.pi * np.arange(self.horizon_scan) / self.horizon_scan
+        return np.pi - sweep if self.spin == "cw" else sweep - np.pi
 
     def directions_lidar(self) -> np.ndarray:
         """(H, n_scan, 3) unit ray directions in the LiDAR frame."""

@@ -55,7 +55,13 @@ WALK = Profile(
     smooth_sigma_m=2.0, cruise_mps=1.4, lat_acc_mps2=0.8, long_acc_mps2=0.5, start_s=2.5,
     sensor_height_m=1.5,
 )
-PROFILES = {"drive": DRIVE, "walk": WALK}
+# Straight down the corridor world's hallway (x from 0), at walking speed, without the
+# handheld yaw sweeps; the far end of the closed route is never reached in a short run.
+CORRIDOR = Profile(
+    "corridor", ((0.0, 0.0), (6.0, 0.0), (6.0, 0.02), (-1.0, 0.02), (-1.0, 0.0)),
+    smooth_sigma_m=2.0, cruise_mps=1.4, lat_acc_mps2=0.8, long_acc_mps2=0.5, start_s=2.5, sensor_height_m=1.5,
+)
+PROFILES = {"drive": DRIVE, "walk": WALK, "corridor": CORRIDOR}
 
 # Handheld rig: step rate, bobbing and sway amplitudes, yaw sweeps (the operator looking around).
 STEP_HZ = 1.9

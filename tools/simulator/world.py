@@ -53,9 +53,23 @@ class Terrain:
         return float(np.sum(self.amp * np.hypot(self.kx, self.ky)))
 
 
+class FlatTerrain:
+    """z = 0 everywhere: the floor of the corridor world."""
+
+    def height(self, x, y) -> np.ndarray:
+        return np.zeros(np.broadcast(np.asarray(x, float), np.asarray(y, float)).shape)
+
+    def gradient(self, x, y) -> tuple[np.ndarray, np.ndarray]:
+        zero = self.height(x, y)
+        return zero, zero.copy()
+
+    def max_grade(self) -> float:
+        return 0.0
+
+
 @dataclass
 class World:
-    terrain: Terrain
+    terrain: Terrain | FlatTerrain
     scene: o3d.t.geometry.RaycastingScene
     meshes: dict[str, o3d.geometry.TriangleMesh]  # one merged mesh per class
     bounds_xy: tuple[float, float, float, float]  # xmin, xmax, ymin, ymax
@@ -227,3 +241,33 @@ def _add_car(parts, terrain, rng, x, y, yaw):
     parts["car"].append(_box(x, y, length, width, lo + 0.3, lo + 0.3 + 0.55 * height, yaw))
     cab = 0.55 * length
     parts["car"].append(_box(x, y, cab, width * 0.9, lo + 0.3 + 0.55 * height, lo + 0.3 + height, yaw))
+
+
+# The corridor world: a straight hallway along +x with plain walls, floor and ceiling, nothing
+# else. Its axis is unobservable from the scans (LiDAR odometry degenerates along it); its
+# ends lie beyond the LiDAR's range from where the route runs.
+CORRIDOR_HALF_WIDTH_M = 2.0
+CORRIDOR_HEIGHT_M = 3.0
+CORRIDOR_X_M = (-200.0, 800.0)
+
+
+def build_corridor(seed: int) -> World:
+    x0, x1 = CORRIDOR_X_M
+    w, h = CORRIDOR_HALF_WIDTH_M, CORRIDOR_HEIGHT_M
+    length = x1 - x0
+    parts = {c: [] for c in CLASSES}
+    parts["ground"].append(_box(0.5 * (x0 + x1), 0.0, length, 2 * w + 2.0, -0.5, 0.0))
+    parts["building"] += [_box(0.5 * (x0 + x1), y, length, 0.5, 0.0, h) for y in (-w - 0.25, w + 0.25)]
+    parts["building"].append(_box(0.5 * (x0 + x1), 0.0, length, 2 * w + 2.0, h, h + 0.3))  # ceiling
+    for cls in ("tree", "pole", "car"):  # no such things here: a speck under the floor keeps the ids
+        parts[cls].append(_box(0.0, 0.0, 0.01, 0.01, -5.0, -4.99))
+    scene = o3d.t.geometry.RaycastingScene()
+    meshes = {}
+    for cls in CLASSES:
+        merged = o3d.geometry.TriangleMesh()
+        for m in parts[cls]:
+            merged += m
+        meshes[cls] = merged
+        gid = scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(merged))
+        assert gid == CLASSES.index(cls)
+    return World(FlatTerrain(), scene, meshes, (x0, x1, -w, w))
