@@ -13,6 +13,7 @@ navsat_transform with the 9-axis IMU's heading). We take sensor_msgs/NavSatFix d
 nav_msgs/Odometry GPS (``GpsOdom``) skips step 2: its position is used as ENU directly, as
 LIO-SAM does; the alignment then only has to find a (usually near-identity) transform.
 """
+
 from __future__ import annotations
 
 import bisect
@@ -26,6 +27,7 @@ from filterpy.kalman import KalmanFilter
 from gtsam.symbol_shorthand import X
 
 from lio.config import Gps
+from lio.geometry import rot_z
 from lio.records import GpsFix, GpsOdom
 
 # A variance above this (100 m sigma) is a receiver saying "I do not know": skip the fix.
@@ -126,8 +128,14 @@ class GpsOutlierFilter:
     receiver really moved to a new solution; without this the gate would lock itself out).
     """
 
-    def __init__(self, gate_chi2: float = 16.27, max_gap_s: float = 3.0, max_consecutive_rejections: int = 10,
-                 accel_psd: float = 2.0, init_velocity_sigma: float = 10.0):
+    def __init__(
+        self,
+        gate_chi2: float = 16.27,
+        max_gap_s: float = 3.0,
+        max_consecutive_rejections: int = 10,
+        accel_psd: float = 2.0,
+        init_velocity_sigma: float = 10.0,
+    ):
         self.gate_chi2 = float(gate_chi2)
         self.max_gap_s = float(max_gap_s)
         self.max_consecutive_rejections = int(max_consecutive_rejections)
@@ -185,11 +193,6 @@ class GpsOutlierFilter:
         return False
 
 
-def _yaw_matrix(yaw_rad: float) -> np.ndarray:
-    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 class EnuMapAlignment:
     """Rigid transform map ← ENU as yaw + translation (roll/pitch are gravity-aligned in both).
 
@@ -212,8 +215,14 @@ class EnuMapAlignment:
     absorbs magnetic declination and magnetometer error.
     """
 
-    def __init__(self, min_distance_m: float = 20.0, refit_every: int = 10, stable_yaw_rad: float = np.deg2rad(0.1),
-                 stable_trans_m: float = 0.1, min_pairs_seeded: int = 3):
+    def __init__(
+        self,
+        min_distance_m: float = 20.0,
+        refit_every: int = 10,
+        stable_yaw_rad: float = np.deg2rad(0.1),
+        stable_trans_m: float = 0.1,
+        min_pairs_seeded: int = 3,
+    ):
         self.min_distance_m = float(min_distance_m)
         self.refit_every = int(refit_every)
         self.stable_yaw_rad = float(stable_yaw_rad)
@@ -257,14 +266,14 @@ class EnuMapAlignment:
     @property
     def T_map_enu(self) -> np.ndarray:
         T = np.eye(4)
-        T[:3, :3] = _yaw_matrix(self.yaw_rad)
+        T[:3, :3] = rot_z(self.yaw_rad)
         T[:3, 3] = self.translation_m
         return T
 
     def enu_to_map(self, position_enu: np.ndarray) -> np.ndarray:
         """(N,3) or (3,) ENU → map frame."""
         p = np.asarray(position_enu, dtype=float)
-        return p @ _yaw_matrix(self.yaw_rad).T + self.translation_m
+        return p @ rot_z(self.yaw_rad).T + self.translation_m
 
     def add_pair(self, position_map: np.ndarray, position_enu: np.ndarray, cov_enu: np.ndarray) -> None:
         """Record one (map, ENU) pair and refit when due. Ignored once the fit is stable."""
@@ -283,7 +292,11 @@ class EnuMapAlignment:
             yaw0, t0 = self.yaw_rad, self.translation_m.copy()
             self.fit()
             d_yaw = abs(np.angle(np.exp(1j * (self.yaw_rad - yaw0))))
-            if self.spread_m >= 2.0 * self.min_distance_m and d_yaw < self.stable_yaw_rad and np.linalg.norm(self.translation_m - t0) < self.stable_trans_m:
+            if (
+                self.spread_m >= 2.0 * self.min_distance_m
+                and d_yaw < self.stable_yaw_rad
+                and np.linalg.norm(self.translation_m - t0) < self.stable_trans_m
+            ):
                 self.stable = True
 
     def fit(self, iterations: int = 5) -> None:
@@ -305,11 +318,11 @@ class EnuMapAlignment:
                 yaw = float(np.arctan2(sin_sum, cos_sum))
             else:
                 yaw = self._seed_yaw
-            R2 = _yaw_matrix(yaw)[:2, :2]
+            R2 = rot_z(yaw)[:2, :2]
             t_xy = mc - R2 @ ec
             wz = robust / var[:, 1]
             t_z = float(np.sum(wz * (m[:, 2] - e[:, 2])) / wz.sum())
-            residual = m - (e @ _yaw_matrix(yaw).T + np.array([*t_xy, t_z]))
+            residual = m - (e @ rot_z(yaw).T + np.array([*t_xy, t_z]))
             r = np.linalg.norm(residual, axis=1)
             # Huber weights with a scale from the median residual: drift inflates every
             # residual alike and keeps its weight; a few pairs far beyond the rest lose theirs.
@@ -344,8 +357,13 @@ class GpsFactorizer:
     has been fed. ``counts`` says what happened to every message and keyframe.
     """
 
-    def __init__(self, gps_cfg: Gps, origin_lla: tuple[float, float, float] | None = None,
-                 outlier_filter: GpsOutlierFilter | None = None, alignment: EnuMapAlignment | None = None):
+    def __init__(
+        self,
+        gps_cfg: Gps,
+        origin_lla: tuple[float, float, float] | None = None,
+        outlier_filter: GpsOutlierFilter | None = None,
+        alignment: EnuMapAlignment | None = None,
+    ):
         self.cfg = gps_cfg
         self.converter = EnuConverter(origin_lla)
         self.outlier_filter = outlier_filter or GpsOutlierFilter(gate_chi2=gps_cfg.outlier_gate_chi2)
@@ -391,8 +409,9 @@ class GpsFactorizer:
         return sorted(self._buffer[:stop], key=lambda g: abs(g.stamp_s - stamp_s))
 
     # --- keyframes ------------------------------------------------------------------
-    def factor_for_keyframe(self, i: int, stamp_s: float, position_map: np.ndarray,
-                            pose_cov: np.ndarray | None) -> gtsam.GPSFactor | None:
+    def factor_for_keyframe(
+        self, i: int, stamp_s: float, position_map: np.ndarray, pose_cov: np.ndarray | None
+    ) -> gtsam.GPSFactor | None:
         """A GPSFactor on X(i), or None with the reason counted.
 
         ``position_map`` is keyframe i's current position estimate (map frame, m);
@@ -429,7 +448,10 @@ class GpsFactorizer:
             # GPS altitude is poor; LIO-SAM keeps the keyframe's own z with a loose noise.
             point_map[2] = position_map[2]
             var_map[2] = 0.01
-        if self._last_factor_map is not None and np.linalg.norm(point_map - self._last_factor_map) < self.cfg.min_spacing_m:
+        if (
+            self._last_factor_map is not None
+            and np.linalg.norm(point_map - self._last_factor_map) < self.cfg.min_spacing_m
+        ):
             return self._skip("gate_min_spacing")
         self._last_factor_map = point_map.copy()
         self.counts["factors_added"] += 1

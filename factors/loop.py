@@ -3,11 +3,14 @@
 A wrong loop that passed verification can bend the whole map; an M-estimator (Cauchy by
 default, as SC-LIO-SAM) caps its pull once the residual exceeds a few sigmas.
 """
+
 from __future__ import annotations
 
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X
+
+from lio.geometry import to_pose3
 
 
 def loop_noise_model(sigmas: np.ndarray, robust: str = "cauchy", kernel_param: float = 1.0) -> gtsam.noiseModel.Base:
@@ -28,13 +31,7 @@ def loop_noise_model(sigmas: np.ndarray, robust: str = "cauchy", kernel_param: f
 
 
 def loop_factor(
-    i: int,
-    j: int,
-    T_i_j: np.ndarray,
-    sigmas: np.ndarray,
-    robust: str = "cauchy",
-    kernel_param: float = 1.0,
+    i: int, j: int, T_i_j: np.ndarray, sigmas: np.ndarray, robust: str = "cauchy", kernel_param: float = 1.0
 ) -> gtsam.BetweenFactorPose3:
     """BetweenFactorPose3 on X(i), X(j) measuring T_i_j = inv(T_map_i) @ T_map_j."""
-    measured = gtsam.Pose3(np.asarray(T_i_j, dtype=np.float64))
-    return gtsam.BetweenFactorPose3(X(i), X(j), measured, loop_noise_model(sigmas, robust, kernel_param))
+    return gtsam.BetweenFactorPose3(X(i), X(j), to_pose3(T_i_j), loop_noise_model(sigmas, robust, kernel_param))

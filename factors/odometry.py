@@ -3,11 +3,14 @@
 Keys are ``X(i)`` for keyframe ``i``. Sigmas are in gtsam's Pose3 tangent order: rotation
 (rad, x y z) then translation (m, x y z), both in the body frame of the pose.
 """
+
 from __future__ import annotations
 
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X
+
+from lio.geometry import to_pose3
 
 # LIO-SAM's first-keyframe prior: variances 1e-2 rad² (rotation) and 1e8 m² (translation).
 # The translation is left free on purpose: the map origin is arbitrary, and a GPS factor may
@@ -18,19 +21,6 @@ ODOMETRY_SIGMAS = np.sqrt(np.array([1e-6, 1e-6, 1e-6, 1e-4, 1e-4, 1e-4]))
 
 PRIOR_NOISE = gtsam.noiseModel.Diagonal.Sigmas(PRIOR_SIGMAS)
 ODOMETRY_NOISE = gtsam.noiseModel.Diagonal.Sigmas(ODOMETRY_SIGMAS)
-
-
-def pose3(T: np.ndarray) -> gtsam.Pose3:
-    """gtsam.Pose3 from a 4×4 pose; the rotation block is snapped to the nearest rotation."""
-    T = np.asarray(T, dtype=float)
-    if T.shape != (4, 4):
-        raise ValueError(f"a pose must be a 4x4 matrix, got shape {T.shape}")
-    return gtsam.Pose3(gtsam.Rot3.ClosestTo(T[:3, :3]), T[:3, 3].copy())
-
-
-def matrix(pose: gtsam.Pose3) -> np.ndarray:
-    """4×4 float64 pose from a gtsam.Pose3."""
-    return np.asarray(pose.matrix(), dtype=float)
 
 
 def _noise(sigmas: np.ndarray) -> gtsam.noiseModel.Diagonal:
@@ -46,9 +36,9 @@ def _noise(sigmas: np.ndarray) -> gtsam.noiseModel.Diagonal:
 
 def prior_factor(i: int, T_map_kf: np.ndarray, sigmas: np.ndarray = PRIOR_SIGMAS) -> gtsam.PriorFactorPose3:
     """Prior on keyframe ``i`` at ``T_map_kf``."""
-    return gtsam.PriorFactorPose3(X(i), pose3(T_map_kf), _noise(sigmas))
+    return gtsam.PriorFactorPose3(X(i), to_pose3(T_map_kf, nearest_rotation=True), _noise(sigmas))
 
 
 def between_factor(i: int, j: int, T_i_j: np.ndarray, sigmas: np.ndarray = ODOMETRY_SIGMAS) -> gtsam.BetweenFactorPose3:
     """Relative pose of keyframe ``j`` in keyframe ``i``'s frame (``T_i_j = T_map_i⁻¹ T_map_j``)."""
-    return gtsam.BetweenFactorPose3(X(i), X(j), pose3(T_i_j), _noise(sigmas))
+    return gtsam.BetweenFactorPose3(X(i), X(j), to_pose3(T_i_j, nearest_rotation=True), _noise(sigmas))

@@ -12,11 +12,12 @@ translation matters as much, so both are applied here.
 
 Poses are 4×4 float64 ``T_a_b`` (p_a = R p_b + t); times are seconds relative to the header.
 """
+
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from lio.errors import SensorError
 
@@ -40,26 +41,7 @@ def _segments(pose_times_s: np.ndarray, times_s: np.ndarray) -> tuple[np.ndarray
     return k, frac
 
 
-def interpolate_poses(pose_times_s: np.ndarray, T_poses: np.ndarray, times_s: np.ndarray) -> np.ndarray:
-    """Poses (N,4,4) at ``times_s``: slerp of rotations, lerp of translations, clamped."""
-    pose_times_s = np.asarray(pose_times_s, dtype=np.float64).reshape(-1)
-    T_poses = np.asarray(T_poses, dtype=np.float64).reshape(-1, 4, 4)
-    times_s = np.asarray(times_s, dtype=np.float64).reshape(-1)
-    _check_pose_times(pose_times_s, T_poses)
-    if len(pose_times_s) == 1:
-        return np.repeat(T_poses, len(times_s), axis=0)
-    k, frac = _segments(pose_times_s, times_s)
-    t_clamped = np.clip(times_s, pose_times_s[0], pose_times_s[-1])
-    R = Slerp(pose_times_s, Rotation.from_matrix(T_poses[:, :3, :3]))(t_clamped)
-    out = np.tile(np.eye(4), (len(times_s), 1, 1))
-    out[:, :3, :3] = R.as_matrix()
-    out[:, :3, 3] = T_poses[k, :3, 3] + frac[:, None] * (T_poses[k + 1, :3, 3] - T_poses[k, :3, 3])
-    return out
-
-
-def deskew_points(
-    xyz: np.ndarray, t_rel_s: np.ndarray, pose_times_s: np.ndarray, T_ref_pose: np.ndarray
-) -> np.ndarray:
+def deskew_points(xyz: np.ndarray, t_rel_s: np.ndarray, pose_times_s: np.ndarray, T_ref_pose: np.ndarray) -> np.ndarray:
     """Move every point into the LiDAR frame at t_rel = 0.
 
     xyz (N,3) in the LiDAR frame at each point's time ``t_rel_s`` (N,) seconds;
@@ -95,7 +77,7 @@ def deskew_points(
 @njit(cache=True)
 def _deskew_kernel(p, k, frac, R, step_rotvec, trans, out):  # pragma: no cover - compiled
     # Per point: Rodrigues rotation by frac * the segment's rotation vector, then the segment's
-    # start pose, plus the linearly interpolated translation: interpolate_poses' slerp and lerp,
+    # start pose, plus the linearly interpolated translation: slerp and lerp between the poses,
     # in one pass without (N,3,3) temporaries.
     for n in range(p.shape[0]):
         s = k[n]
@@ -114,14 +96,9 @@ def _deskew_kernel(p, k, frac, R, step_rotvec, trans, out):  # pragma: no cover 
         ry = vy * c + a * (wz * vx - wx * vz) + b * dot * wy
         rz = vz * c + a * (wx * vy - wy * vx) + b * dot * wz
         for i in range(3):
-            out[n, i] = (R[s, i, 0] * rx + R[s, i, 1] * ry + R[s, i, 2] * rz
-                         + trans[s, i] + f * (trans[s + 1, i] - trans[s, i]))
-
-
-def relative_poses(T_map_poses: np.ndarray, T_map_ref: np.ndarray) -> np.ndarray:
-    """Express map-frame poses (K,4,4) in the frame of ``T_map_ref`` (4,4): T_ref_pose."""
-    T_map_poses = np.asarray(T_map_poses, dtype=np.float64).reshape(-1, 4, 4)
-    return np.linalg.inv(np.asarray(T_map_ref, dtype=np.float64)) @ T_map_poses
+            out[n, i] = (
+                R[s, i, 0] * rx + R[s, i, 1] * ry + R[s, i, 2] * rz + trans[s, i] + f * (trans[s + 1, i] - trans[s, i])
+            )
 
 
 def _skew(v: np.ndarray) -> np.ndarray:

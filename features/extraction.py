@@ -12,15 +12,22 @@ The ordered cloud (ring by ring, columns ascending) is walked as one sequence, l
   4. every point of a region that is not an edge goes to the surface cloud (not only the flat
      ones), voxelised ring by ring at surf_leaf_m.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numba import njit
 
 from lio.features.projection import OrganizedCloud
 from lio.features.voxel import voxel_downsample
+from lio.records import CloudInfo
+
+if TYPE_CHECKING:
+    from lio.config import Features as FeaturesConfig
+    from lio.config import Mapping as MappingConfig
 
 HALF_WINDOW = 5  # neighbours each side for curvature and suppression
 OCCLUSION_DEPTH_M = 0.3
@@ -95,14 +102,14 @@ def _regions(cloud: OrganizedCloud, regions: int) -> tuple[np.ndarray, np.ndarra
 @njit(cache=True)
 def _suppress(ind, picked, column):
     n = len(picked)
-    for l in range(1, HALF_WINDOW + 1):
-        if ind + l >= n or abs(column[ind + l] - column[ind + l - 1]) > SUPPRESS_MAX_COLUMN_GAP:
+    for k in range(1, HALF_WINDOW + 1):
+        if ind + k >= n or abs(column[ind + k] - column[ind + k - 1]) > SUPPRESS_MAX_COLUMN_GAP:
             break
-        picked[ind + l] = True
-    for l in range(1, HALF_WINDOW + 1):
-        if ind - l < 0 or abs(column[ind - l] - column[ind - l + 1]) > SUPPRESS_MAX_COLUMN_GAP:
+        picked[ind + k] = True
+    for k in range(1, HALF_WINDOW + 1):
+        if ind - k < 0 or abs(column[ind - k] - column[ind - k + 1]) > SUPPRESS_MAX_COLUMN_GAP:
             break
-        picked[ind - l] = True
+        picked[ind - k] = True
 
 
 @njit(cache=True)
@@ -162,8 +169,14 @@ def extract_features(
     order = members[by_curv[np.argsort(group[by_curv], kind="stable")]]
 
     label = _select(
-        order, seg_offsets, curv, picked, cloud.column.astype(np.int64),
-        float(edge_threshold), float(surf_threshold), int(max_edges_per_region),
+        order,
+        seg_offsets,
+        curv,
+        picked,
+        cloud.column.astype(np.int64),
+        float(edge_threshold),
+        float(surf_threshold),
+        int(max_edges_per_region),
     )
     corner = np.flatnonzero(label == 1)
     surf = members[label[members] <= 0]
@@ -176,3 +189,19 @@ def extract_features(
         surf_xyz=surf_xyz.astype(np.float32, copy=False),
         surf_intensity=surf_intensity.astype(np.float32, copy=False),
     )
+
+
+def cloud_info(
+    stamp_ns: int, cloud: OrganizedCloud, features_cfg: FeaturesConfig, mapping_cfg: MappingConfig
+) -> CloudInfo:
+    """The feature-extraction stage: LOAM features of a deskewed cloud, voxelised at LIO-SAM's
+    mapping leaf sizes (mappingCornerLeafSize, mappingSurfLeafSize), as scan-to-map uses them."""
+    feats = extract_features(
+        cloud,
+        edge_threshold=features_cfg.edge_threshold,
+        surf_threshold=features_cfg.surf_threshold,
+        surf_leaf_m=features_cfg.odometry_surf_leaf_m,
+    )
+    corner, corner_i = voxel_downsample(feats.corner_xyz, feats.corner_intensity, mapping_cfg.corner_leaf_m)
+    surf, surf_i = voxel_downsample(feats.surf_xyz, feats.surf_intensity, mapping_cfg.surf_leaf_m)
+    return CloudInfo(int(stamp_ns), cloud, corner, corner_i, surf, surf_i)

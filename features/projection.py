@@ -4,6 +4,7 @@ Points go into an n_scan × horizon_scan image (row = ring, column from azimuth)
 point to reach a cell keeps it. The kept points are then listed ring by ring, columns
 ascending — the ordered cloud the LOAM curvature walks along.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

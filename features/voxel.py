@@ -1,10 +1,11 @@
-"""Voxel-grid downsampling: one centroid per occupied voxel, as PCL's VoxelGrid.
+"""Voxel grids, one convention for the whole program: the cells floor(p / leaf_m) of a grid
+anchored at the map origin (PCL anchors at floor(min / leaf), which gives the same cells).
 
-Voxels are the cells floor(p / leaf_m) of a grid anchored at the origin (PCL anchors at
-floor(min / leaf), which gives the same cells). Each output point is the mean of the points
-in its cell and carries their mean intensity. Output is ordered by voxel key, so the result
-does not depend on anything but the input values (deterministic).
+``voxel_downsample`` is PCL's VoxelGrid: one centroid per occupied cell, with the mean
+intensity, ordered by cell (deterministic: the output depends on the input values only).
+``cell_keys`` names the cells with one int64 that compares across calls, for maps that grow.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -14,6 +15,15 @@ _MAX_FLAT_KEY = 2**62
 # Below this many cells (per point, plus a floor) labelling uses a dense table instead of a sort.
 _DENSE_CELLS_PER_POINT = 2
 _DENSE_MIN_CELLS = 1 << 16
+
+
+CELL_KEY_BITS = 21  # per axis: +-2^20 cells, +-200 km at a 0.2 m leaf
+
+
+def cell_keys(xyz: np.ndarray, leaf_m: float) -> np.ndarray:
+    """One int64 per point naming its cell floor(p / leaf_m), the same in every call."""
+    ijk = np.floor(np.asarray(xyz, dtype=np.float64) * (1.0 / leaf_m)).astype(np.int64) + (1 << (CELL_KEY_BITS - 1))
+    return (ijk[:, 0] << (2 * CELL_KEY_BITS)) | (ijk[:, 1] << CELL_KEY_BITS) | ijk[:, 2]
 
 
 def _voxel_keys(xyz: np.ndarray, leaf_m: float, groups: np.ndarray | None) -> np.ndarray:
@@ -56,11 +66,7 @@ def _voxel_labels(keys: np.ndarray) -> tuple[np.ndarray, int]:
 
 
 def voxel_downsample(
-    xyz: np.ndarray,
-    intensity: np.ndarray,
-    leaf_m: float,
-    *,
-    groups: np.ndarray | None = None,
+    xyz: np.ndarray, intensity: np.ndarray, leaf_m: float, *, groups: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Centroid per voxel of edge ``leaf_m`` metres; intensity averaged per voxel.
 
@@ -78,8 +84,9 @@ def voxel_downsample(
 
     inverse, n_voxels = _voxel_labels(keys)
     counts = np.bincount(inverse, minlength=n_voxels).astype(np.float64)
-    centroids = np.column_stack(
-        [np.bincount(inverse, weights=xyz64[:, axis], minlength=n_voxels) for axis in range(3)]
-    ) / counts[:, None]
+    centroids = (
+        np.column_stack([np.bincount(inverse, weights=xyz64[:, axis], minlength=n_voxels) for axis in range(3)])
+        / counts[:, None]
+    )
     mean_intensity = np.bincount(inverse, weights=intensity.astype(np.float64), minlength=n_voxels) / counts
     return centroids.astype(xyz.dtype, copy=False), mean_intensity.astype(np.float32)

@@ -1,4 +1,5 @@
 """``python -m lio``: the ``lio`` command."""
+
 from lio.signals import entry
 
 entry()

@@ -5,23 +5,22 @@ memory stays bounded whatever the bag size. A bag whose recording was cut off (R
 without its index, ROS2 db3 missing its tail) is read up to where it breaks: rosbags refuses
 both, so they go through small recovery readers here that scan what is on disk in order.
 """
+
 from __future__ import annotations
 
-import bz2
 import logging
 import struct
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import apsw
-import lz4.frame
 import numpy as np
 import yaml
 from rosbags.highlevel import AnyReader
 from rosbags.highlevel.anyreader import AnyReaderError
-from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-from rosbags.typesys.msg import normalize_msgtype
+from rosbags.typesys import Stores, get_typestore
 
+from lio.bag_recovery import EXPECTED, ROS1_MAGIC, Db3Salvage, Ros1Scan
 from lio.config import LIOSAM_GPS_OFF_TOPIC, Sensor, Topics
 from lio.errors import BagError, TopicError
 from lio.pointcloud import DecodeStats, decode_pointcloud2
@@ -36,8 +35,6 @@ NAVSATFIX = "sensor_msgs/msg/NavSatFix"
 LIOSAM_NAVSAT_ODOMETRY_TOPIC = "odometry/gps"
 ODOMETRY = "nav_msgs/msg/Odometry"
 GPS_TYPES = (NAVSATFIX, ODOMETRY)
-EXPECTED = "expected a ROS1 .bag file or a ROS2 bag folder with metadata.yaml and .db3/.mcap storage"
-ROS1_MAGIC = b"#ROSBAG V2.0\n"
 
 # Errors of the storage layer while streaming: the bag is damaged from there on.
 _READ_ERRORS = (AnyReaderError, apsw.Error, OSError, EOFError, struct.error, ValueError, RuntimeError, KeyError)
@@ -60,6 +57,7 @@ def match_topic(name: str, available) -> str | None:
 
 
 # --- sources: one per way of reading a bag ------------------------------------------------
+
 
 class _AnySource:
     """rosbags' AnyReader: ROS1 with index, ROS2 sqlite3/mcap."""
@@ -97,10 +95,6 @@ class _AnySource:
 
 
 PEEK_MAX_STAMP_OFFSET_NS = 60 * 10**9
-CLOCK_SAMPLE_S = 3.0  # bag seconds whose stamps and record times tell the sensors' clocks apart
-# IMU and LiDAR header clocks further apart than this (against the bag's record times) are on
-# different clocks: PTP on one, the host's on the other. Latency differences are milliseconds.
-CLOCK_OFFSET_MAX_S = 0.5
 
 
 def _peek_stamp_ns(data: bytes, record_ns: int, cdr: bool) -> int | None:
@@ -118,236 +112,6 @@ def _peek_stamp_ns(data: bytes, record_ns: int, cdr: bool) -> int | None:
     return stamp_ns
 
 
-def _parse_header(buf) -> dict[str, bytes]:
-    fields, pos = {}, 0
-    while pos + 4 <= len(buf):
-        (size,) = struct.unpack_from("<I", buf, pos)
-        name, _, value = bytes(buf[pos + 4: pos + 4 + size]).partition(b"=")
-        fields[name.decode(errors="replace")] = value
-        pos += 4 + size
-    return fields
-
-
-def _records(buf) -> Iterator[tuple[dict[str, bytes], memoryview, int]]:
-    """ROS1 records (header, data, end offset) in a byte buffer; stops at the first incomplete one."""
-    view, pos = memoryview(buf), 0
-    while pos + 4 <= len(view):
-        (hlen,) = struct.unpack_from("<I", view, pos)
-        if pos + 8 + hlen > len(view):
-            return
-        header = _parse_header(view[pos + 4: pos + 4 + hlen])
-        (dlen,) = struct.unpack_from("<I", view, pos + 4 + hlen)
-        start = pos + 8 + hlen
-        if start + dlen > len(view):
-            return
-        yield header, view[start: start + dlen], start + dlen
-        pos = start + dlen
-
-
-class _Ros1Scan:
-    """ROS1 bag read chunk by chunk from the start, for bags whose index is missing or cut off.
-
-    A first pass lists connections and counts (one chunk in memory at a time); messages come in
-    the order they were written. Reading stops cleanly at the first incomplete record.
-    """
-
-    _DECOMPRESS = {"none": lambda data: data, "bz2": bz2.decompress, "lz4": lz4.frame.decompress}
-
-    def __init__(self, path: Path, why: str):
-        self.storage = "ros1"
-        self.path = path
-        self.read_error: str | None = None
-        self._conns: dict[int, tuple[str, str, str]] = {}
-        counts: dict[int, int] = {}
-        first_ns = last_ns = None
-        for conn, t_ns, _ in self._scan(None, register=True):
-            counts[conn] = counts.get(conn, 0) + 1
-            first_ns = t_ns if first_ns is None else min(first_ns, t_ns)
-            last_ns = t_ns if last_ns is None else max(last_ns, t_ns)
-        self.start_ns = first_ns or 0
-        self.end_ns = (last_ns or 0) + 1
-        self.cut = self.read_error
-        self.read_error = None
-        self.topics = {}
-        for cid, (topic, msgtype, _) in self._conns.items():
-            old = self.topics.get(topic, (msgtype, 0))
-            self.topics[topic] = (msgtype, old[1] + counts.get(cid, 0))
-        self.notes = [f"{path}: {why}; read sequentially chunk by chunk"]
-        if self.cut:
-            self.notes.append(f"{path}: bag is truncated ({self.cut}); the readable part is "
-                              f"{(self.end_ns - self.start_ns) * 1e-9:.3f} s long")
-        types = {}
-        for topic, msgtype, msgdef in self._conns.values():
-            types.update(get_types_from_msg(msgdef, msgtype))
-        self._typestore = get_typestore(Stores.EMPTY)
-        self._typestore.register(types)
-
-    def _scan(self, wanted: set[int] | None, register: bool = False) -> Iterator[tuple[int, int, memoryview]]:
-        with self.path.open("rb") as f:
-            f.read(len(ROS1_MAGIC))
-            while True:
-                head = f.read(4)
-                if len(head) < 4:
-                    if head:
-                        self.read_error = "file ends inside a record"
-                    return
-                (hlen,) = struct.unpack("<I", head)
-                hbytes = f.read(hlen)
-                dlen_bytes = f.read(4)
-                if len(hbytes) < hlen or len(dlen_bytes) < 4:
-                    self.read_error = "file ends inside a record header"
-                    return
-                header = _parse_header(hbytes)
-                (dlen,) = struct.unpack("<I", dlen_bytes)
-                op = header.get("op", b"\0")[0]
-                if op == 7 and register:  # connection record of the index section
-                    self._add_connection(header, f.read(dlen))
-                    continue
-                if op != 5:  # bag header, chunk info, index data: nothing we need
-                    f.seek(dlen, 1)
-                    continue
-                data = f.read(dlen)
-                compression = header.get("compression", b"none").decode()
-                try:
-                    chunk = self._DECOMPRESS[compression](data) if len(data) == dlen or compression == "none" else b""
-                except (OSError, ValueError, RuntimeError, KeyError) as err:
-                    self.read_error = f"chunk not readable ({err})"
-                    return
-                if len(data) < dlen and compression != "none":
-                    self.read_error = "file ends inside a compressed chunk"
-                    return
-                seen = 0
-                for rec, payload, seen in _records(chunk):
-                    rop = rec.get("op", b"\0")[0]
-                    if rop == 7 and register:
-                        self._add_connection(rec, payload)
-                    elif rop == 2:
-                        conn = struct.unpack("<I", rec["conn"])[0]
-                        sec, nsec = struct.unpack("<II", rec["time"])
-                        if wanted is None or conn in wanted:
-                            yield conn, sec * 10**9 + nsec, payload
-                if len(data) < dlen or seen < len(chunk):
-                    self.read_error = "file ends inside a chunk"
-                    return
-
-    def _add_connection(self, header: dict[str, bytes], payload) -> None:
-        conn = struct.unpack("<I", header["conn"])[0]
-        if conn not in self._conns:
-            info = _parse_header(payload)
-            topic = header["topic"].decode()
-            self._conns[conn] = (topic, normalize_msgtype(info["type"].decode()),
-                                 info.get("message_definition", b"").decode())
-
-    def raw(self, names, start_ns=None, stop_ns=None) -> Iterator[tuple[str, str, int, bytes]]:
-        wanted = {cid for cid, (topic, _, _) in self._conns.items() if topic in set(names)}
-        for conn, t_ns, payload in self._scan(wanted):
-            if start_ns is not None and t_ns < start_ns:
-                continue
-            if stop_ns is not None and t_ns >= stop_ns:
-                return
-            topic, msgtype, _ = self._conns[conn]
-            yield topic, msgtype, t_ns, bytes(payload)
-
-    def deserialize(self, data: bytes, msgtype: str):
-        return self._typestore.deserialize_ros1(data, msgtype)
-
-    def close(self) -> None:
-        pass
-
-
-class _Db3Salvage:
-    """ROS2 sqlite3 bag whose file lost its tail: rosbags (and sqlite) refuse it as malformed
-    because page 1 still declares the full page count. A read-only VFS reports the pages that
-    are really there; rows then come in insertion (rowid) order until the first missing page."""
-
-    def __init__(self, folder: Path, db3: Path, meta: dict, why: str):
-        self.storage = "ros2-sqlite3"
-        self.read_error: str | None = None
-        with db3.open("rb") as f:
-            head = f.read(100)
-        page_size = struct.unpack(">H", head[16:18])[0] if len(head) >= 100 else 0
-        page_size = 65536 if page_size == 1 else page_size
-        if page_size == 0:
-            raise BagError(f"{db3}: not an sqlite3 database ({why}); {EXPECTED}")
-        pages = db3.stat().st_size // page_size
-        self._vfs = _PageCountVfs(f"lio_db3_{id(self)}", pages)
-        try:
-            self._db = apsw.Connection(f"file:{db3}?immutable=1", flags=apsw.SQLITE_OPEN_READONLY | apsw.SQLITE_OPEN_URI,
-                                       vfs=self._vfs.name)
-            rows = list(self._db.execute("SELECT id, name, type FROM topics"))
-        except apsw.Error as err:
-            self._vfs.unregister()
-            raise BagError(f"{folder}: database not readable even in recovery mode ({err}); {EXPECTED}") from None
-        self._ids = {int(i): (name, typ) for i, name, typ in rows}
-        # The metadata's counts describe the whole recording; count what is really readable.
-        counts: dict[str, int] = {}
-        try:
-            for (topic_id,) in self._db.execute("SELECT topic_id FROM messages ORDER BY id"):
-                name = self._ids.get(int(topic_id), (None,))[0]
-                counts[name] = counts.get(name, 0) + 1
-        except apsw.Error:
-            pass
-        self.topics = {name: (typ, counts.get(name, 0)) for name, typ in self._ids.values()}
-        self.start_ns = int(meta.get("starting_time", {}).get("nanoseconds_since_epoch", 0))
-        self.end_ns = self.start_ns + int(meta.get("duration", {}).get("nanoseconds", 0))
-        self._typestore = get_typestore(Stores.ROS2_HUMBLE)
-        self.notes = [f"{folder}: {why}; the database looks truncated, reading the rows that are on disk"]
-
-    def raw(self, names, start_ns=None, stop_ns=None) -> Iterator[tuple[str, str, int, bytes]]:
-        ids = [i for i, (name, _) in self._ids.items() if name in set(names)]
-        if not ids:
-            return
-        query = f"SELECT topic_id, timestamp, data FROM messages WHERE topic_id IN ({','.join('?' * len(ids))}) ORDER BY id"
-        cursor = iter(self._db.execute(query, ids))
-        while True:
-            try:
-                topic_id, t_ns, data = next(cursor)
-            except StopIteration:
-                return
-            except apsw.Error as err:
-                self.read_error = f"database ends here ({err})"
-                return
-            if start_ns is not None and t_ns < start_ns:
-                continue
-            if stop_ns is not None and t_ns >= stop_ns:
-                continue  # rowid order is not strictly time order: keep scanning
-            name, typ = self._ids[topic_id]
-            yield name, typ, int(t_ns), data
-
-    def deserialize(self, data: bytes, msgtype: str):
-        return self._typestore.deserialize_cdr(data, msgtype)
-
-    def close(self) -> None:
-        self._db.close()
-        self._vfs.unregister()
-
-
-class _PageCountVfs(apsw.VFS):
-    """Default file access, except that page 1's "database size in pages" says what is on disk."""
-
-    def __init__(self, name: str, pages: int):
-        self.pages = pages
-        self.name = name
-        super().__init__(name, "")
-
-    def xOpen(self, name, flags):
-        return _PageCountFile(name, flags, self.pages)
-
-
-class _PageCountFile(apsw.VFSFile):
-    def __init__(self, name, flags, pages: int):
-        super().__init__("", name, flags)
-        self._pages = pages
-
-    def xRead(self, amount: int, offset: int) -> bytes:
-        data = super().xRead(amount, offset)
-        if offset <= 28 and offset + len(data) >= 32:
-            patched = bytearray(data)
-            patched[28 - offset: 32 - offset] = struct.pack(">I", self._pages)
-            data = bytes(patched)
-        return data
-
-
 def open_source(path: str | Path):
     """Open a bag for streaming; raises BagError with one line saying what was expected."""
     p = Path(path)
@@ -355,8 +119,10 @@ def open_source(path: str | Path):
         raise BagError(f"{p}: path does not exist; {EXPECTED}")
     if p.is_file() and p.suffix in (".db3", ".mcap"):
         if not (p.parent / "metadata.yaml").is_file():
-            raise BagError(f"{p}: a ROS2 {p.suffix} storage file without the bag folder's metadata.yaml; recreate it "
-                           f"with 'ros2 bag reindex {p.parent}' and pass the folder; {EXPECTED}")
+            raise BagError(
+                f"{p}: a ROS2 {p.suffix} storage file without the bag folder's metadata.yaml; recreate it "
+                f"with 'ros2 bag reindex {p.parent}' and pass the folder; {EXPECTED}"
+            )
         p = p.parent
     if p.is_file():
         with p.open("rb") as f:
@@ -364,14 +130,16 @@ def open_source(path: str | Path):
         if magic != ROS1_MAGIC:
             raise BagError(f"{p}: not a ROS1 bag (no '#ROSBAG V2.0' header); {EXPECTED}")
         if p.suffix != ".bag":  # AnyReader tells ROS1 from ROS2 by the '.bag' suffix
-            return _Ros1Scan(p, "file name does not end in .bag (e.g. a .bag.active left by a crash)")
+            return Ros1Scan(p, "file name does not end in .bag (e.g. a .bag.active left by a crash)")
         try:
             return _AnySource(p, "ros1")
         except AnyReaderError as err:
-            return _Ros1Scan(p, f"rosbags cannot use its index ({err})")
+            return Ros1Scan(p, f"rosbags cannot use its index ({err})")
     meta_path = p / "metadata.yaml"
     if not meta_path.is_file():
-        raise BagError(f"{p}: folder without metadata.yaml (run 'ros2 bag reindex' on it if it is a ROS2 bag); {EXPECTED}")
+        raise BagError(
+            f"{p}: folder without metadata.yaml (run 'ros2 bag reindex' on it if it is a ROS2 bag); {EXPECTED}"
+        )
     try:
         meta = yaml.safe_load(meta_path.read_text())["rosbag2_bagfile_information"]
         storage = str(meta["storage_identifier"])
@@ -384,12 +152,13 @@ def open_source(path: str | Path):
     except (AnyReaderError, FileNotFoundError) as err:
         files = [p / name for name in meta.get("relative_file_paths", [])]
         if storage == "sqlite3" and len(files) == 1 and files[0].is_file():
-            return _Db3Salvage(p, files[0], meta, f"rosbags cannot open it ({err})")
+            return Db3Salvage(p, files[0], meta, f"rosbags cannot open it ({err})")
         hint = "; try 'mcap recover' on the file" if storage == "mcap" else ""
         raise BagError(f"{p}: ROS2 bag not readable ({err}){hint}; {EXPECTED}") from None
 
 
 # --- the reader the pipeline uses -----------------------------------------------------------
+
 
 class BagReader:
     """Stream Scan / ImuSample / GpsFix / GpsOdom from a bag, in bag order, bounded memory.
@@ -422,13 +191,17 @@ class BagReader:
     def _resolve(self, topics: Topics) -> None:
         pc = match_topic(topics.pointcloud, self.topics)
         if pc is None:
-            raise TopicError(f"LiDAR topic '{topics.pointcloud}' is not in {self.path}; PointCloud2 topics in the bag: "
-                             f"{self._of_type((POINTCLOUD2,)) or 'none'} (set topics.pointcloud / pointCloudTopic)")
+            raise TopicError(
+                f"LiDAR topic '{topics.pointcloud}' is not in {self.path}; PointCloud2 topics in the bag: "
+                f"{self._of_type((POINTCLOUD2,)) or 'none'} (set topics.pointcloud / pointCloudTopic)"
+            )
         self._check_type(pc, (POINTCLOUD2,), "topics.pointcloud")
         imu = match_topic(topics.imu, self.topics)
         if imu is None:
-            self._warn(f"IMU topic '{topics.imu}' is not in the bag (Imu topics: {self._of_type((IMU,)) or 'none'}); "
-                       "running without IMU")
+            self._warn(
+                f"IMU topic '{topics.imu}' is not in the bag (Imu topics: {self._of_type((IMU,)) or 'none'}); "
+                "running without IMU"
+            )
         else:
             self._check_type(imu, (IMU,), "topics.imu")
         gps = match_topic(topics.gps, self.topics)
@@ -437,15 +210,21 @@ class BagReader:
             # LIO-SAM's odometry/gps is robot_localization's navsat_transform output, made from
             # the bag's NavSatFix while LIO-SAM runs; we convert that NavSatFix ourselves.
             gps = fixes[0]
-            self._warn(f"GPS topic '{topics.gps}' (robot_localization's output in LIO-SAM) is not in the bag: "
-                       f"using its NavSatFix topic '{gps}' directly")
+            self._warn(
+                f"GPS topic '{topics.gps}' (robot_localization's output in LIO-SAM) is not in the bag: "
+                f"using its NavSatFix topic '{gps}' directly"
+            )
         if gps is None:
             if topics.gps.strip("/") == LIOSAM_GPS_OFF_TOPIC:
-                self._warn(f"GPS topic '{topics.gps}' (LIO-SAM's default, which switches GPS off) is not in the bag: "
-                           "GPS not used")
+                self._warn(
+                    f"GPS topic '{topics.gps}' (LIO-SAM's default, which switches GPS off) is not in the bag: "
+                    "GPS not used"
+                )
             else:
-                self._warn(f"GPS topic '{topics.gps}' is not in the bag (NavSatFix/Odometry topics: "
-                           f"{self._of_type(GPS_TYPES) or 'none'}); running without GPS")
+                self._warn(
+                    f"GPS topic '{topics.gps}' is not in the bag (NavSatFix/Odometry topics: "
+                    f"{self._of_type(GPS_TYPES) or 'none'}); running without GPS"
+                )
         else:
             self._check_type(gps, GPS_TYPES, "topics.gps")
         self._kind = {pc: "scan"}
@@ -484,8 +263,12 @@ class BagReader:
     def duration_s(self) -> float:
         return max(self._source.end_ns - self._source.start_ns, 0) * 1e-9
 
-    def messages(self, start_s: float | None = None, duration_s: float | None = None,
-                 scan_gate: Callable[[int], bool] | None = None) -> Iterator[Scan | ImuSample | GpsFix | GpsOdom]:
+    def messages(
+        self,
+        start_s: float | None = None,
+        duration_s: float | None = None,
+        scan_gate: Callable[[int], bool] | None = None,
+    ) -> Iterator[Scan | ImuSample | GpsFix | GpsOdom]:
         """Records in bag order. ``start_s`` is an offset from the bag start, ``duration_s`` a length (s).
 
         ``scan_gate(stamp_ns)``, when given, is asked about each PointCloud2 before it is
@@ -511,12 +294,16 @@ class BagReader:
                     gated = True
             try:
                 msg = self._source.deserialize(data, msgtype)
-            except Exception as err:  # rosbags raises several types for one corrupt message
+            except Exception as err:  # noqa: BLE001 - rosbags raises several types for one corrupt message
                 self._skip("undecodable", f"message on {topic} at {record_ns * 1e-9:.3f} s not decodable ({err})")
                 continue
-            if scan_gate is not None and kind == "scan" and not gated:
-                if not scan_gate(ros_stamp_ns(msg.header, record_ns)):
-                    continue
+            if (
+                scan_gate is not None
+                and kind == "scan"
+                and not gated
+                and not scan_gate(ros_stamp_ns(msg.header, record_ns))
+            ):
+                continue
             record = getattr(self, f"_{kind}")(msg, record_ns, topic, last_imu_ns)
             if record is not None:
                 self.stats.messages[kind] = self.stats.messages.get(kind, 0) + 1
@@ -525,8 +312,10 @@ class BagReader:
             at_s = (last_record_ns if last_record_ns is not None else self._source.start_ns) * 1e-9
             self.stats.truncated_at_s = at_s
             offset_s = at_s - self.start_s
-            self._warn(f"{self.path}: reading stopped {offset_s:.3f} s into the bag (t = {at_s:.3f} s), the rest "
-                       f"is not readable ({self._source.read_error})")
+            self._warn(
+                f"{self.path}: reading stopped {offset_s:.3f} s into the bag (t = {at_s:.3f} s), the rest "
+                f"is not readable ({self._source.read_error})"
+            )
             self._source.read_error = None
 
     def _repaired(self, reason: str, message: str) -> None:
@@ -534,37 +323,43 @@ class BagReader:
         if self.stats.repaired[reason] == 1:
             self._warn(message)
 
-    def measure_clock_offset(self, first: Scan | None, start_s: float | None = None) -> float | None:
-        """How far the IMU's header clock runs ahead of the LiDAR's, in seconds, from the bag's
-        record times (one host clock): IMU samples are recorded as they come, a scan as its
-        sweep ends. Beyond CLOCK_OFFSET_MAX_S the IMU stamps are moved onto the LiDAR clock for
-        the whole run (and a warning says so). Returns the offset, or None without both topics."""
-        imu = next((t for t, k in self._kind.items() if k == "imu"), None)
-        scan_topic = next(t for t, k in self._kind.items() if k == "scan")
-        if imu is None or first is None or len(first) == 0:
-            return None
-        sweep_ns = int(round(float(np.max(first.t_rel_s)) * 1e9))
-        start_ns = self._source.start_ns + int(round(start_s * 1e9)) if start_s else self._source.start_ns
-        lag = {imu: [], scan_topic: []}
+    def raw_stamps(
+        self, kinds: tuple[str, ...], start_s: float | None, window_s: float
+    ) -> Iterator[tuple[str, int, int]]:
+        """(kind, record_ns, header stamp ns) of the messages of ``kinds`` in ``window_s`` from
+        ``start_s`` (offset, s), read from the raw bytes without decoding."""
+        topics = [t for t, k in self._kind.items() if k in kinds]
+        start_ns = self._source.start_ns + (int(round(start_s * 1e9)) if start_s else 0)
         cdr = self._source.storage != "ros1"
-        for topic, _, record_ns, data in self._source.raw([imu, scan_topic], start_ns,
-                                                          start_ns + int(CLOCK_SAMPLE_S * 1e9)):
+        for topic, _, record_ns, data in self._source.raw(topics, start_ns, start_ns + int(window_s * 1e9)):
             stamp = _peek_stamp_ns(data, record_ns, cdr)
             if stamp is None and len(data) >= 12 and (not cdr or data[1] == 1):
                 sec, nsec = struct.unpack_from("<II", data, 4)  # far from the record time: still a stamp
                 stamp = sec * 1_000_000_000 + nsec if nsec < 1_000_000_000 and sec else None
             if stamp:
-                lag[topic].append(record_ns - stamp - (sweep_ns if topic == scan_topic else 0))
+                yield self._kind[topic], record_ns, stamp
         self._source.read_error = None
-        if len(lag[imu]) < 10 or len(lag[scan_topic]) < 2:
-            return None
-        offset_ns = int(np.median(lag[scan_topic]) - np.median(lag[imu]))
-        if abs(offset_ns) > CLOCK_OFFSET_MAX_S * 1e9:
-            self.imu_clock_offset_ns = offset_ns
-            self._warn(f"IMU header stamps run {offset_ns * 1e-9:+.3f} s from the LiDAR's (measured against the bag's "
-                       "record times): IMU times are moved onto the LiDAR clock for this run; synchronise the "
-                       "sensors' clocks (PTP, chrony) to make this unnecessary")
-        return offset_ns * 1e-9
+
+    def use_imu_clock_offset(self, offset_ns: int, message: str) -> None:
+        """From now on IMU stamps are moved by ``-offset_ns`` onto the LiDAR clock."""
+        self.imu_clock_offset_ns = int(offset_ns)
+        self._warn(message)
+
+    @property
+    def warnings(self) -> list[str]:
+        """Everything the reader and the decoder warned about, once each."""
+        return [*self.stats.warnings, *self.decode.warnings]
+
+    def report(self) -> dict:
+        """The bag_stats section of report.json."""
+        s = self.stats
+        return {
+            "messages": dict(s.messages),
+            "skipped": dict(s.skipped),
+            "repaired": dict(s.repaired),
+            "points": dict(self.decode.counts),
+            "truncated_at_s": s.truncated_at_s,
+        }
 
     def first_scan(self, start_s: float | None = None) -> Scan | None:
         """The first decodable PointCloud2 from ``start_s`` (offset, s), for checks before a run;
@@ -589,9 +384,12 @@ class BagReader:
             self._warn(message)
 
     def _zero_stamp(self, kind: str, topic: str, what: str) -> None:
-        self._repaired(f"{kind}_zero_stamp", f"{topic}: header stamps are zero (the driver never set them): using the "
-                                         f"bag's record time instead, {what}; accuracy suffers from the recording "
-                                         "latency, fix the driver's stamps if you can")
+        self._repaired(
+            f"{kind}_zero_stamp",
+            f"{topic}: header stamps are zero (the driver never set them): using the "
+            f"bag's record time instead, {what}; accuracy suffers from the recording "
+            "latency, fix the driver's stamps if you can",
+        )
 
     def _scan(self, msg, record_ns, topic, _):
         stamp_ns = header_stamp_ns(msg.header)
@@ -616,42 +414,61 @@ class BagReader:
         if last is not None and stamp_ns <= last:
             self._skip("imu_duplicate" if stamp_ns == last else "imu_backwards")
             return None
-        a, w, q = msg.linear_acceleration, msg.angular_velocity, msg.orientation
-        acc = np.array([a.x, a.y, a.z], dtype=np.float64)
-        gyr = np.array([w.x, w.y, w.z], dtype=np.float64)
-        if not (np.isfinite(acc).all() and np.isfinite(gyr).all()):
+        sample = imu_sample(msg, stamp_ns)
+        if sample is None:
             self._skip("imu_nan")
             return None
         last_imu_ns[topic] = stamp_ns
-        quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
-        # ROS: orientation_covariance[0] == -1 means "no orientation estimate" (6-axis IMU).
-        no_orientation = msg.orientation_covariance[0] == -1 or not quat.any() or not np.isfinite(quat).all()
-        return ImuSample(stamp_ns, acc, gyr, None if no_orientation else quat / np.linalg.norm(quat))
+        return sample
 
     def _gps(self, msg, record_ns, topic, _):
-        stamp_ns = ros_stamp_ns(msg.header, record_ns)
-        if hasattr(msg, "latitude"):
-            if not (np.isfinite(msg.latitude) and np.isfinite(msg.longitude)):
-                self._skip("gps_nan")
-                return None
-            cov = np.asarray(msg.position_covariance, dtype=np.float64).reshape(3, 3)
-            return GpsFix(stamp_ns, float(msg.latitude), float(msg.longitude), float(msg.altitude),
-                          int(msg.status.status), cov, int(msg.position_covariance_type))
-        p = msg.pose.pose.position
-        position = np.array([p.x, p.y, p.z], dtype=np.float64)
-        if not np.isfinite(position).all():
+        record = gps_record(msg, ros_stamp_ns(msg.header, record_ns))
+        if record is None:
             self._skip("gps_nan")
-            return None
-        cov = np.asarray(msg.pose.covariance, dtype=np.float64).reshape(6, 6)[:3, :3].copy()
-        return GpsOdom(stamp_ns, position, cov)
+        return record
 
     def close(self) -> None:
         if getattr(self, "_source", None) is not None:
             self._source.close()
             self._source = None
 
-    def __enter__(self) -> "BagReader":
+    def __enter__(self) -> BagReader:
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def imu_sample(msg, stamp_ns: int) -> ImuSample | None:
+    """sensor_msgs/Imu as an ImuSample; None when acceleration or rate is not finite."""
+    a, w, q = msg.linear_acceleration, msg.angular_velocity, msg.orientation
+    acc = np.array([a.x, a.y, a.z], dtype=np.float64)
+    gyr = np.array([w.x, w.y, w.z], dtype=np.float64)
+    if not (np.isfinite(acc).all() and np.isfinite(gyr).all()):
+        return None
+    quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
+    # ROS: orientation_covariance[0] == -1 means "no orientation estimate" (6-axis IMU).
+    no_orientation = msg.orientation_covariance[0] == -1 or not quat.any() or not np.isfinite(quat).all()
+    return ImuSample(stamp_ns, acc, gyr, None if no_orientation else quat / np.linalg.norm(quat))
+
+
+def gps_record(msg, stamp_ns: int) -> GpsFix | GpsOdom | None:
+    """NavSatFix as a GpsFix, Odometry as a GpsOdom; None when the position is not finite."""
+    if hasattr(msg, "latitude"):
+        if not (np.isfinite(msg.latitude) and np.isfinite(msg.longitude)):
+            return None
+        cov = np.asarray(msg.position_covariance, dtype=np.float64).reshape(3, 3)
+        return GpsFix(
+            stamp_ns,
+            float(msg.latitude),
+            float(msg.longitude),
+            float(msg.altitude),
+            int(msg.status.status),
+            cov,
+            int(msg.position_covariance_type),
+        )
+    p = msg.pose.pose.position
+    position = np.array([p.x, p.y, p.z], dtype=np.float64)
+    if not np.isfinite(position).all():
+        return None
+    return GpsOdom(stamp_ns, position, np.asarray(msg.pose.covariance, dtype=np.float64).reshape(6, 6)[:3, :3].copy())

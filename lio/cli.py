@@ -4,6 +4,7 @@ Every command goes through ``main()``, which turns our own errors into one line 
 and an exit code: 2 for bad input, 130 on SIGINT and 143 on SIGTERM at any moment (start-up
 and saving included), 1 for an internal error (``LIO_DEBUG=1`` shows its traceback).
 """
+
 from __future__ import annotations
 
 import json
@@ -13,15 +14,18 @@ import signal
 import sys
 import time
 from pathlib import Path
-from typing import Optional
 
 import typer
 
 from lio import signals, validate
 from lio.errors import BagError, Interrupted, LioError, OutputError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="Offline LiDAR-inertial SLAM in the style of LIO-SAM: ROS bags in, maps and trajectories out.")
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="Offline LiDAR-inertial SLAM in the style of LIO-SAM: ROS bags in, maps and trajectories out.",
+)
 config_app = typer.Typer(no_args_is_help=True, help="Show or convert configuration files.")
 app.add_typer(config_app, name="config")
 
@@ -42,7 +46,7 @@ def _setup_logging(quiet: bool) -> None:
     log.propagate = False
 
 
-def _load(config: Optional[Path]):
+def _load(config: Path | None):
     from lio.config import load_config
 
     cfg, notes = load_config(config)
@@ -60,15 +64,21 @@ class _Progress:
         # The part of the bag --start/--duration select, in seconds from the bag's start.
         self.window_s = (start_s or 0.0, None if duration_s is None else (start_s or 0.0) + duration_s)
 
-    def __enter__(self) -> "_Progress":
+    def __enter__(self) -> _Progress:
         return self
 
     def _start(self) -> None:
         # Started on the first update, so an error while opening the bag leaves no empty bar behind.
         from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-        self.bar = Progress(TextColumn("[bold]mapping"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
-                            TextColumn("{task.fields[info]}"), TimeRemainingColumn(), transient=False)
+        self.bar = Progress(
+            TextColumn("[bold]mapping"),
+            BarColumn(),
+            TextColumn("{task.percentage:>3.0f}%"),
+            TextColumn("{task.fields[info]}"),
+            TimeRemainingColumn(),
+            transient=False,
+        )
         self.bar.__enter__()
         self.task = self.bar.add_task("run", total=1.0, info="")
 
@@ -77,8 +87,10 @@ class _Progress:
             return
         if self.bar is None:
             self._start()
-        text = (f"{info['scans']} scans, {info['keyframes']} keyframes, {info['loops']} loops, "
-                f"{info['scans_per_s']:.1f} scans/s, {info['rtf']:.1f}x real time")
+        text = (
+            f"{info['scans']} scans, {info['keyframes']} keyframes, {info['loops']} loops, "
+            f"{info['scans_per_s']:.1f} scans/s, {info['rtf']:.1f}x real time"
+        )
         lo_s, hi_s = self.window_s
         hi_s = bag_end_s - bag_start_s if hi_s is None else min(hi_s, bag_end_s - bag_start_s)
         frac = (bag_t_s - bag_start_s - lo_s) / max(hi_s - lo_s, 1e-9)
@@ -92,15 +104,17 @@ class _Progress:
 
 
 @app.command()
-def run(bag: Path = typer.Argument(..., help="ROS1 .bag file or ROS2 bag folder (.db3 or .mcap)"),
-        config: Optional[Path] = typer.Option(None, "--config", "-c", help="our YAML or LIO-SAM's params.yaml"),
-        out: Path = typer.Option(Path("lio_out"), "--out", "-o", help="output folder"),
-        overwrite: bool = typer.Option(False, help="replace our results in --out (never deletes other files)"),
-        start: Optional[float] = typer.Option(None, help="seconds into the bag to start at"),
-        duration: Optional[float] = typer.Option(None, help="seconds of bag to process"),
-        gt: Optional[Path] = typer.Option(None, "--gt", help="ground truth TUM file: score the run at the end"),
-        quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar, errors only"),
-        no_plots: bool = typer.Option(False, help="skip the PNG plots")) -> None:
+def run(
+    bag: Path = typer.Argument(..., help="ROS1 .bag file or ROS2 bag folder (.db3 or .mcap)"),
+    config: Path | None = typer.Option(None, "--config", "-c", help="our YAML or LIO-SAM's params.yaml"),
+    out: Path = typer.Option(Path("lio_out"), "--out", "-o", help="output folder"),
+    overwrite: bool = typer.Option(False, help="replace our results in --out (never deletes other files)"),
+    start: float | None = typer.Option(None, help="seconds into the bag to start at"),
+    duration: float | None = typer.Option(None, help="seconds of bag to process"),
+    gt: Path | None = typer.Option(None, "--gt", help="ground truth TUM file: score the run at the end"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar, errors only"),
+    no_plots: bool = typer.Option(False, help="skip the PNG plots"),
+) -> None:
     """Map a bag: poses, maps (PCD), plots and report.json in --out."""
     from lio.pipeline import Pipeline
 
@@ -111,9 +125,17 @@ def run(bag: Path = typer.Argument(..., help="ROS1 .bag file or ROS2 bag folder 
     cfg, notes = _load(config)
     _setup_logging(quiet)
     with _Progress(quiet, start, duration) as progress:
-        result = Pipeline(cfg, progress=progress).run(bag, out, start_s=start, duration_s=duration, overwrite=overwrite,
-                                                      gt_path=gt, write_plots=not no_plots, notes=notes,
-                                                      config_path=config)
+        result = Pipeline(cfg, progress=progress).run(
+            bag,
+            out,
+            start_s=start,
+            duration_s=duration,
+            overwrite=overwrite,
+            gt_path=gt,
+            write_plots=not no_plots,
+            notes=notes,
+            config_path=config,
+        )
     _print_summary(result, quiet)
 
 
@@ -121,21 +143,28 @@ def _print_summary(result, quiet: bool) -> None:
     r = result.report
     s = r["scans"]
     t = result.timing
-    lines = [f"mapped {s['mapped']} of {s['read']} scans into {r['keyframes']} keyframes "
-             f"({r.get('loops_accepted', 0)} loops closed) in {t.get('wall_time_s', 0):.1f} s"
-             + (f", {t['real_time_factor']:.1f}x real time" if t.get("real_time_factor") else "")]
+    lines = [
+        f"mapped {s['mapped']} of {s['read']} scans into {r['keyframes']} keyframes "
+        f"({r.get('loops_accepted', 0)} loops closed) in {t.get('wall_time_s', 0):.1f} s"
+        + (f", {t['real_time_factor']:.1f}x real time" if t.get("real_time_factor") else "")
+    ]
     if s.get("skipped"):
         lines.append("skipped: " + ", ".join(f"{k} {v}" for k, v in s["skipped"].items()))
     if "evaluation" in r:
         e = r["evaluation"]
         rpe = next((p for p in e.get("rpe", []) if p.get("trans_pct") is not None), None)
-        drift = (f"relative error {rpe['trans_pct']:.2f} % over {rpe['segment_m']:g} m segments" if rpe
-                 else "relative error n/a (path shorter than a 100 m segment)")
+        drift = (
+            f"relative error {rpe['trans_pct']:.2f} % over {rpe['segment_m']:g} m segments"
+            if rpe
+            else "relative error n/a (path shorter than a 100 m segment)"
+        )
         lines.append(f"vs ground truth: ATE RMSE {e['ate_rmse_m']:.3f} m, {drift}")
     for w in r.get("warnings", [])[:10]:
         lines.append(f"warning: {w}")
     if result.out_dir is not None:
-        shown = [n for n in ("GlobalMap.pcd", "poses.tum", "report.json", "trajectory.png", "map.png") if n in result.files]
+        shown = [
+            n for n in ("GlobalMap.pcd", "poses.tum", "report.json", "trajectory.png", "map.png") if n in result.files
+        ]
         lines.append(f"results in {result.out_dir}/ ({', '.join(shown)}, ...; {len(result.files)} files)")
     for line in lines:
         log.info(line)  # the summary also goes to run.log
@@ -144,8 +173,10 @@ def _print_summary(result, quiet: bool) -> None:
 
 
 @app.command()
-def info(bag: Path = typer.Argument(..., help="ROS1 .bag file or ROS2 bag folder"),
-         config: Optional[Path] = typer.Option(None, "--config", "-c", help="config naming the topics")) -> None:
+def info(
+    bag: Path = typer.Argument(..., help="ROS1 .bag file or ROS2 bag folder"),
+    config: Path | None = typer.Option(None, "--config", "-c", help="config naming the topics"),
+) -> None:
     """What is in a bag, and what that means for a run."""
     from lio.info import bag_info, format_info
 
@@ -181,24 +212,26 @@ def _simulate_staged(out: Path, overwrite: bool, **kwargs):
 
 
 @app.command()
-def simulate(out: Path = typer.Argument(..., help="output folder for the bag, ground truth and config"),
-             profile: str = typer.Option("drive", help="walk | drive"),
-             seed: int = typer.Option(0, help="random seed (output is deterministic per seed)"),
-             duration: Optional[float] = typer.Option(None, help="seconds to simulate"),
-             laps: Optional[int] = typer.Option(None, help="laps of the closed route"),
-             format: str = typer.Option("ros1", "--format", help="ros1 | ros2 | mcap"),
-             layout: str = typer.Option("velodyne", help="velodyne | ouster | hesai | xyzi"),
-             n_scan: int = typer.Option(16, help="LiDAR rings"),
-             horizon_scan: int = typer.Option(1800, help="LiDAR columns"),
-             six_axis: bool = typer.Option(False, help="IMU without orientation"),
-             imu_rotated: bool = typer.Option(False, help="IMU mounted rotated relative to the LiDAR"),
-             no_gps: bool = typer.Option(False, help="no GPS topic"),
-             no_imu: bool = typer.Option(False, help="no IMU topic (LiDAR only)"),
-             rate_hz: float = typer.Option(10.0, "--rate-hz", help="LiDAR scans per second"),
-             vfov: tuple[float, float] = typer.Option((-15.0, 15.0), help="vertical field of view, degrees"),
-             spin: str = typer.Option("cw", help="cw | ccw, seen from above"),
-             imu_clock_offset: float = typer.Option(0.0, help="IMU header stamps this many seconds ahead"),
-             overwrite: bool = typer.Option(False, help="replace an earlier simulation in OUT")) -> None:
+def simulate(
+    out: Path = typer.Argument(..., help="output folder for the bag, ground truth and config"),
+    profile: str = typer.Option("drive", help="walk | drive"),
+    seed: int = typer.Option(0, help="random seed (output is deterministic per seed)"),
+    duration: float | None = typer.Option(None, help="seconds to simulate"),
+    laps: int | None = typer.Option(None, help="laps of the closed route"),
+    format: str = typer.Option("ros1", "--format", help="ros1 | ros2 | mcap"),
+    layout: str = typer.Option("velodyne", help="velodyne | ouster | hesai | xyzi"),
+    n_scan: int = typer.Option(16, help="LiDAR rings"),
+    horizon_scan: int = typer.Option(1800, help="LiDAR columns"),
+    six_axis: bool = typer.Option(False, help="IMU without orientation"),
+    imu_rotated: bool = typer.Option(False, help="IMU mounted rotated relative to the LiDAR"),
+    no_gps: bool = typer.Option(False, help="no GPS topic"),
+    no_imu: bool = typer.Option(False, help="no IMU topic (LiDAR only)"),
+    rate_hz: float = typer.Option(10.0, "--rate-hz", help="LiDAR scans per second"),
+    vfov: tuple[float, float] = typer.Option((-15.0, 15.0), help="vertical field of view, degrees"),
+    spin: str = typer.Option("cw", help="cw | ccw, seen from above"),
+    imu_clock_offset: float = typer.Option(0.0, help="IMU header stamps this many seconds ahead"),
+    overwrite: bool = typer.Option(False, help="replace an earlier simulation in OUT"),
+) -> None:
     """Write a simulated bag with ground truth and a matching config."""
     if profile not in ("walk", "drive", "corridor"):
         raise LioError(f"--profile must be walk, drive or corridor, got {validate.shown(profile)}")
@@ -220,14 +253,32 @@ def simulate(out: Path = typer.Argument(..., help="output folder for the bag, gr
     validate.number("--n-scan", n_scan, lo=1, hi=SIM_MAX_RINGS, integer=True)
     validate.number("--horizon-scan", horizon_scan, lo=16, hi=SIM_MAX_COLUMNS, integer=True)
     t0 = time.perf_counter()
-    res = _simulate_staged(out, overwrite, profile=profile, seed=seed, duration_s=duration, laps=laps, fmt=format,
-                           layout=layout, n_scan=n_scan, horizon_scan=horizon_scan, six_axis=six_axis,
-                           imu_rotated=imu_rotated, gps=not no_gps, imu=not no_imu, lidar_rate_hz=rate_hz,
-                           vfov_deg=tuple(vfov), spin=spin, imu_clock_offset_s=imu_clock_offset)
-    typer.echo(f"simulated {res.duration_s:.1f} s, {res.length_m:.0f} m ({profile}) in {time.perf_counter() - t0:.1f} s\n"
-               f"  bag:          {res.bag_path}\n  ground truth: {res.gt_lidar_tum}\n  config:       {res.config_yaml}\n"
-               f"run it with:  lio run {res.bag_path} --config {res.config_yaml} --out {Path(out) / 'run'} "
-               f"--gt {res.gt_lidar_tum}")
+    res = _simulate_staged(
+        out,
+        overwrite,
+        profile=profile,
+        seed=seed,
+        duration_s=duration,
+        laps=laps,
+        fmt=format,
+        layout=layout,
+        n_scan=n_scan,
+        horizon_scan=horizon_scan,
+        six_axis=six_axis,
+        imu_rotated=imu_rotated,
+        gps=not no_gps,
+        imu=not no_imu,
+        lidar_rate_hz=rate_hz,
+        vfov_deg=tuple(vfov),
+        spin=spin,
+        imu_clock_offset_s=imu_clock_offset,
+    )
+    typer.echo(
+        f"simulated {res.duration_s:.1f} s, {res.length_m:.0f} m ({profile}) in {time.perf_counter() - t0:.1f} s\n"
+        f"  bag:          {res.bag_path}\n  ground truth: {res.gt_lidar_tum}\n  config:       {res.config_yaml}\n"
+        f"run it with:  lio run {res.bag_path} --config {res.config_yaml} --out {Path(out) / 'run'} "
+        f"--gt {res.gt_lidar_tum}"
+    )
 
 
 def _demo_data(out: Path, duration_s: float):
@@ -239,24 +290,34 @@ def _demo_data(out: Path, duration_s: float):
         folder = out / ("data" if k == 1 else f"data_{k}")
         meta_path = folder / "metadata.json"
         if not folder.exists():
-            return _simulate_staged(folder, False, profile="drive", seed=0, duration_s=duration_s, fmt="ros1",
-                                    layout="velodyne")
+            return _simulate_staged(
+                folder, False, profile="drive", seed=0, duration_s=duration_s, fmt="ros1", layout="velodyne"
+            )
         try:
             meta = json.loads(meta_path.read_text())
             same = (meta.get("profile"), meta.get("seed"), meta.get("requested_duration_s")) == ("drive", 0, duration_s)
         except (OSError, ValueError, AttributeError):
             same = False
         if same and all((folder / n).exists() for n in ("sim.bag", "gt_lidar.tum", "config.yaml")):
-            return SimResult(folder / "sim.bag", folder / "gt_lidar.tum", folder / "gt_imu.tum", meta_path,
-                             folder / "config.yaml", float(meta["duration_s"]), float(meta["length_m"]),
-                             int(meta["lidar"]["n_scans"]))
+            return SimResult(
+                folder / "sim.bag",
+                folder / "gt_lidar.tum",
+                folder / "gt_imu.tum",
+                meta_path,
+                folder / "config.yaml",
+                float(meta["duration_s"]),
+                float(meta["length_m"]),
+                int(meta["lidar"]["n_scans"]),
+            )
         k += 1
 
 
 @app.command()
-def demo(out: Path = typer.Option(Path("demo"), "--out", "-o", help="folder for the demo bag and results"),
-         duration: float = typer.Option(40.0, help="seconds of simulated drive"),
-         quiet: bool = typer.Option(False, "--quiet", "-q")) -> None:
+def demo(
+    out: Path = typer.Option(Path("demo"), "--out", "-o", help="folder for the demo bag and results"),
+    duration: float = typer.Option(40.0, help="seconds of simulated drive"),
+    quiet: bool = typer.Option(False, "--quiet", "-q"),
+) -> None:
     """Simulate a short drive, map it, and show the error against ground truth."""
     from lio import export
     from lio.config import load_config
@@ -274,49 +335,67 @@ def demo(out: Path = typer.Option(Path("demo"), "--out", "-o", help="folder for 
     _setup_logging(quiet)
     typer.echo(f"2/2 lio run {res.bag_path} --config {res.config_yaml} --out {run_dir} --gt {res.gt_lidar_tum}")
     with _Progress(quiet) as progress:
-        result = Pipeline(cfg, progress=progress).run(res.bag_path, run_dir, gt_path=res.gt_lidar_tum,
-                                                      notes=notes, config_path=res.config_yaml)
+        result = Pipeline(cfg, progress=progress).run(
+            res.bag_path, run_dir, gt_path=res.gt_lidar_tum, notes=notes, config_path=res.config_yaml
+        )
     _print_summary(result, quiet=False)
-    typer.echo(f"maps:  {run_dir}/GlobalMap.pcd, CornerMap.pcd, SurfMap.pcd (open with `lio view {run_dir}`)\n"
-               f"plots: {run_dir}/trajectory.png, map.png, elevation.png, timing.png")
+    typer.echo(
+        f"maps:  {run_dir}/GlobalMap.pcd, CornerMap.pcd, SurfMap.pcd (open with `lio view {run_dir}`)\n"
+        f"plots: {run_dir}/trajectory.png, map.png, elevation.png, timing.png"
+    )
 
 
 @app.command()
-def loops(bag: Path = typer.Argument(...),
-          config: Optional[Path] = typer.Option(None, "--config", "-c"),
-          gt: Optional[Path] = typer.Option(None, "--gt", help="ground truth TUM of the LiDAR poses"),
-          out: Path = typer.Option(Path("lio_loops"), "--out", "-o"),
-          overwrite: bool = typer.Option(False),
-          methods: str = typer.Option("radius,scancontext,both", help="comma-separated methods to compare"),
-          true_distance: float = typer.Option(10.0, help="true loops join keyframes closer than this (m, ground truth)"),
-          quiet: bool = typer.Option(False, "--quiet", "-q")) -> None:
+def loops(
+    bag: Path = typer.Argument(...),
+    config: Path | None = typer.Option(None, "--config", "-c"),
+    gt: Path | None = typer.Option(None, "--gt", help="ground truth TUM of the LiDAR poses"),
+    out: Path = typer.Option(Path("lio_loops"), "--out", "-o"),
+    overwrite: bool = typer.Option(False),
+    methods: str = typer.Option("radius,scancontext,both", help="comma-separated methods to compare"),
+    true_distance: float = typer.Option(10.0, help="true loops join keyframes closer than this (m, ground truth)"),
+    quiet: bool = typer.Option(False, "--quiet", "-q"),
+) -> None:
     """Compare loop-closure methods on one bag: precision, recall, time per query, ATE."""
     from lio.loops_study import compare_loop_methods
 
     chosen = [m.strip() for m in methods.split(",") if m.strip()]
     if not chosen:
-        raise LioError(f"--methods {validate.shown(methods)} names no method; give some of radius, scancontext, "
-                       "both, none, comma-separated")
+        raise LioError(
+            f"--methods {validate.shown(methods)} names no method; give some of radius, scancontext, "
+            "both, none, comma-separated"
+        )
     validate.number("--true-distance", true_distance, lo=0.0, lo_open=True, unit="m")
     if not bag.exists():
         raise BagError(f"{bag}: path does not exist; expected a ROS1 .bag file or a ROS2 bag folder")
     cfg, notes = _load(config)
     _setup_logging(quiet)
-    table = compare_loop_methods(bag, cfg, out, gt_path=gt, methods=chosen, overwrite=overwrite, quiet=quiet,
-                                 true_distance_m=true_distance, config_path=config)
+    table = compare_loop_methods(
+        bag,
+        cfg,
+        out,
+        gt_path=gt,
+        methods=chosen,
+        overwrite=overwrite,
+        quiet=quiet,
+        true_distance_m=true_distance,
+        config_path=config,
+    )
     typer.echo(table)
 
 
 @app.command("eval")
-def eval_cmd(gt: Path = typer.Argument(..., help="ground truth TUM"),
-             est: Path = typer.Argument(..., help="estimate TUM"),
-             align: str = typer.Option("se3", help="se3 | sim3 | origin | none"),
-             segment: Optional[list[float]] = typer.Option(None, "--segment",
-                                                           help="RPE segment length in metres (repeat for several; "
-                                                                "default 100)"),
-             plot: Optional[Path] = typer.Option(None, "--plot", help="PNG of the aligned trajectories"),
-             json_out: Optional[Path] = typer.Option(None, "--json", help="write the metrics as JSON"),
-             overwrite: bool = typer.Option(False, help="replace existing --plot / --json files")) -> None:
+def eval_cmd(
+    gt: Path = typer.Argument(..., help="ground truth TUM"),
+    est: Path = typer.Argument(..., help="estimate TUM"),
+    align: str = typer.Option("se3", help="se3 | sim3 | origin | none"),
+    segment: list[float] | None = typer.Option(
+        None, "--segment", help="RPE segment length in metres (repeat for several; default 100)"
+    ),
+    plot: Path | None = typer.Option(None, "--plot", help="PNG of the aligned trajectories"),
+    json_out: Path | None = typer.Option(None, "--json", help="write the metrics as JSON"),
+    overwrite: bool = typer.Option(False, help="replace existing --plot / --json files"),
+) -> None:
     """Score a trajectory against ground truth with evo: ATE and relative error."""
     from lio.evaluation import evaluate, format_metrics, load_tum
 
@@ -351,10 +430,12 @@ def plot(out_dir: Path = typer.Argument(..., help="a folder written by lio run")
 
 
 @app.command()
-def view(out_dir: Path = typer.Argument(..., help="a folder written by lio run"),
-         map_name: str = typer.Option("GlobalMap.pcd", "--map", help="which PCD to show"),
-         image: Optional[Path] = typer.Option(None, help="render to this PNG instead of opening a window"),
-         overwrite: bool = typer.Option(False, help="replace an existing --image file")) -> None:
+def view(
+    out_dir: Path = typer.Argument(..., help="a folder written by lio run"),
+    map_name: str = typer.Option("GlobalMap.pcd", "--map", help="which PCD to show"),
+    image: Path | None = typer.Option(None, help="render to this PNG instead of opening a window"),
+    overwrite: bool = typer.Option(False, help="replace an existing --image file"),
+) -> None:
     """Open the map in an Open3D window, or render an image when there is no display."""
     from lio.viewer import view_map
 
@@ -363,7 +444,7 @@ def view(out_dir: Path = typer.Argument(..., help="a folder written by lio run")
 
 
 @config_app.command("show")
-def config_show(config: Optional[Path] = typer.Option(None, "--config", "-c")) -> None:
+def config_show(config: Path | None = typer.Option(None, "--config", "-c")) -> None:
     """Print the effective config (defaults when no file is given)."""
     cfg, notes = _load(config)
     for n in notes:
@@ -372,9 +453,11 @@ def config_show(config: Optional[Path] = typer.Option(None, "--config", "-c")) -
 
 
 @config_app.command("convert")
-def config_convert(params: Path = typer.Argument(..., help="LIO-SAM params.yaml"),
-                   out: Optional[Path] = typer.Option(None, "--out", "-o", help="write here instead of stdout"),
-                   overwrite: bool = typer.Option(False, help="replace an existing --out file")) -> None:
+def config_convert(
+    params: Path = typer.Argument(..., help="LIO-SAM params.yaml"),
+    out: Path | None = typer.Option(None, "--out", "-o", help="write here instead of stdout"),
+    overwrite: bool = typer.Option(False, help="replace an existing --out file"),
+) -> None:
     """Convert LIO-SAM's params.yaml into our native YAML."""
     validate.output_file("--out", out, overwrite)
     cfg, notes = _load(params)
@@ -390,6 +473,7 @@ def config_convert(params: Path = typer.Argument(..., help="LIO-SAM params.yaml"
 
 
 # --- exit codes ------------------------------------------------------------------------------
+
 
 def _interrupted(signum: int) -> int:
     typer.echo(f"lio: interrupted by {signal.Signals(signum).name}", err=True)
@@ -429,8 +513,11 @@ def main(argv: list[str] | None = None, install_handlers: bool = True) -> int:
             return int(exc.code or 0) if isinstance(exc.code, int) or exc.code is None else 1
         if os.environ.get("LIO_DEBUG"):
             raise
-        typer.echo(f"lio: internal error: {type(exc).__name__}: {' '.join(str(exc).split())[:300]} "
-                   "(a bug; please report it with the command line; LIO_DEBUG=1 shows the traceback)", err=True)
+        typer.echo(
+            f"lio: internal error: {type(exc).__name__}: {' '.join(str(exc).split())[:300]} "
+            "(a bug; please report it with the command line; LIO_DEBUG=1 shows the traceback)",
+            err=True,
+        )
         return 1
     if _signals_received:
         return _interrupted(_signals_received[0])

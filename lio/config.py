@@ -8,6 +8,7 @@ params.yaml, every key with LIO-SAM's meaning (see ``LIOSAM_KEYS``).
 Bad config is caught here, before any processing: an unknown key is an error that names the
 closest valid key, and a bad value is an error that says why.
 """
+
 from __future__ import annotations
 
 import difflib
@@ -78,10 +79,12 @@ class Sensor(_Section):
     )
 
     @model_validator(mode="after")
-    def _check(self) -> "Sensor":
+    def _check(self) -> Sensor:
         lo, hi = self.vertical_fov_deg
         if not lo < hi:
-            raise ValueError(f"vertical_fov_deg must be [lowest, highest] with lowest < highest, got {list(self.vertical_fov_deg)}")
+            raise ValueError(
+                f"vertical_fov_deg must be [lowest, highest] with lowest < highest, got {list(self.vertical_fov_deg)}"
+            )
         if self.max_range_m <= self.min_range_m:
             raise ValueError(f"max_range_m ({self.max_range_m}) must exceed min_range_m ({self.min_range_m})")
         if self.beam_angles_deg is not None and len(self.beam_angles_deg) != self.n_scan:
@@ -171,7 +174,6 @@ class Mapping(_Section):
     keyframe_angle_rad: float = Field(0.2, gt=0.0, description="LIO-SAM surroundingkeyframeAddingAngleThreshold")
     keyframe_density_m: float = Field(2.0, gt=0.0, description="LIO-SAM surroundingKeyframeDensity")
     keyframe_search_radius_m: float = Field(50.0, gt=0.0, description="LIO-SAM surroundingKeyframeSearchRadius")
-    keyframe_size: int = Field(50, gt=0, description="LIO-SAM surroundingKeyframeSize")
     recent_keyframe_s: float = Field(10.0, ge=0.0, description="keyframes this recent always join the local map")
     max_iterations: int = Field(30, gt=0)
     degeneracy_eigen_threshold: float = Field(100.0, ge=0.0)
@@ -281,7 +283,7 @@ LIOSAM_KEYS: dict[str, tuple[str, str] | None] = {
     "surroundingkeyframeAddingAngleThreshold": ("mapping", "keyframe_angle_rad"),
     "surroundingKeyframeDensity": ("mapping", "keyframe_density_m"),
     "surroundingKeyframeSearchRadius": ("mapping", "keyframe_search_radius_m"),
-    "surroundingKeyframeSize": ("mapping", "keyframe_size"),
+    "surroundingKeyframeSize": None,  # declared by LIO-SAM, read by none of its code
     "loopClosureEnableFlag": ("loop", "enable"),
     "loopClosureFrequency": ("loop", "frequency_hz"),
     "historyKeyframeSearchRadius": ("loop", "search_radius_m"),
@@ -330,8 +332,11 @@ def _validation_message(err: ValidationError, source: str, names: dict[tuple[str
         name = (names or {}).get(loc[:2]) or ".".join(loc)
         msg = e["msg"].removeprefix("Value error, ")
         got = e.get("input")
-        parts.append(f"{name}: {msg} (got {shown(got)})" if "input" in e and not isinstance(got, dict) and "got" not in msg
-                     else f"{name}: {msg}")
+        parts.append(
+            f"{name}: {msg} (got {shown(got)})"
+            if "input" in e and not isinstance(got, dict) and "got" not in msg
+            else f"{name}: {msg}"
+        )
     return f"{source}: invalid config: " + "; ".join(parts)
 
 
@@ -356,7 +361,9 @@ def from_liosam(params: dict, source: str = "params.yaml") -> tuple[Config, list
             # close to one of LIO-SAM's is a typo (an error), any other is read past with a note.
             close = difflib.get_close_matches(str(key).lower(), [k.lower() for k in LIOSAM_KEYS], n=1, cutoff=0.8)
             if close:
-                raise ConfigError(f"{source}: unknown LIO-SAM key 'lio_sam.{key}'{_closest(str(key), list(LIOSAM_KEYS))}")
+                raise ConfigError(
+                    f"{source}: unknown LIO-SAM key 'lio_sam.{key}'{_closest(str(key), list(LIOSAM_KEYS))}"
+                )
             notes.append(f"lio_sam.{key} is not a LIO-SAM parameter we know; read past")
             continue
         target = LIOSAM_KEYS[key]
@@ -378,7 +385,7 @@ def from_liosam(params: dict, source: str = "params.yaml") -> tuple[Config, list
     return cfg, notes + _clamp_threads(cfg)
 
 
-def _clamp_threads(cfg: "Config") -> list[str]:
+def _clamp_threads(cfg: Config) -> list[str]:
     """numberOfCores beyond the machine's cores only slows a run down: clamp it, with a note."""
     cores = os.cpu_count() or 1
     if cfg.mapping.threads > cores:
@@ -399,14 +406,31 @@ def from_dict(data: Any, source: str = "<config>") -> tuple[Config, list[str]]:
         cfg, notes = from_liosam(block, source)
         side = [k for k in data if k in LIOSAM_SIDE_BLOCKS]
         if side:
-            notes.append(f"{', '.join(side)} block(s) read past: NavSatFix is converted to ENU directly, without robot_localization")
+            notes.append(
+                f"{', '.join(side)} block(s) read past: NavSatFix is converted to ENU directly, without robot_localization"
+            )
         return cfg, notes
+    data, notes = _without_retired_keys(data)
     _check_keys(data, Config, "", source)
     try:
         cfg = Config.model_validate(data)
     except ValidationError as err:
         raise ConfigError(_validation_message(err, source)) from None
-    return cfg, _clamp_threads(cfg)
+    return cfg, notes + _clamp_threads(cfg)
+
+
+# Keys earlier versions wrote into config.yaml that no longer mean anything: read past, with a note.
+RETIRED_KEYS = {("mapping", "keyframe_size"): "LIO-SAM's surroundingKeyframeSize, which none of its code reads"}
+
+
+def _without_retired_keys(data: dict) -> tuple[dict, list[str]]:
+    notes = []
+    for (section, key), why in RETIRED_KEYS.items():
+        block = data.get(section)
+        if isinstance(block, dict) and key in block:
+            data = {**data, section: {k: v for k, v in block.items() if k != key}}
+            notes.append(f"{section}.{key} is no longer used ({why}); read past")
+    return data, notes
 
 
 MAX_CONFIG_BYTES = 1 << 20  # a config is a few kB; LIO-SAM's params.yaml is 5 kB
@@ -423,11 +447,14 @@ class _ConfigLoader(yaml.SafeLoader):
             try:
                 hash(key)
             except TypeError:
-                raise yaml.constructor.ConstructorError(None, None, "a mapping key must be a plain value",
-                                                        key_node.start_mark) from None
+                raise yaml.constructor.ConstructorError(
+                    None, None, "a mapping key must be a plain value", key_node.start_mark
+                ) from None
             if key in seen:
-                raise ConfigError(f"duplicate key '{shown(key)[1:-1] if isinstance(key, str) else shown(key)}' at line "
-                                  f"{key_node.start_mark.line + 1} (first at line {seen[key] + 1}): remove one")
+                raise ConfigError(
+                    f"duplicate key '{shown(key)[1:-1] if isinstance(key, str) else shown(key)}' at line "
+                    f"{key_node.start_mark.line + 1} (first at line {seen[key] + 1}): remove one"
+                )
             seen[key] = key_node.start_mark.line
         return super().construct_mapping(node, deep=deep)
 
@@ -458,8 +485,10 @@ def load_yaml_text(text: str, source: str) -> Any:
         if node is None:
             return None
         if _expanded_size(node, {}) > MAX_YAML_NODES:
-            raise ConfigError(f"{source}: the YAML expands to more than {MAX_YAML_NODES} values through anchors and "
-                              "aliases (&name / *name); write the values out")
+            raise ConfigError(
+                f"{source}: the YAML expands to more than {MAX_YAML_NODES} values through anchors and "
+                "aliases (&name / *name); write the values out"
+            )
         return loader.construct_document(node)
     finally:
         loader.dispose()

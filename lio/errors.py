@@ -4,6 +4,7 @@ Every error the program raises on purpose is a ``LioError``. The CLI prints its 
 one line (no traceback) and exits with ``exit_code``. Messages say what was wrong, where,
 and what to change.
 """
+
 from __future__ import annotations
 
 

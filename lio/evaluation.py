@@ -15,12 +15,13 @@ Metrics, all translation errors in metres:
   ``end_to_end_gap_gt_m`` is the same gap in the GT (≈ 0 for a closed loop), and
   ``end_to_end_gap_error_m`` = |gap_est − gap_gt|.
 """
+
 from __future__ import annotations
 
 import copy
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 from evo.core import metrics, sync
@@ -64,28 +65,35 @@ def _align(est: PoseTrajectory3D, gt: PoseTrajectory3D, align: str) -> str:
         if align == "origin":
             est.align_origin(gt)
     except (GeometryException, np.linalg.LinAlgError, ValueError) as exc:
-        raise TrajectoryError(f"aligning the estimate to the ground truth ({align}) failed: {exc}; use --align "
-                              "none") from None
+        raise TrajectoryError(
+            f"aligning the estimate to the ground truth ({align}) failed: {exc}; use --align none"
+        ) from None
     return align
 
 
-def _rpe(gt: PoseTrajectory3D, est: PoseTrajectory3D, segment_m: float,
-         rel_delta_tol: float) -> dict:
+def _rpe(gt: PoseTrajectory3D, est: PoseTrajectory3D, segment_m: float, rel_delta_tol: float) -> dict:
     out = {"segment_m": float(segment_m), "trans_pct": None, "rot_deg_per_100m": None, "pairs": 0}
     try:
         # The same pairs evo's RPE takes with pairs_from_reference (GT path distance ~ L); their
         # true GT path lengths normalise each error, so pairs up to rel_delta_tol short or long
         # do not bias the percentage.
-        id_pairs = metrics.id_pairs_from_delta(gt.poses_se3, float(segment_m), metrics.Unit.meters,
-                                               rel_delta_tol, all_pairs=True)
+        id_pairs = metrics.id_pairs_from_delta(
+            gt.poses_se3, float(segment_m), metrics.Unit.meters, rel_delta_tol, all_pairs=True
+        )
     except FilterException:
         return out  # the GT path is shorter than the segment
     i, j = np.array(id_pairs).T
     path_m = gt.distances[j] - gt.distances[i]
     per_100m = {}
     for relation in (metrics.PoseRelation.translation_part, metrics.PoseRelation.rotation_angle_deg):
-        rpe = metrics.RPE(relation, delta=float(segment_m), delta_unit=metrics.Unit.meters,
-                          rel_delta_tol=rel_delta_tol, all_pairs=True, pairs_from_reference=True)
+        rpe = metrics.RPE(
+            relation,
+            delta=float(segment_m),
+            delta_unit=metrics.Unit.meters,
+            rel_delta_tol=rel_delta_tol,
+            all_pairs=True,
+            pairs_from_reference=True,
+        )
         rpe.process_data((gt, est))
         assert len(rpe.error) == len(path_m)
         per_100m[relation] = float(np.mean(rpe.error / path_m) * 100.0)
@@ -95,8 +103,9 @@ def _rpe(gt: PoseTrajectory3D, est: PoseTrajectory3D, segment_m: float,
     return out
 
 
-def associate(gt_path_or_traj, est_path_or_traj, align: str = "se3",
-              max_diff_s: float = 0.01, used: list | None = None) -> tuple[PoseTrajectory3D, PoseTrajectory3D]:
+def associate(
+    gt_path_or_traj, est_path_or_traj, align: str = "se3", max_diff_s: float = 0.01, used: list | None = None
+) -> tuple[PoseTrajectory3D, PoseTrajectory3D]:
     """Time-associate the two trajectories (evo) and align the estimate to the GT; the alignment
     actually used is appended to ``used`` when given."""
     gt = _as_trajectory(gt_path_or_traj, "ground truth")
@@ -104,21 +113,30 @@ def associate(gt_path_or_traj, est_path_or_traj, align: str = "se3",
     try:
         gt, est = sync.associate_trajectories(gt, est, max_diff=max_diff_s)
     except sync.SyncException:
-        raise TrajectoryError(f"no estimated pose is within {max_diff_s} s of a ground-truth pose (ground truth "
-                              f"{gt.timestamps[0]:.3f}..{gt.timestamps[-1]:.3f} s, estimate {est.timestamps[0]:.3f}.."
-                              f"{est.timestamps[-1]:.3f} s): are both files in ROS time (seconds) of the same run?"
-                              ) from None
+        raise TrajectoryError(
+            f"no estimated pose is within {max_diff_s} s of a ground-truth pose (ground truth "
+            f"{gt.timestamps[0]:.3f}..{gt.timestamps[-1]:.3f} s, estimate {est.timestamps[0]:.3f}.."
+            f"{est.timestamps[-1]:.3f} s): are both files in ROS time (seconds) of the same run?"
+        ) from None
     if gt.num_poses < MIN_POSES:
-        raise TrajectoryError(f"only {gt.num_poses} estimated pose matches a ground-truth pose within {max_diff_s} s; "
-                              f"at least {MIN_POSES} needed")
+        raise TrajectoryError(
+            f"only {gt.num_poses} estimated pose matches a ground-truth pose within {max_diff_s} s; "
+            f"at least {MIN_POSES} needed"
+        )
     applied = _align(est, gt, align)
     if used is not None:
         used.append(applied)
     return gt, est
 
 
-def evaluate(gt_path_or_traj, est_path_or_traj, align: str = "se3", max_diff_s: float = 0.01,
-             segment_lengths_m: Sequence[float] = (100.0,), rel_delta_tol: float = 0.1) -> dict:
+def evaluate(
+    gt_path_or_traj,
+    est_path_or_traj,
+    align: str = "se3",
+    max_diff_s: float = 0.01,
+    segment_lengths_m: Sequence[float] = (100.0,),
+    rel_delta_tol: float = 0.1,
+) -> dict:
     """ATE, RPE per segment length and end-to-end errors; see the module docstring."""
     gt_raw = _as_trajectory(gt_path_or_traj, "ground truth")
     est_raw = _as_trajectory(est_path_or_traj, "estimate")
@@ -133,10 +151,19 @@ def evaluate(gt_path_or_traj, est_path_or_traj, align: str = "se3", max_diff_s: 
     p_gt_raw = gt_raw.positions_xyz
     gap_est = float(np.linalg.norm(p_est_raw[-1] - p_est_raw[0]))
     gap_gt = float(np.linalg.norm(p_gt_raw[-1] - p_gt_raw[0]))
-    note = {} if used[0] == align else {"align_requested": align, "align_note": (
-        f"{align} alignment is undetermined for a path along a straight line (or at rest): first poses aligned")}
+    note = (
+        {}
+        if used[0] == align
+        else {
+            "align_requested": align,
+            "align_note": (
+                f"{align} alignment is undetermined for a path along a straight line (or at rest): first poses aligned"
+            ),
+        }
+    )
     return {
-        "align": used[0], **note,
+        "align": used[0],
+        **note,
         "matched_poses": int(gt.num_poses),
         "gt_poses": int(gt_raw.num_poses),
         "est_poses": int(est_raw.num_poses),
@@ -186,8 +213,9 @@ def format_metrics(m: dict) -> str:
     return "\n".join(f"{name:<{width}}  {value}" for name, value in rows)
 
 
-def plot_errors(path: str | os.PathLike, gt_path_or_traj, est_path_or_traj, metrics_: dict,
-                title_suffix: str = "") -> Path:
+def plot_errors(
+    path: str | os.PathLike, gt_path_or_traj, est_path_or_traj, metrics_: dict, title_suffix: str = ""
+) -> Path:
     """GT and aligned estimate from above, the estimate coloured by its ATE (m)."""
     import matplotlib
 
@@ -199,8 +227,14 @@ def plot_errors(path: str | os.PathLike, gt_path_or_traj, est_path_or_traj, metr
     ape.process_data((gt, est))
     fig, ax = plt.subplots(figsize=(8, 7), dpi=110)
     ax.plot(gt.positions_xyz[:, 0], gt.positions_xyz[:, 1], "k--", lw=1.0, label="ground truth")
-    sc = ax.scatter(est.positions_xyz[:, 0], est.positions_xyz[:, 1], c=ape.error, s=6,
-                    cmap="viridis", label=f"estimate ({metrics_.get('align', 'se3')} aligned)")
+    sc = ax.scatter(
+        est.positions_xyz[:, 0],
+        est.positions_xyz[:, 1],
+        c=ape.error,
+        s=6,
+        cmap="viridis",
+        label=f"estimate ({metrics_.get('align', 'se3')} aligned)",
+    )
     fig.colorbar(sc, ax=ax, label="translation error (m)")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")

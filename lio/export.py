@@ -7,6 +7,7 @@ Every file is written to a temporary name and moved into place, so an interrupte
 leaves a half-written file under a result name; lio.outputs stages a run's files and moves
 them into --out as one set.
 """
+
 from __future__ import annotations
 
 import json
@@ -14,13 +15,14 @@ import math
 import os
 import shutil
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
-from evo.core import transformations as tf
 from pypcd4 import Encoding, PointCloud
 
+from lio import geometry
 from lio.trajfile import read_tum  # noqa: F401 - the reader of the files written here
 
 REPORT_FILE = "report.json"
@@ -44,10 +46,25 @@ PLOT_FILES = ("trajectory.png", "map.png", "elevation.png", "timing.png", "loops
 # Every name a run may write into --out; lio.outputs refuses a folder holding any of them
 # without --overwrite, and with it replaces exactly these.
 RESULT_FILES: tuple[str, ...] = (
-    REPORT_FILE, TIMING_FILE, CONFIG_FILE, RUN_LOG_FILE, GLOBAL_MAP_FILE, CORNER_MAP_FILE, SURF_MAP_FILE,
-    TRAJECTORY_PCD_FILE, TRANSFORMATIONS_PCD_FILE, TUM_FILE, KEYFRAMES_TUM_FILE,
-    ODOMETRY_TUM_FILE, KITTI_FILE, G2O_FILE, LOOPS_SUMMARY_FILE, SCANS_DIR, *PLOT_FILES,
+    REPORT_FILE,
+    TIMING_FILE,
+    CONFIG_FILE,
+    RUN_LOG_FILE,
+    GLOBAL_MAP_FILE,
+    CORNER_MAP_FILE,
+    SURF_MAP_FILE,
+    TRAJECTORY_PCD_FILE,
+    TRANSFORMATIONS_PCD_FILE,
+    TUM_FILE,
+    KEYFRAMES_TUM_FILE,
+    ODOMETRY_TUM_FILE,
+    KITTI_FILE,
+    G2O_FILE,
+    LOOPS_SUMMARY_FILE,
+    SCANS_DIR,
+    *PLOT_FILES,
 )
+
 
 # ---------------------------------------------------------------------------------------------
 # Atomic writes
@@ -71,8 +88,9 @@ def _write_text_atomic(path: Path, text: str) -> None:
         tmp.unlink(missing_ok=True)
 
 
-def _save_pcd(path: str | os.PathLike, columns: Sequence[np.ndarray], fields: Sequence[str],
-              types: Sequence[type]) -> Path:
+def _save_pcd(
+    path: str | os.PathLike, columns: Sequence[np.ndarray], fields: Sequence[str], types: Sequence[type]
+) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     columns = [np.ascontiguousarray(c, dtype=t).reshape(-1) for c, t in zip(columns, types)]
@@ -98,12 +116,12 @@ def write_pcd_xyzi(path: str | os.PathLike, xyz: np.ndarray, intensity: np.ndarr
     if intensity.shape[0] != xyz.shape[0]:
         raise ValueError(f"{len(intensity)} intensities for {len(xyz)} points")
     f4 = np.float32
-    return _save_pcd(path, [xyz[:, 0], xyz[:, 1], xyz[:, 2], intensity],
-                     ("x", "y", "z", "intensity"), (f4, f4, f4, f4))
+    return _save_pcd(path, [xyz[:, 0], xyz[:, 1], xyz[:, 2], intensity], ("x", "y", "z", "intensity"), (f4, f4, f4, f4))
 
 
-def write_transformations_pcd(path: str | os.PathLike, xyz: np.ndarray, index: np.ndarray,
-                              rpy: np.ndarray, time_s: np.ndarray) -> Path:
+def write_transformations_pcd(
+    path: str | os.PathLike, xyz: np.ndarray, index: np.ndarray, rpy: np.ndarray, time_s: np.ndarray
+) -> Path:
     """LIO-SAM's PointXYZIRPYT: x y z intensity(=keyframe index) roll pitch yaw float32, time float64.
 
     ``rpy`` is in radians with R = Rz(yaw) Ry(pitch) Rx(roll), as PCL's getEulerAngles;
@@ -126,23 +144,13 @@ def write_trajectory_pcd(path: str | os.PathLike, positions: np.ndarray) -> Path
     return write_pcd_xyzi(path, positions, np.arange(len(positions), dtype=np.float32))
 
 
-def rpy_from_rotations(R: np.ndarray) -> np.ndarray:
-    """(N,3,3) rotations -> (N,3) roll, pitch, yaw in radians for R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
-    roll = np.arctan2(R[:, 2, 1], R[:, 2, 2])
-    pitch = np.arctan2(-R[:, 2, 0], np.hypot(R[:, 2, 1], R[:, 2, 2]))
-    yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0])
-    return np.stack([roll, pitch, yaw], axis=1)
-
-
-def _to_map(T_map_lidar: np.ndarray, xyz_lidar: np.ndarray) -> np.ndarray:
-    xyz_lidar = np.asarray(xyz_lidar, dtype=np.float64).reshape(-1, 3)
-    return xyz_lidar @ T_map_lidar[:3, :3].T + T_map_lidar[:3, 3]
-
-
-def write_map_files(out_dir: str | os.PathLike, keyframe_poses: np.ndarray, stamps_s: np.ndarray,
-                    corner_map: tuple[np.ndarray, np.ndarray], surf_map: tuple[np.ndarray, np.ndarray]
-                    ) -> dict[str, Path]:
+def write_map_files(
+    out_dir: str | os.PathLike,
+    keyframe_poses: np.ndarray,
+    stamps_s: np.ndarray,
+    corner_map: tuple[np.ndarray, np.ndarray],
+    surf_map: tuple[np.ndarray, np.ndarray],
+) -> dict[str, Path]:
     """LIO-SAM's save_map: the corner and surface maps (map frame, as the run built them:
     ``RunResult.corner_map``/``surf_map``), their union as GlobalMap, and the keyframe poses
     (``keyframe_poses`` (N,4,4) T_map_lidar, ``stamps_s`` their ROS times). Returns {name: path}.
@@ -154,40 +162,44 @@ def write_map_files(out_dir: str | os.PathLike, keyframe_poses: np.ndarray, stam
     paths = {
         CORNER_MAP_FILE: write_pcd_xyzi(out_dir / CORNER_MAP_FILE, corner_xyz, corner_i),
         SURF_MAP_FILE: write_pcd_xyzi(out_dir / SURF_MAP_FILE, surf_xyz, surf_i),
-        GLOBAL_MAP_FILE: write_pcd_xyzi(out_dir / GLOBAL_MAP_FILE,
-                                        np.concatenate([np.asarray(corner_xyz).reshape(-1, 3),
-                                                        np.asarray(surf_xyz).reshape(-1, 3)]),
-                                        np.concatenate([np.ravel(corner_i), np.ravel(surf_i)])),
+        GLOBAL_MAP_FILE: write_pcd_xyzi(
+            out_dir / GLOBAL_MAP_FILE,
+            np.concatenate([np.asarray(corner_xyz).reshape(-1, 3), np.asarray(surf_xyz).reshape(-1, 3)]),
+            np.concatenate([np.ravel(corner_i), np.ravel(surf_i)]),
+        ),
         TRAJECTORY_PCD_FILE: write_trajectory_pcd(out_dir / TRAJECTORY_PCD_FILE, poses[:, :3, 3]),
         TRANSFORMATIONS_PCD_FILE: write_transformations_pcd(
-            out_dir / TRANSFORMATIONS_PCD_FILE, poses[:, :3, 3],
-            np.arange(len(poses), dtype=np.float32), rpy_from_rotations(poses[:, :3, :3]),
-            np.asarray(stamps_s, dtype=np.float64)),
+            out_dir / TRANSFORMATIONS_PCD_FILE,
+            poses[:, :3, 3],
+            np.arange(len(poses), dtype=np.float32),
+            geometry.rpy_from_rotations(poses[:, :3, :3]),
+            np.asarray(stamps_s, dtype=np.float64),
+        ),
     }
     return paths
 
 
-def write_scans(scans_dir: str | os.PathLike, keyframe_poses: np.ndarray,
-                scan_clouds: Sequence[np.ndarray], intensities: Sequence[np.ndarray]) -> list[Path]:
+def write_scans(
+    scans_dir: str | os.PathLike,
+    keyframe_poses: np.ndarray,
+    scan_clouds: Sequence[np.ndarray],
+    intensities: Sequence[np.ndarray],
+) -> list[Path]:
     """SC-LIO-SAM's Scans/: each keyframe's deskewed scan in the map frame, 000000.pcd, ..."""
     scans_dir = Path(scans_dir)
     scans_dir.mkdir(parents=True, exist_ok=True)
     poses = np.asarray(keyframe_poses, dtype=np.float64).reshape(-1, 4, 4)
     if len(scan_clouds) != len(poses) or len(intensities) != len(poses):
         raise ValueError(f"{len(poses)} poses but {len(scan_clouds)} scans")
-    return [write_pcd_xyzi(scans_dir / f"{k:06d}.pcd", _to_map(T, xyz), inten)
-            for k, (T, xyz, inten) in enumerate(zip(poses, scan_clouds, intensities))]
+    return [
+        write_pcd_xyzi(scans_dir / f"{k:06d}.pcd", geometry.transform(T, xyz), inten)
+        for k, (T, xyz, inten) in enumerate(zip(poses, scan_clouds, intensities))
+    ]
 
 
 # ---------------------------------------------------------------------------------------------
 # Trajectories
 # ---------------------------------------------------------------------------------------------
-def _quat_xyzw(T: np.ndarray) -> np.ndarray:
-    w, x, y, z = tf.quaternion_from_matrix(T)
-    q = np.array([x, y, z, w])
-    return q if w >= 0.0 else -q  # one sign per rotation keeps files diff-able
-
-
 def _stamp_text(stamp_ns: int) -> str:
     stamp_ns = int(stamp_ns)
     sign = "-" if stamp_ns < 0 else ""
@@ -205,9 +217,8 @@ def write_tum(path: str | os.PathLike, stamps_ns: np.ndarray, poses: np.ndarray)
     lines = []
     for stamp, T in zip(stamps, poses):
         x, y, z = T[:3, 3]
-        qx, qy, qz, qw = _quat_xyzw(T)
-        lines.append(f"{_stamp_text(stamp)} {x:.9f} {y:.9f} {z:.9f} "
-                     f"{qx:.9f} {qy:.9f} {qz:.9f} {qw:.9f}\n")
+        qx, qy, qz, qw = geometry.quat_from_matrix(T[:3, :3])
+        lines.append(f"{_stamp_text(stamp)} {x:.9f} {y:.9f} {z:.9f} {qx:.9f} {qy:.9f} {qz:.9f} {qw:.9f}\n")
     _write_text_atomic(path, "".join(lines))
     return path
 
@@ -225,8 +236,7 @@ def write_kitti(path: str | os.PathLike, poses: np.ndarray) -> Path:
 # a small rotation is half its rotation vector. Our information matrices are in GTSAM's Pose3
 # tangent order (rotation vector first, then translation). Mapping x_gtsam = (theta, t) to
 # y_g2o = (t, theta / 2) is y = M x, so Omega_g2o = M^-T Omega_gtsam M^-1.
-_M_INV_GTSAM_FROM_G2O = np.block([[np.zeros((3, 3)), 2.0 * np.eye(3)],
-                                  [np.eye(3), np.zeros((3, 3))]])
+_M_INV_GTSAM_FROM_G2O = np.block([[np.zeros((3, 3)), 2.0 * np.eye(3)], [np.eye(3), np.zeros((3, 3))]])
 _UPPER = np.triu_indices(6)
 
 
@@ -236,8 +246,9 @@ def information_to_g2o(information_gtsam: np.ndarray) -> np.ndarray:
     return M_inv.T @ np.asarray(information_gtsam, dtype=np.float64) @ M_inv
 
 
-def write_g2o(path: str | os.PathLike, poses: np.ndarray,
-              edges: Sequence[tuple[int, int, np.ndarray, np.ndarray]]) -> Path:
+def write_g2o(
+    path: str | os.PathLike, poses: np.ndarray, edges: Sequence[tuple[int, int, np.ndarray, np.ndarray]]
+) -> Path:
     """Pose graph in g2o's text format (VERTEX_SE3:QUAT, EDGE_SE3:QUAT).
 
     ``edges`` are (i, j, T_i_j, information) with T_i_j = T_map_i^-1 T_map_j and the 6x6
@@ -247,7 +258,7 @@ def write_g2o(path: str | os.PathLike, poses: np.ndarray,
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
 
     def se3_text(T: np.ndarray) -> str:
-        return " ".join(f"{v:.9f}" for v in (*T[:3, 3], *_quat_xyzw(T)))
+        return " ".join(f"{v:.9f}" for v in (*T[:3, 3], *geometry.quat_from_matrix(T[:3, :3])))
 
     lines = [f"VERTEX_SE3:QUAT {k} {se3_text(T)}\n" for k, T in enumerate(poses)]
     for i, j, T_i_j, information in edges:

@@ -4,6 +4,7 @@ Keys are ``X(i)`` for keyframe ``i``. Factors are collected between updates and 
 iSAM2 together with the new keyframe's initial estimate. After a loop or GPS factor iSAM2
 runs extra updates (LIO-SAM does five), and the caller refreshes every keyframe pose.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -12,15 +13,13 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X
 
+from lio import geometry
+
 # LIO-SAM: relinearizeThreshold 0.1, relinearizeSkip 1.
 ISAM2_RELINEARIZE_THRESHOLD = 0.1
 ISAM2_RELINEARIZE_SKIP = 1
 # LIO-SAM runs iSAM2 update five times after a loop closure.
 EXTRA_UPDATES_AFTER_CORRECTION = 5
-
-
-def to_pose3(T: np.ndarray) -> gtsam.Pose3:
-    return gtsam.Pose3(np.asarray(T, dtype=float))
 
 
 @dataclass
@@ -59,11 +58,18 @@ class PoseGraph:
     def add_keyframe(self, i: int, T_map_lidar: np.ndarray) -> None:
         """Initial estimate for a new keyframe; its factors are added separately."""
         assert i == self.num_keys, "keyframes are added in order"
-        self._values.insert(X(i), to_pose3(T_map_lidar))
+        self._values.insert(X(i), geometry.to_pose3(T_map_lidar))
         self.num_keys += 1
 
-    def add_factor(self, factor: gtsam.NonlinearFactor, kind: str = "odometry", i: int = -1, j: int = -1,
-                   T_i_j: np.ndarray | None = None, information: np.ndarray | None = None) -> None:
+    def add_factor(
+        self,
+        factor: gtsam.NonlinearFactor,
+        kind: str = "odometry",
+        i: int = -1,
+        j: int = -1,
+        T_i_j: np.ndarray | None = None,
+        information: np.ndarray | None = None,
+    ) -> None:
         self._pending.add(factor)
         if kind in ("loop", "gps"):
             self.corrected = True
@@ -82,13 +88,17 @@ class PoseGraph:
         self.corrected = False
         return corrected
 
+    def export_edges(self) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
+        """(i, j, T_i_j, information) of every relative-pose edge, for pose_graph.g2o."""
+        return [(e.i, e.j, e.T_i_j, e.information) for e in self.edges if e.T_i_j is not None]
+
     def pose(self, i: int) -> np.ndarray:
-        return self._estimate.atPose3(X(i)).matrix()
+        return geometry.from_pose3(self._estimate.atPose3(X(i)))
 
     def poses(self) -> np.ndarray:
         if self.num_keys == 0:
             return np.zeros((0, 4, 4))
-        return np.stack([self._estimate.atPose3(X(i)).matrix() for i in range(self.num_keys)])
+        return np.stack([geometry.from_pose3(self._estimate.atPose3(X(i))) for i in range(self.num_keys)])
 
     def position_covariance(self, i: int) -> np.ndarray:
         """Marginal covariance of keyframe i's position in its own frame (Pose3 tangent order: rot, trans)."""

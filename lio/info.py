@@ -3,6 +3,7 @@
 Reads a bounded amount: topic counts from the bag's metadata, then a short sample from the
 start (SAMPLE_S of messages, one PointCloud2 decoded) and at most GPS_SAMPLE GPS messages.
 """
+
 from __future__ import annotations
 
 from collections import Counter
@@ -12,12 +13,12 @@ import numpy as np
 
 from lio.bag import GPS_TYPES, IMU, NAVSATFIX, POINTCLOUD2, match_topic, open_source
 from lio.config import Sensor, Topics
+from lio.factors.imu_init import acc_units
 from lio.pointcloud import RING_NAMES, TIME_NAMES, describe_fields
 
 SAMPLE_S = 2.0  # bag seconds sampled for rates and the IMU check
 IMU_WINDOW_S = 1.0  # accelerometer norm over the first second of IMU data
 GPS_SAMPLE = 500
-_G = 9.80665
 
 
 def _dominant_axis(v) -> str:
@@ -31,14 +32,6 @@ def _choose(src, wanted: str | None, types) -> str | None:
         if name is not None and src.topics[name][0] in types:
             return name
     return next((t for t, (typ, _) in sorted(src.topics.items()) if typ in types), None)
-
-
-def _acc_unit(norm: float) -> str:
-    if abs(norm - _G) < 1.5:
-        return "m/s^2"
-    if abs(norm - 1.0) < 0.15:
-        return "g"
-    return "unknown"
 
 
 def bag_info(path: str | Path, topics: Topics | None = None, sensor: Sensor | None = None) -> dict:
@@ -55,8 +48,11 @@ def bag_info(path: str | Path, topics: Topics | None = None, sensor: Sensor | No
         undecodable = 0
         for topic, msgtype, t_ns, data in src.raw(list(src.topics), src.start_ns, stop_ns):
             times[topic].append(t_ns)
-            if topic not in (pc, imu) or (topic == pc and layout is not None) or \
-                    (topic == imu and acc_norms and t_ns - times[imu][0] >= IMU_WINDOW_S * 1e9):
+            if (
+                topic not in (pc, imu)
+                or (topic == pc and layout is not None)
+                or (topic == imu and acc_norms and t_ns - times[imu][0] >= IMU_WINDOW_S * 1e9)
+            ):
                 continue
             try:
                 msg = src.deserialize(data, msgtype)
@@ -82,16 +78,36 @@ def bag_info(path: str | Path, topics: Topics | None = None, sensor: Sensor | No
         for name, (typ, count) in sorted(src.topics.items()):
             t = np.asarray(times[name], dtype=np.float64) * 1e-9
             rate = (len(t) - 1) / (t[-1] - t[0]) if len(t) >= 2 and t[-1] > t[0] else None
-            rows.append({"name": name, "type": typ, "count": count, "rate_hz": rate,
-                         "span_s": (count - 1) / rate if rate else None})
-        info = {"path": str(path), "storage": src.storage, "start_s": src.start_ns * 1e-9,
-                "duration_s": max(src.end_ns - src.start_ns, 0) * 1e-9, "topics": rows,
-                "pointcloud": layout, "imu": None, "gps": None, "notes": list(src.notes)}
+            rows.append(
+                {
+                    "name": name,
+                    "type": typ,
+                    "count": count,
+                    "rate_hz": rate,
+                    "span_s": (count - 1) / rate if rate else None,
+                }
+            )
+        info = {
+            "path": str(path),
+            "storage": src.storage,
+            "start_s": src.start_ns * 1e-9,
+            "duration_s": max(src.end_ns - src.start_ns, 0) * 1e-9,
+            "topics": rows,
+            "pointcloud": layout,
+            "imu": None,
+            "gps": None,
+            "notes": list(src.notes),
+        }
         if imu is not None and acc_norms:
             norm = float(np.mean(acc_norms))
-            info["imu"] = {"topic": imu, "rate_hz": next(r["rate_hz"] for r in rows if r["name"] == imu),
-                           "orientation": bool(np.mean(has_quat) > 0.5), "acc_norm": norm, "acc_unit": _acc_unit(norm),
-                           "acc_mean_imu": np.mean(acc_vectors, axis=0).tolist()}
+            info["imu"] = {
+                "topic": imu,
+                "rate_hz": next(r["rate_hz"] for r in rows if r["name"] == imu),
+                "orientation": bool(np.mean(has_quat) > 0.5),
+                "acc_norm": norm,
+                "acc_unit": acc_units(norm),
+                "acc_mean_imu": np.mean(acc_vectors, axis=0).tolist(),
+            }
         if gps is not None:
             info["gps"] = _gps_summary(src, gps)
     finally:
@@ -104,8 +120,15 @@ def _layout(msg, topic: str) -> dict:
     names = [f.name for f in msg.fields]
     ring = next((n for n in RING_NAMES if n in names), None)
     time = next((n for n in TIME_NAMES if n in names), None)
-    return {"topic": topic, "fields": describe_fields(msg), "ring_field": ring, "time_field": time,
-            "points": int(msg.width) * int(msg.height), "height": int(msg.height), "point_step": int(msg.point_step)}
+    return {
+        "topic": topic,
+        "fields": describe_fields(msg),
+        "ring_field": ring,
+        "time_field": time,
+        "points": int(msg.width) * int(msg.height),
+        "height": int(msg.height),
+        "point_step": int(msg.point_step),
+    }
 
 
 def _gps_summary(src, topic: str) -> dict:
@@ -129,8 +152,14 @@ def _gps_summary(src, topic: str) -> dict:
         if n >= GPS_SAMPLE:
             break
     cov = np.asarray(cov_diag) if cov_diag else np.zeros((0, 3))
-    return {"topic": topic, "type": msgtype, "sampled": n, "status_counts": dict(sorted(status.items())),
-            "cov_min": float(cov.min()) if cov.size else None, "cov_max": float(cov.max()) if cov.size else None}
+    return {
+        "topic": topic,
+        "type": msgtype,
+        "sampled": n,
+        "status_counts": dict(sorted(status.items())),
+        "cov_min": float(cov.min()) if cov.size else None,
+        "cov_max": float(cov.max()) if cov.size else None,
+    }
 
 
 def _advice(info: dict, sensor: Sensor) -> list[str]:
@@ -152,19 +181,24 @@ def _advice(info: dict, sensor: Sensor) -> list[str]:
         if imu["acc_unit"] == "g":
             advice.append("accelerometer norm ≈ 1: IMU reports g, not m/s²")
         elif imu["acc_unit"] == "unknown":
-            advice.append(f"accelerometer norm {imu['acc_norm']:.2f} is neither ≈ 9.8 nor ≈ 1: "
-                          "check the IMU units, or the bag starts while moving")
+            advice.append(
+                f"accelerometer norm {imu['acc_norm']:.2f} is neither ≈ 9.8 nor ≈ 1: "
+                "check the IMU units, or the bag starts while moving"
+            )
     gps = info["gps"]
     if gps is None:
         advice.append("no GPS topic (NavSatFix or Odometry): GPS factors off")
     elif gps["cov_min"] is not None and gps["cov_min"] > 2.0:
-        advice.append(f"GPS variance ≥ {gps['cov_min']:.2f} m²: above LIO-SAM's default gpsCovThreshold (2.0), "
-                      "fixes would be ignored")
+        advice.append(
+            f"GPS variance ≥ {gps['cov_min']:.2f} m²: above LIO-SAM's default gpsCovThreshold (2.0), "
+            "fixes would be ignored"
+        )
     return advice
 
 
 def format_info(info: dict) -> str:
     """Human-readable report of bag_info."""
+
     def num(v, fmt):
         return "?" if v is None else format(v, fmt)
 
@@ -172,28 +206,38 @@ def format_info(info: dict) -> str:
     lines += [f"note: {n}" for n in info["notes"]]
     lines.append("topics:")
     for r in info["topics"]:
-        lines.append(f"  {r['name']}  {r['type']}  {r['count']} msgs  {num(r['rate_hz'], '.1f')} Hz  "
-                     f"span ≈ {num(r['span_s'], '.1f')} s")
+        lines.append(
+            f"  {r['name']}  {r['type']}  {r['count']} msgs  {num(r['rate_hz'], '.1f')} Hz  "
+            f"span ≈ {num(r['span_s'], '.1f')} s"
+        )
     pc = info["pointcloud"]
     if pc is not None:
-        lines.append(f"point layout ({pc['topic']}, {pc['points']} points, height {pc['height']}, "
-                     f"point_step {pc['point_step']}): {pc['fields']}")
+        lines.append(
+            f"point layout ({pc['topic']}, {pc['points']} points, height {pc['height']}, "
+            f"point_step {pc['point_step']}): {pc['fields']}"
+        )
         lines.append(f"  ring: {pc['ring_field'] or 'absent'}; time: {pc['time_field'] or 'absent'}")
     imu = info["imu"]
     if imu is not None:
-        lines.append(f"imu ({imu['topic']}): {num(imu['rate_hz'], '.1f')} Hz, "
-                     f"{'9-axis (orientation)' if imu['orientation'] else '6-axis (no orientation)'}, "
-                     f"|acc| over the first {IMU_WINDOW_S:.0f} s = {imu['acc_norm']:.3f} ({imu['acc_unit']})")
+        lines.append(
+            f"imu ({imu['topic']}): {num(imu['rate_hz'], '.1f')} Hz, "
+            f"{'9-axis (orientation)' if imu['orientation'] else '6-axis (no orientation)'}, "
+            f"|acc| over the first {IMU_WINDOW_S:.0f} s = {imu['acc_norm']:.3f} ({imu['acc_unit']})"
+        )
         if imu.get("acc_mean_imu") is not None:
             # Where gravity shows up tells how the IMU is mounted (LIO-SAM wants +z up after extrinsicRot).
             ax, ay, az = imu["acc_mean_imu"]
-            lines.append(f"  mean acc in the IMU frame: ({ax:.2f}, {ay:.2f}, {az:.2f}), "
-                         f"gravity reaction along {_dominant_axis(imu['acc_mean_imu'])} of the IMU")
+            lines.append(
+                f"  mean acc in the IMU frame: ({ax:.2f}, {ay:.2f}, {az:.2f}), "
+                f"gravity reaction along {_dominant_axis(imu['acc_mean_imu'])} of the IMU"
+            )
     gps = info["gps"]
     if gps is not None:
         status = ", ".join(f"{k}: {v}" for k, v in gps["status_counts"].items()) or "n/a (Odometry)"
-        lines.append(f"gps ({gps['topic']}, {gps['type']}): {gps['sampled']} sampled, status counts {status}, "
-                     f"variance {num(gps['cov_min'], '.3g')}..{num(gps['cov_max'], '.3g')} m²")
+        lines.append(
+            f"gps ({gps['topic']}, {gps['type']}): {gps['sampled']} sampled, status counts {status}, "
+            f"variance {num(gps['cov_min'], '.3g')}..{num(gps['cov_max'], '.3g')} m²"
+        )
     else:
         lines.append("gps: absent")
     lines += [f"advice: {a}" for a in info["advice"]]

@@ -7,6 +7,7 @@ Their features, moved into the map frame, are cached per keyframe until its pose
 LocalMap itself (voxelised clouds and KD-trees) is rebuilt only when the selected keyframes or
 their poses change, i.e. about once per new keyframe rather than once per scan.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -14,9 +15,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from lio.features.voxel import voxel_downsample
+from lio import geometry
 from lio.config import Mapping
-from lio.registration import LocalMap, rpy_from_rotation
+from lio.features.voxel import cell_keys, voxel_downsample
+from lio.registration import LocalMap
 
 
 @dataclass
@@ -28,8 +30,6 @@ class Keyframe:
     corner_intensity: np.ndarray  # (n,) float32
     surf_lidar: np.ndarray  # (m, 3) float32, LiDAR frame, downsampled
     surf_intensity: np.ndarray  # (m,) float32
-    scan_xyz: np.ndarray | None = None  # full deskewed scan, LiDAR frame, for the Scans/ export
-    scan_intensity: np.ndarray | None = None
 
     @property
     def stamp_s(self) -> float:
@@ -46,13 +46,6 @@ MOVED_TRANSLATION_M = 0.02
 MOVED_ROTATION_RAD = 4e-4
 
 
-def _absolute_voxel_keys(xyz: np.ndarray, leaf_m: float) -> np.ndarray:
-    """One int64 per voxel of a grid anchored at the map origin: 21 bits per axis, so keys of
-    different calls compare (±2^20 voxels, ±200 km at a 0.2 m leaf)."""
-    ijk = np.floor(xyz * (1.0 / leaf_m)).astype(np.int64) + (1 << 20)
-    return (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
-
-
 @dataclass
 class _KeyedVoxels:
     """A voxelised cloud with its points ordered by voxel key, so new points can be merged in:
@@ -62,13 +55,13 @@ class _KeyedVoxels:
     keys: np.ndarray  # sorted
 
     @classmethod
-    def of(cls, xyz: np.ndarray, leaf_m: float) -> "_KeyedVoxels":
-        keys = _absolute_voxel_keys(xyz, leaf_m)
+    def of(cls, xyz: np.ndarray, leaf_m: float) -> _KeyedVoxels:
+        keys = cell_keys(xyz, leaf_m)
         order = np.argsort(keys, kind="stable")
         return cls(xyz[order], keys[order])
 
-    def merged(self, new_xyz: np.ndarray, leaf_m: float) -> "_KeyedVoxels":
-        keys = _absolute_voxel_keys(new_xyz, leaf_m)
+    def merged(self, new_xyz: np.ndarray, leaf_m: float) -> _KeyedVoxels:
+        keys = cell_keys(new_xyz, leaf_m)
         pos = np.searchsorted(self.keys, keys)
         known = (pos < len(self.keys)) & (self.keys[np.minimum(pos, len(self.keys) - 1)] == keys)
         if known.all():
@@ -77,10 +70,6 @@ class _KeyedVoxels:
         all_keys = np.concatenate([self.keys, keys])
         order = np.argsort(all_keys, kind="stable")
         return _KeyedVoxels(np.concatenate([self.xyz, xyz])[order], all_keys[order])
-
-
-def _to_map(T_map_lidar: np.ndarray, xyz_lidar: np.ndarray) -> np.ndarray:
-    return np.asarray(xyz_lidar, dtype=np.float64) @ T_map_lidar[:3, :3].T + T_map_lidar[:3, 3]
 
 
 def assemble_map(poses: np.ndarray, clouds_lidar, intensities, leaf_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -92,7 +81,7 @@ def assemble_map(poses: np.ndarray, clouds_lidar, intensities, leaf_m: float = 0
         raise ValueError(f"{len(poses)} poses but {len(clouds_lidar)} clouds and {len(intensities)} intensity arrays")
     if len(poses) == 0:
         return np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
-    xyz = np.concatenate([_to_map(T, c) for T, c in zip(poses, clouds_lidar)])
+    xyz = np.concatenate([geometry.transform(T, c) for T, c in zip(poses, clouds_lidar)])
     inten = np.concatenate([np.asarray(i, dtype=np.float32).reshape(-1) for i in intensities])
     if leaf_m > 0 and len(xyz):
         xyz, inten = voxel_downsample(xyz, inten, leaf_m)
@@ -136,12 +125,18 @@ class KeyframeStore:
         return self._poses[:, :3, 3].copy()
 
     @property
+    def stamps_ns(self) -> np.ndarray:
+        return np.array([kf.stamp_ns for kf in self._keyframes], dtype=np.int64)
+
+    @property
     def stamps_s(self) -> np.ndarray:
         return self._stamps_s.copy()
 
     def add(self, kf: Keyframe) -> None:
         if kf.index != len(self._keyframes):
-            raise ValueError(f"keyframe index {kf.index} given, expected {len(self._keyframes)} (indices are consecutive)")
+            raise ValueError(
+                f"keyframe index {kf.index} given, expected {len(self._keyframes)} (indices are consecutive)"
+            )
         T = np.asarray(kf.T_map_lidar, dtype=np.float64)
         kf.T_map_lidar = T
         self._keyframes.append(kf)
@@ -171,10 +166,11 @@ class KeyframeStore:
         the last keyframe reaches keyframe_angle_rad or its length reaches keyframe_dist_m."""
         if T_last_kf is None:
             return True
-        T_rel = np.linalg.inv(T_last_kf) @ T_current
-        rpy = np.abs(rpy_from_rotation(T_rel[:3, :3]))
-        return bool(np.any(rpy >= self._cfg.keyframe_angle_rad)
-                    or np.linalg.norm(T_rel[:3, 3]) >= self._cfg.keyframe_dist_m)
+        T_rel = geometry.inv(T_last_kf) @ T_current
+        rpy = np.abs(geometry.rpy_from_rotation(T_rel[:3, :3]))
+        return bool(
+            np.any(rpy >= self._cfg.keyframe_angle_rad) or np.linalg.norm(T_rel[:3, 3]) >= self._cfg.keyframe_dist_m
+        )
 
     # --- local map ------------------------------------------------------------------------
     def select_local_keyframes(self, stamp_s: float) -> np.ndarray:
@@ -213,11 +209,19 @@ class KeyframeStore:
 
         built = self._built_revs
         new = [int(i) for i in selected if int(i) not in built]
-        kept_moved = any(built[int(i)] != self._pose_rev[int(i)] and self._moved_since_built(int(i))
-                         for i in selected if int(i) in built)
+        kept_moved = any(
+            built[int(i)] != self._pose_rev[int(i)] and self._moved_since_built(int(i))
+            for i in selected
+            if int(i) in built
+        )
         stale = len(set(built) - set(int(i) for i in selected))
-        if (self._local_map is not None and not kept_moved and 0 < len(new) < KEYFRAMES_PER_INCREMENT
-                and stale <= MAX_STALE_KEYFRAMES and len(self._keyframes) > KEYFRAMES_PER_INCREMENT * 5):
+        if (
+            self._local_map is not None
+            and not kept_moved
+            and 0 < len(new) < KEYFRAMES_PER_INCREMENT
+            and stale <= MAX_STALE_KEYFRAMES
+            and len(self._keyframes) > KEYFRAMES_PER_INCREMENT * 5
+        ):
             # One new keyframe overlaps the map almost entirely (it is 1 m or 0.2 rad from the
             # last): wait for the next before paying for voxels and KD-trees again.
             return self._local_map
@@ -259,9 +263,8 @@ class KeyframeStore:
         T0 = self._built_poses.get(i)
         if T0 is None:
             return True
-        dT = np.linalg.inv(T0) @ self._poses[i]
-        angle = np.arccos(np.clip((np.trace(dT[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))
-        return bool(np.linalg.norm(dT[:3, 3]) > MOVED_TRANSLATION_M or angle > MOVED_ROTATION_RAD)
+        moved_m, moved_rad = geometry.pose_change(T0, self._poses[i])
+        return bool(moved_m > MOVED_TRANSLATION_M or moved_rad > MOVED_ROTATION_RAD)
 
     def _map_frame_clouds(self, indices: list[int]) -> tuple[list[np.ndarray], list[np.ndarray]]:
         corners, surfs = [], []
@@ -269,7 +272,7 @@ class KeyframeStore:
             cached = self._map_frame_features.get(i)
             if cached is None:
                 kf, T = self._keyframes[i], self._poses[i]
-                cached = (_to_map(T, kf.corner_lidar), _to_map(T, kf.surf_lidar))
+                cached = (geometry.transform(T, kf.corner_lidar), geometry.transform(T, kf.surf_lidar))
                 self._map_frame_features[i] = cached
             corners.append(cached[0])
             surfs.append(cached[1])

@@ -6,6 +6,7 @@ are within ``TRUE_LOOP_DISTANCE_M`` and whose recovered relative pose is within 
 of the true one. Precision = true accepted loops / accepted loops. Recall = queried keyframes
 that closed a true loop / queried keyframes that had a true revisit to close.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -36,8 +37,14 @@ def _gt_at(gt_stamps_ns: np.ndarray, gt_poses: np.ndarray, stamps_ns: np.ndarray
     return out
 
 
-def score_loops(report: dict, kf_stamps_ns: np.ndarray, gt_stamps_ns: np.ndarray, gt_poses: np.ndarray,
-                time_diff_s: float, true_distance_m: float = TRUE_LOOP_DISTANCE_M) -> dict:
+def score_loops(
+    report: dict,
+    kf_stamps_ns: np.ndarray,
+    gt_stamps_ns: np.ndarray,
+    gt_poses: np.ndarray,
+    time_diff_s: float,
+    true_distance_m: float = TRUE_LOOP_DISTANCE_M,
+) -> dict:
     gt_kf = _gt_at(gt_stamps_ns, gt_poses, kf_stamps_ns)
     pos = gt_kf[:, :3, 3]
     kf_t = kf_stamps_ns * 1e-9
@@ -52,7 +59,11 @@ def score_loops(report: dict, kf_stamps_ns: np.ndarray, gt_stamps_ns: np.ndarray
         T_rel = np.asarray(r.get("T_match_query", np.full((4, 4), np.nan)))
         dT = np.linalg.inv(T_rel_gt) @ T_rel
         terr = float(np.linalg.norm(dT[:3, 3]))
-        rerr = float(np.degrees(np.linalg.norm(Rotation.from_matrix(dT[:3, :3]).as_rotvec()))) if np.isfinite(dT).all() else np.inf
+        rerr = (
+            float(np.degrees(np.linalg.norm(Rotation.from_matrix(dT[:3, :3]).as_rotvec())))
+            if np.isfinite(dT).all()
+            else np.inf
+        )
         r["gt_distance_m"], r["rel_trans_err_m"], r["rel_rot_err_deg"] = dist, terr, rerr
         r["true_loop"] = bool(dist < true_distance_m and terr <= MAX_LOOP_TRANS_ERR_M and rerr <= MAX_LOOP_ROT_ERR_DEG)
         if r["true_loop"]:
@@ -77,9 +88,18 @@ def score_loops(report: dict, kf_stamps_ns: np.ndarray, gt_stamps_ns: np.ndarray
 SUMMARY_NAMES = ("loops.png", "loops_summary.json")
 
 
-def compare_loop_methods(bag, cfg: Config, out: Path, *, gt_path=None, methods=("radius", "scancontext", "both"),
-                         overwrite: bool = False, quiet: bool = False,
-                         true_distance_m: float = TRUE_LOOP_DISTANCE_M, config_path=None) -> str:
+def compare_loop_methods(
+    bag,
+    cfg: Config,
+    out: Path,
+    *,
+    gt_path=None,
+    methods=("radius", "scancontext", "both"),
+    overwrite: bool = False,
+    quiet: bool = False,
+    true_distance_m: float = TRUE_LOOP_DISTANCE_M,
+    config_path=None,
+) -> str:
     from lio import export, outputs, plots, validate
     from lio.evaluation import evaluate
     from lio.export import write_report
@@ -98,8 +118,9 @@ def compare_loop_methods(bag, cfg: Config, out: Path, *, gt_path=None, methods=(
     outputs.check_folder(out, SUMMARY_NAMES, overwrite)
     for method in methods:
         outputs.check_folder(out / method, export.RESULT_FILES, overwrite)
-        validate.not_an_output({"--gt": gt_path, "--config": config_path, "the bag": bag}, out / method,
-                               export.RESULT_FILES)
+        validate.not_an_output(
+            {"--gt": gt_path, "--config": config_path, "the bag": bag}, out / method, export.RESULT_FILES
+        )
     validate.not_an_output({"--gt": gt_path, "--config": config_path}, out, SUMMARY_NAMES)
     rows, edges = [], []
     positions = None
@@ -108,16 +129,26 @@ def compare_loop_methods(bag, cfg: Config, out: Path, *, gt_path=None, methods=(
         c.loop.enable = method != "none"
         if method != "none":
             c.loop.method = method
-        res = Pipeline(c).run(bag, out / method, overwrite=overwrite, gt_path=gt_path, write_plots=False,
-                              config_path=f"config with loop.method={method}")
+        res = Pipeline(c).run(
+            bag,
+            out / method,
+            overwrite=overwrite,
+            gt_path=gt_path,
+            write_plots=False,
+            config_path=f"config with loop.method={method}",
+        )
         rep = res.report
         rec_times = res.timing.get("loop_verify_times_s", [])
         query_times = res.timing.get("loop_query_times_s", [])
-        row = {"method": method, "keyframes": rep["keyframes"], "queries": len(set(rep.get("loop_queries", []))),
-               "accepted": sum(1 for r in rep.get("loops", []) if r["accepted"]),
-               "candidates_verified": len(rep.get("loops", [])),
-               "query_ms": 1e3 * float(np.mean(query_times)) if query_times else float("nan"),
-               "verify_ms": 1e3 * float(np.mean(rec_times)) if rec_times else float("nan")}
+        row = {
+            "method": method,
+            "keyframes": rep["keyframes"],
+            "queries": len(set(rep.get("loop_queries", []))),
+            "accepted": sum(1 for r in rep.get("loops", []) if r["accepted"]),
+            "candidates_verified": len(rep.get("loops", [])),
+            "query_ms": 1e3 * float(np.mean(query_times)) if query_times else float("nan"),
+            "verify_ms": 1e3 * float(np.mean(rec_times)) if rec_times else float("nan"),
+        }
         if gt is not None:
             row.update(score_loops(rep, res.keyframe_stamps_ns, gt[0], gt[1], c.loop.time_diff_s, true_distance_m))
             ev = evaluate(gt_path, out / method / "poses.tum")
@@ -126,8 +157,11 @@ def compare_loop_methods(bag, cfg: Config, out: Path, *, gt_path=None, methods=(
         rows.append(row)
         if positions is None or len(res.keyframe_poses) > len(positions):
             positions = res.keyframe_poses[:, :3, 3]
-        edges.extend({"query": r["query"], "match": r["match"], "method": r["method"], "accepted": r["accepted"]}
-                     for r in rep.get("loops", []) if method != "both")
+        edges.extend(
+            {"query": r["query"], "match": r["match"], "method": r["method"], "accepted": r["accepted"]}
+            for r in rep.get("loops", [])
+            if method != "both"
+        )
     if positions is not None and len(positions):
         plots.plot_loops(out / "loops.png", positions, edges, title_suffix=f"{Path(str(bag)).name}")
     write_report(out / "loops_summary.json", {"bag": str(bag), "rows": rows})
@@ -135,9 +169,17 @@ def compare_loop_methods(bag, cfg: Config, out: Path, *, gt_path=None, methods=(
 
 
 def format_table(rows: list[dict]) -> str:
-    cols = [("method", "{}"), ("queries", "{}"), ("candidates_verified", "{}"), ("accepted", "{}"),
-            ("precision", "{:.2f}"), ("recall", "{:.2f}"), ("query_ms", "{:.1f}"), ("verify_ms", "{:.1f}"),
-            ("ate_rmse_m", "{:.3f}")]
+    cols = [
+        ("method", "{}"),
+        ("queries", "{}"),
+        ("candidates_verified", "{}"),
+        ("accepted", "{}"),
+        ("precision", "{:.2f}"),
+        ("recall", "{:.2f}"),
+        ("query_ms", "{:.1f}"),
+        ("verify_ms", "{:.1f}"),
+        ("ate_rmse_m", "{:.3f}"),
+    ]
     cols = [(k, f) for k, f in cols if any(k in r for r in rows)]
     header = " | ".join(k for k, _ in cols)
     lines = [header, "-" * len(header)]

@@ -10,6 +10,7 @@ never commits leaves ``--out`` as it was; a crash during the commit leaves both 
 Files of the user's in ``--out`` are never touched, and a symlink with a result name (say
 ``Scans``) is replaced as a link: nothing is written or deleted through it.
 """
+
 from __future__ import annotations
 
 import os
@@ -35,14 +36,18 @@ def check_folder(out_dir: Path, names: tuple[str, ...], overwrite: bool) -> None
     if not parent.is_dir():
         raise OutputError(f"output folder {out_dir} cannot be created: {parent} is a file; choose another --out")
     if not os.access(parent, os.W_OK | os.X_OK):
-        raise OutputError(f"output folder {out_dir} is not writable ({parent} is read-only); fix its permissions "
-                          "or choose another --out")
+        raise OutputError(
+            f"output folder {out_dir} is not writable ({parent} is read-only); fix its permissions "
+            "or choose another --out"
+        )
     if out_dir.is_dir():
         existing = [n for n in names if os.path.lexists(out_dir / n)]
         if existing and not overwrite:
             shown = ", ".join(existing[:4]) + (", ..." if len(existing) > 4 else "")
-            raise OutputError(f"output folder {out_dir} already holds results ({shown}); use --overwrite to "
-                              "replace them, or choose another --out")
+            raise OutputError(
+                f"output folder {out_dir} already holds results ({shown}); use --overwrite to "
+                "replace them, or choose another --out"
+            )
 
 
 class ResultStage:
@@ -62,8 +67,9 @@ class ResultStage:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             self.path = Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=self.out_dir))
         except OSError as exc:
-            raise OutputError(f"output folder {self.out_dir} cannot be used ({exc.strerror or exc}); "
-                              "choose another --out") from exc
+            raise OutputError(
+                f"output folder {self.out_dir} cannot be used ({exc.strerror or exc}); choose another --out"
+            ) from exc
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(self.path, 0o777 & ~umask)
@@ -82,8 +88,10 @@ class ResultStage:
         staged = self.written()
         earlier = [n for n in self.names if os.path.lexists(self.out_dir / n)]
         if earlier and not self.overwrite:  # appeared while we ran: another process
-            raise OutputError(f"output folder {self.out_dir} got results of another run meanwhile "
-                              f"({', '.join(earlier[:4])}); the new results are kept in {self.path}")
+            raise OutputError(
+                f"output folder {self.out_dir} got results of another run meanwhile "
+                f"({', '.join(earlier[:4])}); the new results are kept in {self.path}"
+            )
         replaced = None
         try:
             if earlier:
@@ -93,9 +101,10 @@ class ResultStage:
             for name in staged:
                 os.replace(self.path / name, self.out_dir / name)
         except OSError as exc:
-            raise OutputError(f"moving the results into {self.out_dir} failed ({exc.strerror or exc}); "
-                              f"new results are in {self.path}"
-                              + (f", the earlier ones in {replaced}" if replaced else "")) from exc
+            raise OutputError(
+                f"moving the results into {self.out_dir} failed ({exc.strerror or exc}); "
+                f"new results are in {self.path}" + (f", the earlier ones in {replaced}" if replaced else "")
+            ) from exc
         if replaced is not None:
             _remove_tree(replaced)
         _remove_tree(self.path)

@@ -4,11 +4,12 @@ Everything is drawn from above (x east/forward, y left) in the map frame, in met
 equal aspect so distances read true. Each title ends with ``title_suffix`` (which bag, which
 config) so a figure still says where it came from once it leaves the output folder.
 """
+
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import matplotlib
 
@@ -57,32 +58,47 @@ def _draw_loops(ax, xy: np.ndarray, edges: Sequence[tuple[int, int, str]], **sty
     j = np.array([e[1] for e in edges], dtype=int)
     methods = [str(e[2]) for e in edges]
     segments = np.stack([xy[i], xy[j]], axis=1)
-    ax.add_collection(LineCollection(segments, colors=[_loop_colour(m) for m in methods],
-                                     linewidths=style.get("linewidth", 1.6),
-                                     linestyles=style.get("linestyle", "solid"),
-                                     alpha=style.get("alpha", 0.9), zorder=3))
+    ax.add_collection(
+        LineCollection(
+            segments,
+            colors=[_loop_colour(m) for m in methods],
+            linewidths=style.get("linewidth", 1.6),
+            linestyles=style.get("linestyle", "solid"),
+            alpha=style.get("alpha", 0.9),
+            zorder=3,
+        )
+    )
     handles = []
     for method in sorted(set(methods)):
         count = methods.count(method)
-        handles.append(Line2D([], [], color=_loop_colour(method),
-                              linestyle=style.get("linestyle", "solid"),
-                              label=f"{style.get('label_prefix', 'loop')} {method} ({count})"))
+        handles.append(
+            Line2D(
+                [],
+                [],
+                color=_loop_colour(method),
+                linestyle=style.get("linestyle", "solid"),
+                label=f"{style.get('label_prefix', 'loop')} {method} ({count})",
+            )
+        )
     return handles
 
 
-def _trajectory_panel(ax, xy: np.ndarray, times_s: np.ndarray, loop_edges, gps_xy, title: str,
-                      legend_outside: bool = False):
+def _trajectory_panel(
+    ax, xy: np.ndarray, times_s: np.ndarray, loop_edges, gps_xy, title: str, legend_outside: bool = False
+):
     ax.plot(xy[:, 0], xy[:, 1], color="0.6", lw=0.8, zorder=1)
     sc = ax.scatter(xy[:, 0], xy[:, 1], c=times_s, s=6, cmap="viridis", zorder=2)
-    handles = [Line2D([], [], marker="o", color="w", markerfacecolor="tab:green", markersize=7,
-                      label="keyframes (colour = time)")]
+    handles = [
+        Line2D(
+            [], [], marker="o", color="w", markerfacecolor="tab:green", markersize=7, label="keyframes (colour = time)"
+        )
+    ]
     handles += _draw_loops(ax, xy, loop_edges)
     if gps_xy is not None and len(gps_xy):
         gps_xy = np.asarray(gps_xy, dtype=float)
         # Under the track and faint: hundreds of fixes must not hide the trajectory.
         ax.scatter(gps_xy[:, 0], gps_xy[:, 1], marker="x", s=8, c="tab:orange", alpha=0.45, linewidths=0.6, zorder=0)
-        handles.append(Line2D([], [], marker="x", linestyle="", color="tab:orange",
-                              label=f"GPS fixes ({len(gps_xy)})"))
+        handles.append(Line2D([], [], marker="x", linestyle="", color="tab:orange", label=f"GPS fixes ({len(gps_xy)})"))
     ax.plot(xy[0, 0], xy[0, 1], "k^", ms=8, zorder=5)
     handles.append(Line2D([], [], marker="^", linestyle="", color="k", label="start"))
     _plan_axes(ax)
@@ -94,9 +110,15 @@ def _trajectory_panel(ax, xy: np.ndarray, times_s: np.ndarray, loop_edges, gps_x
     return sc
 
 
-def plot_trajectory(path: str | os.PathLike, positions: np.ndarray, times_s: np.ndarray,
-                    loop_edges: Sequence[tuple[int, int, str]] = (), gps_xy: np.ndarray | None = None,
-                    odom_positions: np.ndarray | None = None, title_suffix: str = "") -> Path:
+def plot_trajectory(
+    path: str | os.PathLike,
+    positions: np.ndarray,
+    times_s: np.ndarray,
+    loop_edges: Sequence[tuple[int, int, str]] = (),
+    gps_xy: np.ndarray | None = None,
+    odom_positions: np.ndarray | None = None,
+    title_suffix: str = "",
+) -> Path:
     """Keyframe trajectory from above coloured by time, loop edges by method, GPS fixes as x.
 
     With ``odom_positions`` (the same keyframes before any loop/GPS correction) the figure has
@@ -107,8 +129,7 @@ def plot_trajectory(path: str | os.PathLike, positions: np.ndarray, times_s: np.
     t_rel_s = times_s - times_s[0] if len(times_s) else times_s
     if odom_positions is None:
         fig, ax = plt.subplots(figsize=(8, 7))
-        sc = _trajectory_panel(ax, xy, t_rel_s, loop_edges, gps_xy,
-                               _title("Trajectory from above", title_suffix))
+        sc = _trajectory_panel(ax, xy, t_rel_s, loop_edges, gps_xy, _title("Trajectory from above", title_suffix))
         fig.colorbar(sc, ax=ax, label="time since start (s)")
         return _save(fig, path)
 
@@ -124,15 +145,12 @@ def plot_trajectory(path: str | os.PathLike, positions: np.ndarray, times_s: np.
         # Constrained layout places the colorbar shared by both panels without wasted margins.
         fig, (ax_odom, ax_opt) = plt.subplots(1, 2, figsize=(14, 6.5), layout="constrained")
     _trajectory_panel(ax_odom, odom_xy, t_rel_s, (), gps_xy, "odometry only", legend_outside=wide)
-    sc = _trajectory_panel(ax_opt, xy, t_rel_s, loop_edges, gps_xy, "optimised (loops, GPS)",
-                           legend_outside=wide)
+    sc = _trajectory_panel(ax_opt, xy, t_rel_s, loop_edges, gps_xy, "optimised (loops, GPS)", legend_outside=wide)
     # The faint odometry track on the optimised panel shows what each correction moved.
-    ax_opt.plot(odom_xy[:, 0], odom_xy[:, 1], color="tab:gray", lw=0.8, ls="--", alpha=0.6,
-                zorder=0)
+    ax_opt.plot(odom_xy[:, 0], odom_xy[:, 1], color="tab:gray", lw=0.8, ls="--", alpha=0.6, zorder=0)
     # Same limits on both panels so they compare at a glance (shared axes cannot keep an
     # equal aspect with datalim, so the limits are set by hand).
-    every_xy = [odom_xy, xy] + ([np.asarray(gps_xy, dtype=float)[:, :2]] if gps_xy is not None
-                                and len(gps_xy) else [])
+    every_xy = [odom_xy, xy] + ([np.asarray(gps_xy, dtype=float)[:, :2]] if gps_xy is not None and len(gps_xy) else [])
     lo = np.min([a.min(axis=0) for a in every_xy], axis=0)
     hi = np.max([a.max(axis=0) for a in every_xy], axis=0)
     pad = 0.05 * max(float(np.max(hi - lo)), 1.0)
@@ -140,14 +158,21 @@ def plot_trajectory(path: str | os.PathLike, positions: np.ndarray, times_s: np.
         ax.set_xlim(lo[0] - pad, hi[0] + pad)
         ax.set_ylim(lo[1] - pad, hi[1] + pad)
         ax.set_aspect("equal", adjustable="box")
-    fig.colorbar(sc, ax=[ax_odom, ax_opt], label="time since start (s)", shrink=0.8,
-                 location="bottom" if wide else "right", aspect=40 if wide else 20)
+    fig.colorbar(
+        sc,
+        ax=[ax_odom, ax_opt],
+        label="time since start (s)",
+        shrink=0.8,
+        location="bottom" if wide else "right",
+        aspect=40 if wide else 20,
+    )
     fig.suptitle(_title("Trajectory from above", title_suffix))
     return _save(fig, path, tight=False)
 
 
-def plot_map(path: str | os.PathLike, xyz: np.ndarray, title_suffix: str = "",
-             max_points: int = MAX_MAP_POINTS, seed: int = 0) -> Path:
+def plot_map(
+    path: str | os.PathLike, xyz: np.ndarray, title_suffix: str = "", max_points: int = MAX_MAP_POINTS, seed: int = 0
+) -> Path:
     """The map from above, coloured by elevation; a random subset when it has more points."""
     xyz = np.asarray(xyz, dtype=float).reshape(-1, 3)
     n_total = len(xyz)
@@ -158,8 +183,17 @@ def plot_map(path: str | os.PathLike, xyz: np.ndarray, title_suffix: str = "",
         # Clip colours to the 2-98 % elevation range so a few outliers do not wash out the map.
         lo, hi = np.percentile(xyz[:, 2], [2, 98])
         # Square markers of about one pixel: smaller ones antialias into invisible tints.
-        sc = ax.scatter(xyz[:, 0], xyz[:, 1], c=xyz[:, 2], s=0.6, marker="s", linewidths=0,
-                        cmap="turbo", vmin=lo, vmax=hi if hi > lo else lo + 1e-3)
+        sc = ax.scatter(
+            xyz[:, 0],
+            xyz[:, 1],
+            c=xyz[:, 2],
+            s=0.6,
+            marker="s",
+            linewidths=0,
+            cmap="turbo",
+            vmin=lo,
+            vmax=hi if hi > lo else lo + 1e-3,
+        )
         fig.colorbar(sc, ax=ax, label="elevation z (m)")
     _plan_axes(ax)
     shown = f"{len(xyz):,} of {n_total:,} points" if n_total > max_points else f"{n_total:,} points"
@@ -167,8 +201,13 @@ def plot_map(path: str | os.PathLike, xyz: np.ndarray, title_suffix: str = "",
     return _save(fig, path, dpi=150)
 
 
-def plot_elevation(path: str | os.PathLike, times_s: np.ndarray, z: np.ndarray,
-                   title_suffix: str = "", gt: tuple[np.ndarray, np.ndarray] | None = None) -> Path:
+def plot_elevation(
+    path: str | os.PathLike,
+    times_s: np.ndarray,
+    z: np.ndarray,
+    title_suffix: str = "",
+    gt: tuple[np.ndarray, np.ndarray] | None = None,
+) -> Path:
     """Elevation z (m) over time; ``gt`` = (times_s, z) of a reference to compare with."""
     times_s = np.asarray(times_s, dtype=float)
     t0 = times_s[0] if len(times_s) else 0.0
@@ -185,8 +224,9 @@ def plot_elevation(path: str | os.PathLike, times_s: np.ndarray, z: np.ndarray,
     return _save(fig, path)
 
 
-def plot_timing(path: str | os.PathLike, times_s: np.ndarray | None, per_scan_ms: dict[str, np.ndarray],
-                title_suffix: str = "") -> Path:
+def plot_timing(
+    path: str | os.PathLike, times_s: np.ndarray | None, per_scan_ms: dict[str, np.ndarray], title_suffix: str = ""
+) -> Path:
     """Processing time per scan, one stacked band per stage, with the mean total in the title.
 
     ``times_s`` are the scans' stamps (None: plotted against the scan number). The y axis stops
@@ -205,8 +245,9 @@ def plot_timing(path: str | os.PathLike, times_s: np.ndarray | None, per_scan_ms
     total = values.sum(axis=0) if stages else np.zeros(0)
     clipped = ""
     if stages and n:
-        ax.stackplot(x, values, labels=[f"{s} (mean {v.mean():.1f} ms)" for s, v in zip(stages, values)],
-                     alpha=0.85, step="mid")
+        ax.stackplot(
+            x, values, labels=[f"{s} (mean {v.mean():.1f} ms)" for s, v in zip(stages, values)], alpha=0.85, step="mid"
+        )
         top = 1.15 * float(np.percentile(total, 95))
         if total.max() > 1.5 * top:
             ax.set_ylim(0.0, top)
@@ -220,8 +261,9 @@ def plot_timing(path: str | os.PathLike, times_s: np.ndarray | None, per_scan_ms
     return _save(fig, path)
 
 
-def plot_loops(path: str | os.PathLike, positions: np.ndarray, loop_records: Sequence[dict],
-               title_suffix: str = "") -> Path:
+def plot_loops(
+    path: str | os.PathLike, positions: np.ndarray, loop_records: Sequence[dict], title_suffix: str = ""
+) -> Path:
     """Loop candidates on the trajectory: accepted solid, rejected dashed, coloured by method.
 
     ``loop_records`` are dicts with keys query, match (keyframe indices), method, accepted.
@@ -233,10 +275,8 @@ def plot_loops(path: str | os.PathLike, positions: np.ndarray, loop_records: Seq
     accepted = [(r["query"], r["match"], r["method"]) for r in loop_records if r.get("accepted")]
     rejected = [(r["query"], r["match"], r["method"]) for r in loop_records if not r.get("accepted")]
     handles += _draw_loops(ax, xy, accepted, label_prefix="accepted")
-    handles += _draw_loops(ax, xy, rejected, linestyle="dashed", alpha=0.4, linewidth=0.8,
-                           label_prefix="rejected")
+    handles += _draw_loops(ax, xy, rejected, linestyle="dashed", alpha=0.4, linewidth=0.8, label_prefix="rejected")
     _plan_axes(ax)
     ax.legend(handles=handles, loc="best", fontsize=8)
-    ax.set_title(_title(f"Loop closures: {len(accepted)} accepted, {len(rejected)} rejected",
-                        title_suffix))
+    ax.set_title(_title(f"Loop closures: {len(accepted)} accepted, {len(rejected)} rejected", title_suffix))
     return _save(fig, path)

@@ -5,6 +5,7 @@ Drivers disagree on the per-point fields: Velodyne sends ``time`` (f32 s, relati
 x y z [intensity]. Whatever is missing is computed (ring from elevation, time from azimuth)
 and named in ``Scan.filled`` so later stages and the run report know it was not measured.
 """
+
 from __future__ import annotations
 
 import logging
@@ -18,8 +19,16 @@ from lio.records import Scan
 log = logging.getLogger("lio")
 
 # PointField datatype code -> (numpy little-endian type, short name for messages).
-_DATATYPES = {1: ("<i1", "i8"), 2: ("<u1", "u8"), 3: ("<i2", "i16"), 4: ("<u2", "u16"),
-              5: ("<i4", "i32"), 6: ("<u4", "u32"), 7: ("<f4", "f32"), 8: ("<f8", "f64")}
+_DATATYPES = {
+    1: ("<i1", "i8"),
+    2: ("<u1", "u8"),
+    3: ("<i2", "i16"),
+    4: ("<u2", "u16"),
+    5: ("<i4", "i32"),
+    6: ("<u4", "u32"),
+    7: ("<f4", "f32"),
+    8: ("<f8", "f64"),
+}
 INTENSITY_NAMES = ("intensity", "i")
 RING_NAMES = ("ring", "channel", "line", "laser_id")
 TIME_NAMES = ("time", "t", "timestamp", "offset_time")
@@ -61,9 +70,12 @@ class DecodeStats:
 
 def describe_fields(msg) -> str:
     """'x:f32@0, y:f32@4, ...' for messages a user reads."""
-    return ", ".join(
-        f"{f.name}:{_DATATYPES.get(f.datatype, (None, f'type{f.datatype}'))[1]}@{f.offset}" for f in msg.fields
-    ) or "(none)"
+    return (
+        ", ".join(
+            f"{f.name}:{_DATATYPES.get(f.datatype, (None, f'type{f.datatype}'))[1]}@{f.offset}" for f in msg.fields
+        )
+        or "(none)"
+    )
 
 
 def _layout_error(msg, reason: str) -> LayoutError:
@@ -94,7 +106,7 @@ def read_points(msg) -> tuple[np.ndarray, dict[str, str]]:
             roles[role] = name
     point_step, width, height = int(msg.point_step), int(msg.width), int(msg.height)
     formats, offsets = [], []
-    for role, name in roles.items():
+    for name in roles.values():
         f = by_name[name]
         if f.datatype not in _DATATYPES:
             raise _layout_error(msg, f"field '{name}' has unsupported datatype {f.datatype}")
@@ -140,12 +152,17 @@ def _checked_times(t_rel_s: np.ndarray, stats: DecodeStats) -> np.ndarray | None
     lo, hi = float(np.min(t_rel_s)), float(np.max(t_rel_s))
     if hi - lo <= 0.0 or hi - lo > POINT_TIME_MAX_OFFSET_S:
         stats.count("scans_time_field_unusable")
-        stats.warn_once("time_span", f"per-point times span {hi - lo:.3g} s, not one sweep: derived from azimuth instead")
+        stats.warn_once(
+            "time_span", f"per-point times span {hi - lo:.3g} s, not one sweep: derived from azimuth instead"
+        )
         return None
     if abs(float(np.median(t_rel_s))) > POINT_TIME_MAX_OFFSET_S:
         # PTP or GPS time on the LiDAR, UTC on the header (or the reverse): keep the spacing.
-        stats.warn_once("time_offset", f"per-point times lie {float(np.median(t_rel_s)):.1f} s from the header stamp "
-                                       "(another clock?): measured from the scan's first point instead")
+        stats.warn_once(
+            "time_offset",
+            f"per-point times lie {float(np.median(t_rel_s)):.1f} s from the header stamp "
+            "(another clock?): measured from the scan's first point instead",
+        )
         return t_rel_s - lo
     return t_rel_s
 
@@ -175,9 +192,12 @@ def rings_from_elevation(xyz: np.ndarray, sensor: Sensor, stats: DecodeStats | N
             lo, hi = measured
             if stats is not None:
                 stats.vertical_fov_deg = (lo, hi)
-                stats.warn_once("fov", f"{100 * outside:.0f} % of points lie outside vertical_fov_deg "
-                                       f"{list(sensor.vertical_fov_deg)}: using [{lo:.1f}, {hi:.1f}] measured from the "
-                                       "first scan (set sensor.vertical_fov_deg or beam_angles_deg to fix it)")
+                stats.warn_once(
+                    "fov",
+                    f"{100 * outside:.0f} % of points lie outside vertical_fov_deg "
+                    f"{list(sensor.vertical_fov_deg)}: using [{lo:.1f}, {hi:.1f}] measured from the "
+                    "first scan (set sensor.vertical_fov_deg or beam_angles_deg to fix it)",
+                )
     step = (hi - lo) / max(sensor.n_scan - 1, 1)
     ring = np.rint((elev_deg - lo) / step)
     return np.clip(ring, 0, sensor.n_scan - 1).astype(np.uint16)
@@ -196,7 +216,7 @@ def _unwrapped_ring_azimuth(xyz: np.ndarray, ring: np.ndarray):
 
 
 def spin_from_azimuth(xyz: np.ndarray, ring: np.ndarray) -> str | None:
-    """"cw" or "ccw" from the sign of the median azimuth step along each ring in storage order
+    """ "cw" or "ccw" from the sign of the median azimuth step along each ring in storage order
     (points in firing order turn with the sensor), None when the cloud is too small or unordered."""
     if len(xyz) < 100:
         return None
@@ -239,8 +259,9 @@ def times_from_azimuth(xyz: np.ndarray, ring: np.ndarray, sensor: Sensor, spin: 
     return t
 
 
-def decode_pointcloud2(msg, sensor: Sensor, stamp_ns: int, stats: DecodeStats | None = None, *,
-                       stamp_from_record: bool = False) -> Scan:
+def decode_pointcloud2(
+    msg, sensor: Sensor, stamp_ns: int, stats: DecodeStats | None = None, *, stamp_from_record: bool = False
+) -> Scan:
     """Decode one PointCloud2 (rosbags message object) into a Scan of usable points.
 
     ``stamp_ns`` is the scan stamp (the header stamp); per-point ``t_rel_s`` is relative to it.
@@ -285,14 +306,19 @@ def decode_pointcloud2(msg, sensor: Sensor, stamp_ns: int, stats: DecodeStats | 
         if len(ring_raw) and (ring_raw.min() < 0 or ring_raw.max() >= sensor.n_scan):
             out_of_range = int(((ring_raw < 0) | (ring_raw >= sensor.n_scan)).sum())
             stats.count("points_ring_out_of_range", out_of_range)
-            stats.warn_once("ring_range", f"PointCloud2 ring field spans {ring_raw.min()}..{ring_raw.max()} but "
-                                          f"N_SCAN is {sensor.n_scan}: points outside 0..{sensor.n_scan - 1} are not "
-                                          "mapped (set sensor.n_scan / N_SCAN to the sensor's beam count)")
+            stats.warn_once(
+                "ring_range",
+                f"PointCloud2 ring field spans {ring_raw.min()}..{ring_raw.max()} but "
+                f"N_SCAN is {sensor.n_scan}: points outside 0..{sensor.n_scan - 1} are not "
+                "mapped (set sensor.n_scan / N_SCAN to the sensor's beam count)",
+            )
         # Out-of-range rings (negative included) become 65535, which projection never keeps.
         ring_raw[ring_raw < 0] = np.iinfo(np.uint16).max
         ring = np.minimum(ring_raw, np.iinfo(np.uint16).max).astype(np.uint16)
     else:
-        stats.warn_once("ring", f"PointCloud2 has no ring field: rings computed from elevation over N_SCAN={sensor.n_scan}")
+        stats.warn_once(
+            "ring", f"PointCloud2 has no ring field: rings computed from elevation over N_SCAN={sensor.n_scan}"
+        )
         ring = rings_from_elevation(xyz, sensor, stats)
         filled.append("ring")
     t_rel_s, absolute = None, False
@@ -302,17 +328,22 @@ def decode_pointcloud2(msg, sensor: Sensor, stamp_ns: int, stats: DecodeStats | 
         absolute = raw_t.dtype.kind == "f" and _is_absolute(raw_t, stamp_ns)
         if not np.isfinite(t_raw).all():
             stats.count("scans_time_nonfinite")
-            stats.warn_once("time_nan", "PointCloud2 has non-finite per-point times: that scan's times are derived "
-                                        "from azimuth (points kept)")
+            stats.warn_once(
+                "time_nan",
+                "PointCloud2 has non-finite per-point times: that scan's times are derived from azimuth (points kept)",
+            )
         else:
             t_rel_s = _checked_times(t_raw, stats)
     if t_rel_s is None:
         stats.warn_once("time", "PointCloud2 has no usable per-point time field: times derived from azimuth for deskew")
         spin = spin_from_azimuth(xyz, ring)
         if spin is not None and spin != sensor.spin and stats.spin is None:
-            stats.warn_once("spin", f"the sensor spins {'counter-clockwise' if spin == 'ccw' else 'clockwise'} "
-                                    f"(from the azimuth step between points) but sensor.spin is '{sensor.spin}': "
-                                    f"using '{spin}' for point times")
+            stats.warn_once(
+                "spin",
+                f"the sensor spins {'counter-clockwise' if spin == 'ccw' else 'clockwise'} "
+                f"(from the azimuth step between points) but sensor.spin is '{sensor.spin}': "
+                f"using '{spin}' for point times",
+            )
         if spin is not None and stats.spin is None:
             stats.spin = spin
         t_rel_s = times_from_azimuth(xyz, ring, sensor, stats.spin)
@@ -322,9 +353,16 @@ def decode_pointcloud2(msg, sensor: Sensor, stamp_ns: int, stats: DecodeStats | 
         # The header stamp was zero: the message was recorded as its sweep ended, so the last
         # point is put at the record time; point times keep their spacing from the new stamp.
         stamp_ns = int(stamp_ns) - int(round(float(np.max(t_rel_s)) * 1e9))
-    return Scan(stamp_ns=int(stamp_ns), frame_id=str(msg.header.frame_id), xyz=xyz.astype(np.float32),
-                intensity=intensity, ring=ring, t_rel_s=np.asarray(t_rel_s, dtype=np.float64).astype(np.float32),
-                filled=tuple(filled), dropped_nonfinite=dropped)
+    return Scan(
+        stamp_ns=int(stamp_ns),
+        frame_id=str(msg.header.frame_id),
+        xyz=xyz.astype(np.float32),
+        intensity=intensity,
+        ring=ring,
+        t_rel_s=np.asarray(t_rel_s, dtype=np.float64).astype(np.float32),
+        filled=tuple(filled),
+        dropped_nonfinite=dropped,
+    )
 
 
 def _is_absolute(raw: np.ndarray, stamp_ns: int) -> bool:

@@ -4,11 +4,16 @@ Frames follow LIO-SAM: the LiDAR frame is x forward, y left, z up. IMU vectors a
 IMU's own frame here; the pipeline rotates them into the LiDAR frame with extrinsicRot.
 Times are float64 seconds (ROS time) next to the exact integer nanoseconds.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from lio.features.projection import OrganizedCloud
 
 
 @dataclass
@@ -87,3 +92,42 @@ class BagStats:
     repaired: dict[str, int] = field(default_factory=dict)  # messages used after a fix (zero stamps)
     warnings: list[str] = field(default_factory=list)
     truncated_at_s: float | None = None
+
+
+# --- records between the stages of a run (LIO-SAM's cloud_info and odometry messages) -------
+
+
+@dataclass
+class SweepMotion:
+    """The motion prior of one scan, from the IMU odometry (or constant velocity without one)."""
+
+    T_map_lidar: np.ndarray  # (4,4) guess of the LiDAR pose at the header stamp, map frame
+    times_rel_s: np.ndarray  # (K,) sample times across the sweep, relative to the header stamp
+    T_ref_pose: np.ndarray  # (K,4,4) LiDAR poses at those times in the LiDAR frame at the stamp
+
+
+@dataclass
+class CloudInfo:
+    """One deskewed scan with its LOAM features (LIO-SAM's cloud_info message)."""
+
+    stamp_ns: int
+    cloud: OrganizedCloud  # range-image cloud, deskewed into the LiDAR frame at the stamp
+    corner_xyz: np.ndarray  # (Nc,3) float32, voxelised at mappingCornerLeafSize
+    corner_intensity: np.ndarray
+    surf_xyz: np.ndarray  # (Ns,3) float32, voxelised at mappingSurfLeafSize
+    surf_intensity: np.ndarray
+
+    @property
+    def stamp_s(self) -> float:
+        return self.stamp_ns * 1e-9
+
+
+@dataclass
+class LoopConstraint:
+    """A verified loop: the relative pose of keyframe ``query`` in keyframe ``match``'s frame."""
+
+    match: int
+    query: int
+    T_match_query: np.ndarray  # (4,4)
+    sigmas: np.ndarray  # (6,) rot rad x3, trans m x3 (gtsam Pose3 order)
+    robust: str  # kernel name (lio.config.Loop.robust_kernel)

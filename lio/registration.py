@@ -18,6 +18,7 @@ Lines and planes are kept while the pose moves points less than ``REASSOCIATE_DI
 since they were found; only the residuals are recomputed each iteration (the KD-tree queries
 and the neighbourhood fits are most of the cost).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -25,6 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 from scipy.spatial import cKDTree
+
+from lio import geometry
 
 NUM_NEIGHBOURS = 5
 MAX_NEIGHBOUR_DIST_M = 1.0  # LIO-SAM: 5th neighbour's squared distance < 1.0
@@ -44,41 +47,8 @@ REASSOCIATE_RANGE_PERCENTILE = 90
 MAX_IMU_PITCH_FOR_BLEND_RAD = 1.4
 
 
-# --- rotations ----------------------------------------------------------------------------
-
-def rotation_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """R = Rz(yaw) Ry(pitch) Rx(roll), the convention of pcl::getTransformation."""
-    cr, sr = np.cos(roll), np.sin(roll)
-    cp, sp = np.cos(pitch), np.sin(pitch)
-    cy, sy = np.cos(yaw), np.sin(yaw)
-    return np.array([
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ])
-
-
-def rpy_from_rotation(R: np.ndarray) -> tuple[float, float, float]:
-    """Inverse of ``rotation_from_rpy`` (pitch in [-pi/2, pi/2])."""
-    roll = float(np.arctan2(R[2, 1], R[2, 2]))
-    pitch = float(np.arctan2(-R[2, 0], np.hypot(R[2, 1], R[2, 2])))  # exact where arcsin loses digits
-    yaw = float(np.arctan2(R[1, 0], R[0, 0]))
-    return roll, pitch, yaw
-
-
-def _exp_so3(w: np.ndarray) -> np.ndarray:
-    theta = float(np.linalg.norm(w))
-    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if theta < 1e-12:
-        return np.eye(3) + K
-    return np.eye(3) + (np.sin(theta) / theta) * K + ((1.0 - np.cos(theta)) / theta**2) * (K @ K)
-
-
-def _rotation_angle(R: np.ndarray) -> float:
-    return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
-
-
 # --- local map ----------------------------------------------------------------------------
+
 
 def _tree(xyz: np.ndarray) -> cKDTree | None:
     # Unbalanced trees build ~2x faster and query as fast on voxelised maps.
@@ -99,7 +69,7 @@ class LocalMap:
     surf_tree: cKDTree | None
 
     @classmethod
-    def from_points(cls, corner_xyz: np.ndarray, surf_xyz: np.ndarray) -> "LocalMap":
+    def from_points(cls, corner_xyz: np.ndarray, surf_xyz: np.ndarray) -> LocalMap:
         corner = np.ascontiguousarray(np.asarray(corner_xyz, dtype=np.float64).reshape(-1, 3))
         surf = np.ascontiguousarray(np.asarray(surf_xyz, dtype=np.float64).reshape(-1, 3))
         return cls(corner, surf, _tree(corner), _tree(surf))
@@ -120,6 +90,7 @@ class RegistrationResult:
 
 
 # --- neighbourhood fits -------------------------------------------------------------------
+
 
 @dataclass
 class _Matches:
@@ -195,7 +166,7 @@ def _fit_neighbourhoods(map_xyz, idx, line, limit):  # pragma: no cover - compil
         p = np.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6.0)
         safe_p = p if p > 0.0 else 1.0
         det_b = b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02)
-        r = det_b / (2.0 * safe_p ** 3)
+        r = det_b / (2.0 * safe_p**3)
         r = min(max(r, -1.0), 1.0)
         phi = np.arccos(r) / 3.0
         lam_max = q + 2.0 * p * np.cos(phi)
@@ -236,6 +207,7 @@ def _fit_neighbourhoods(map_xyz, idx, line, limit):  # pragma: no cover - compil
 
 # --- residuals and Jacobians --------------------------------------------------------------
 
+
 def _line_rows(points_lidar, R, t, m: _Matches):
     """Weighted point-to-line rows: residual s*d, Jacobian s*[(R p) x n, n], n = unit normal
     from the line to the point (LIO-SAM's la, lb, lc)."""
@@ -272,6 +244,7 @@ def _normal_equations(rows: list[tuple]) -> tuple[np.ndarray, np.ndarray]:
 
 # --- Gauss-Newton -------------------------------------------------------------------------
 
+
 def register_scan(
     corner_lidar: np.ndarray,
     surf_lidar: np.ndarray,
@@ -299,8 +272,10 @@ def register_scan(
 
     # LIO-SAM requires strictly more than edgeFeatureMinValidNum / surfFeatureMinValidNum.
     if len(corner) <= edge_min_valid or len(surf) <= surf_min_valid:
-        return fail(f"too few features: {len(corner)} corner (need > {edge_min_valid}), "
-                    f"{len(surf)} surface (need > {surf_min_valid})")
+        return fail(
+            f"too few features: {len(corner)} corner (need > {edge_min_valid}), "
+            f"{len(surf)} surface (need > {surf_min_valid})"
+        )
 
     surf_range = np.linalg.norm(surf, axis=1)
     sqrt_range = np.sqrt(np.maximum(surf_range, 1e-6))
@@ -315,7 +290,7 @@ def register_scan(
     num_corner = num_surf = 0
     iteration = 0
     for iteration in range(1, max_iterations + 1):
-        moved_m = np.linalg.norm(t - t_assoc) + _rotation_angle(R @ R_assoc.T) * far_range
+        moved_m = np.linalg.norm(t - t_assoc) + geometry.rotation_angle(R @ R_assoc.T) * far_range
         if iteration == 1 or moved_m > REASSOCIATE_DISPLACEMENT_M:
             lines = _match(corner @ R.T + t, local_map.corner_xyz, local_map.corner_tree, True, workers)
             planes = _match(surf @ R.T + t, local_map.surf_xyz, local_map.surf_tree, False, workers)
@@ -329,8 +304,14 @@ def register_scan(
             rows.append(_plane_rows(surf, R, t, planes, sqrt_range))
             num_surf = len(rows[-1][2])
         if num_corner + num_surf < MIN_CORRESPONDENCES:
-            return fail(f"too few correspondences: {num_corner} corner + {num_surf} surface "
-                        f"(need {MIN_CORRESPONDENCES}) at iteration {iteration}", iteration, num_corner, num_surf, eigenvalues)
+            return fail(
+                f"too few correspondences: {num_corner} corner + {num_surf} surface "
+                f"(need {MIN_CORRESPONDENCES}) at iteration {iteration}",
+                iteration,
+                num_corner,
+                num_surf,
+                eigenvalues,
+            )
 
         H, g = _normal_equations(rows)
         if projector is None:
@@ -342,25 +323,34 @@ def register_scan(
         delta = np.linalg.lstsq(H, -g, rcond=None)[0]
         if degenerate:
             delta = projector @ delta
-        R = _exp_so3(delta[:3]) @ R
+        R = geometry.exp_so3(delta[:3]) @ R
         t = t + delta[3:]
 
-        if (np.linalg.norm(np.rad2deg(delta[:3])) < CONVERGED_ROT_DEG
-                and np.linalg.norm(delta[3:] * 100.0) < CONVERGED_TRANS_CM):
+        if (
+            np.linalg.norm(np.rad2deg(delta[:3])) < CONVERGED_ROT_DEG
+            and np.linalg.norm(delta[3:] * 100.0) < CONVERGED_TRANS_CM
+        ):
             converged = True
             break
 
-    # Re-orthonormalise against drift from repeated small updates.
-    u, _, vt = np.linalg.svd(R)
-    T = np.eye(4)
-    T[:3, :3] = u @ vt
-    T[:3, 3] = t
+    T = geometry.make_pose(geometry.orthonormalised(R), t)  # against drift from repeated small updates
     reason = "converged" if converged else f"not converged after {max_iterations} iterations"
-    return RegistrationResult(T, degenerate, iteration, converged, True, num_corner, num_surf, reason, eigenvalues,
-                              weak if degenerate else None)
+    return RegistrationResult(
+        T,
+        degenerate,
+        iteration,
+        converged,
+        True,
+        num_corner,
+        num_surf,
+        reason,
+        eigenvalues,
+        weak if degenerate else None,
+    )
 
 
 # --- LIO-SAM transformUpdate --------------------------------------------------------------
+
 
 def _slerp_angle(angle: float, target: float, weight: float) -> float:
     """Slerp between two rotations about one axis: the shortest way round, by ``weight``."""
@@ -382,12 +372,12 @@ def blend_with_imu(
     no IMU orientation is available; then only the clamps apply.
     """
     T = np.array(T_map_lidar, dtype=np.float64)
-    roll, pitch, yaw = rpy_from_rotation(T[:3, :3])
+    roll, pitch, yaw = geometry.rpy_from_rotation(T[:3, :3])
     if imu_roll_pitch is not None and abs(imu_roll_pitch[1]) < MAX_IMU_PITCH_FOR_BLEND_RAD:
         roll = _slerp_angle(roll, float(imu_roll_pitch[0]), rpy_weight)
         pitch = _slerp_angle(pitch, float(imu_roll_pitch[1]), rpy_weight)
     roll = float(np.clip(roll, -rotation_tolerance_rad, rotation_tolerance_rad))
     pitch = float(np.clip(pitch, -rotation_tolerance_rad, rotation_tolerance_rad))
-    T[:3, :3] = rotation_from_rpy(roll, pitch, yaw)
+    T[:3, :3] = geometry.rotation_from_rpy(roll, pitch, yaw)
     T[2, 3] = float(np.clip(T[2, 3], -z_tolerance_m, z_tolerance_m))
     return T

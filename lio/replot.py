@@ -1,4 +1,5 @@
 """``lio plot OUT_DIR``: redraw a finished run's plots from the files it wrote."""
+
 from __future__ import annotations
 
 import json
@@ -15,8 +16,9 @@ def _read_json(path: Path) -> dict:
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, ValueError) as exc:
-        raise LioError(f"{path} is not readable JSON ({type(exc).__name__}: {str(exc)[:80]}); rerun `lio run` "
-                       "to write it again") from None
+        raise LioError(
+            f"{path} is not readable JSON ({type(exc).__name__}: {str(exc)[:80]}); rerun `lio run` to write it again"
+        ) from None
     if not isinstance(data, dict):
         raise LioError(f"{path} does not hold a run report (a JSON object expected)")
     return data
@@ -30,7 +32,9 @@ def read_map_xyz(path: Path) -> np.ndarray:
         cloud = PointCloud.from_path(path)
         return np.column_stack([cloud.pc_data[k] for k in ("x", "y", "z")]).astype(np.float64)
     except Exception as exc:  # noqa: BLE001 - pypcd4 raises many types for a damaged file
-        raise LioError(f"{path} is not a readable PCD with x y z fields ({type(exc).__name__}); rerun `lio run`") from None
+        raise LioError(
+            f"{path} is not a readable PCD with x y z fields ({type(exc).__name__}); rerun `lio run`"
+        ) from None
 
 
 def replot(out_dir: Path) -> list[str]:
@@ -56,9 +60,15 @@ def replot(out_dir: Path) -> list[str]:
         _, odom_poses = read_tum(out_dir / export.ODOMETRY_TUM_FILE)
         odom = odom_poses[:, :3, 3] if len(odom_poses) == len(poses) else None
     loops = report.get("loops", [])
-    edges = [(r["query"], r["match"], r["method"]) for r in loops if isinstance(r, dict) and r.get("accepted")
-             and all(k in r for k in ("query", "match", "method")) and 0 <= r["query"] < len(xyz)
-             and 0 <= r["match"] < len(xyz)]
+    edges = [
+        (r["query"], r["match"], r["method"])
+        for r in loops
+        if isinstance(r, dict)
+        and r.get("accepted")
+        and all(k in r for k in ("query", "match", "method"))
+        and 0 <= r["query"] < len(xyz)
+        and 0 <= r["match"] < len(xyz)
+    ]
     written = []
     plots.plot_trajectory(out_dir / "trajectory.png", xyz, t, loop_edges=edges, odom_positions=odom, title_suffix=title)
     written.append(str(out_dir / "trajectory.png"))

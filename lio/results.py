@@ -1,12 +1,14 @@
-"""Everything a run leaves in its output folder, written from the pipeline's state.
+"""What a run returns (``RunResult``) and the files it leaves, written from that alone.
 
 Maps (LIO-SAM's five PCDs), poses (TUM, KITTI), the pose graph (g2o), the effective config,
-plots and report.json. Called at the end of a run and also when a run is interrupted, so
-what was computed is never lost.
+plots, report.json and timing.json. Called at the end of a run and also when a run is
+interrupted, so what was computed is never lost; the caller stages the folder (lio.outputs).
 """
+
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -20,23 +22,54 @@ log = logging.getLogger("lio")
 STAGE_ORDER = ("deskew", "features", "local_map", "registration", "graph", "imu", "loop")  # as a scan meets them
 
 
+@dataclass
+class RunResult:
+    """Everything a run computed: the Python API's answer and all that export needs."""
+
+    stamps_ns: np.ndarray  # (N,) int64, header stamps of the mapped scans
+    poses: np.ndarray  # (N,4,4) T_map_lidar
+    keyframe_stamps_ns: np.ndarray  # (K,)
+    keyframe_poses: np.ndarray  # (K,4,4)
+    odometry_keyframe_poses: np.ndarray  # (K,4,4) before loop and GPS corrections
+    corner_map: tuple[np.ndarray, np.ndarray]  # (xyz (N,3) float32 map frame, intensity (N,))
+    surf_map: tuple[np.ndarray, np.ndarray]
+    report: dict
+    timing: dict = field(default_factory=dict)  # wall-clock measurements (timing.json)
+    config: Config | None = None  # the effective config (what was measured filled in)
+    graph_edges: list = field(default_factory=list)  # (i, j, T_i_j, information) for pose_graph.g2o
+    saved_scans: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # keyframe -> scan
+    gps_fixes_map: np.ndarray | None = None  # (M,3) accepted GPS fixes in the map frame, for the plot
+    loops: list = field(default_factory=list)  # LoopRecord of every verified candidate
+    out_dir: Path | None = None
+    files: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def global_map(self) -> tuple[np.ndarray, np.ndarray]:
+        """Corner and surface maps together, as GlobalMap.pcd."""
+        return (
+            np.concatenate([self.corner_map[0], self.surf_map[0]]),
+            np.concatenate([self.corner_map[1], self.surf_map[1]]),
+        )
+
+
 def _title(report: dict) -> str:
     bag = Path(str(report.get("bag", ""))).name
     cfg = Path(str(report.get("config", "defaults"))).name
     return f"{bag} — config {cfg}"
 
 
-def save_run(out: Path, state, result, config: Config, *, gt_path=None, write_plots: bool = True,
-             skip_optional=lambda: False) -> dict[str, str]:
+def save_run(
+    out: Path, result: RunResult, *, gt_path=None, write_plots: bool = True, skip_optional=lambda: False
+) -> dict[str, str]:
     """Write every result file into ``out`` (the staging folder). ``skip_optional()`` is asked
     before the evaluation and the plots: True (a second Ctrl-C) leaves them out."""
     files: dict[str, str] = {}
     out.mkdir(parents=True, exist_ok=True)
     report = result.report
     try:
-        files.update(_save_poses(out, state, result))
-        files.update(_save_maps(out, state, result, config))
-        (out / export.CONFIG_FILE).write_text(state.effective_config().to_yaml(), encoding="utf-8")
+        files.update(_save_poses(out, result))
+        files.update(_save_maps(out, result))
+        (out / export.CONFIG_FILE).write_text(result.config.to_yaml(), encoding="utf-8")
         files["config"] = str(out / export.CONFIG_FILE)
         result.timing["timing_per_scan_ms"] = timing_per_scan(result.timing.pop("per_scan_ms", {}))
         export.write_report(out / export.TIMING_FILE, result.timing)  # `lio plot` redraws timing.png from it
@@ -49,7 +82,7 @@ def save_run(out: Path, state, result, config: Config, *, gt_path=None, write_pl
             except LioError as exc:  # a ground truth that does not fit the run must not lose its results
                 report["warnings"].append(f"evaluation against {gt_path} failed: {exc}")
         if write_plots and len(result.keyframe_poses):
-            files.update(_save_plots(out, state, result, skip_optional))
+            files.update(_save_plots(out, result, skip_optional))
         if skip_optional():
             report["warnings"].append("interrupted again while saving: evaluation and plots were left out")
     finally:
@@ -62,31 +95,32 @@ def save_run(out: Path, state, result, config: Config, *, gt_path=None, write_pl
     return files
 
 
-def _save_poses(out: Path, state, result) -> dict[str, str]:
-    files = {}
-    export.write_tum(out / "poses.tum", result.stamps_ns, result.poses)
-    export.write_kitti(out / "poses_kitti.txt", result.poses)
-    export.write_tum(out / "keyframes.tum", result.keyframe_stamps_ns, result.keyframe_poses)
-    export.write_tum(out / "odometry_keyframes.tum", result.keyframe_stamps_ns, result.odometry_keyframe_poses)
-    edges = [(e.i, e.j, e.T_i_j, e.information) for e in state.graph.edges if e.T_i_j is not None]
-    export.write_g2o(out / "pose_graph.g2o", result.keyframe_poses, edges)
-    for name in ("poses.tum", "poses_kitti.txt", "keyframes.tum", "odometry_keyframes.tum", "pose_graph.g2o"):
-        files[name] = str(out / name)
-    return files
+def _save_poses(out: Path, result: RunResult) -> dict[str, str]:
+    export.write_tum(out / export.TUM_FILE, result.stamps_ns, result.poses)
+    export.write_kitti(out / export.KITTI_FILE, result.poses)
+    export.write_tum(out / export.KEYFRAMES_TUM_FILE, result.keyframe_stamps_ns, result.keyframe_poses)
+    export.write_tum(out / export.ODOMETRY_TUM_FILE, result.keyframe_stamps_ns, result.odometry_keyframe_poses)
+    export.write_g2o(out / export.G2O_FILE, result.keyframe_poses, result.graph_edges)
+    names = (export.TUM_FILE, export.KITTI_FILE, export.KEYFRAMES_TUM_FILE, export.ODOMETRY_TUM_FILE, export.G2O_FILE)
+    return {name: str(out / name) for name in names}
 
 
-def _save_maps(out: Path, state, result, config: Config) -> dict[str, str]:
+def _save_maps(out: Path, result: RunResult) -> dict[str, str]:
     stamps_s = result.keyframe_stamps_ns * 1e-9
     paths = export.write_map_files(out, result.keyframe_poses, stamps_s, result.corner_map, result.surf_map)
-    if config.output.save_scans and state.saved_scans:
-        idx = sorted(state.saved_scans)
-        export.write_scans(out / export.SCANS_DIR, result.keyframe_poses[idx], [state.saved_scans[k][0] for k in idx],
-                           [state.saved_scans[k][1] for k in idx])
+    if result.saved_scans:
+        idx = sorted(result.saved_scans)
+        export.write_scans(
+            out / export.SCANS_DIR,
+            result.keyframe_poses[idx],
+            [result.saved_scans[k][0] for k in idx],
+            [result.saved_scans[k][1] for k in idx],
+        )
         paths[export.SCANS_DIR] = out / export.SCANS_DIR
     return {k: str(v) for k, v in paths.items()}
 
 
-def _save_plots(out: Path, state, result, skip_optional) -> dict[str, str]:
+def _save_plots(out: Path, result: RunResult, skip_optional) -> dict[str, str]:
     from lio import plots
 
     files = {}
@@ -95,15 +129,12 @@ def _save_plots(out: Path, state, result, skip_optional) -> dict[str, str]:
     kf_t = result.keyframe_stamps_ns * 1e-9
     t_rel = kf_t - kf_t[0]
     loop_edges = [(r.query, r.match, r.method) for r in result.loops if r.accepted]
-    gps_xy = None
-    if state.gps_enabled:
-        fixes = state.gps.fixes_map()
-        if fixes is not None and len(fixes):
-            gps_xy = np.asarray(fixes)[:, :2]
+    gps_xy = result.gps_fixes_map[:, :2] if result.gps_fixes_map is not None and len(result.gps_fixes_map) else None
     odom = result.odometry_keyframe_poses[:, :3, 3] if len(result.odometry_keyframe_poses) else None
     jobs = {
-        "trajectory.png": lambda p: plots.plot_trajectory(p, kf_xyz, t_rel, loop_edges=loop_edges, gps_xy=gps_xy,
-                                                          odom_positions=odom, title_suffix=title),
+        "trajectory.png": lambda p: plots.plot_trajectory(
+            p, kf_xyz, t_rel, loop_edges=loop_edges, gps_xy=gps_xy, odom_positions=odom, title_suffix=title
+        ),
         "elevation.png": lambda p: plots.plot_elevation(p, t_rel, kf_xyz[:, 2], title_suffix=title),
     }
     map_xyz = result.global_map[0]

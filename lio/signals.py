@@ -1,8 +1,10 @@
 """Exit codes for signals from the first line of the ``lio`` command on: 130 for SIGINT, 143
 for SIGTERM. Kept free of heavy imports so the handlers are in place before typer, numpy or
 gtsam start loading; a run replaces them with graceful ones (lio.pipeline) while it maps."""
+
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import sys
@@ -32,10 +34,8 @@ def exit_now(rc: int) -> None:
 
     logging.shutdown()
     for stream in (sys.stdout, sys.stderr):
-        try:
+        with contextlib.suppress(OSError, ValueError):
             stream.flush()
-        except (OSError, ValueError):
-            pass
     os._exit(rc)
 
 

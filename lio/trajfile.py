@@ -5,6 +5,7 @@ malformed file never reaches evo or numpy. TUM lines are ``t x y z qx qy qz qw``
 metres, a unit quaternion); ``#`` starts a comment; values may be separated by spaces, tabs
 or commas. KITTI lines are the 12 numbers of a 3x4 pose, row-major.
 """
+
 from __future__ import annotations
 
 import math
@@ -82,8 +83,9 @@ def read_tum(path: str | os.PathLike, option: str = "", min_poses: int = 1) -> t
     for number, fields in _lines(path, option):
         if len(fields) != 8:
             kitti = " (12 numbers: this looks like a KITTI pose file, not TUM)" if len(fields) in (12, 13) else ""
-            raise TrajectoryError(f"{where} line {number}: {len(fields)} values, expected 8 "
-                                  f"('t x y z qx qy qz qw'){kitti}")
+            raise TrajectoryError(
+                f"{where} line {number}: {len(fields)} values, expected 8 ('t x y z qx qy qz qw'){kitti}"
+            )
         values = _numbers(fields, where, number)
         q = np.array(values[4:8])
         if np.linalg.norm(q) < MIN_QUATERNION_NORM:
@@ -92,13 +94,16 @@ def read_tum(path: str | os.PathLike, option: str = "", min_poses: int = 1) -> t
         if abs(stamp_ns) > MAX_STAMP_NS:
             raise TrajectoryError(f"{where} line {number}: time {fields[0][:30]} s is not a ROS time (seconds)")
         if stamps and stamp_ns <= stamps[-1]:
-            raise TrajectoryError(f"{where} line {number}: time {fields[0]} is not after the previous line's; "
-                                  "sort the file by time and drop duplicates")
+            raise TrajectoryError(
+                f"{where} line {number}: time {fields[0]} is not after the previous line's; "
+                "sort the file by time and drop duplicates"
+            )
         stamps.append(stamp_ns)
         rows.append(values[1:])
     if len(rows) < min_poses:
-        raise TrajectoryError(f"{where} holds {len(rows)} pose{'s' if len(rows) != 1 else ''}, at least "
-                              f"{min_poses} needed ({TUM_HINT})")
+        raise TrajectoryError(
+            f"{where} holds {len(rows)} pose{'s' if len(rows) != 1 else ''}, at least {min_poses} needed ({TUM_HINT})"
+        )
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
     if rows:
         values = np.asarray(rows, dtype=np.float64)
@@ -131,5 +136,8 @@ def to_evo(stamps_ns: np.ndarray, poses: np.ndarray):
     from evo.core.trajectory import PoseTrajectory3D
 
     quat_xyzw = Rotation.from_matrix(poses[:, :3, :3]).as_quat()
-    return PoseTrajectory3D(positions_xyz=poses[:, :3, 3].copy(), orientations_quat_wxyz=quat_xyzw[:, [3, 0, 1, 2]],
-                            timestamps=np.asarray(stamps_ns, dtype=np.float64) * 1e-9)
+    return PoseTrajectory3D(
+        positions_xyz=poses[:, :3, 3].copy(),
+        orientations_quat_wxyz=quat_xyzw[:, [3, 0, 1, 2]],
+        timestamps=np.asarray(stamps_ns, dtype=np.float64) * 1e-9,
+    )

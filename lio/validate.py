@@ -4,6 +4,7 @@ Every check raises ``LioError`` (exit code 2) with a message naming the option, 
 what to give instead, and runs before any output is touched. Values are echoed shortened, so a
 hostile input cannot blow up the message.
 """
+
 from __future__ import annotations
 
 import math
@@ -21,8 +22,16 @@ def shown(value: object) -> str:
     return text if len(text) <= MAX_ECHO_CHARS else text[: MAX_ECHO_CHARS - 3] + "..."
 
 
-def number(name: str, value: float | int | None, *, lo: float | None = None, hi: float | None = None,
-           lo_open: bool = False, unit: str = "", integer: bool = False) -> float | int | None:
+def number(
+    name: str,
+    value: float | int | None,
+    *,
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+    unit: str = "",
+    integer: bool = False,
+) -> float | int | None:
     """A finite number within [lo, hi] (``lo_open``: lo excluded), or None when not given."""
     if value is None:
         return None
@@ -48,8 +57,10 @@ def window(start_s: float | None, duration_s: float | None, bag_duration_s: floa
     number("--start", start_s, lo=0.0, unit="s")
     number("--duration", duration_s, lo=0.0, lo_open=True, unit="s")
     if bag_duration_s is not None and start_s is not None and start_s >= bag_duration_s:
-        raise LioError(f"--start {start_s:g} s is at or past the end of the bag ({bag_duration_s:.3f} s long); "
-                       f"give a start below {bag_duration_s:.3f}")
+        raise LioError(
+            f"--start {start_s:g} s is at or past the end of the bag ({bag_duration_s:.3f} s long); "
+            f"give a start below {bag_duration_s:.3f}"
+        )
 
 
 def _same_file(a: Path, b: Path) -> bool:
@@ -77,8 +88,10 @@ def not_an_output(inputs: dict[str, Path | None], out_dir: Path, written: tuple[
                 continue
             inside = target.is_dir() and not target.is_symlink() and _is_within(path, target)
             if inside or _same_file(path, target):
-                raise LioError(f"{option} {path} is the run's own output {target}: --overwrite would replace it; "
-                               f"copy it out of {out_dir} or choose another --out")
+                raise LioError(
+                    f"{option} {path} is the run's own output {target}: --overwrite would replace it; "
+                    f"copy it out of {out_dir} or choose another --out"
+                )
 
 
 def _is_within(path: Path, folder: Path) -> bool:
@@ -98,12 +111,15 @@ def output_file(option: str, path: Path | None, overwrite: bool = False) -> Path
     if path.is_dir():
         raise OutputError(f"{option} {path} is a folder; give a file name")
     if path.exists() and not overwrite:
-        raise OutputError(f"{option} {path} already exists; choose another file or pass --overwrite "
-                          "(we never overwrite your files unasked)")
+        raise OutputError(
+            f"{option} {path} already exists; choose another file or pass --overwrite "
+            "(we never overwrite your files unasked)"
+        )
     folder = path.parent if str(path.parent) else Path(".")
     if not folder.is_dir():
         raise OutputError(f"{option} {path}: folder {folder} does not exist; create it or choose another path")
     if not os.access(folder, os.W_OK | os.X_OK):
-        raise OutputError(f"{option} {path}: folder {folder} is not writable; fix its permissions or choose "
-                          "another path")
+        raise OutputError(
+            f"{option} {path}: folder {folder} is not writable; fix its permissions or choose another path"
+        )
     return path

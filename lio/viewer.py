@@ -1,4 +1,5 @@
 """``lio view``: the maps in an Open3D window, or an off-screen image when there is no display."""
+
 from __future__ import annotations
 
 import os
@@ -50,8 +51,10 @@ def render_image(pcd, image: Path, width: int = 1280, height: int = 960) -> None
 def view_map(out_dir: Path, map_name: str = "GlobalMap.pcd", image: Path | None = None) -> str:
     path = Path(out_dir) / map_name
     if not path.is_file():
-        raise LioError(f"{path} does not exist; give a folder written by `lio run` (maps: GlobalMap.pcd, "
-                       "CornerMap.pcd, SurfMap.pcd)")
+        raise LioError(
+            f"{path} does not exist; give a folder written by `lio run` (maps: GlobalMap.pcd, "
+            "CornerMap.pcd, SurfMap.pcd)"
+        )
     try:
         pcd = _load_colored(path)
     except LioError:
@@ -68,6 +71,7 @@ def view_map(out_dir: Path, map_name: str = "GlobalMap.pcd", image: Path | None 
     try:
         render_image(pcd, image)
     except OSError as exc:
-        raise LioError(f"the image {image} cannot be written ({exc.strerror or exc}); give --image PATH in a "
-                       "writable folder") from None
+        raise LioError(
+            f"the image {image} cannot be written ({exc.strerror or exc}); give --image PATH in a writable folder"
+        ) from None
     return f"no display: rendered {path} to {image}" if not has_display else f"rendered {path} to {image}"

@@ -5,6 +5,7 @@ descriptor), ``find_candidates`` at loopClosureFrequency (bag time), then for ea
 ``initial_correction`` → ``loop.icp.verify_loop`` → ``mark_closed`` when accepted. As in
 LIO-SAM, a keyframe closes at most one loop and a closed pair is never proposed again.
 """
+
 from __future__ import annotations
 
 import time
@@ -49,9 +50,21 @@ class LoopRecord:
     verify_time_s: float = 0.0  # wall time of the ICP verification
 
     @classmethod
-    def from_verification(cls, cand: LoopCandidate, ver: LoopVerification, query_time_s: float) -> "LoopRecord":
-        return cls(cand.query, cand.match, cand.method, cand.score, ver.fitness_score, ver.inlier_rmse_m,
-                   ver.overlap, ver.accepted, ver.reason, cand.t_query_s, query_time_s, ver.time_s)
+    def from_verification(cls, cand: LoopCandidate, ver: LoopVerification, query_time_s: float) -> LoopRecord:
+        return cls(
+            cand.query,
+            cand.match,
+            cand.method,
+            cand.score,
+            ver.fitness_score,
+            ver.inlier_rmse_m,
+            ver.overlap,
+            ver.accepted,
+            ver.reason,
+            cand.t_query_s,
+            query_time_s,
+            ver.time_s,
+        )
 
 
 class LoopDetector:
@@ -75,32 +88,25 @@ class LoopDetector:
         self._closed_pairs.add((query, match))
         self._closed_queries.add(query)
 
-    def find_candidates(
-        self,
-        keyframe_index: int,
-        positions: np.ndarray,
-        stamps_s: np.ndarray,
-        xyz_lidar_for_sc: np.ndarray | None = None,
-    ) -> list[LoopCandidate]:
+    def find_candidates(self, keyframe_index: int, positions: np.ndarray, stamps_s: np.ndarray) -> list[LoopCandidate]:
         """Candidates for keyframe_index, radius first, then Scan Context best first.
 
         positions (N,3) are the keyframes' current map-frame estimates, stamps_s (N,) their bag
-        times; xyz_lidar_for_sc is the keyframe's scan if it was not given to add_keyframe.
+        times; the keyframe's scan went to add_keyframe first (for Scan Context).
         """
         t0 = time.perf_counter()
         out: list[LoopCandidate] = []
         if self.cfg.enable and keyframe_index not in self._closed_queries:
             t_query_s = float(stamps_s[keyframe_index])
             if self.cfg.method in ("radius", "both"):
-                for match in radius_candidates(positions, stamps_s, keyframe_index, self.cfg.search_radius_m, self.cfg.time_diff_s):
+                for match in radius_candidates(
+                    positions, stamps_s, keyframe_index, self.cfg.search_radius_m, self.cfg.time_diff_s
+                ):
                     dist_m = float(np.linalg.norm(np.asarray(positions[match]) - np.asarray(positions[keyframe_index])))
                     out.append(LoopCandidate(keyframe_index, match, "radius", dist_m, 0.0, t_query_s))
-            if self.uses_scan_context:
-                if xyz_lidar_for_sc is not None:
-                    self.add_keyframe(keyframe_index, xyz_lidar_for_sc)
-                if keyframe_index in self.scan_context:
-                    for c in self.scan_context.query(keyframe_index):
-                        out.append(LoopCandidate(keyframe_index, c.index, "scancontext", c.distance, c.yaw_rad, t_query_s))
+            if self.uses_scan_context and keyframe_index in self.scan_context:
+                for c in self.scan_context.query(keyframe_index):
+                    out.append(LoopCandidate(keyframe_index, c.index, "scancontext", c.distance, c.yaw_rad, t_query_s))
         seen: set[tuple[int, int]] = set()
         unique = []
         for cand in out:

@@ -5,6 +5,7 @@ historyKeyframeSearchRadius, that is older than historyKeyframeSearchTimeDiff. I
 the current estimate: once drift exceeds the radius the revisit is missed (Scan Context
 does not have that limit).
 """
+
 from __future__ import annotations
 
 import numpy as np

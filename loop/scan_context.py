@@ -11,6 +11,7 @@ points into the candidate LiDAR frame: ``p_candidate ≈ Rz(yaw) @ p_query`` (sa
 A point at azimuth θ in the query frame sits at θ + yaw in the candidate frame, hence one
 column further per sector of yaw.
 """
+
 from __future__ import annotations
 
 import time
@@ -134,7 +135,9 @@ class ScanContextDatabase:
     def add(self, keyframe_index: int, xyz_lidar: np.ndarray) -> None:
         """Add a keyframe's scan (LiDAR frame); indices must increase."""
         if self._keyframe_indices and keyframe_index <= self._keyframe_indices[-1]:
-            raise ValueError(f"keyframe {keyframe_index} added after {self._keyframe_indices[-1]}; indices must increase")
+            raise ValueError(
+                f"keyframe {keyframe_index} added after {self._keyframe_indices[-1]}; indices must increase"
+            )
         c = self.cfg
         desc = make_scan_context(xyz_lidar, c.num_rings, c.num_sectors, c.max_range_m, c.sensor_height_m)
         self._row_of[keyframe_index] = len(self._descs)

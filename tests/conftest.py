@@ -3,6 +3,7 @@
 The bags are short (about 12 s: 3 s at rest, then motion) so the whole suite stays within a
 few minutes on 2 cores. Tests that corrupt a bag copy it first; the fixtures are read-only.
 """
+
 from __future__ import annotations
 
 import os
@@ -37,8 +38,16 @@ def drive_bag(sim_root):
 @pytest.fixture(scope="session")
 def walk_bag(sim_root):
     """12 s handheld walk, ROS2 sqlite, Ouster layout, 6-axis IMU mounted rotated."""
-    return _simulate(sim_root, "walk", profile="walk", duration_s=SHORT_S, fmt="ros2", layout="ouster",
-                     six_axis=True, imu_rotated=True)
+    return _simulate(
+        sim_root,
+        "walk",
+        profile="walk",
+        duration_s=SHORT_S,
+        fmt="ros2",
+        layout="ouster",
+        six_axis=True,
+        imu_rotated=True,
+    )
 
 
 @pytest.fixture()

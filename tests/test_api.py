@@ -1,12 +1,13 @@
 """The Python API: ``from lio import Pipeline, load_config`` gives the same poses as ``lio run``."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from lio.cli import main
 from lio.export import read_tum
-from scipy.spatial.transform import Rotation
 
 DURATION_S = 8.0  # of the 12 s drive: three runs stay fast
 
@@ -14,8 +15,20 @@ DURATION_S = 8.0  # of the 12 s drive: three runs stay fast
 @pytest.fixture(scope="module")
 def cli_poses(drive_bag, tmp_path_factory):
     out = tmp_path_factory.mktemp("api") / "cli"
-    rc = main(["run", str(drive_bag.bag_path), "--config", str(drive_bag.config_yaml), "--out", str(out),
-               "--duration", str(DURATION_S), "--quiet", "--no-plots"])
+    rc = main(
+        [
+            "run",
+            str(drive_bag.bag_path),
+            "--config",
+            str(drive_bag.config_yaml),
+            "--out",
+            str(out),
+            "--duration",
+            str(DURATION_S),
+            "--quiet",
+            "--no-plots",
+        ]
+    )
     assert rc == 0
     return read_tum(out / "poses.tum")
 
@@ -62,8 +75,11 @@ def test_run_with_out_dir_matches_cli_files(drive_bag, cli_poses, tmp_path):
     # The maps it returns are the maps it wrote.
     import open3d as o3d
 
-    for name, (xyz, intensity) in (("GlobalMap", result.global_map), ("CornerMap", result.corner_map),
-                                   ("SurfMap", result.surf_map)):
+    for name, (xyz, intensity) in (
+        ("GlobalMap", result.global_map),
+        ("CornerMap", result.corner_map),
+        ("SurfMap", result.surf_map),
+    ):
         pcd = o3d.t.io.read_point_cloud(str(tmp_path / "api" / f"{name}.pcd"))
         assert len(xyz) == len(intensity) == len(pcd.point.positions) > 100, name
         np.testing.assert_allclose(np.sort(xyz[:, 2]), np.sort(pcd.point.positions.numpy()[:, 2]), atol=1e-4)
@@ -74,3 +90,18 @@ def test_pipeline_errors_are_lio_errors(tmp_path):
 
     with pytest.raises(LioError, match="does not exist"):
         Pipeline().run(tmp_path / "missing.bag")
+
+
+def test_only_lio_is_installed_at_the_top_level(tmp_path):
+    """`pip install` puts one name into site-packages: features/, factors/, loop/ and the
+    simulator are lio.features, lio.factors, lio.loop and lio.sim; the benchmarks are not installed."""
+    import subprocess
+    import sys
+
+    probe = (
+        "import importlib.util as u; import lio.features, lio.factors, lio.loop, lio.sim; "
+        "print([n for n in ('features', 'factors', 'loop', 'tools') if u.find_spec(n) is not None])"
+    )
+    out = subprocess.run([sys.executable, "-c", probe], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"

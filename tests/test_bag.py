@@ -1,16 +1,26 @@
 """BagReader: round trips in ROS1 / ROS2 sqlite3 / mcap, topics, errors, truncation, IMU order."""
+
 import logging
 import shutil
 
 import numpy as np
 import pytest
+from rosmsgs import (
+    IMU,
+    NAVSATFIX,
+    ODOMETRY,
+    POINTCLOUD2,
+    make_imu,
+    make_navsatfix,
+    make_odometry,
+    make_pointcloud2,
+    write_bag,
+)
 
 from lio.bag import BagReader
 from lio.config import Sensor, Topics
 from lio.errors import BagError, TopicError
 from lio.records import GpsFix, GpsOdom, ImuSample, Scan
-from rosmsgs import (IMU, NAVSATFIX, ODOMETRY, POINTCLOUD2, make_imu, make_navsatfix, make_odometry,
-                     make_pointcloud2, write_bag)
 
 T0 = 1_700_000_000 * 10**9
 SENSOR = Sensor()
@@ -27,8 +37,9 @@ def messages(n_scans=10, gps_topic="/gps/fix"):
     for k in range(n_scans):
         ts = T0 + k * 10**8
         out.append(("/points_raw", POINTCLOUD2, ts + 5 * 10**6, _scan_msg(k, ts)))  # record 5 ms after stamp
-        out += [("/imu_correct", IMU, ts + j * 10**7, make_imu(ts + j * 10**7, quat_xyzw=(0, 0, 0, 1)))
-                for j in range(10)]
+        out += [
+            ("/imu_correct", IMU, ts + j * 10**7, make_imu(ts + j * 10**7, quat_xyzw=(0, 0, 0, 1))) for j in range(10)
+        ]
         if gps_topic:
             out.append((gps_topic, NAVSATFIX, ts, make_navsatfix(ts, lat=48.0 + k * 1e-5)))
     out.sort(key=lambda m: m[2])
@@ -39,8 +50,10 @@ def messages(n_scans=10, gps_topic="/gps/fix"):
 def bags(tmp_path_factory):
     d = tmp_path_factory.mktemp("bags")
     msgs = messages()
-    return {fmt: write_bag(d / ("b.bag" if fmt == "ros1" else fmt), fmt, msgs, chunk_threshold=100_000)
-            for fmt in ("ros1", "ros2", "mcap")}
+    return {
+        fmt: write_bag(d / ("b.bag" if fmt == "ros1" else fmt), fmt, msgs, chunk_threshold=100_000)
+        for fmt in ("ros1", "ros2", "mcap")
+    }
 
 
 TOPICS = Topics(pointcloud="points_raw", imu="/imu_correct", gps="gps/fix")
@@ -91,11 +104,13 @@ def test_wrong_type_is_topic_error(bags):
 
 
 def test_missing_imu_and_default_gps_topic_warn(bags, caplog):
-    with caplog.at_level(logging.WARNING, logger="lio"):
-        with BagReader(bags["mcap"], Topics(imu="imu/data"), SENSOR) as reader:
-            assert not reader.has_imu and not reader.has_gps
-            kinds = {type(r) for r in reader.messages()}
-            warnings = reader.stats.warnings
+    with (
+        caplog.at_level(logging.WARNING, logger="lio"),
+        BagReader(bags["mcap"], Topics(imu="imu/data"), SENSOR) as reader,
+    ):
+        assert not reader.has_imu and not reader.has_gps
+        kinds = {type(r) for r in reader.messages()}
+        warnings = reader.stats.warnings
     assert kinds == {Scan}
     assert any("imu/data" in w and "without IMU" in w for w in warnings)
     assert any("odometry/gpsz" in w and "switches GPS off" in w for w in warnings)
@@ -113,7 +128,8 @@ def test_bad_paths_are_bag_errors(tmp_path):
     folder = tmp_path / "b"
     folder.mkdir()
     (folder / "metadata.yaml").write_text(
-        "rosbag2_bagfile_information:\n  storage_identifier: cdr_tape\n  relative_file_paths: []\n")
+        "rosbag2_bagfile_information:\n  storage_identifier: cdr_tape\n  relative_file_paths: []\n"
+    )
     with pytest.raises(BagError, match="storage 'cdr_tape' is not supported"):
         BagReader(folder, TOPICS, SENSOR)
 
@@ -155,8 +171,9 @@ def test_imu_duplicates_backwards_and_orientation(tmp_path):
     for k, ms in enumerate(imu_stamps):
         quat = (0, 0, 0, 0) if k == 0 else (0, 0, 0, 1)
         cov0 = -1.0 if k == 1 else 0.0
-        msgs.append(("imu_correct", IMU, T0 + 10**6 * (k + 1), make_imu(T0 + ms * 10**6, quat_xyzw=quat,
-                                                                        orientation_cov0=cov0)))
+        msgs.append(
+            ("imu_correct", IMU, T0 + 10**6 * (k + 1), make_imu(T0 + ms * 10**6, quat_xyzw=quat, orientation_cov0=cov0))
+        )
     msgs.append(("odom_gps", ODOMETRY, T0 + 10**8, make_odometry(T0 + 10**8, position=(1, 2, 3), cov_diag=(4, 5, 6))))
     msgs.append(("gps_fix", NAVSATFIX, T0 + 10**8, make_navsatfix(T0 + 10**8, lat=float("nan"))))
     bag = write_bag(tmp_path / "imu.bag", "ros1", msgs)

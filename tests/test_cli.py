@@ -3,6 +3,7 @@
 Commands run in-process through ``lio.cli.main`` (as the console script does) so one mapping run
 of the 12 s drive is shared by every test that reads its output folder.
 """
+
 from __future__ import annotations
 
 import json
@@ -24,9 +25,21 @@ from lio.export import read_tum
 
 VENV_BIN = Path(sys.executable).parent
 PARAMS = Path(__file__).parent / "data" / "liosam_params.yaml"
-RESULT_FILES = ("GlobalMap.pcd", "CornerMap.pcd", "SurfMap.pcd", "trajectory.pcd", "transformations.pcd",
-                "poses.tum", "poses_kitti.txt", "keyframes.tum", "pose_graph.g2o", "config.yaml", "report.json", "timing.json",
-                "run.log")
+RESULT_FILES = (
+    "GlobalMap.pcd",
+    "CornerMap.pcd",
+    "SurfMap.pcd",
+    "trajectory.pcd",
+    "transformations.pcd",
+    "poses.tum",
+    "poses_kitti.txt",
+    "keyframes.tum",
+    "pose_graph.g2o",
+    "config.yaml",
+    "report.json",
+    "timing.json",
+    "run.log",
+)
 PLOTS = ("trajectory.png", "map.png", "elevation.png", "timing.png")
 
 
@@ -56,8 +69,18 @@ def drive_run(drive_bag, tmp_path_factory):
     mp.setenv("COLUMNS", "200")
     cap = _Capture()
     with cap:
-        rc = main(["run", str(drive_bag.bag_path), "--config", str(drive_bag.config_yaml), "--out", str(out),
-                   "--gt", str(drive_bag.gt_lidar_tum)])
+        rc = main(
+            [
+                "run",
+                str(drive_bag.bag_path),
+                "--config",
+                str(drive_bag.config_yaml),
+                "--out",
+                str(out),
+                "--gt",
+                str(drive_bag.gt_lidar_tum),
+            ]
+        )
     mp.undo()
     return {"rc": rc, "out": out, "stdout": cap.stdout, "stderr": cap.stderr}
 
@@ -79,6 +102,7 @@ class _Capture:
 
 # -- 1. help and errors --------------------------------------------------------------------------
 
+
 def test_console_script_help():
     res = subprocess.run([str(VENV_BIN / "lio"), "--help"], capture_output=True, text=True, timeout=60)
     assert res.returncode == 0
@@ -86,18 +110,21 @@ def test_console_script_help():
         assert re.search(rf"\b{command}\b", res.stdout), command
 
 
-@pytest.mark.parametrize("command, options", [
-    (["run"], ["--config", "--out", "--overwrite", "--start", "--duration", "--gt", "--quiet", "--no-plots"]),
-    (["info"], ["--config"]),
-    (["simulate"], ["--profile", "--seed", "--duration", "--format", "--layout", "--six-axis", "--imu-rotated"]),
-    (["demo"], ["--out", "--duration"]),
-    (["loops"], ["--config", "--gt", "--methods", "--out"]),
-    (["eval"], ["--align", "--segment", "--plot", "--json"]),
-    (["plot"], ["out_dir", "a folder written by lio run"]),
-    (["view"], ["--map", "--image"]),
-    (["config", "show"], ["--config"]),
-    (["config", "convert"], ["--out"]),
-])
+@pytest.mark.parametrize(
+    "command, options",
+    [
+        (["run"], ["--config", "--out", "--overwrite", "--start", "--duration", "--gt", "--quiet", "--no-plots"]),
+        (["info"], ["--config"]),
+        (["simulate"], ["--profile", "--seed", "--duration", "--format", "--layout", "--six-axis", "--imu-rotated"]),
+        (["demo"], ["--out", "--duration"]),
+        (["loops"], ["--config", "--gt", "--methods", "--out"]),
+        (["eval"], ["--align", "--segment", "--plot", "--json"]),
+        (["plot"], ["out_dir", "a folder written by lio run"]),
+        (["view"], ["--map", "--image"]),
+        (["config", "show"], ["--config"]),
+        (["config", "convert"], ["--out"]),
+    ],
+)
 def test_subcommand_help(capsys, command, options):
     rc, out, _ = _lio(capsys, *command, "--help")
     assert rc == 0
@@ -105,25 +132,28 @@ def test_subcommand_help(capsys, command, options):
         assert opt in out, (command, opt)
 
 
-@pytest.mark.parametrize("args, expected", [
-    (["simulate", "{tmp}/s", "--profile", "bogus"], "--profile must be walk, drive or corridor"),
-    (["simulate", "{tmp}/s", "--format", "zip"], "--format must be"),
-    (["run", "{tmp}/missing.bag", "--out", "{tmp}/o"], "does not exist"),
-    (["run", "{bag}", "--out", "{tmp}/o", "--gt", "{tmp}/missing.tum"], "--gt"),
-    (["run", "{bag}", "--config", "{tmp}/missing.yaml", "--out", "{tmp}/o"], "config file"),
-    (["run", "{bag}", "--start", "abc"], "--start"),
-    (["run"], "Missing argument"),
-    (["run", "{bag}", "--bogus"], "No such option"),
-    (["frobnicate"], "No such command"),
-    (["eval", "{gt}", "{gt}", "--align", "foo"], "--align must be"),
-    (["eval", "{tmp}/missing.tum", "{gt}"], "does not exist"),
-    (["eval", "{gt}", "{gt}", "--segment", "-5"], "--segment"),
-    (["info", "{tmp}/missing.bag"], "does not exist"),
-    (["plot", "{tmp}"], "not a folder written by `lio run`"),
-    (["view", "{tmp}"], "does not exist"),
-    (["loops", "{bag}", "--methods", "magic", "--out", "{tmp}/l"], "unknown loop method"),
-    (["config", "show", "--config", "{tmp}/missing.yaml"], "does not exist"),
-])
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        (["simulate", "{tmp}/s", "--profile", "bogus"], "--profile must be walk, drive or corridor"),
+        (["simulate", "{tmp}/s", "--format", "zip"], "--format must be"),
+        (["run", "{tmp}/missing.bag", "--out", "{tmp}/o"], "does not exist"),
+        (["run", "{bag}", "--out", "{tmp}/o", "--gt", "{tmp}/missing.tum"], "--gt"),
+        (["run", "{bag}", "--config", "{tmp}/missing.yaml", "--out", "{tmp}/o"], "config file"),
+        (["run", "{bag}", "--start", "abc"], "--start"),
+        (["run"], "Missing argument"),
+        (["run", "{bag}", "--bogus"], "No such option"),
+        (["frobnicate"], "No such command"),
+        (["eval", "{gt}", "{gt}", "--align", "foo"], "--align must be"),
+        (["eval", "{tmp}/missing.tum", "{gt}"], "does not exist"),
+        (["eval", "{gt}", "{gt}", "--segment", "-5"], "--segment"),
+        (["info", "{tmp}/missing.bag"], "does not exist"),
+        (["plot", "{tmp}"], "not a folder written by `lio run`"),
+        (["view", "{tmp}"], "does not exist"),
+        (["loops", "{bag}", "--methods", "magic", "--out", "{tmp}/l"], "unknown loop method"),
+        (["config", "show", "--config", "{tmp}/missing.yaml"], "does not exist"),
+    ],
+)
 def test_bad_arguments_one_line_error(capsys, tmp_path, drive_bag, args, expected):
     args = [a.format(tmp=tmp_path, bag=drive_bag.bag_path, gt=drive_bag.gt_lidar_tum) for a in args]
     rc, out, err = _lio(capsys, *args)
@@ -137,10 +167,14 @@ def test_bad_arguments_one_line_error(capsys, tmp_path, drive_bag, args, expecte
 
 # -- 2. info ----------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("which, storage, fields, axes", [
-    ("drive_bag", "ros1", ["ring:u16", "time:f32", "intensity:f32"], "9-axis"),
-    ("walk_bag", "ros2", ["t:u32", "ring:u16", "reflectivity:u16"], "6-axis"),
-])
+
+@pytest.mark.parametrize(
+    "which, storage, fields, axes",
+    [
+        ("drive_bag", "ros1", ["ring:u16", "time:f32", "intensity:f32"], "9-axis"),
+        ("walk_bag", "ros2", ["t:u32", "ring:u16", "reflectivity:u16"], "6-axis"),
+    ],
+)
 def test_info_on_simulated_bags(capsys, request, which, storage, fields, axes):
     sim = request.getfixturevalue(which)
     rc, out, _ = _lio(capsys, "info", sim.bag_path, "--config", sim.config_yaml)
@@ -161,6 +195,7 @@ def test_info_on_simulated_bags(capsys, request, which, storage, fields, axes):
 
 
 # -- 3. config show / convert -----------------------------------------------------------------
+
 
 def test_config_show_defaults_and_file(capsys, drive_bag):
     from lio.config import Config
@@ -184,6 +219,7 @@ def test_config_convert_stdout_file_and_no_overwrite(capsys, tmp_path):
 
 
 # -- 4. run: files, stamps, report, plots, progress --------------------------------------------
+
 
 def test_run_writes_every_result(drive_run, drive_bag):
     out = drive_run["out"]
@@ -248,13 +284,15 @@ def test_run_prints_summary_and_progress(drive_run):
     assert "Traceback" not in drive_run["stderr"]
 
 
-@pytest.mark.parametrize("name, min_ink", [("trajectory.png", 0.02), ("map.png", 0.05),
-                                           ("elevation.png", 0.02), ("timing.png", 0.05)])
+@pytest.mark.parametrize(
+    "name, min_ink", [("trajectory.png", 0.02), ("map.png", 0.05), ("elevation.png", 0.02), ("timing.png", 0.05)]
+)
 def test_run_plots_have_content(drive_run, name, min_ink):
     assert _ink_fraction(drive_run["out"] / name) > min_ink
 
 
 # -- 5. part of a bag, map resolution, saved scans, --quiet ---------------------------------------
+
 
 def test_run_part_of_bag_coarse_map_saved_scans_quiet(capsys, tmp_path, drive_bag, drive_run):
     cfg_path = tmp_path / "cfg.yaml"
@@ -263,8 +301,21 @@ def test_run_part_of_bag_coarse_map_saved_scans_quiet(capsys, tmp_path, drive_ba
     cfg.output.save_scans = True
     cfg_path.write_text(cfg.to_yaml())
     out = tmp_path / "part"
-    rc, stdout, stderr = _lio(capsys, "run", drive_bag.bag_path, "--config", cfg_path, "--out", out,
-                              "--start", 2, "--duration", 6, "--quiet", "--no-plots")
+    rc, stdout, stderr = _lio(
+        capsys,
+        "run",
+        drive_bag.bag_path,
+        "--config",
+        cfg_path,
+        "--out",
+        out,
+        "--start",
+        2,
+        "--duration",
+        6,
+        "--quiet",
+        "--no-plots",
+    )
     assert rc == 0 and stdout == "" and stderr == ""
     assert not any((out / p).exists() for p in PLOTS)
     # --start/--duration select by bag (record) time: a scan is recorded one sweep (0.1 s) and a
@@ -303,6 +354,7 @@ def test_run_refuses_existing_results(capsys, drive_run, drive_bag):
 
 # -- 6. eval agrees with evo's CLI -------------------------------------------------------------
 
+
 def test_eval_matches_evo_cli(capsys, tmp_path, drive_run, drive_bag):
     gt, est = drive_bag.gt_lidar_tum, drive_run["out"] / "poses.tum"
     plot, js = tmp_path / "eval.png", tmp_path / "eval.json"
@@ -310,13 +362,21 @@ def test_eval_matches_evo_cli(capsys, tmp_path, drive_run, drive_bag):
     assert rc == 0 and "ATE RMSE" in out and "RPE translation (10 m segments)" in out
     ours = json.loads(js.read_text())
     zip_path = tmp_path / "evo.zip"
-    res = subprocess.run([str(VENV_BIN / "evo_ape"), "tum", str(gt), str(est), "-a", "--save_results", str(zip_path),
-                          "--no_warnings"], capture_output=True, text=True, timeout=120)
+    res = subprocess.run(
+        [str(VENV_BIN / "evo_ape"), "tum", str(gt), str(est), "-a", "--save_results", str(zip_path), "--no_warnings"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 0, res.stderr
     with zipfile.ZipFile(zip_path) as z:
         evo_stats = json.loads(z.read("stats.json"))
-    for key, theirs in (("ate_rmse_m", "rmse"), ("ate_mean_m", "mean"), ("ate_median_m", "median"),
-                        ("ate_max_m", "max")):
+    for key, theirs in (
+        ("ate_rmse_m", "rmse"),
+        ("ate_mean_m", "mean"),
+        ("ate_median_m", "median"),
+        ("ate_max_m", "max"),
+    ):
         assert ours[key] == pytest.approx(evo_stats[theirs], abs=1e-6), key
     assert ours["rpe"][0]["pairs"] > 0 and ours["rpe"][0]["trans_pct"] > 0
     assert _ink_fraction(plot) > 0.02
@@ -326,6 +386,7 @@ def test_eval_matches_evo_cli(capsys, tmp_path, drive_run, drive_bag):
 
 
 # -- 7./8. plot and view ------------------------------------------------------------------------
+
 
 def test_plot_redraws_from_files(capsys, tmp_path, drive_run):
     import shutil
@@ -352,10 +413,23 @@ def test_view_renders_offscreen_without_display(capsys, tmp_path, drive_run, mon
 
 # -- 9. loops ----------------------------------------------------------------------------------
 
+
 def test_loops_compares_methods(capsys, tmp_path, drive_bag):
     out = tmp_path / "loops"
-    rc, stdout, err = _lio(capsys, "loops", drive_bag.bag_path, "--config", drive_bag.config_yaml,
-                           "--gt", drive_bag.gt_lidar_tum, "--methods", "radius,scancontext", "--out", out, "-q")
+    rc, stdout, err = _lio(
+        capsys,
+        "loops",
+        drive_bag.bag_path,
+        "--config",
+        drive_bag.config_yaml,
+        "--gt",
+        drive_bag.gt_lidar_tum,
+        "--methods",
+        "radius,scancontext",
+        "--out",
+        out,
+        "-q",
+    )
     assert rc == 0, err
     header = stdout.splitlines()[0]
     for col in ("method", "queries", "accepted", "precision", "recall", "query_ms", "ate_rmse_m"):
@@ -372,13 +446,16 @@ def test_loops_compares_methods(capsys, tmp_path, drive_bag):
 
 # -- 11. simulate options ------------------------------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def sim_variants(tmp_path_factory):
     root = tmp_path_factory.mktemp("variants")
     made = {}
-    for name, args in (("mcap_hesai", ["--format", "mcap", "--layout", "hesai"]),
-                       ("ros2_xyzi", ["--format", "ros2", "--layout", "xyzi", "--no-gps"]),
-                       ("ros1_six_rotated", ["--six-axis", "--imu-rotated"])):
+    for name, args in (
+        ("mcap_hesai", ["--format", "mcap", "--layout", "hesai"]),
+        ("ros2_xyzi", ["--format", "ros2", "--layout", "xyzi", "--no-gps"]),
+        ("ros1_six_rotated", ["--six-axis", "--imu-rotated"]),
+    ):
         cap = _Capture()
         with cap:
             rc = main(["simulate", str(root / name), "--duration", "7", "--seed", "3", *args])
@@ -387,11 +464,14 @@ def sim_variants(tmp_path_factory):
     return made
 
 
-@pytest.mark.parametrize("name, storage, expect", [
-    ("mcap_hesai", "ros2-mcap", "timestamp:f64"),
-    ("ros2_xyzi", "ros2-sqlite3", "no ring field"),
-    ("ros1_six_rotated", "ros1", "6-axis"),
-])
+@pytest.mark.parametrize(
+    "name, storage, expect",
+    [
+        ("mcap_hesai", "ros2-mcap", "timestamp:f64"),
+        ("ros2_xyzi", "ros2-sqlite3", "no ring field"),
+        ("ros1_six_rotated", "ros1", "6-axis"),
+    ],
+)
 def test_simulate_options_give_readable_bags(capsys, sim_variants, name, storage, expect):
     folder, printed = sim_variants[name]
     bag = Path(re.search(r"bag:\s+(\S+)", printed).group(1))
@@ -406,8 +486,21 @@ def test_simulate_options_give_readable_bags(capsys, sim_variants, name, storage
 def test_simulated_variants_map(capsys, tmp_path, sim_variants, name):
     folder, printed = sim_variants[name]
     bag = re.search(r"bag:\s+(\S+)", printed).group(1)
-    rc, _, err = _lio(capsys, "run", bag, "--config", folder / "config.yaml", "--out", tmp_path / "run",
-                      "--duration", 6, "--no-plots", "--quiet", "--gt", folder / "gt_lidar.tum")
+    rc, _, err = _lio(
+        capsys,
+        "run",
+        bag,
+        "--config",
+        folder / "config.yaml",
+        "--out",
+        tmp_path / "run",
+        "--duration",
+        6,
+        "--no-plots",
+        "--quiet",
+        "--gt",
+        folder / "gt_lidar.tum",
+    )
     assert rc == 0, err
     report = json.loads((tmp_path / "run" / "report.json").read_text())
     assert report["scans"]["mapped"] >= 20 and report["evaluation"]["ate_rmse_m"] < 0.3

@@ -1,9 +1,10 @@
 """Config: native YAML, LIO-SAM's params.yaml unchanged, and errors caught before processing."""
+
 from __future__ import annotations
 
-from pathlib import Path
-
+import contextlib
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from lio.config import Config, LIOSAM_KEYS, from_dict, load_config
+from lio.config import LIOSAM_KEYS, Config, from_dict, load_config
 from lio.errors import ConfigError
 
 DATA = Path(__file__).parent / "data"
@@ -111,13 +112,26 @@ def test_bad_file_errors(tmp_path):
 
 
 yaml_values = st.recursive(
-    st.none() | st.booleans() | st.integers(-10**6, 10**6) | st.floats(allow_nan=True) | st.text(max_size=8),
+    st.none() | st.booleans() | st.integers(-(10**6), 10**6) | st.floats(allow_nan=True) | st.text(max_size=8),
     lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=8), children, max_size=4),
     max_leaves=12,
 )
 section_names = st.sampled_from(["topics", "sensor", "imu", "features", "mapping", "loop", "gps", "output", "lio_sam"])
-field_names = st.sampled_from(["n_scan", "N_SCAN", "extrinsic_rot", "extrinsicRot", "surf_leaf_m", "method",
-                               "vertical_fov_deg", "scan_context", "enable", "pointcloud", "bogus"])
+field_names = st.sampled_from(
+    [
+        "n_scan",
+        "N_SCAN",
+        "extrinsic_rot",
+        "extrinsicRot",
+        "surf_leaf_m",
+        "method",
+        "vertical_fov_deg",
+        "scan_context",
+        "enable",
+        "pointcloud",
+        "bogus",
+    ]
+)
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -135,10 +149,8 @@ def test_fuzz_structured_config_ends_in_config_error_only(data):
 def test_fuzz_random_bytes_as_config_file(tmp_path_factory, raw):
     p = tmp_path_factory.mktemp("fuzz") / "c.yaml"
     p.write_bytes(raw)
-    try:
+    with contextlib.suppress(ConfigError):
         load_config(p)
-    except ConfigError:
-        pass
 
 
 def test_a_forks_extra_liosam_key_is_read_past_with_a_note():

@@ -1,6 +1,7 @@
 """Degenerate but legal data keeps running (issue 10): scans far apart, a corridor, clocks
 apart, a sensor spinning the other way. Short simulated bags; the figures for long ones are
 in the notes (tools/benchmark.py measures accuracy)."""
+
 from __future__ import annotations
 
 import json
@@ -14,8 +15,20 @@ from lio.sim import simulate
 
 def _run(sim, tmp_path, capsys, name="run"):
     out = tmp_path / name
-    rc = main(["run", str(sim.bag_path), "-c", str(sim.config_yaml), "-o", str(out), "--gt", str(sim.gt_lidar_tum),
-               "-q", "--no-plots"])
+    rc = main(
+        [
+            "run",
+            str(sim.bag_path),
+            "-c",
+            str(sim.config_yaml),
+            "-o",
+            str(out),
+            "--gt",
+            str(sim.gt_lidar_tum),
+            "-q",
+            "--no-plots",
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     return json.loads((out / "report.json").read_text()), out
 
@@ -29,8 +42,19 @@ def _path_lengths(out, sim) -> tuple[float, float]:
 
 
 def test_two_hertz_dense_lidar_only_scans_far_apart(tmp_path, capsys):
-    sim = simulate(tmp_path / "sim", profile="drive", seed=5, duration_s=14.0, layout="xyzi", n_scan=64,
-                   horizon_scan=1100, vfov_deg=(-45.0, 45.0), lidar_rate_hz=2.0, imu=False, gps=False)
+    sim = simulate(
+        tmp_path / "sim",
+        profile="drive",
+        seed=5,
+        duration_s=14.0,
+        layout="xyzi",
+        n_scan=64,
+        horizon_scan=1100,
+        vfov_deg=(-45.0, 45.0),
+        lidar_rate_hz=2.0,
+        imu=False,
+        gps=False,
+    )
     rep, out = _run(sim, tmp_path, capsys)
     assert rep["imu"]["mode"] == "lidar-only" and rep["scans"]["mapped"] == rep["scans"]["read"]
     est_m, gt_m = _path_lengths(out, sim)

@@ -1,4 +1,5 @@
 """Trajectory metrics: agree with evo's CLI, zero for identical input, known drifts recovered."""
+
 from __future__ import annotations
 
 import subprocess
@@ -27,8 +28,9 @@ def _circle(n: int = 400, radius_m: float = 40.0, closed: bool = True) -> np.nda
     """Poses around a circle (path ~251 m), yaw tangent, a gentle climb when not closed."""
     angle = np.linspace(0.0, 2 * np.pi, n, endpoint=closed)
     z = np.zeros(n) if closed else np.linspace(0, 3, n)
-    return np.stack([_yaw_pose(a + np.pi / 2, (radius_m * np.cos(a), radius_m * np.sin(a), zi))
-                     for a, zi in zip(angle, z)])
+    return np.stack(
+        [_yaw_pose(a + np.pi / 2, (radius_m * np.cos(a), radius_m * np.sin(a), zi)) for a, zi in zip(angle, z)]
+    )
 
 
 def _line(n: int, step_m: float = 1.0) -> np.ndarray:
@@ -65,9 +67,23 @@ def tum_pair(tmp_path_factory):
 def test_ate_agrees_with_evo_cli(tum_pair):
     d, gt_path, est_path = tum_pair
     zip_path = d / "ape.zip"
-    subprocess.run([str(EVO_APE), "tum", str(gt_path), str(est_path), "-a", "--no_warnings",
-                    "--silent", "--save_results", str(zip_path)], check=True, cwd=d,
-                   capture_output=True, timeout=60)
+    subprocess.run(
+        [
+            str(EVO_APE),
+            "tum",
+            str(gt_path),
+            str(est_path),
+            "-a",
+            "--no_warnings",
+            "--silent",
+            "--save_results",
+            str(zip_path),
+        ],
+        check=True,
+        cwd=d,
+        capture_output=True,
+        timeout=60,
+    )
     cli_rmse = file_interface.load_res_file(str(zip_path)).stats["rmse"]
 
     m = evaluation.evaluate(gt_path, est_path, align="se3")
@@ -149,8 +165,7 @@ def test_format_metrics_names_every_figure(tum_pair):
     _, gt_path, est_path = tum_pair
     m = evaluation.evaluate(gt_path, est_path, segment_lengths_m=(100, 1000))
     text = evaluation.format_metrics(m)
-    for label in ("ATE RMSE", "RPE translation (100 m segments)", "deg/100 m",
-                  "end-to-end gap, estimate", "n/a"):
+    for label in ("ATE RMSE", "RPE translation (100 m segments)", "deg/100 m", "end-to-end gap, estimate", "n/a"):
         assert label in text
     assert f"{m['ate_rmse_m']:.4f} m" in text
 

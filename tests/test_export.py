@@ -1,4 +1,5 @@
 """Result files: PCD layouts PCL reads, exact TUM stamps, KITTI and g2o text, the output folder."""
+
 from __future__ import annotations
 
 import json
@@ -10,7 +11,7 @@ import pytest
 from evo.core import transformations as tf
 from pypcd4 import PointCloud
 
-from lio import export
+from lio import export, geometry
 from lio.keyframes import assemble_map
 
 
@@ -102,9 +103,8 @@ def test_transformations_pcd_keeps_time_as_float64(tmp_path):
 
 def test_rpy_matches_zyx_convention():
     roll, pitch, yaw = 0.3, -0.4, 2.5
-    R = (tf.rotation_matrix(yaw, [0, 0, 1]) @ tf.rotation_matrix(pitch, [0, 1, 0])
-         @ tf.rotation_matrix(roll, [1, 0, 0]))
-    np.testing.assert_allclose(export.rpy_from_rotations(R[:3, :3])[0], [roll, pitch, yaw], atol=1e-12)
+    R = tf.rotation_matrix(yaw, [0, 0, 1]) @ tf.rotation_matrix(pitch, [0, 1, 0]) @ tf.rotation_matrix(roll, [1, 0, 0])
+    np.testing.assert_allclose(geometry.rpy_from_rotations(R[:3, :3])[0], [roll, pitch, yaw], atol=1e-12)
 
 
 def test_map_files_transform_voxelise_and_keep_intensity(tmp_path):
@@ -117,10 +117,10 @@ def test_map_files_transform_voxelise_and_keep_intensity(tmp_path):
     surf_i = [np.array([10.0, 20.0]), np.array([1.0])]
     stamps_s = np.array([1700000000.0, 1700000001.5])
 
-    paths = export.write_map_files(tmp_path, poses, stamps_s, assemble_map(poses, corner, corner_i, 0.5),
-                                   assemble_map(poses, surf, surf_i, 0.5))
-    assert set(paths) == {"GlobalMap.pcd", "CornerMap.pcd", "SurfMap.pcd", "trajectory.pcd",
-                          "transformations.pcd"}
+    paths = export.write_map_files(
+        tmp_path, poses, stamps_s, assemble_map(poses, corner, corner_i, 0.5), assemble_map(poses, surf, surf_i, 0.5)
+    )
+    assert set(paths) == {"GlobalMap.pcd", "CornerMap.pcd", "SurfMap.pcd", "trajectory.pcd", "transformations.pcd"}
     assert all(name in export.RESULT_FILES for name in paths)
 
     corner_pc = PointCloud.from_path(paths["CornerMap.pcd"]).numpy()
@@ -148,8 +148,9 @@ def test_map_without_resolution_keeps_every_point(tmp_path):
     poses = np.stack([np.eye(4)] * 3)
     clouds = [np.random.default_rng(k).uniform(0, 0.01, (50, 3)) for k in range(3)]
     inten = [np.full(50, k, dtype=np.float32) for k in range(3)]
-    paths = export.write_map_files(tmp_path, poses, np.arange(3.0), assemble_map(poses, clouds, inten, 0.0),
-                                   assemble_map(poses, clouds, inten))
+    paths = export.write_map_files(
+        tmp_path, poses, np.arange(3.0), assemble_map(poses, clouds, inten, 0.0), assemble_map(poses, clouds, inten)
+    )
     assert PointCloud.from_path(paths["GlobalMap.pcd"]).points == 300
     assert PointCloud.from_path(paths["CornerMap.pcd"]).points == 150
 
@@ -193,8 +194,11 @@ def test_g2o_lines_quaternions_and_information(tmp_path):
     T01 = np.linalg.inv(poses[0]) @ poses[1]
     # GTSAM order: rotation sigma 0.1 rad, translation sigma 0.2 m.
     info = np.diag([100.0, 100.0, 100.0, 25.0, 25.0, 25.0])
-    edges = [(0, 1, T01, info), (1, 2, np.linalg.inv(poses[1]) @ poses[2], info),
-             (3, 0, np.linalg.inv(poses[3]) @ poses[0], info)]
+    edges = [
+        (0, 1, T01, info),
+        (1, 2, np.linalg.inv(poses[1]) @ poses[2], info),
+        (3, 0, np.linalg.inv(poses[3]) @ poses[0], info),
+    ]
     path = export.write_g2o(tmp_path / "g.g2o", poses, edges)
     lines = [line.split() for line in path.read_text().splitlines()]
     vertices = [v for v in lines if v[0] == "VERTEX_SE3:QUAT"]
@@ -231,12 +235,22 @@ def test_g2o_information_maps_cross_terms():
 
 # ---- report ---------------------------------------------------------------------------------
 def test_report_is_numpy_safe_json(tmp_path):
-    report = {"ate": np.float64(0.25), "n": np.int64(3), "xyz": np.arange(3.0),
-              "nested": {"bad": float("nan"), "flag": np.bool_(True)}, "path": tmp_path}
+    report = {
+        "ate": np.float64(0.25),
+        "n": np.int64(3),
+        "xyz": np.arange(3.0),
+        "nested": {"bad": float("nan"), "flag": np.bool_(True)},
+        "path": tmp_path,
+    }
     path = export.write_report(tmp_path / "report.json", report)
     loaded = json.loads(path.read_text())
-    assert loaded == {"ate": 0.25, "n": 3, "xyz": [0.0, 1.0, 2.0],
-                      "nested": {"bad": None, "flag": True}, "path": str(tmp_path)}
+    assert loaded == {
+        "ate": 0.25,
+        "n": 3,
+        "xyz": [0.0, 1.0, 2.0],
+        "nested": {"bad": None, "flag": True},
+        "path": str(tmp_path),
+    }
     assert [p.name for p in tmp_path.iterdir()] == ["report.json"]  # no temp file left
 
 

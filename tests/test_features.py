@@ -3,28 +3,20 @@
 Scans are made by ray casting a small scene (ground, a box building, a pole) with open3d from
 a VLP-16-like sensor: 16 rings from -15° to +15°, 1800 columns, 0.1 s per sweep.
 """
-from __future__ import annotations
 
-import time
+from __future__ import annotations
 
 import numpy as np
 import open3d as o3d
 import pytest
 from scipy.linalg import expm
-from scipy.spatial.transform import Rotation
+from scipy.spatial.transform import Rotation, Slerp
 
-from lio.features import (
-    constant_velocity_poses,
-    curvature,
-    deskew_points,
-    extract_features,
-    interpolate_poses,
-    project,
-    relative_poses,
-    unreliable_mask,
-    voxel_downsample,
-)
-from lio.features.projection import OrganizedCloud
+from lio import geometry
+from lio.features.deskew import _check_pose_times, _segments, constant_velocity_poses, deskew_points
+from lio.features.extraction import curvature, extract_features, unreliable_mask
+from lio.features.projection import OrganizedCloud, project
+from lio.features.voxel import voxel_downsample
 
 N_SCAN = 16
 HORIZON_SCAN = 1800
@@ -34,6 +26,28 @@ GROUND_Z = -SENSOR_HEIGHT_M  # in the frame of the sensor at t = 0
 # Boxes as (x0, y0, x1, y1); both stand on the ground and rise above every beam.
 BUILDINGS = [(14.0, 5.0, 24.0, 15.0), (-22.0, -16.0, -12.0, -8.0)]
 POLE_XY, POLE_RADIUS_M = (9.0, -5.0), 0.15
+
+
+def _relative_poses(T_map_poses, T_map_ref):
+    """Map-frame poses (K,4,4) in the frame of ``T_map_ref``."""
+    return geometry.inv(np.asarray(T_map_ref, dtype=np.float64)) @ np.asarray(T_map_poses, dtype=np.float64)
+
+
+def interpolate_poses(pose_times_s: np.ndarray, T_poses: np.ndarray, times_s: np.ndarray) -> np.ndarray:
+    """Poses (N,4,4) at ``times_s``: slerp of rotations, lerp of translations, clamped."""
+    pose_times_s = np.asarray(pose_times_s, dtype=np.float64).reshape(-1)
+    T_poses = np.asarray(T_poses, dtype=np.float64).reshape(-1, 4, 4)
+    times_s = np.asarray(times_s, dtype=np.float64).reshape(-1)
+    _check_pose_times(pose_times_s, T_poses)
+    if len(pose_times_s) == 1:
+        return np.repeat(T_poses, len(times_s), axis=0)
+    k, frac = _segments(pose_times_s, times_s)
+    t_clamped = np.clip(times_s, pose_times_s[0], pose_times_s[-1])
+    R = Slerp(pose_times_s, Rotation.from_matrix(T_poses[:, :3, :3]))(t_clamped)
+    out = np.tile(np.eye(4), (len(times_s), 1, 1))
+    out[:, :3, :3] = R.as_matrix()
+    out[:, :3, 3] = T_poses[k, :3, 3] + frac[:, None] * (T_poses[k + 1, :3, 3] - T_poses[k, :3, 3])
+    return out
 
 
 def _scene() -> o3d.t.geometry.RaycastingScene:
@@ -89,11 +103,20 @@ def _static_scan(scene):
 def _organized(scene) -> OrganizedCloud:
     xyz, ring, _ = _static_scan(scene)
     intensity = np.linalg.norm(xyz, axis=1).astype(np.float32)
-    return project(xyz, intensity, ring, n_scan=N_SCAN, horizon_scan=HORIZON_SCAN,
-                   min_range_m=1.0, max_range_m=100.0, downsample_rate=1)
+    return project(
+        xyz,
+        intensity,
+        ring,
+        n_scan=N_SCAN,
+        horizon_scan=HORIZON_SCAN,
+        min_range_m=1.0,
+        max_range_m=100.0,
+        downsample_rate=1,
+    )
 
 
 # --- geometry of the scene, for judging features ---------------------------------------------
+
 
 def _vertical_edges_xy() -> np.ndarray:
     corners = [(x, y) for x0, y0, x1, y1 in BUILDINGS for x in (x0, x1) for y in (y0, y1)]
@@ -124,6 +147,7 @@ def _dist_to_planes(xyz: np.ndarray) -> np.ndarray:
 
 
 # --- voxel -----------------------------------------------------------------------------------
+
 
 def test_voxel_centroid_and_mean_intensity():
     xyz = np.array([[0.1, 0.1, 0.1], [0.3, 0.3, 0.3], [1.2, 0.1, 0.1], [-0.1, 0.1, 0.1]])
@@ -169,45 +193,52 @@ def test_voxel_non_positive_leaf_returns_input():
         np.testing.assert_array_equal(out_i, intensity)
 
 
-def test_voxel_timing_100k(rng=np.random.default_rng(0)):
+def test_voxel_of_100k_points_matches_a_plain_reference():
+    rng = np.random.default_rng(0)
     xyz = rng.uniform(-50, 50, size=(100_000, 3)).astype(np.float32)
     xyz[:, 2] *= 0.05
     intensity = rng.uniform(0, 255, size=100_000).astype(np.float32)
-    voxel_downsample(xyz, intensity, 0.4)
-    t0, c0 = time.perf_counter(), time.process_time()
-    out, _ = voxel_downsample(xyz, intensity, 0.4)
-    print(f"\nvoxel_downsample: 100k points -> {len(out)} in {1e3 * (time.perf_counter() - t0):.1f} ms "
-          f"wall, {1e3 * (time.process_time() - c0):.1f} ms cpu")
-    assert 0 < len(out) < len(xyz)
+    out, out_i = voxel_downsample(xyz, intensity, 0.4)
+    cells, inverse = np.unique(np.floor(xyz.astype(np.float64) / 0.4).astype(np.int64), axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    ref = np.stack([np.bincount(inverse, weights=xyz[:, k].astype(np.float64)) for k in range(3)], 1)
+    ref /= np.bincount(inverse)[:, None]
+    assert len(out) == len(cells)
+    np.testing.assert_allclose(np.sort(out[:, 0]), np.sort(ref[:, 0]).astype(np.float32), atol=1e-5)
 
 
 # --- projection ------------------------------------------------------------------------------
 
+
 def test_projection_columns_follow_lio_sam():
     xyz = np.array([[10.0, 0.0, 0.0], [0.0, 10.0, 0.0], [-10.0, 0.0, 0.0], [0.0, -10.0, 0.0]])
-    cloud = project(xyz, np.zeros(4), np.zeros(4, int), n_scan=16, horizon_scan=1800,
-                    min_range_m=1.0, max_range_m=100.0)
+    cloud = project(
+        xyz, np.zeros(4), np.zeros(4, int), n_scan=16, horizon_scan=1800, min_range_m=1.0, max_range_m=100.0
+    )
     # Forward is H/2; a quarter turn counter-clockwise (to +y) adds H/4; behind wraps to 0.
     assert sorted(cloud.column.tolist()) == [0, 450, 900, 1350]
     np.testing.assert_array_equal(cloud.xyz[cloud.column == 1350], [[0.0, 10.0, 0.0]])
 
 
 def test_projection_keeps_first_point_per_cell_and_filters():
-    xyz = np.array([
-        [10.0, 0.0, 0.0],    # ring 2, cell A: first, kept
-        [20.0, 0.001, 0.0],  # ring 2, cell A again: dropped
-        [0.0, 10.0, 0.0],    # ring 2, other column: kept
-        [0.5, 0.0, 0.0],     # too close
-        [150.0, 0.0, 0.0],   # too far
-        [10.0, 0.0, 1.0],    # ring 3: dropped by downsample rate 2
-        [10.0, 0.0, 2.0],    # ring 16: out of range for n_scan 16
-        [10.0, 0.0, -1.0],   # ring -1
-        [0.0, -10.0, 0.0],   # ring 0: kept
-    ])
+    xyz = np.array(
+        [
+            [10.0, 0.0, 0.0],  # ring 2, cell A: first, kept
+            [20.0, 0.001, 0.0],  # ring 2, cell A again: dropped
+            [0.0, 10.0, 0.0],  # ring 2, other column: kept
+            [0.5, 0.0, 0.0],  # too close
+            [150.0, 0.0, 0.0],  # too far
+            [10.0, 0.0, 1.0],  # ring 3: dropped by downsample rate 2
+            [10.0, 0.0, 2.0],  # ring 16: out of range for n_scan 16
+            [10.0, 0.0, -1.0],  # ring -1
+            [0.0, -10.0, 0.0],  # ring 0: kept
+        ]
+    )
     ring = np.array([2, 2, 2, 2, 2, 3, 16, -1, 0])
     intensity = np.arange(9, dtype=np.float32)
-    cloud = project(xyz, intensity, ring, n_scan=16, horizon_scan=1800, min_range_m=1.0,
-                    max_range_m=100.0, downsample_rate=2)
+    cloud = project(
+        xyz, intensity, ring, n_scan=16, horizon_scan=1800, min_range_m=1.0, max_range_m=100.0, downsample_rate=2
+    )
     np.testing.assert_array_equal(cloud.index, [8, 0, 2])  # ring 0 first, then columns ascending
     np.testing.assert_array_equal(cloud.intensity, [8.0, 0.0, 2.0])
     np.testing.assert_array_equal(cloud.ring, [0, 2, 2])
@@ -220,17 +251,19 @@ def test_projection_keeps_first_point_per_cell_and_filters():
 
 def test_projection_of_simulated_scan_is_ordered(scene):
     xyz, ring, _ = _static_scan(scene)
-    cloud = project(xyz, np.ones(len(xyz)), ring, n_scan=N_SCAN, horizon_scan=HORIZON_SCAN,
-                    min_range_m=1.0, max_range_m=1000.0)
+    cloud = project(
+        xyz, np.ones(len(xyz)), ring, n_scan=N_SCAN, horizon_scan=HORIZON_SCAN, min_range_m=1.0, max_range_m=1000.0
+    )
     # One beam per cell: nothing is lost and every ring/column pair is unique and ascending.
     assert len(cloud) == len(xyz)
     key = cloud.ring.astype(np.int64) * HORIZON_SCAN + cloud.column
     assert np.all(np.diff(key) > 0)
     for r in range(N_SCAN):
-        assert np.all(cloud.ring[cloud.ring_start[r]:cloud.ring_end[r]] == r)
+        assert np.all(cloud.ring[cloud.ring_start[r] : cloud.ring_end[r]] == r)
 
 
 # --- deskew ----------------------------------------------------------------------------------
+
 
 def _moving_poses(times_s, yaw_rate=0.0, roll_rate=0.0, velocity=(0.0, 0.0, 0.0)):
     """T_world_sensor(t): constant angular velocity about a fixed axis, constant velocity."""
@@ -242,8 +275,11 @@ def _moving_poses(times_s, yaw_rate=0.0, roll_rate=0.0, velocity=(0.0, 0.0, 0.0)
 
 @pytest.mark.parametrize(
     "motion",
-    [dict(yaw_rate=1.0, roll_rate=0.3), dict(velocity=(10.0, 1.0, 0.2)),
-     dict(yaw_rate=-0.8, roll_rate=0.2, velocity=(10.0, -2.0, 0.1))],
+    [
+        dict(yaw_rate=1.0, roll_rate=0.3),
+        dict(velocity=(10.0, 1.0, 0.2)),
+        dict(yaw_rate=-0.8, roll_rate=0.2, velocity=(10.0, -2.0, 0.1)),
+    ],
     ids=["rotation", "translation", "both"],
 )
 def test_deskew_restores_static_geometry(scene, motion):
@@ -255,7 +291,7 @@ def test_deskew_restores_static_geometry(scene, motion):
 
     # Poses known at a few times spanning the sweep, in the frame of the sensor at t = 0.
     pose_times_s = np.array([-0.01, 0.03, 0.07, 0.11])
-    T_ref_pose = relative_poses(_moving_poses(pose_times_s, **motion), _moving_poses([0.0], **motion)[0])
+    T_ref_pose = _relative_poses(_moving_poses(pose_times_s, **motion), _moving_poses([0.0], **motion)[0])
     deskewed = deskew_points(xyz, t_rel_s, pose_times_s, T_ref_pose)
 
     # The sensor starts at the world origin, so the reference frame is the world frame and
@@ -281,12 +317,13 @@ def test_deskew_clamps_times_and_keeps_dtype():
     assert out.dtype == np.float32
 
 
-def test_interpolate_poses_agrees_with_deskew_and_relative_poses(rng=np.random.default_rng(4)):
+def test_interpolate_poses_agrees_with_deskew_and__relative_poses():
+    rng = np.random.default_rng(4)
     pose_times_s = np.array([0.0, 0.04, 0.1])
     T_map = np.tile(np.eye(4), (3, 1, 1))
     T_map[:, :3, :3] = Rotation.from_rotvec(rng.normal(scale=0.3, size=(3, 3))).as_matrix()
     T_map[:, :3, 3] = rng.normal(scale=5.0, size=(3, 3))
-    T_ref_pose = relative_poses(T_map, T_map[0])
+    T_ref_pose = _relative_poses(T_map, T_map[0])
     np.testing.assert_allclose(T_ref_pose[0], np.eye(4), atol=1e-12)
     np.testing.assert_allclose(T_map[0] @ T_ref_pose, T_map, atol=1e-12)
 
@@ -296,8 +333,7 @@ def test_interpolate_poses_agrees_with_deskew_and_relative_poses(rng=np.random.d
     expected = np.einsum("nij,nj->ni", T_at[:, :3, :3], xyz) + T_at[:, :3, 3]
     np.testing.assert_allclose(deskew_points(xyz, t_rel_s, pose_times_s, T_ref_pose), expected, atol=1e-9)
     # At the knots the interpolation returns the poses themselves; outside it clamps.
-    np.testing.assert_allclose(interpolate_poses(pose_times_s, T_ref_pose, [0.04, 0.5]),
-                               T_ref_pose[[1, 2]], atol=1e-12)
+    np.testing.assert_allclose(interpolate_poses(pose_times_s, T_ref_pose, [0.04, 0.5]), T_ref_pose[[1, 2]], atol=1e-12)
     # A single pose applies to every point.
     one = deskew_points(xyz, t_rel_s, [0.05], T_ref_pose[1:2])
     np.testing.assert_allclose(one, xyz @ T_ref_pose[1, :3, :3].T + T_ref_pose[1, :3, 3], atol=1e-12)
@@ -326,11 +362,13 @@ def test_constant_velocity_pure_translation():
 
 # --- curvature, occlusion, extraction --------------------------------------------------------
 
-def test_curvature_matches_definition(rng=np.random.default_rng(1)):
+
+def test_curvature_matches_definition():
+    rng = np.random.default_rng(1)
     r = rng.uniform(1, 30, size=200).astype(np.float32)
     c = curvature(r)
     i = 57
-    expected = (r[i - 5:i].sum() + r[i + 1:i + 6].sum() - 10 * r[i]) ** 2
+    expected = (r[i - 5 : i].sum() + r[i + 1 : i + 6].sum() - 10 * r[i]) ** 2
     assert c[i] == pytest.approx(float(expected), rel=1e-5)
     assert np.all(c[:5] == 0) and np.all(c[-5:] == 0)
 
@@ -348,16 +386,24 @@ def test_occlusion_marks_far_side_and_parallel_beams():
     assert not unreliable_mask(r, column_gap)[20:26].any()
 
 
-def test_edge_cap_and_suppression(rng=np.random.default_rng(2)):
+def test_edge_cap_and_suppression():
+    rng = np.random.default_rng(2)
     n = 600  # one ring of rough ranges: every point is an edge candidate
     # A ripple of period 8 columns: curvature up to ~10 m², yet no depth jump > 0.3 m and no
     # neighbour difference > 2 %, so nothing is excluded as occluded or parallel.
     r = (20.0 + 0.2 * np.sin(2 * np.pi * np.arange(n) / 8) + rng.uniform(0, 0.01, n)).astype(np.float32)
     az = np.radians(np.arange(n) * 0.2)
     xyz = np.column_stack([r * np.cos(az), r * np.sin(az), np.zeros(n)]).astype(np.float32)
-    cloud = OrganizedCloud(xyz=xyz, intensity=np.arange(n, dtype=np.float32), ring=np.zeros(n, np.int32),
-                           column=np.arange(n, dtype=np.int32), range_m=r, ring_start=np.array([0]),
-                           ring_end=np.array([n]), index=np.arange(n))
+    cloud = OrganizedCloud(
+        xyz=xyz,
+        intensity=np.arange(n, dtype=np.float32),
+        ring=np.zeros(n, np.int32),
+        column=np.arange(n, dtype=np.int32),
+        range_m=r,
+        ring_start=np.array([0]),
+        ring_end=np.array([n]),
+        index=np.arange(n),
+    )
     f = extract_features(cloud, surf_leaf_m=0.0)
     picked = np.sort(f.corner_intensity.astype(int))
     assert 0 < len(picked) <= 6 * 20
@@ -371,12 +417,7 @@ def test_edge_cap_and_suppression(rng=np.random.default_rng(2)):
 
 def test_features_on_simulated_scan(scene):
     cloud = _organized(scene)
-    extract_features(cloud)  # compile / warm up
-    t0, c0 = time.perf_counter(), time.process_time()
     f = extract_features(cloud, edge_threshold=1.0, surf_threshold=0.1, surf_leaf_m=0.4)
-    print(f"\nextract_features: {len(cloud)} points -> {len(f.corner_xyz)} corners, "
-          f"{len(f.surf_xyz)} surface in {1e3 * (time.perf_counter() - t0):.1f} ms wall, "
-          f"{1e3 * (time.process_time() - c0):.1f} ms cpu")
 
     corner = f.corner_xyz.astype(np.float64)
     assert len(corner) >= 20
@@ -386,8 +427,9 @@ def test_features_on_simulated_scan(scene):
     on_pole = np.linalg.norm(corner[:, :2] - POLE_XY, axis=1) < 0.3
     assert on_pole.sum() >= 4 and (near_vertical_edge & ~on_pole).sum() >= 4
     # No edge in the middle of a flat wall (away from its corners and from the ground).
-    mid_wall = (_dist_to_box_wall(corner) < 0.05) & (_dist_to_vertical_edges(corner) > 1.0) \
-        & (corner[:, 2] > GROUND_Z + 0.5)
+    mid_wall = (
+        (_dist_to_box_wall(corner) < 0.05) & (_dist_to_vertical_edges(corner) > 1.0) & (corner[:, 2] > GROUND_Z + 0.5)
+    )
     assert not mid_wall.any()
 
     surf = f.surf_xyz.astype(np.float64)

@@ -1,15 +1,15 @@
 """Global consistency on short simulated bags: false loops cannot fold the map, and runs with
 GPS (including its outage), or with the walk's 6-axis rotated IMU, stay close to the truth."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-import lio.pipeline as pipeline_mod
 from lio.evaluation import evaluate
-from lio.pipeline import Pipeline
-from lio.loop.detector import LoopCandidate
+from lio.loop.detector import LoopCandidate, LoopDetector
 from lio.loop.icp import LoopVerification
+from lio.pipeline import Pipeline
 
 
 def _ate(result, gt_path, tmp_path, name) -> float:
@@ -20,16 +20,17 @@ def _ate(result, gt_path, tmp_path, name) -> float:
     return evaluate(gt_path, est)["ate_rmse_m"]
 
 
-def _inject(monkeypatch, make_candidate):
-    """Make the detector propose one extra candidate per query, after its own."""
-    original = pipeline_mod.LoopDetector.find_candidates
+class _ExtraCandidate(LoopDetector):
+    """The real detector, proposing one extra candidate per query after its own."""
 
-    def find_candidates(self, i, positions, stamps_s, *args, **kwargs):
-        found = list(original(self, i, positions, stamps_s, *args, **kwargs))
-        extra = make_candidate(i, positions, stamps_s)
+    def __init__(self, cfg, make_candidate):
+        super().__init__(cfg)
+        self.make_candidate = make_candidate
+
+    def find_candidates(self, i, positions, stamps_s):
+        found = list(super().find_candidates(i, positions, stamps_s))
+        extra = self.make_candidate(i, positions, stamps_s)
         return found + ([extra] if extra is not None else [])
-
-    monkeypatch.setattr(pipeline_mod.LoopDetector, "find_candidates", find_candidates)
 
 
 @pytest.fixture(scope="module")
@@ -48,24 +49,25 @@ def _far_candidate(i, positions, stamps_s):
     return LoopCandidate(query=i, match=0, method="radius", score=0.1, yaw_guess_rad=0.0, t_query_s=float(stamps_s[i]))
 
 
-def test_false_loop_candidate_is_rejected_by_icp(monkeypatch, baseline, drive_bag, tmp_path):
+def test_false_loop_candidate_is_rejected_by_icp(baseline, drive_bag, tmp_path):
     cfg, base = baseline
     cfg = cfg.model_copy(deep=True)
     cfg.loop.time_diff_s = 0.0  # let the injected candidate through the time gate
-    _inject(monkeypatch, _far_candidate)
-    result = Pipeline(cfg).run(drive_bag.bag_path)
+    result = Pipeline(cfg, loop_detector=_ExtraCandidate(cfg.loop, _far_candidate)).run(drive_bag.bag_path)
     injected = [r for r in result.loops if r.match == 0]
     assert injected, "the false candidate was never verified"
     assert not any(r.accepted for r in injected), [r.reason for r in injected]
-    ate, ate_base = _ate(result, drive_bag.gt_lidar_tum, tmp_path, "a"), _ate(base, drive_bag.gt_lidar_tum, tmp_path, "b")
+    ate, ate_base = (
+        _ate(result, drive_bag.gt_lidar_tum, tmp_path, "a"),
+        _ate(base, drive_bag.gt_lidar_tum, tmp_path, "b"),
+    )
     assert ate <= 1.1 * ate_base + 1e-3
 
 
-def test_false_loop_that_passes_icp_is_neutralised_by_the_robust_kernel(monkeypatch, baseline, drive_bag, tmp_path):
+def test_false_loop_that_passes_icp_is_neutralised_by_the_robust_kernel(baseline, drive_bag, tmp_path):
     cfg, base = baseline
     cfg = cfg.model_copy(deep=True)
     cfg.loop.time_diff_s = 0.0
-    _inject(monkeypatch, _far_candidate)
 
     def accept_wrongly(source, target, T_init, **kwargs):
         # Claims the query sits on the candidate, 5 m and 20 degrees from the truth, with a tight fit.
@@ -74,14 +76,27 @@ def test_false_loop_that_passes_icp_is_neutralised_by_the_robust_kernel(monkeypa
         T[:2, :2] = [[c, -s], [s, c]]
         T[:3, 3] = [5.0, -3.0, 0.0]
         info = np.diag([1e4, 1e4, 1e4, 1e3, 1e3, 1e3])
-        return LoopVerification(True, T, 0.01, 0.05, 0.9, "accepted (forced by test)", information=info,
-                                num_correspondences=1000, plane_rmse_m=0.05)
+        return LoopVerification(
+            True,
+            T,
+            0.01,
+            0.05,
+            0.9,
+            "accepted (forced by test)",
+            information=info,
+            num_correspondences=1000,
+            plane_rmse_m=0.05,
+        )
 
-    monkeypatch.setattr(pipeline_mod, "verify_loop", accept_wrongly)
-    result = Pipeline(cfg).run(drive_bag.bag_path)
+    result = Pipeline(cfg, loop_detector=_ExtraCandidate(cfg.loop, _far_candidate), loop_verifier=accept_wrongly).run(
+        drive_bag.bag_path
+    )
     forced = [r for r in result.loops if r.accepted and r.match == 0]
     assert forced, "the forced false loop never joined the graph"
-    ate, ate_base = _ate(result, drive_bag.gt_lidar_tum, tmp_path, "a"), _ate(base, drive_bag.gt_lidar_tum, tmp_path, "b")
+    ate, ate_base = (
+        _ate(result, drive_bag.gt_lidar_tum, tmp_path, "a"),
+        _ate(base, drive_bag.gt_lidar_tum, tmp_path, "b"),
+    )
     assert ate <= 1.1 * ate_base + 0.01, (ate, ate_base)
 
 
@@ -133,8 +148,9 @@ def test_a_bag_that_starts_while_moving(drive_bag, tmp_path):
 
     cfg, _ = load_config(drive_bag.config_yaml)
     cfg.topics.gps = "odometry/gpsz"
-    result = Pipeline(cfg).run(drive_bag.bag_path, tmp_path / "out", start_s=7.0, gt_path=drive_bag.gt_lidar_tum,
-                               write_plots=False)
+    result = Pipeline(cfg).run(
+        drive_bag.bag_path, tmp_path / "out", start_s=7.0, gt_path=drive_bag.gt_lidar_tum, write_plots=False
+    )
     gt = np.loadtxt(drive_bag.gt_lidar_tum)
     k = np.searchsorted(gt[:, 0], result.stamps_ns[0] * 1e-9)
     true_speed = np.linalg.norm(gt[k + 1, 1:4] - gt[k - 1, 1:4]) / (gt[k + 1, 0] - gt[k - 1, 0])

@@ -1,4 +1,5 @@
 """GPS: ENU conversion, validation, outlier gate, ENU→map alignment, LIO-SAM gating, end to end."""
+
 from __future__ import annotations
 
 import gtsam
@@ -7,15 +8,11 @@ import pymap3d
 import pytest
 from gtsam.symbol_shorthand import X
 
-from lio.factors import odometry
-from lio.factors.gps import (
-    EnuConverter,
-    EnuMapAlignment,
-    GpsFactorizer,
-    GpsOutlierFilter,
-    validate_fix,
-)
 from lio.config import Gps
+from lio.factors import odometry
+from lio.factors.gps import EnuConverter, EnuMapAlignment, GpsFactorizer, GpsOutlierFilter, validate_fix
+from lio.geometry import from_pose3, to_pose3
+from lio.graph import PoseGraph
 from lio.records import GpsFix, GpsOdom
 
 ORIGIN_LLA = (48.1372, 11.5756, 520.0)
@@ -59,8 +56,10 @@ def gps_stream(t_s: np.ndarray, noise_m: float = 0.5, seed: int = 0, var_m2: flo
     p_enu = map_to_enu(stadium(SPEED_MPS * t_s)[0]) + rng.normal(0, noise_m, (t_s.size, 3))
     lat, lon, alt = pymap3d.enu2geodetic(p_enu[:, 0], p_enu[:, 1], p_enu[:, 2], *ORIGIN_LLA)
     cov = np.eye(3) * var_m2
-    return [GpsFix(int(round(t * 1e9)), float(a), float(o), float(h), 0, cov.copy(), 2)
-            for t, a, o, h in zip(t_s, lat, lon, alt)]
+    return [
+        GpsFix(int(round(t * 1e9)), float(a), float(o), float(h), 0, cov.copy(), 2)
+        for t, a, o, h in zip(t_s, lat, lon, alt)
+    ]
 
 
 def odom(t_s: float, p: np.ndarray, var_m2: float = 0.25) -> GpsOdom:
@@ -75,6 +74,7 @@ def ready_factorizer(cfg: Gps) -> GpsFactorizer:
 
 
 # --- ENU conversion and validation -----------------------------------------------------
+
 
 def test_enu_round_trip_about_first_fix():
     rng = np.random.default_rng(1)
@@ -109,7 +109,12 @@ def test_invalid_fixes_are_skipped_and_counted_by_reason():
     assert validate_fix(odom(1.0, [3.0, 4.0, 0])) is None
 
     fz = GpsFactorizer(Gps())
-    for fix in [*bad.values(), bad["nan"], GpsFix(9, 48.0, 11.0, 500.0, 0, good), GpsFix(10, 48.0, 11.0, 500.0, 0, np.zeros((3, 3)), 0)]:
+    for fix in [
+        *bad.values(),
+        bad["nan"],
+        GpsFix(9, 48.0, 11.0, 500.0, 0, good),
+        GpsFix(10, 48.0, 11.0, 500.0, 0, np.zeros((3, 3)), 0),
+    ]:
         fz.add_measurement(fix)
     assert fz.counts["received"] == 9
     assert fz.counts["skipped_nan"] == 2
@@ -120,6 +125,7 @@ def test_invalid_fixes_are_skipped_and_counted_by_reason():
 
 
 # --- outlier filter ------------------------------------------------------------------
+
 
 def _track(t_s: np.ndarray, seed: int = 2) -> np.ndarray:
     return stadium(SPEED_MPS * t_s)[0] + np.random.default_rng(seed).normal(0, 0.5, (t_s.size, 3))
@@ -161,6 +167,7 @@ def test_outlier_filter_recovers_after_outage_and_persistent_offset():
 
 # --- alignment -----------------------------------------------------------------------
 
+
 def test_alignment_recovers_yaw_and_translation_after_enough_travel():
     rng = np.random.default_rng(5)
     s = np.arange(0, LOOP_M, 1.0)
@@ -193,6 +200,7 @@ def test_alignment_with_imu_heading_seed_is_ready_early():
 
 
 # --- LIO-SAM's gating ----------------------------------------------------------------
+
 
 def _kf(fz: GpsFactorizer, i: int, t: float, p: np.ndarray, cov=(100.0, 100.0)):
     return fz.factor_for_keyframe(i, t, p, np.asarray(cov))
@@ -281,31 +289,33 @@ def test_gps_factor_error_is_near_zero_at_true_pose():
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = _yaw(0.7), p_true[1]
     values = gtsam.Values()
-    values.insert(X(1), odometry.pose3(T))
+    values.insert(X(1), to_pose3(T))
     assert factor.error(values) < 1e-12
     T[0, 3] += 2.0
-    values.update(X(1), odometry.pose3(T))
+    values.update(X(1), to_pose3(T))
     assert factor.error(values) == pytest.approx(0.5 * 2.0**2, rel=1e-9)  # σ = 1 m floor
 
 
 # --- odometry helpers ----------------------------------------------------------------
+
 
 def test_odometry_noise_and_converters():
     np.testing.assert_allclose(odometry.PRIOR_SIGMAS**2, [1e-2] * 3 + [1e8] * 3)
     np.testing.assert_allclose(odometry.ODOMETRY_SIGMAS**2, [1e-6] * 3 + [1e-4] * 3)
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = _yaw(1.1), [1.0, -2.0, 3.0]
-    np.testing.assert_allclose(odometry.matrix(odometry.pose3(T)), T, atol=1e-12)
+    np.testing.assert_allclose(from_pose3(to_pose3(T)), T, atol=1e-12)
     values = gtsam.Values()
-    values.insert(X(0), odometry.pose3(np.eye(4)))
-    values.insert(X(1), odometry.pose3(T))
+    values.insert(X(0), to_pose3(np.eye(4)))
+    values.insert(X(1), to_pose3(T))
     assert odometry.between_factor(0, 1, T).error(values) < 1e-12
     assert odometry.prior_factor(1, T).error(values) < 1e-12
     with pytest.raises(ValueError):
-        odometry.pose3(np.eye(3))
+        to_pose3(np.eye(3))  # not a pose
 
 
 # --- end to end ----------------------------------------------------------------------
+
 
 def test_gps_factors_remove_odometry_drift_in_isam2():
     """Drifting odometry (yaw bias, 1 % scale) on the 300 m loop; GPS factors pull it back."""
@@ -320,42 +330,31 @@ def test_gps_factors_remove_odometry_drift_in_isam2():
     fixes = iter(gps_stream(np.arange(0, t_kf[-1] + 0.5, 0.1), seed=7))
     pending = next(fixes)
 
-    params = gtsam.ISAM2Params()
-    params.setRelinearizeThreshold(0.1)
-    params.relinearizeSkip = 1
-    # Cholesky reports LIO-SAM's 1e8 m² prior (next to 1e-4 m² odometry) as indeterminate.
-    params.setFactorization("QR")
-    isam = gtsam.ISAM2(params)
+    graph = PoseGraph()  # the pipeline's own graph: LIO-SAM's iSAM2 settings and extra updates
     T_drift = np.eye(4)
     T_odom = [T_drift.copy()]
     for i in range(s.size):
-        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         if i == 0:
-            graph.add(odometry.prior_factor(0, T_true[0]))
-            values.insert(X(0), odometry.pose3(T_true[0]))
+            graph.add_keyframe(0, T_true[0])
+            graph.add_factor(odometry.prior_factor(0, T_true[0]), "prior", 0, 0)
         else:
             T_rel = np.linalg.inv(T_true[i - 1]) @ T_true[i]
             T_rel[:3, 3] *= 1.01
             T_rel[:3, :3] = T_rel[:3, :3] @ _yaw(0.0005)  # 0.03°/m of yaw drift
             T_drift = T_drift @ T_rel
             T_odom.append(T_drift.copy())
-            graph.add(odometry.between_factor(i - 1, i, T_rel))
-            T_guess = odometry.matrix(isam.calculateEstimatePose3(X(i - 1))) @ T_rel
-            values.insert(X(i), odometry.pose3(T_guess))
-        isam.update(graph, values)
+            graph.add_keyframe(i, graph.pose(i - 1) @ T_rel)
+            graph.add_factor(odometry.between_factor(i - 1, i, T_rel), "odometry", i - 1, i, T_rel)
+        graph.update()
         while pending is not None and pending.stamp_s <= t_kf[i] + cfg.max_time_diff_s:
             fz.add_measurement(pending)
             pending = next(fixes, None)
-        p_now = isam.calculateEstimatePose3(X(i)).translation()
-        factor = fz.factor_for_keyframe(i, t_kf[i], p_now, isam.marginalCovariance(X(i)))
+        factor = fz.factor_for_keyframe(i, t_kf[i], graph.pose(i)[:3, 3], graph.position_covariance(i))
         if factor is not None:
-            gps_graph = gtsam.NonlinearFactorGraph()
-            gps_graph.add(factor)
-            isam.update(gps_graph, gtsam.Values())
-            isam.update()  # LIO-SAM runs extra updates after a GPS factor
+            graph.add_factor(factor, "gps", i, i)
+            graph.update()  # with the extra updates LIO-SAM runs after a GPS factor
 
-    est = isam.calculateEstimate()
-    p_est = np.array([est.atPose3(X(i)).translation() for i in range(s.size)])
+    p_est = graph.poses()[:, :3, 3]
     p_odom = np.array(T_odom)[:, :3, 3]
     err_odom = np.linalg.norm(p_odom[:, :2] - p_true[:, :2], axis=1)
     err_gps = np.linalg.norm(p_est[:, :2] - p_true[:, :2], axis=1)

@@ -5,6 +5,7 @@ file changed outside ``--out``, nor inside it when the command fails before it h
 Bags are a short cut of the session's simulated drive (at rest: scans map from the first one),
 corrupted in tmp_path; the readers and the config loader are fuzzed with hypothesis.
 """
+
 from __future__ import annotations
 
 import json
@@ -23,13 +24,13 @@ import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from rosmsgs import decode, encode, encode_humble, make_pointcloud_raw, read_raw, write_raw
 
 from lio.cli import main
 from lio.config import Config, load_config
 from lio.errors import ConfigError, LayoutError, TrajectoryError
 from lio.pointcloud import decode_pointcloud2
 from lio.trajfile import read_kitti, read_tum
-from rosmsgs import decode, encode, encode_humble, make_pointcloud_raw, read_raw, write_raw
 
 CUT_S = 3.0
 PC_T, IMU_T = "sensor_msgs/msg/PointCloud2", "sensor_msgs/msg/Imu"
@@ -37,6 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 # --- helpers ------------------------------------------------------------------------------------
+
 
 def lio(capsys, *args) -> tuple[int, str, str]:
     rc = main([str(a) for a in args])
@@ -128,20 +130,31 @@ def relayout(msg, fields: dict[str, tuple[str, np.ndarray]]) -> bytes:
 
 def velodyne_fields(msg) -> dict[str, np.ndarray]:
     names = [f.name for f in msg.fields]
-    dtype = np.dtype({"names": names, "formats": ["<f4", "<f4", "<f4", "<f4", "<u2", "<f4"][:len(names)],
-                      "offsets": [f.offset for f in msg.fields], "itemsize": msg.point_step})
+    dtype = np.dtype(
+        {
+            "names": names,
+            "formats": ["<f4", "<f4", "<f4", "<f4", "<u2", "<f4"][: len(names)],
+            "offsets": [f.offset for f in msg.fields],
+            "itemsize": msg.point_step,
+        }
+    )
     pts = np.frombuffer(bytes(msg.data), dtype=dtype)
     return {n: pts[n].copy() for n in names}
 
 
 # --- 1-3. --overwrite never loses results, inputs inside --out, stale files ------------------------
 
+
 @pytest.mark.parametrize("kind", ["bare_db3", "text_bag", "folder_without_metadata", "missing"])
 def test_unreadable_bag_leaves_earlier_results_and_creates_nothing(capsys, tmp_path, good_run, config, kind):
     out = copy_run(good_run, tmp_path)
     before = snapshot(out)
-    bag = {"bare_db3": tmp_path / "x.db3", "text_bag": tmp_path / "x.bag", "folder_without_metadata": tmp_path / "f",
-           "missing": tmp_path / "nope.bag"}[kind]
+    bag = {
+        "bare_db3": tmp_path / "x.db3",
+        "text_bag": tmp_path / "x.bag",
+        "folder_without_metadata": tmp_path / "f",
+        "missing": tmp_path / "nope.bag",
+    }[kind]
     if kind == "bare_db3":
         bag.write_bytes(b"SQLite format 3\0" + os.urandom(200))
     elif kind == "text_bag":
@@ -198,6 +211,7 @@ def test_simulate_refuses_an_earlier_simulation_unless_overwrite(capsys, tmp_pat
 
 # --- 5. signals: 130 on SIGINT, 143 on SIGTERM, at any moment ------------------------------------
 
+
 def _complete_or_absent(out: Path) -> None:
     """A result folder after a signal: nothing, or one complete set, never a staging folder."""
     if not out.exists():
@@ -209,12 +223,19 @@ def _complete_or_absent(out: Path) -> None:
         assert listed == names
 
 
-@pytest.mark.parametrize("sig, after_s", [(signal.SIGINT, 0.2), (signal.SIGINT, 1.2), (signal.SIGINT, 2.6),
-                                          (signal.SIGTERM, 0.6), (signal.SIGTERM, 3.4)])
+@pytest.mark.parametrize(
+    "sig, after_s",
+    [(signal.SIGINT, 0.2), (signal.SIGINT, 1.2), (signal.SIGINT, 2.6), (signal.SIGTERM, 0.6), (signal.SIGTERM, 3.4)],
+)
 def test_run_exits_130_or_143_whenever_the_signal_comes(tmp_path, cut_bag, config, sig, after_s):
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "lio", "run", str(cut_bag), "-c", str(config), "-o", str(out),
-                             "-q"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "lio", "run", str(cut_bag), "-c", str(config), "-o", str(out), "-q"],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     time.sleep(after_s)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=120)
@@ -249,8 +270,13 @@ lio.signals.entry()
 
 def test_second_ctrl_c_while_saving_keeps_the_essentials_and_exits_130(tmp_path, cut_bag, config):
     out = tmp_path / "out"
-    proc = subprocess.run([sys.executable, "-c", TWO_SIGNALS, "run", str(cut_bag), "-c", str(config), "-o", str(out)],
-                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-c", TWO_SIGNALS, "run", str(cut_bag), "-c", str(config), "-o", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 130, proc.stderr
     assert "Traceback" not in proc.stderr
     rep = json.loads((out / "report.json").read_text())
@@ -263,10 +289,14 @@ def test_second_ctrl_c_while_saving_keeps_the_essentials_and_exits_130(tmp_path,
 @pytest.mark.parametrize("command", ["simulate", "loops"])
 def test_other_commands_exit_130_when_interrupted(tmp_path, cut_bag, config, command):
     out = tmp_path / "out"
-    args = (["simulate", str(out), "--duration", "30"] if command == "simulate" else
-            ["loops", str(cut_bag), "-c", str(config), "-o", str(out), "-q"])
-    proc = subprocess.Popen([sys.executable, "-m", "lio", *args], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    args = (
+        ["simulate", str(out), "--duration", "30"]
+        if command == "simulate"
+        else ["loops", str(cut_bag), "-c", str(config), "-o", str(out), "-q"]
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "lio", *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     time.sleep(4.0)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
@@ -278,18 +308,28 @@ def test_other_commands_exit_130_when_interrupted(tmp_path, cut_bag, config, com
 
 # --- 6. a run that maps nothing is an error; each point field is checked on its own --------------
 
+
 def test_nan_intensity_and_nan_point_times_keep_the_points(capsys, tmp_path, cut, config):
     def nan_fields(msg):
         f = velodyne_fields(msg)
         f["intensity"][:] = np.nan
         f["time"][::7] = np.nan
-        return relayout(msg, {"x": ("f4", f["x"]), "y": ("f4", f["y"]), "z": ("f4", f["z"]),
-                              "intensity": ("f4", f["intensity"]), "ring": ("u2", f["ring"]),
-                              "time": ("f4", f["time"])})
+        return relayout(
+            msg,
+            {
+                "x": ("f4", f["x"]),
+                "y": ("f4", f["y"]),
+                "z": ("f4", f["z"]),
+                "intensity": ("f4", f["intensity"]),
+                "ring": ("u2", f["ring"]),
+                "time": ("f4", f["time"]),
+            },
+        )
 
     out = tmp_path / "out"
-    rc, _, err = lio(capsys, "run", write_raw(tmp_path / "nan.bag", scans_edited(cut, nan_fields)), "-c", config,
-                     "-o", out, "-q")
+    rc, _, err = lio(
+        capsys, "run", write_raw(tmp_path / "nan.bag", scans_edited(cut, nan_fields)), "-c", config, "-o", out, "-q"
+    )
     assert rc == 0, err
     rep = json.loads((out / "report.json").read_text())
     assert rep["scans"]["mapped"] >= 5
@@ -302,13 +342,22 @@ def test_far_and_float64_points_are_dropped_at_decode_and_counted(capsys, tmp_pa
         f = velodyne_fields(msg)
         x = f["x"].astype(np.float64)
         x[:3] = [1e10, 1e20, 1e38]
-        return relayout(msg, {"x": ("f8", x), "y": ("f4", f["y"]), "z": ("f4", f["z"]),
-                              "intensity": ("f4", f["intensity"]), "ring": ("u2", f["ring"]),
-                              "time": ("f4", f["time"])})
+        return relayout(
+            msg,
+            {
+                "x": ("f8", x),
+                "y": ("f4", f["y"]),
+                "z": ("f4", f["z"]),
+                "intensity": ("f4", f["intensity"]),
+                "ring": ("u2", f["ring"]),
+                "time": ("f4", f["time"]),
+            },
+        )
 
     out = tmp_path / "out"
-    rc, _, err = lio(capsys, "run", write_raw(tmp_path / "far.bag", scans_edited(cut, far)), "-c", config,
-                     "-o", out, "-q")
+    rc, _, err = lio(
+        capsys, "run", write_raw(tmp_path / "far.bag", scans_edited(cut, far)), "-c", config, "-o", out, "-q"
+    )
     assert rc == 0, err
     rep = json.loads((out / "report.json").read_text())
     assert rep["scans"]["mapped"] >= 5 and rep["bag_stats"]["points"]["points_beyond_max_range"] >= 3 * 5
@@ -317,13 +366,22 @@ def test_far_and_float64_points_are_dropped_at_decode_and_counted(capsys, tmp_pa
 def test_ring_beyond_n_scan_is_refused_before_the_run(capsys, tmp_path, cut, config):
     def shifted(msg):
         f = velodyne_fields(msg)
-        return relayout(msg, {"x": ("f4", f["x"]), "y": ("f4", f["y"]), "z": ("f4", f["z"]),
-                              "intensity": ("f4", f["intensity"]), "ring": ("u2", f["ring"] + 16),
-                              "time": ("f4", f["time"])})
+        return relayout(
+            msg,
+            {
+                "x": ("f4", f["x"]),
+                "y": ("f4", f["y"]),
+                "z": ("f4", f["z"]),
+                "intensity": ("f4", f["intensity"]),
+                "ring": ("u2", f["ring"] + 16),
+                "time": ("f4", f["time"]),
+            },
+        )
 
     out = tmp_path / "out"
-    rc, _, err = lio(capsys, "run", write_raw(tmp_path / "ring.bag", scans_edited(cut, shifted)), "-c", config,
-                     "-o", out, "-q")
+    rc, _, err = lio(
+        capsys, "run", write_raw(tmp_path / "ring.bag", scans_edited(cut, shifted)), "-c", config, "-o", out, "-q"
+    )
     assert_user_error(rc, err, "N_SCAN", "32")
     assert not out.exists()
 
@@ -335,18 +393,25 @@ def test_every_scan_unusable_is_an_error_with_the_reason(capsys, tmp_path, cut, 
         return relayout(msg, {"x": ("f4", f["x"]), "y": ("f4", f["y"]), "z": ("f4", f["z"])})
 
     out = tmp_path / "out"
-    rc, _, err = lio(capsys, "run", write_raw(tmp_path / "empty.bag", scans_edited(cut, empty)), "-c", config,
-                     "-o", out, "-q")
+    rc, _, err = lio(
+        capsys, "run", write_raw(tmp_path / "empty.bag", scans_edited(cut, empty)), "-c", config, "-o", out, "-q"
+    )
     assert_user_error(rc, err, "no scan was mapped", "scan_empty")
     assert not out.exists()
 
 
-@pytest.mark.parametrize("option, value, words", [
-    ("--start", "1000", ("--start", "end of the bag")), ("--duration", "0", ("--duration",)),
-    ("--duration", "-1", ("--duration",)), ("--start", "nan", ("--start", "finite")),
-    ("--start", "inf", ("--start",)), ("--duration", "1e308", ("--duration",)),
-    ("--start", "-5", ("--start",)),
-])
+@pytest.mark.parametrize(
+    "option, value, words",
+    [
+        ("--start", "1000", ("--start", "end of the bag")),
+        ("--duration", "0", ("--duration",)),
+        ("--duration", "-1", ("--duration",)),
+        ("--start", "nan", ("--start", "finite")),
+        ("--start", "inf", ("--start",)),
+        ("--duration", "1e308", ("--duration",)),
+        ("--start", "-5", ("--start",)),
+    ],
+)
 def test_bad_window_options(capsys, tmp_path, cut_bag, config, option, value, words):
     out = tmp_path / "out"
     rc, _, err = lio(capsys, "run", cut_bag, "-c", config, "-o", out, option, value, "-q")
@@ -370,8 +435,9 @@ def test_zero_header_stamps_are_warned_about_in_the_report(capsys, tmp_path, cut
         return encode(msg, PC_T)
 
     out = tmp_path / "out"
-    rc, _, err = lio(capsys, "run", write_raw(tmp_path / "zero.bag", scans_edited(cut, zero)), "-c", config,
-                     "-o", out, "-q")
+    rc, _, err = lio(
+        capsys, "run", write_raw(tmp_path / "zero.bag", scans_edited(cut, zero)), "-c", config, "-o", out, "-q"
+    )
     assert rc == 0, err
     rep = json.loads((out / "report.json").read_text())
     assert rep["bag_stats"]["repaired"]["scan_zero_stamp"] >= 5
@@ -380,13 +446,21 @@ def test_zero_header_stamps_are_warned_about_in_the_report(capsys, tmp_path, cut
 
 # --- tracebacks turned into one clear message -----------------------------------------------------
 
-@pytest.mark.parametrize("args, words", [
-    (["--duration", "-1"], ("--duration",)), (["--duration", "nan"], ("--duration",)),
-    (["--duration", "inf"], ("--duration",)), (["--n-scan", "0"], ("--n-scan",)),
-    (["--horizon-scan", "0"], ("--horizon-scan",)), (["--seed", "-1"], ("--seed",)),
-    (["--n-scan", "5000"], ("--n-scan", "128")), (["--laps", "0"], ("--laps",)),
-    (["--profile", "fly"], ("--profile",)),
-])
+
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["--duration", "-1"], ("--duration",)),
+        (["--duration", "nan"], ("--duration",)),
+        (["--duration", "inf"], ("--duration",)),
+        (["--n-scan", "0"], ("--n-scan",)),
+        (["--horizon-scan", "0"], ("--horizon-scan",)),
+        (["--seed", "-1"], ("--seed",)),
+        (["--n-scan", "5000"], ("--n-scan", "128")),
+        (["--laps", "0"], ("--laps",)),
+        (["--profile", "fly"], ("--profile",)),
+    ],
+)
 def test_simulate_bad_options(capsys, tmp_path, args, words):
     out = tmp_path / "sim"
     t0 = time.perf_counter()
@@ -403,17 +477,26 @@ def test_demo_negative_duration(capsys, tmp_path):
 
 GOOD_TUM = "".join(f"{1700000000 + k}.5 {k} {0.1 * k} 0 0 0 0 1\n" for k in range(20))
 BAD_TUM = {
-    "empty": "", "comments_only": "# t x y z qx qy qz qw\n# nothing\n", "garbage": "hello world\n",
-    "binary": b"\x00\x01\x02\xff\xfe" * 50, "latin1": "t\xe9st 1 2 3 4 5 6 7\n".encode("latin-1"),
-    "nan": GOOD_TUM + "1700000099.0 nan 0 0 0 0 0 1\n", "inf": GOOD_TUM + "1700000099.0 1 inf 0 0 0 0 1\n",
-    "too_few": "1700000000.0 1 2 3\n" * 3, "too_many": "1700000000.0 1 2 3 0 0 0 1 9\n",
-    "kitti": "1 0 0 0 0 1 0 0 0 0 1 0\n" * 5, "one_pose": "1700000000.0 0 0 0 0 0 0 1\n",
+    "empty": "",
+    "comments_only": "# t x y z qx qy qz qw\n# nothing\n",
+    "garbage": "hello world\n",
+    "binary": b"\x00\x01\x02\xff\xfe" * 50,
+    "latin1": "t\xe9st 1 2 3 4 5 6 7\n".encode("latin-1"),
+    "nan": GOOD_TUM + "1700000099.0 nan 0 0 0 0 0 1\n",
+    "inf": GOOD_TUM + "1700000099.0 1 inf 0 0 0 0 1\n",
+    "too_few": "1700000000.0 1 2 3\n" * 3,
+    "too_many": "1700000000.0 1 2 3 0 0 0 1 9\n",
+    "kitti": "1 0 0 0 0 1 0 0 0 0 1 0\n" * 5,
+    "one_pose": "1700000000.0 0 0 0 0 0 0 1\n",
     "zero_quaternion": GOOD_TUM.replace(" 0 0 0 1\n", " 0 0 0 0\n"),
     "duplicate_stamp": GOOD_TUM + GOOD_TUM.splitlines(keepends=True)[-1],
     "backwards": "".join(reversed(GOOD_TUM.splitlines(keepends=True))),
     "no_overlap": "".join(f"{1800000000 + k}.5 {k} 0 0 0 0 0 1\n" for k in range(20)),
-    "text_in_stamp": GOOD_TUM + "abc 1 2 3 0 0 0 1\n", "huge_value": GOOD_TUM + "1700000099.0 1e400 0 0 0 0 0 1\n",
-    "a_folder": None, "missing": None, "commas_bad": "1700000000.0,1,2\n",
+    "text_in_stamp": GOOD_TUM + "abc 1 2 3 0 0 0 1\n",
+    "huge_value": GOOD_TUM + "1700000099.0 1e400 0 0 0 0 0 1\n",
+    "a_folder": None,
+    "missing": None,
+    "commas_bad": "1700000000.0,1,2\n",
 }
 
 
@@ -504,21 +587,26 @@ def test_output_paths_of_view_convert_and_plot(capsys, tmp_path, good_run, drive
 
 # --- configs ------------------------------------------------------------------------------------
 
-BOMB = ("a: &a [x,x,x,x,x,x,x,x,x]\nb: &b [*a,*a,*a,*a,*a,*a,*a,*a,*a]\nc: &c [*b,*b,*b,*b,*b,*b,*b,*b,*b]\n"
-        "d: &d [*c,*c,*c,*c,*c,*c,*c,*c,*c]\ne: &e [*d,*d,*d,*d,*d,*d,*d,*d,*d]\nf: &f [*e,*e,*e,*e,*e,*e,*e,*e,*e]\n"
-        "g: &g [*f,*f,*f,*f,*f,*f,*f,*f,*f]\nh: &h [*g,*g,*g,*g,*g,*g,*g,*g,*g]\nsensor:\n  n_scan: *h\n")
+BOMB = (
+    "a: &a [x,x,x,x,x,x,x,x,x]\nb: &b [*a,*a,*a,*a,*a,*a,*a,*a,*a]\nc: &c [*b,*b,*b,*b,*b,*b,*b,*b,*b]\n"
+    "d: &d [*c,*c,*c,*c,*c,*c,*c,*c,*c]\ne: &e [*d,*d,*d,*d,*d,*d,*d,*d,*d]\nf: &f [*e,*e,*e,*e,*e,*e,*e,*e,*e]\n"
+    "g: &g [*f,*f,*f,*f,*f,*f,*f,*f,*f]\nh: &h [*g,*g,*g,*g,*g,*g,*g,*g,*g]\nsensor:\n  n_scan: *h\n"
+)
 
 
-@pytest.mark.parametrize("text, words", [
-    (BOMB, ("anchors",)),
-    ("imu:\n  extrinsic_rot: [.nan, 0, 0, 0, 1, 0, 0, 0, 1]\n", ("imu.extrinsic_rot", "finite")),
-    ("lio_sam:\n  extrinsicRot: [1, 0, 0, 0, .nan, 0, 0, 0, 1]\n", ("extrinsicRot", "finite")),
-    ("lio_sam:\n  N_SCAN: true\n", ("lio_sam.N_SCAN", "boolean")),
-    ("mapping:\n  keyframe_dist_m: .inf\n", ("mapping.keyframe_dist_m", "finite")),
-    ("sensor:\n  n_scan: 16\n  n_scan: 32\n", ("duplicate key 'n_scan'", "line 3")),
-    ("lio_sam:\n  N_SCAN: 16\n  N_SCAN: 64\n", ("duplicate key 'N_SCAN'",)),
-    ("sensor:\n  type: " + "x" * 100_000 + "\n", ("sensor.type",)),
-])
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        (BOMB, ("anchors",)),
+        ("imu:\n  extrinsic_rot: [.nan, 0, 0, 0, 1, 0, 0, 0, 1]\n", ("imu.extrinsic_rot", "finite")),
+        ("lio_sam:\n  extrinsicRot: [1, 0, 0, 0, .nan, 0, 0, 0, 1]\n", ("extrinsicRot", "finite")),
+        ("lio_sam:\n  N_SCAN: true\n", ("lio_sam.N_SCAN", "boolean")),
+        ("mapping:\n  keyframe_dist_m: .inf\n", ("mapping.keyframe_dist_m", "finite")),
+        ("sensor:\n  n_scan: 16\n  n_scan: 32\n", ("duplicate key 'n_scan'", "line 3")),
+        ("lio_sam:\n  N_SCAN: 16\n  N_SCAN: 64\n", ("duplicate key 'N_SCAN'",)),
+        ("sensor:\n  type: " + "x" * 100_000 + "\n", ("sensor.type",)),
+    ],
+)
 def test_config_errors_are_short_and_name_the_key(capsys, tmp_path, text, words):
     path = tmp_path / "cfg.yaml"
     path.write_text(text)
@@ -537,6 +625,7 @@ def test_number_of_cores_is_clamped_to_the_machine(capsys, tmp_path):
 
 
 # --- lio info -----------------------------------------------------------------------------------
+
 
 def test_info_on_a_bare_storage_file_names_metadata(capsys, tmp_path, walk_bag):
     db3 = next(Path(walk_bag.bag_path).glob("*.db3"))
@@ -562,8 +651,11 @@ def test_info_ignores_a_nan_imu_sample(capsys, tmp_path, cut):
 
 # --- fuzzing: the readers and the loader end in our own errors only --------------------------------
 
-_token = st.one_of(st.sampled_from(["0", "1", "-1", "1e3", "nan", "inf", "1700000000.5", "x", "#", ",", "1e999", ""]),
-                   st.floats(allow_nan=True, allow_infinity=True).map(repr), st.text(max_size=6))
+_token = st.one_of(
+    st.sampled_from(["0", "1", "-1", "1e3", "nan", "inf", "1700000000.5", "x", "#", ",", "1e999", ""]),
+    st.floats(allow_nan=True, allow_infinity=True).map(repr),
+    st.text(max_size=6),
+)
 _line = st.lists(_token, max_size=14).map(" ".join)
 
 
@@ -585,10 +677,13 @@ _FIELD_NAMES = ["x", "y", "z", "intensity", "ring", "time", "t", "timestamp"]
 
 
 @settings(max_examples=150, deadline=None)
-@given(names=st.lists(st.sampled_from(_FIELD_NAMES), min_size=3, max_size=7, unique=True),
-       types=st.lists(st.integers(1, 8), min_size=7, max_size=7), n=st.integers(0, 40),
-       specials=st.lists(st.sampled_from([np.nan, np.inf, -np.inf, 1e38, -1e38, 0.0, 5.0, 1e300]), max_size=5),
-       seed=st.integers(0, 2**16))
+@given(
+    names=st.lists(st.sampled_from(_FIELD_NAMES), min_size=3, max_size=7, unique=True),
+    types=st.lists(st.integers(1, 8), min_size=7, max_size=7),
+    n=st.integers(0, 40),
+    specials=st.lists(st.sampled_from([np.nan, np.inf, -np.inf, 1e38, -1e38, 0.0, 5.0, 1e300]), max_size=5),
+    seed=st.integers(0, 2**16),
+)
 def test_fuzz_pointcloud_values(names, types, n, specials, seed):
     from lio.config import Sensor
 
@@ -616,15 +711,27 @@ def test_fuzz_pointcloud_values(names, types, n, specials, seed):
 
 
 _SECTIONS = {name: list(field.annotation.model_fields) for name, field in Config.model_fields.items()}
-_value = st.recursive(st.one_of(st.none(), st.booleans(), st.integers(-10**6, 10**6), st.floats(),
-                                st.text(max_size=8)), lambda inner: st.lists(inner, max_size=9), max_leaves=12)
+_value = st.recursive(
+    st.one_of(st.none(), st.booleans(), st.integers(-(10**6), 10**6), st.floats(), st.text(max_size=8)),
+    lambda inner: st.lists(inner, max_size=9),
+    max_leaves=12,
+)
 
 
 @settings(max_examples=200, deadline=None)
-@given(data=st.dictionaries(st.sampled_from([*_SECTIONS, "lio_sam", "bogus"]),
-                            st.dictionaries(st.sampled_from(sorted({k for v in _SECTIONS.values() for k in v}
-                                                                   | {"N_SCAN", "extrinsicRot", "numberOfCores"})),
-                                            _value, max_size=4), max_size=3))
+@given(
+    data=st.dictionaries(
+        st.sampled_from([*_SECTIONS, "lio_sam", "bogus"]),
+        st.dictionaries(
+            st.sampled_from(
+                sorted({k for v in _SECTIONS.values() for k in v} | {"N_SCAN", "extrinsicRot", "numberOfCores"})
+            ),
+            _value,
+            max_size=4,
+        ),
+        max_size=3,
+    )
+)
 def test_fuzz_config_loader(tmp_path_factory, data):
     path = tmp_path_factory.mktemp("fuzz") / "c.yaml"
     path.write_text(yaml.safe_dump(data, allow_unicode=True))

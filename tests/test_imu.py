@@ -1,10 +1,12 @@
 """IMU preintegration and start-up checks on IMU data synthesised from an analytic trajectory."""
+
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 import pytest
+from scipy.spatial.transform import Rotation
 
+from lio.errors import SensorError
 from lio.factors.imu import ImuNoise, ImuPreintegrator
 from lio.factors.imu_init import (
     check_gravity_direction,
@@ -13,22 +15,22 @@ from lio.factors.imu_init import (
     gravity_alignment,
     orientation_from_imu,
 )
-from lio.errors import SensorError
 
 GRAVITY = 9.80511
 RATE_HZ = 200.0
 # LIO-SAM's params.yaml figures.
-NOISE = ImuNoise(3.9939570888238808e-03, 1.5636343949698187e-03, 6.4356659353532566e-05,
-                 3.5640318696367613e-05, GRAVITY)
+NOISE = ImuNoise(
+    3.9939570888238808e-03, 1.5636343949698187e-03, 6.4356659353532566e-05, 3.5640318696367613e-05, GRAVITY
+)
 WALKING_ROT = np.array([[-1.0, 0, 0], [0, 1, 0], [0, 0, -1]])
 
 
 # ---- analytic trajectory of the LiDAR: smooth curve with yaw, pitch and roll ------------
 def lidar_position(t):
     t = np.asarray(t, dtype=float)
-    return np.stack([3 * np.sin(0.4 * t) + 1.5 * t,
-                     2 * np.sin(0.3 * t) + 0.5 * np.cos(0.7 * t),
-                     0.3 * np.sin(0.5 * t)], axis=-1)
+    return np.stack(
+        [3 * np.sin(0.4 * t) + 1.5 * t, 2 * np.sin(0.3 * t) + 0.5 * np.cos(0.7 * t), 0.3 * np.sin(0.5 * t)], axis=-1
+    )
 
 
 def rpy_to_matrix(roll, pitch, yaw):
@@ -148,8 +150,9 @@ def test_predict_extrapolates_past_last_sample():
 
 
 # ---- correction and bias ----------------------------------------------------------------
-def run_corrections(imu, t, acc, gyr, t_start, t_end, period_s=0.1, pose_noise=(1e-3, 1e-2), seed=1,
-                    offset_at=None, offset_m=50.0):
+def run_corrections(
+    imu, t, acc, gyr, t_start, t_end, period_s=0.1, pose_noise=(1e-3, 1e-2), seed=1, offset_at=None, offset_m=50.0
+):
     rng = np.random.default_rng(seed)
     fed = feed_until(imu, t, acc, gyr, t_start, 0)
     imu.initialize(t_start, true_poses(t_start)[0])
@@ -171,8 +174,7 @@ def test_correct_estimates_constant_bias():
     b_gyr = np.array([0.010, -0.006, 0.008])
     # LIO-SAM's 1e-3 bias prior pins biases of this (realistic MEMS) size near zero for
     # minutes; a looser prior lets the data speak (see the next test for the default).
-    imu, t, acc, gyr = started(1.0, prior_bias_sigmas=(0.1, 0.01), bias_acc=b_acc, bias_gyr=b_gyr,
-                               noisy=True, seed=5)
+    imu, t, acc, gyr = started(1.0, prior_bias_sigmas=(0.1, 0.01), bias_acc=b_acc, bias_gyr=b_gyr, noisy=True, seed=5)
     ok = run_corrections(imu, t, acc, gyr, 1.0, 21.0)
     assert ok.all() and not imu.resets  # also crosses the 100-key window restart
     est_acc, est_gyr = imu.bias
@@ -323,8 +325,14 @@ def test_orientation_from_imu_keep_yaw():
     R_imu = R_lidar @ R_rpy
     # Rotation matrix to quaternion (xyzw), trace branch suffices for this rotation.
     w = np.sqrt(1 + np.trace(R_imu)) / 2
-    q = np.array([(R_imu[2, 1] - R_imu[1, 2]) / (4 * w), (R_imu[0, 2] - R_imu[2, 0]) / (4 * w),
-                  (R_imu[1, 0] - R_imu[0, 1]) / (4 * w), w])
+    q = np.array(
+        [
+            (R_imu[2, 1] - R_imu[1, 2]) / (4 * w),
+            (R_imu[0, 2] - R_imu[2, 0]) / (4 * w),
+            (R_imu[1, 0] - R_imu[0, 1]) / (4 * w),
+            w,
+        ]
+    )
     assert rot_err(orientation_from_imu(q, R_rpy, keep_yaw=True), R_lidar) < 1e-9
     assert rot_err(orientation_from_imu(q, R_rpy), rpy_to_matrix(0.1, -0.2, 0.0)) < 1e-9
 

@@ -1,10 +1,11 @@
 """`lio info`: facts and advice from a bag."""
+
 import numpy as np
 import pytest
+from rosmsgs import IMU, NAVSATFIX, POINTCLOUD2, make_imu, make_navsatfix, make_pointcloud2, write_bag
 
 from lio.config import Sensor, Topics
 from lio.info import bag_info, format_info
-from rosmsgs import IMU, NAVSATFIX, POINTCLOUD2, make_imu, make_navsatfix, make_pointcloud2, write_bag
 
 T0 = 1_700_000_000 * 10**9
 
@@ -48,9 +49,11 @@ def test_info_kitti_style_6axis_in_g(tmp_path):
     assert info["pointcloud"]["ring_field"] is None and info["pointcloud"]["time_field"] is None
     assert not info["imu"]["orientation"] and info["imu"]["acc_unit"] == "g"
     text = format_info(info)
-    for line in ("no time field: deskew will derive times from azimuth",
-                 "no ring field: rings computed from elevation over N_SCAN = 64",
-                 "IMU has no orientation: roll/pitch will be initialised from gravity at standstill",
-                 "accelerometer norm ≈ 1: IMU reports g, not m/s²"):
+    for line in (
+        "no time field: deskew will derive times from azimuth",
+        "no ring field: rings computed from elevation over N_SCAN = 64",
+        "IMU has no orientation: roll/pitch will be initialised from gravity at standstill",
+        "accelerometer norm ≈ 1: IMU reports g, not m/s²",
+    ):
         assert line in text
     assert "6-axis" in text

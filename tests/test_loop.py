@@ -3,9 +3,8 @@
 Scans are ray cast (Open3D RaycastingScene) in a synthetic town: a ground plane, buildings
 of random footprint and height on both sides of a street along x, and poles along the kerb.
 """
-from __future__ import annotations
 
-import time
+from __future__ import annotations
 
 import gtsam
 import numpy as np
@@ -13,8 +12,8 @@ import open3d as o3d
 import pytest
 from gtsam.symbol_shorthand import X
 
-from lio.factors.loop import loop_factor
 from lio.config import Loop, ScanContext
+from lio.factors.loop import loop_factor
 from lio.loop.detector import LoopDetector, LoopRecord
 from lio.loop.icp import (
     build_submap,
@@ -119,6 +118,7 @@ def trajectory_scans(town: Town) -> list[np.ndarray]:
 
 # --- Scan Context --------------------------------------------------------------------------
 
+
 def test_scan_context_bins_max_height():
     xyz = np.array([[10.0, 0.1, -1.0], [10.5, 0.1, 3.0], [0.0, -30.0, 0.5], [90.0, 0.0, 5.0]])
     desc = make_scan_context(xyz, sensor_height_m=2.0)
@@ -157,7 +157,6 @@ def test_reverse_revisit_small_distance_and_yaw(town):
     assert abs(np.angle(np.exp(1j * (yaw - true_yaw)))) <= SECTOR_RAD
     far = make_scan_context(town.scan(pose(75.0, 0.0, 0.0)))
     distance_far, _ = scan_context_distance(desc_b, far)
-    print(f"\nSC distance: revisit {distance:.3f}, different place {distance_far:.3f}")
     assert distance < ScanContext().dist_threshold
     assert distance_far > distance + 0.15
 
@@ -174,10 +173,6 @@ def test_database_finds_revisit_and_excludes_recent(trajectory_scans):
     best = candidates[0]
     assert best.index in (0, 1)
     assert abs(np.angle(np.exp(1j * (best.yaw_rad - np.pi)))) <= SECTOR_RAD
-    for k in range(30, 49):  # more queries, for the timing print only
-        db.query(k)
-    times_ms = 1e3 * np.asarray(db.query_times_s)
-    print(f"\nSC query: {times_ms.mean():.2f} ms mean over {times_ms.size} queries, best {best}")
 
 
 def test_database_rejects_decreasing_index():
@@ -188,6 +183,7 @@ def test_database_rejects_decreasing_index():
 
 
 # --- radius --------------------------------------------------------------------------------
+
 
 def test_radius_candidates_radius_and_time():
     positions = np.array([[0.0, 0, 0], [5.0, 0, 0], [20.0, 0, 0], [3.0, 0, 0], [0.6, 0, 0], [0.5, 0, 0], [0.5, 0, 0]])
@@ -207,6 +203,7 @@ def test_radius_candidates_radius_and_time():
 
 
 # --- ICP verification ----------------------------------------------------------------------
+
 
 def submap_around(town: Town, T_center: np.ndarray) -> np.ndarray:
     """Candidate ± 2 keyframes (3 m apart along the street) in the map frame (= world here)."""
@@ -230,10 +227,7 @@ def test_verify_true_loop_recovers_perturbation(town, loop_scene):
     xyz_lidar = town.scan(T_true)
     T_perturb = pose(0.6, -0.8, 5.0, z=0.0)  # 1 m, 5° drift of the estimate
     T_est = T_perturb @ T_true
-    t0 = time.perf_counter()
     ver = verify_loop(transform(T_est, xyz_lidar), loop_scene["target"], np.eye(4))
-    print(f"\nICP verification {1e3 * (time.perf_counter() - t0):.0f} ms: fitness {ver.fitness_score:.4f} m², "
-          f"rmse {ver.inlier_rmse_m:.3f} m, overlap {ver.overlap:.2f}")
     assert ver.accepted, ver.reason
     dt_m, dr_deg = pose_error(ver.T_correction @ T_est, T_true)
     assert dt_m < 0.05 and dr_deg < 0.5
@@ -242,7 +236,6 @@ def test_verify_true_loop_recovers_perturbation(town, loop_scene):
     assert dt_m < 0.05 and dr_deg < 0.5
     sigmas = loop_noise_sigmas(ver)
     assert sigmas.shape == (6,) and np.all((sigmas >= 0.01) & (sigmas <= 1.0))
-    print(f"loop sigmas {np.round(sigmas, 3)}, point-to-plane RMS {ver.plane_rmse_m:.3f} m")
     assert np.all(sigmas[3:] < 0.3)  # a well-constrained fit is not left at the clamp ceiling
 
 
@@ -263,8 +256,6 @@ def test_verify_reverse_revisit_needs_the_yaw_guess(town, loop_scene):
 
     without = verify_loop(source, loop_scene["target"], np.eye(4))
     dt_without_m, dr_without_deg = pose_error(without.T_correction @ T_est, T_true)
-    print(f"\nreverse revisit: with SC yaw fitness {with_guess.fitness_score:.4f}; without: "
-          f"accepted={without.accepted} error {dt_without_m:.2f} m {dr_without_deg:.1f}° ({without.reason})")
     assert not without.accepted or dt_without_m > 1.0 or dr_without_deg > 5.0
     assert not (without.accepted and without.fitness_score < with_guess.fitness_score)
 
@@ -274,7 +265,6 @@ def test_verify_rejects_different_place(town, loop_scene):
     xyz_lidar = town.scan(T_other)
     source = transform(loop_scene["T_cand"] @ pose(0.5, 0.5, 3.0, z=0.0), xyz_lidar)
     ver = verify_loop(source, loop_scene["target"], np.eye(4))
-    print(f"\ndifferent place: {ver.reason}")
     assert not ver.accepted
 
 
@@ -283,7 +273,6 @@ def test_verify_rejects_wrong_initial_pose(town, loop_scene):
     T_est = pose(8.0, 0.0, 0.0, z=0.0) @ T_true  # 8 m along the street: out of the 5 m gate's reach
     ver = verify_loop(transform(T_est, town.scan(T_true)), loop_scene["target"], np.eye(4))
     dt_m, _ = pose_error(ver.T_correction @ T_est, T_true)
-    print(f"\nwrong initial pose (8 m): accepted={ver.accepted}, error {dt_m:.2f} m, {ver.reason}")
     assert not ver.accepted
 
 
@@ -296,7 +285,6 @@ def test_loop_noise_sigmas_follow_the_geometry():
     source = np.vstack([ground[::2], walls[::2]]) + rng.normal(0.0, 0.01, (7000, 3))
     ver = verify_loop(source, corridor, np.eye(4), T_map_source_est=pose(0.0, 0.0, 0.0, z=1.0))
     sigmas = loop_noise_sigmas(ver)
-    print(f"\ncorridor sigmas {np.round(sigmas, 3)}")
     assert sigmas[3] > 0.2 and sigmas[3] > 5.0 * sigmas[4:].max()  # x: only noisy normals see it
     assert np.all(sigmas[4:] < 0.05)  # y from the walls, z from the ground
 
@@ -317,6 +305,7 @@ def test_scan_context_initial_correction_geometry():
 
 
 # --- factor and detector -------------------------------------------------------------------
+
 
 def test_loop_factor_robust_error():
     T_i, T_j = pose(1.0, 2.0, 10.0), pose(3.0, 1.0, 40.0)
@@ -345,9 +334,9 @@ def test_loop_factor_robust_error():
 def test_detector_methods_and_closed_pairs(trajectory_scans):
     positions = np.array([T[:3, 3] for T in TRAJECTORY])
     detector = LoopDetector(Loop(method="both"))
-    for k, xyz in enumerate(trajectory_scans[:49]):
+    for k, xyz in enumerate(trajectory_scans[:50]):
         detector.add_keyframe(k, xyz)
-    candidates = detector.find_candidates(49, positions, STAMPS_S, trajectory_scans[49])
+    candidates = detector.find_candidates(49, positions, STAMPS_S)
     radius = [c for c in candidates if c.method == "radius"]
     assert len(radius) == 1 and radius[0].match == 0 and radius[0].score == pytest.approx(np.hypot(0.5, 1.0))
     assert len({(c.query, c.match) for c in candidates}) == len(candidates)  # deduplicated
@@ -355,24 +344,26 @@ def test_detector_methods_and_closed_pairs(trajectory_scans):
     sc = [c for c in candidates if c.method == "scancontext"]
     assert all(c.match != 0 for c in sc)  # 0 is already proposed by the radius search
     assert np.allclose(LoopDetector.initial_correction(radius[0], TRAJECTORY[49], TRAJECTORY[0]), np.eye(4))
-    if sc:
-        C = LoopDetector.initial_correction(sc[0], TRAJECTORY[49], TRAJECTORY[sc[0].match])
-        np.testing.assert_allclose(C @ TRAJECTORY[49][:, 3], TRAJECTORY[sc[0].match][:, 3], atol=1e-9)
     detector.mark_closed(49, 0)
     assert detector.find_candidates(49, positions, STAMPS_S) == []
 
     sc_only = LoopDetector(Loop(method="scancontext"))
-    for k, xyz in enumerate(trajectory_scans[:49]):
+    for k, xyz in enumerate(trajectory_scans[:50]):
         sc_only.add_keyframe(k, xyz)
-    sc = sc_only.find_candidates(49, positions + 500.0, STAMPS_S, trajectory_scans[49])  # drift does not matter
+    sc = sc_only.find_candidates(49, positions + 500.0, STAMPS_S)  # drift does not matter
     assert sc and sc[0].method == "scancontext" and sc[0].match in (0, 1)
     assert abs(np.angle(np.exp(1j * (sc[0].yaw_guess_rad - np.pi)))) <= SECTOR_RAD
+    # Its yaw becomes the ICP's initial correction: the query moved onto the match.
+    C = LoopDetector.initial_correction(sc[0], TRAJECTORY[49], TRAJECTORY[sc[0].match])
+    np.testing.assert_allclose(C @ TRAJECTORY[49][:, 3], TRAJECTORY[sc[0].match][:, 3], atol=1e-9)
 
     radius_only = LoopDetector(Loop(method="radius"))
     radius_only.add_keyframe(0, trajectory_scans[0])
     assert len(radius_only.scan_context) == 0
     assert [c.method for c in radius_only.find_candidates(49, positions, STAMPS_S)] == ["radius"]
-    assert LoopDetector(Loop(enable=False)).find_candidates(49, positions, STAMPS_S, trajectory_scans[49]) == []
+    disabled = LoopDetector(Loop(enable=False))
+    disabled.add_keyframe(49, trajectory_scans[49])
+    assert disabled.find_candidates(49, positions, STAMPS_S) == []
 
     ver_fields = dict(fitness_score=0.01, inlier_rmse_m=0.05, overlap=0.9, accepted=True, reason="accepted", time_s=0.1)
     record = LoopRecord.from_verification(radius[0], type("V", (), ver_fields)(), query_time_s=0.002)

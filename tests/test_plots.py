@@ -1,4 +1,5 @@
 """Every figure is written as a PNG of a sensible size with real content on it."""
+
 from __future__ import annotations
 
 import matplotlib.image as mpimg
@@ -29,16 +30,18 @@ def test_trajectory_single_panel(tmp_path, run):
     t, positions, _ = run
     loops = [(290, 2, "radius"), (250, 40, "scancontext")]
     gps = positions[::20, :2] + 0.5
-    path = plots.plot_trajectory(tmp_path / "trajectory.png", positions, t, loops, gps_xy=gps,
-                                 title_suffix="walk.bag / default.yaml")
+    path = plots.plot_trajectory(
+        tmp_path / "trajectory.png", positions, t, loops, gps_xy=gps, title_suffix="walk.bag / default.yaml"
+    )
     assert _ink_fraction(path) > 0.03
 
 
 def test_trajectory_two_panels_are_wider(tmp_path, run):
     t, positions, odom = run
     one = plots.plot_trajectory(tmp_path / "one.png", positions, t)
-    two = plots.plot_trajectory(tmp_path / "two.png", positions, t, [(290, 2, "radius")],
-                                odom_positions=odom, title_suffix="walk.bag")
+    two = plots.plot_trajectory(
+        tmp_path / "two.png", positions, t, [(290, 2, "radius")], odom_positions=odom, title_suffix="walk.bag"
+    )
     w_one = mpimg.imread(one).shape[1]
     w_two = mpimg.imread(two).shape[1]
     assert w_two > 1.5 * w_one
@@ -61,25 +64,31 @@ def test_map_empty_cloud_still_writes(tmp_path):
 
 def test_elevation_with_ground_truth(tmp_path, run):
     t, positions, _ = run
-    path = plots.plot_elevation(tmp_path / "elevation.png", t, positions[:, 2], "walk.bag",
-                                gt=(t, positions[:, 2] + 0.1))
+    path = plots.plot_elevation(
+        tmp_path / "elevation.png", t, positions[:, 2], "walk.bag", gt=(t, positions[:, 2] + 0.1)
+    )
     assert _ink_fraction(path) > 0.02
 
 
 def test_timing_stacked_stages(tmp_path, run):
     t, _, _ = run
     rng = np.random.default_rng(1)
-    stages = {"deskew": rng.uniform(2, 4, len(t)), "features": rng.uniform(5, 8, len(t)),
-              "registration": rng.uniform(20, 40, len(t))}
+    stages = {
+        "deskew": rng.uniform(2, 4, len(t)),
+        "features": rng.uniform(5, 8, len(t)),
+        "registration": rng.uniform(20, 40, len(t)),
+    }
     path = plots.plot_timing(tmp_path / "timing.png", t, stages, "walk.bag")
     assert _ink_fraction(path) > 0.1
 
 
 def test_loops_accepted_and_rejected(tmp_path, run):
     _, positions, _ = run
-    records = [{"query": 290, "match": 3, "method": "radius", "accepted": True},
-               {"query": 280, "match": 15, "method": "scancontext", "accepted": True},
-               {"query": 200, "match": 100, "method": "scancontext", "accepted": False}]
+    records = [
+        {"query": 290, "match": 3, "method": "radius", "accepted": True},
+        {"query": 280, "match": 15, "method": "scancontext", "accepted": True},
+        {"query": 200, "match": 100, "method": "scancontext", "accepted": False},
+    ]
     path = plots.plot_loops(tmp_path / "loops.png", positions, records, "walk.bag")
     assert _ink_fraction(path) > 0.02
     img = mpimg.imread(path)[..., :3]
@@ -90,5 +99,4 @@ def test_loops_accepted_and_rejected(tmp_path, run):
 
 def test_loop_colours_differ_by_method():
     assert plots._loop_colour("radius") != plots._loop_colour("scancontext")
-    assert plots._loop_colour("unknown") not in (plots._loop_colour("radius"),
-                                                 plots._loop_colour("scancontext"))
+    assert plots._loop_colour("unknown") not in (plots._loop_colour("radius"), plots._loop_colour("scancontext"))

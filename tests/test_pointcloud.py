@@ -1,13 +1,14 @@
 """PointCloud2 decoding for every driver layout, computed ring/time, bad layouts, fuzz."""
+
 import numpy as np
 import pytest
-from hypothesis import given, settings, HealthCheck
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from rosmsgs import TYPESTORE, make_pointcloud2, make_pointcloud_raw
 
 from lio.config import Sensor
 from lio.errors import LayoutError
 from lio.pointcloud import decode_pointcloud2
-from rosmsgs import TYPESTORE, make_pointcloud2, make_pointcloud_raw
 
 STAMP_NS = 1_700_000_000_123_456_789
 SENSOR = Sensor(n_scan=16, vertical_fov_deg=(-15.0, 15.0), scan_period_s=0.1, spin="cw")
@@ -27,8 +28,9 @@ def spinning_scan(n_cols=360, n_rings=16, spin="cw"):
 
 def test_velodyne_layout():
     xyz, ring, t = spinning_scan()
-    msg = make_pointcloud2(xyz, {"intensity": np.arange(len(xyz)) % 100, "ring": ring, "time": t},
-                           layout="velodyne", stamp_ns=STAMP_NS)
+    msg = make_pointcloud2(
+        xyz, {"intensity": np.arange(len(xyz)) % 100, "ring": ring, "time": t}, layout="velodyne", stamp_ns=STAMP_NS
+    )
     scan = decode_pointcloud2(msg, SENSOR, STAMP_NS)
     assert scan.xyz.dtype == np.float32 and scan.xyz.shape == (len(xyz), 3)
     np.testing.assert_allclose(scan.xyz, xyz, atol=1e-6)
@@ -42,9 +44,18 @@ def test_velodyne_layout():
 @pytest.mark.parametrize("layout", ["ouster", "ouster_u8"])
 def test_ouster_layout_ns_times_and_extra_fields(layout):
     xyz, ring, t = spinning_scan(n_rings=8)
-    msg = make_pointcloud2(xyz, {"intensity": np.full(len(xyz), 7.0), "ring": ring, "t": np.rint(t * 1e9),
-                                 "reflectivity": np.full(len(xyz), 3), "range": np.full(len(xyz), 9999)},
-                           layout=layout, stamp_ns=STAMP_NS)
+    msg = make_pointcloud2(
+        xyz,
+        {
+            "intensity": np.full(len(xyz), 7.0),
+            "ring": ring,
+            "t": np.rint(t * 1e9),
+            "reflectivity": np.full(len(xyz), 3),
+            "range": np.full(len(xyz), 9999),
+        },
+        layout=layout,
+        stamp_ns=STAMP_NS,
+    )
     assert msg.point_step == 48
     scan = decode_pointcloud2(msg, SENSOR, STAMP_NS)
     np.testing.assert_allclose(scan.t_rel_s, t, atol=1e-6)
@@ -56,8 +67,9 @@ def test_ouster_layout_ns_times_and_extra_fields(layout):
 def test_absolute_f64_timestamps_become_relative(layout):
     xyz, ring, t = spinning_scan(n_rings=4)
     absolute = STAMP_NS * 1e-9 + t
-    msg = make_pointcloud2(xyz, {"ring": ring, "timestamp": absolute, "intensity": np.ones(len(xyz))},
-                           layout=layout, stamp_ns=STAMP_NS)
+    msg = make_pointcloud2(
+        xyz, {"ring": ring, "timestamp": absolute, "intensity": np.ones(len(xyz))}, layout=layout, stamp_ns=STAMP_NS
+    )
     scan = decode_pointcloud2(msg, SENSOR, STAMP_NS)
     # float64 absolute seconds near 1.7e9 carry ~0.2 us resolution
     np.testing.assert_allclose(scan.t_rel_s, t, atol=1e-6)
@@ -126,9 +138,14 @@ def test_organized_cloud_with_row_padding():
     xyz, ring, t = spinning_scan(n_cols=32, n_rings=4)
     order = np.argsort(ring, kind="stable")  # rows = rings, as Ouster publishes
     cols = [("x", "f4", 0), ("y", "f4", 4), ("z", "f4", 8), ("ring", "u2", 12), ("time", "f4", 16)]
-    msg = make_pointcloud_raw(cols, 20, {"x": xyz[order, 0], "y": xyz[order, 1], "z": xyz[order, 2],
-                                         "ring": ring[order], "time": t[order]}, len(xyz), height=4,
-                              row_step=32 * 20 + 12)
+    msg = make_pointcloud_raw(
+        cols,
+        20,
+        {"x": xyz[order, 0], "y": xyz[order, 1], "z": xyz[order, 2], "ring": ring[order], "time": t[order]},
+        len(xyz),
+        height=4,
+        row_step=32 * 20 + 12,
+    )
     scan = decode_pointcloud2(msg, SENSOR, STAMP_NS)
     np.testing.assert_allclose(scan.xyz, xyz[order], atol=1e-6)
     np.testing.assert_array_equal(scan.ring, ring[order])
@@ -140,22 +157,33 @@ def _msg(fields, point_step=16, width=2, height=1, data=None, bigendian=False, r
     row_step = width * point_step if row_step is None else row_step
     data = np.zeros(row_step * height, dtype=np.uint8) if data is None else data
     hdr = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=1, nanosec=0), frame_id="l")
-    return T["sensor_msgs/msg/PointCloud2"](header=hdr, height=height, width=width, fields=pf,
-                                            is_bigendian=bigendian, point_step=point_step, row_step=row_step,
-                                            data=data, is_dense=True)
+    return T["sensor_msgs/msg/PointCloud2"](
+        header=hdr,
+        height=height,
+        width=width,
+        fields=pf,
+        is_bigendian=bigendian,
+        point_step=point_step,
+        row_step=row_step,
+        data=data,
+        is_dense=True,
+    )
 
 
 XYZ = [("x", 0, 7), ("y", 4, 7), ("z", 8, 7)]
 
 
-@pytest.mark.parametrize("msg, words", [
-    (_msg(XYZ, bigendian=True), "big-endian"),
-    (_msg(XYZ[:2]), "no x, y, z"),
-    (_msg([("x", 0, 7), ("y", 4, 7), ("z", 8, 11)]), "datatype"),
-    (_msg(XYZ, point_step=10), "point_step"),
-    (_msg(XYZ, data=np.zeros(20, dtype=np.uint8)), "data length"),
-    (_msg(XYZ, row_step=8), "row_step"),
-])
+@pytest.mark.parametrize(
+    "msg, words",
+    [
+        (_msg(XYZ, bigendian=True), "big-endian"),
+        (_msg(XYZ[:2]), "no x, y, z"),
+        (_msg([("x", 0, 7), ("y", 4, 7), ("z", 8, 11)]), "datatype"),
+        (_msg(XYZ, point_step=10), "point_step"),
+        (_msg(XYZ, data=np.zeros(20, dtype=np.uint8)), "data length"),
+        (_msg(XYZ, row_step=8), "row_step"),
+    ],
+)
 def test_layout_errors_name_fields_and_sizes(msg, words):
     with pytest.raises(LayoutError) as err:
         decode_pointcloud2(msg, SENSOR, 10**9)
@@ -163,24 +191,40 @@ def test_layout_errors_name_fields_and_sizes(msg, words):
     assert "x:f32@0" in str(err.value) and "point_step=" in str(err.value)
 
 
-_field = st.tuples(st.sampled_from(["x", "y", "z", "intensity", "ring", "time", "t", "timestamp", "foo"]),
-                   st.integers(-2, 40), st.integers(0, 10))
+_field = st.tuples(
+    st.sampled_from(["x", "y", "z", "intensity", "ring", "time", "t", "timestamp", "foo"]),
+    st.integers(-2, 40),
+    st.integers(0, 10),
+)
 
 
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(fields=st.lists(_field, max_size=8), point_step=st.integers(-1, 48), width=st.integers(0, 6),
-       height=st.integers(0, 3), extra=st.integers(-4, 8), seed=st.integers(0, 2**16),
-       bigendian=st.booleans())
+@given(
+    fields=st.lists(_field, max_size=8),
+    point_step=st.integers(-1, 48),
+    width=st.integers(0, 6),
+    height=st.integers(0, 3),
+    extra=st.integers(-4, 8),
+    seed=st.integers(0, 2**16),
+    bigendian=st.booleans(),
+)
 def test_fuzz_decode_ends_in_scan_or_layout_error(fields, point_step, width, height, extra, seed, bigendian):
     size = max(width * max(point_step, 0) * height + extra, 0)
     data = np.random.default_rng(seed).integers(0, 256, size, dtype=np.uint8)
     T = TYPESTORE.types
     pf = [T["sensor_msgs/msg/PointField"](name=n, offset=o, datatype=d, count=1) for n, o, d in fields]
     hdr = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=1, nanosec=0), frame_id="l")
-    msg = T["sensor_msgs/msg/PointCloud2"](header=hdr, height=height, width=width, fields=pf,
-                                           is_bigendian=bigendian, point_step=point_step,
-                                           row_step=width * point_step + max(extra, 0) // max(height, 1),
-                                           data=data, is_dense=False)
+    msg = T["sensor_msgs/msg/PointCloud2"](
+        header=hdr,
+        height=height,
+        width=width,
+        fields=pf,
+        is_bigendian=bigendian,
+        point_step=point_step,
+        row_step=width * point_step + max(extra, 0) // max(height, 1),
+        data=data,
+        is_dense=False,
+    )
     try:
         scan = decode_pointcloud2(msg, SENSOR, 10**9)
     except LayoutError:

@@ -1,11 +1,12 @@
 """Decoding quirks of real drivers that a plain LIO-SAM params.yaml does not describe."""
+
 from __future__ import annotations
 
 import numpy as np
+from rosmsgs import make_pointcloud2
 
 from lio.config import Sensor
 from lio.pointcloud import DecodeStats, decode_pointcloud2
-from rosmsgs import make_pointcloud2
 
 STAMP_NS = 1_700_000_000_000_000_000
 
@@ -23,8 +24,9 @@ def test_hdl64_without_rings_under_liosam_defaults_gets_its_own_field_of_view():
     xyz, _ = _sweep(beams)
     sensor = Sensor(n_scan=64)  # LIO-SAM params have no field of view: the default is +-15 deg
     stats = DecodeStats()
-    scan = decode_pointcloud2(make_pointcloud2(xyz, {"intensity": np.ones(len(xyz))}, "xyzi", stamp_ns=STAMP_NS),
-                              sensor, STAMP_NS, stats)
+    scan = decode_pointcloud2(
+        make_pointcloud2(xyz, {"intensity": np.ones(len(xyz))}, "xyzi", stamp_ns=STAMP_NS), sensor, STAMP_NS, stats
+    )
     assert len(np.unique(scan.ring)) == 64
     lo, hi = stats.vertical_fov_deg  # measured for the run, the config left as it was
     assert abs(lo + 24.8) < 0.3 and abs(hi - 2.0) < 0.3

@@ -3,23 +3,17 @@
 The scenes are sampled surfaces (ground, walls, boxes) and vertical lines (poles, box edges);
 the map and the scan are independent samples of the same geometry, as two real scans are.
 """
+
 from __future__ import annotations
 
-import time
-
 import numpy as np
-from scipy.spatial.transform import Rotation
 import pytest
+from scipy.spatial.transform import Rotation
 
 from lio.config import Mapping
+from lio.geometry import rotation_from_rpy, rpy_from_rotation
 from lio.keyframes import Keyframe, KeyframeStore
-from lio.registration import (
-    LocalMap,
-    blend_with_imu,
-    register_scan,
-    rotation_from_rpy,
-    rpy_from_rotation,
-)
+from lio.registration import LocalMap, blend_with_imu, register_scan
 
 NOISE_M = 0.01
 
@@ -51,8 +45,12 @@ def _box(yaw, centre, size):
     return np.column_stack([xy, np.zeros(4)]), size[2]
 
 
-BOXES = [(0.5, (8.0, 5.0), (3.0, 2.0, 2.5)), (0.0, (-10.0, -6.0), (4.0, 4.0, 3.0)),
-         (0.3, (12.0, -9.0), (2.0, 5.0, 2.0)), (-0.4, (-6.0, 9.0), (3.0, 3.0, 4.0))]
+BOXES = [
+    (0.5, (8.0, 5.0), (3.0, 2.0, 2.5)),
+    (0.0, (-10.0, -6.0), (4.0, 4.0, 3.0)),
+    (0.3, (12.0, -9.0), (2.0, 5.0, 2.0)),
+    (-0.4, (-6.0, 9.0), (3.0, 3.0, 4.0)),
+]
 POLES = [(3.0, -4.0), (-4.0, 2.0), (15.0, 3.0), (-15.0, -2.0), (5.0, 14.0), (0.0, -14.0)]
 
 
@@ -60,11 +58,13 @@ def structured_scene(rng, density: float):
     """Map-frame (corner_xyz, surf_xyz) of a yard: ground, four walls, boxes, poles.
     ``density`` scales the number of points (1.0: about a voxelised local map)."""
     n = lambda k: int(k * density)  # noqa: E731
-    surf = [_rect(rng, (-30, -25, 0), (55, 0, 0), (0, 50, 0), n(20000)),
-            _rect(rng, (25, -25, 0), (0, 50, 0), (0, 0, 5), n(3000)),
-            _rect(rng, (-30, -25, 0), (55, 0, 0), (0, 0, 5), n(3000)),
-            _rect(rng, (-30, 25, 0), (55, 0, 0), (0, 0, 5), n(3000)),
-            _rect(rng, (-30, -25, 0), (0, 50, 0), (0, 0, 5), n(3000))]
+    surf = [
+        _rect(rng, (-30, -25, 0), (55, 0, 0), (0, 50, 0), n(20000)),
+        _rect(rng, (25, -25, 0), (0, 50, 0), (0, 0, 5), n(3000)),
+        _rect(rng, (-30, -25, 0), (55, 0, 0), (0, 0, 5), n(3000)),
+        _rect(rng, (-30, 25, 0), (55, 0, 0), (0, 0, 5), n(3000)),
+        _rect(rng, (-30, -25, 0), (0, 50, 0), (0, 0, 5), n(3000)),
+    ]
     corner = []
     for yaw, centre, size in BOXES:
         base, h = _box(yaw, centre, size)
@@ -85,11 +85,16 @@ def corridor_scene(rng, density: float):
     """Two parallel walls along x and the ground: nothing fixes x. Corners are the two
     wall-ground junctions, which run along x too."""
     n = lambda k: int(k * density)  # noqa: E731
-    surf = np.concatenate([_rect(rng, (-60, -2, 0), (120, 0, 0), (0, 4, 0), n(12000)),
-                           _rect(rng, (-60, -2, 0), (120, 0, 0), (0, 0, 3), n(8000)),
-                           _rect(rng, (-60, 2, 0), (120, 0, 0), (0, 0, 3), n(8000))])
-    corner = np.concatenate([_segment(rng, (-60, -2, 0), (60, -2, 0), n(1500)),
-                             _segment(rng, (-60, 2, 0), (60, 2, 0), n(1500))])
+    surf = np.concatenate(
+        [
+            _rect(rng, (-60, -2, 0), (120, 0, 0), (0, 4, 0), n(12000)),
+            _rect(rng, (-60, -2, 0), (120, 0, 0), (0, 0, 3), n(8000)),
+            _rect(rng, (-60, 2, 0), (120, 0, 0), (0, 0, 3), n(8000)),
+        ]
+    )
+    corner = np.concatenate(
+        [_segment(rng, (-60, -2, 0), (60, -2, 0), n(1500)), _segment(rng, (-60, 2, 0), (60, 2, 0), n(1500))]
+    )
     return (corner + rng.normal(0, NOISE_M, corner.shape), surf + rng.normal(0, NOISE_M, surf.shape))
 
 
@@ -122,6 +127,7 @@ def yard():
 
 
 # --- registration -----------------------------------------------------------------------
+
 
 def test_recovers_known_offset(yard):
     local_map, T_true, corner_scan, surf_scan = yard
@@ -185,26 +191,19 @@ def test_too_few_correspondences_keeps_prediction(yard):
     assert not register_scan(corner_scan, surf_scan, empty, T_true).ok
 
 
-def test_register_scan_cost_vlp16_sized(yard):
-    """Prints the cost for ~1.5k corner + ~5k surface points (not asserted)."""
-    local_map, T_true, corner_scan, surf_scan = yard
-    corner, surf = corner_scan, surf_scan
+def test_register_scan_is_repeatable_and_converges_from_a_small_offset(yard):
+    """VLP-16-sized: ~1.5k corner + ~5k surface points (tools/kernel_benchmark.py times it)."""
+    local_map, T_true, corner, surf = yard
     T_init = T_true @ make_pose(0.05, -0.03, 0.02, yaw=np.deg2rad(0.5), roll=np.deg2rad(0.2))
-    register_scan(corner, surf, local_map, T_init)  # warm-up
-    times, cpu, iters = [], [], []
-    for _ in range(5):
-        t0, c0 = time.perf_counter(), time.process_time()
-        result = register_scan(corner, surf, local_map, T_init)
-        times.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
-        iters.append(result.iterations)
-    assert result.ok and pose_error(T_true, result.T_map_lidar)[0] < 0.02
-    print(f"\nregister_scan: {len(corner)} corner + {len(surf)} surf vs map "
-          f"{len(local_map.corner_xyz)} + {len(local_map.surf_xyz)}: median "
-          f"{1e3 * np.median(times):.1f} ms wall, {1e3 * np.median(cpu):.1f} ms CPU, {iters[-1]} iterations")
+    first = register_scan(corner, surf, local_map, T_init)
+    again = register_scan(corner, surf, local_map, T_init)
+    assert first.ok and first.converged and pose_error(T_true, first.T_map_lidar)[0] < 0.02
+    np.testing.assert_array_equal(first.T_map_lidar, again.T_map_lidar)  # deterministic
+    assert first.iterations < 30
 
 
 # --- blend_with_imu ---------------------------------------------------------------------
+
 
 def test_blend_pulls_roll_pitch_toward_imu_and_keeps_yaw():
     T = make_pose(1.0, 2.0, 0.5, roll=0.10, pitch=-0.05, yaw=1.0)
@@ -237,12 +236,17 @@ def test_blend_clamps_roll_pitch_and_z():
 
 # --- keyframe store ---------------------------------------------------------------------
 
+
 def _keyframe(index, T, stamp_s, rng, n_corner=300, n_surf=1000):
-    return Keyframe(index=index, stamp_ns=int(round(stamp_s * 1e9)), T_map_lidar=T,
-                    corner_lidar=rng.uniform(-20, 20, (n_corner, 3)).astype(np.float32),
-                    corner_intensity=np.ones(n_corner, np.float32),
-                    surf_lidar=rng.uniform(-20, 20, (n_surf, 3)).astype(np.float32),
-                    surf_intensity=np.ones(n_surf, np.float32))
+    return Keyframe(
+        index=index,
+        stamp_ns=int(round(stamp_s * 1e9)),
+        T_map_lidar=T,
+        corner_lidar=rng.uniform(-20, 20, (n_corner, 3)).astype(np.float32),
+        corner_intensity=np.ones(n_corner, np.float32),
+        surf_lidar=rng.uniform(-20, 20, (n_surf, 3)).astype(np.float32),
+        surf_intensity=np.ones(n_surf, np.float32),
+    )
 
 
 def test_keyframe_thresholds():
@@ -316,8 +320,8 @@ def test_local_map_contents_cache_and_invalidation():
         store.update_poses(poses)  # wrong count
 
 
-def test_local_map_cost_50_keyframes():
-    """Prints the cost of local_map() for 50 VLP-16-sized keyframes (not asserted)."""
+def test_local_map_of_50_keyframes_is_cached_and_updated():
+    """50 VLP-16-sized keyframes (tools/kernel_benchmark.py times it)."""
     store = KeyframeStore(Mapping())
     rng = np.random.default_rng(5)
     corner_map, surf_map = structured_scene(rng, 4.0)
@@ -327,25 +331,15 @@ def test_local_map_cost_50_keyframes():
         c, s = scan_of(corner_map[rng.random(len(corner_map)) < 0.25], surf_map[rng.random(len(surf_map)) < 0.04], T)
         kf = Keyframe(i, int(i * 1e9), T, c, np.ones(len(c), np.float32), s, np.ones(len(s), np.float32))
         store.add(kf)
-    t0, c0 = time.perf_counter(), time.process_time()
     m = store.local_map(49.5)
-    cold, cold_cpu = time.perf_counter() - t0, time.process_time() - c0
+    builds = store.local_map_builds
+    assert len(store.last_selection) >= 45 and len(m.corner_xyz) and len(m.surf_xyz)
+    assert store.local_map(49.6) is m and store.local_map_builds == builds  # nothing changed: cached
     poses = store.poses()
-    poses[-1, 0, 3] += 0.01  # one keyframe moved: only its cloud is transformed again
+    poses[-1, 0, 3] += 0.5  # one keyframe moved enough to matter: the map is built again
     store.update_poses(poses)
-    t0, c0 = time.perf_counter(), time.process_time()
-    m = store.local_map(49.5)
-    warm, warm_cpu = time.perf_counter() - t0, time.process_time() - c0
-    t0 = time.perf_counter()
-    store.local_map(49.6)
-    cached = time.perf_counter() - t0
-    n_c = sum(len(store[i].corner_lidar) for i in range(50))
-    n_s = sum(len(store[i].surf_lidar) for i in range(50))
-    print(f"\nlocal_map: 50 keyframes ({n_c // 50} corner + {n_s // 50} surf each) -> "
-          f"{len(m.corner_xyz)} + {len(m.surf_xyz)} points: cold {1e3 * cold:.1f} ms ({1e3 * cold_cpu:.1f} CPU), "
-          f"one pose changed {1e3 * warm:.1f} ms ({1e3 * warm_cpu:.1f} CPU), unchanged {1e3 * cached:.2f} ms")
-    assert len(store.last_selection) >= 45
-    print(f"local_map used {len(store.last_selection)} keyframes")
+    moved = store.local_map(49.5)
+    assert moved is not m and store.local_map_builds == builds + 1
 
 
 def test_neighbourhood_fits_agree_with_eigh():

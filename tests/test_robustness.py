@@ -4,6 +4,7 @@ Every test copies the first CUT_S seconds of the session's simulated drive (3 s 
 driving) into tmp_path, corrupts that copy, and runs ``lio run`` through ``lio.cli.main`` (or a
 subprocess where a real signal is sent). The session fixtures are never modified.
 """
+
 from __future__ import annotations
 
 import errno
@@ -12,17 +13,25 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
+from rosmsgs import (
+    LAYOUTS,
+    decode,
+    encode,
+    encode_humble,
+    make_navsatfix,
+    make_pointcloud2,
+    make_pointcloud_raw,
+    read_raw,
+    write_raw,
+)
 
 from lio.cli import main
 from lio.config import load_config
-from rosmsgs import (LAYOUTS, decode, encode, encode_humble, make_navsatfix, make_pointcloud2,
-                     make_pointcloud_raw, read_raw, write_raw)
 
 CUT_S = 6.0
 IMU_T, PC_T, GPS_T = "sensor_msgs/msg/Imu", "sensor_msgs/msg/PointCloud2", "sensor_msgs/msg/NavSatFix"
@@ -30,6 +39,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 # --- building corrupt bags ----------------------------------------------------------------------
+
 
 @pytest.fixture(scope="module")
 def base(drive_bag):
@@ -88,6 +98,7 @@ def assert_one_line_error(err: str, *words: str) -> None:
 
 # --- input paths --------------------------------------------------------------------------------
 
+
 def test_bad_paths_exit_2_with_one_line(tmp_path, capsys, drive_bag):
     cfg = write_config(tmp_path, drive_bag)
     not_a_bag = tmp_path / "notes.bag"
@@ -95,14 +106,16 @@ def test_bad_paths_exit_2_with_one_line(tmp_path, capsys, drive_bag):
     odd = tmp_path / "odd_ros2"
     odd.mkdir()
     (odd / "metadata.yaml").write_text("rosbag2_bagfile_information:\n  storage_identifier: foo\n")
-    for k, (bag, expected) in enumerate([(tmp_path / "missing.bag", "does not exist"),
-                                         (not_a_bag, "not a ROS1 bag"), (odd, "storage 'foo'")]):
+    for k, (bag, expected) in enumerate(
+        [(tmp_path / "missing.bag", "does not exist"), (not_a_bag, "not a ROS1 bag"), (odd, "storage 'foo'")]
+    ):
         rc, err = run(capsys, bag, cfg, tmp_path / f"out{k}")
         assert rc == 2
         assert_one_line_error(err, str(bag), expected, "expected a ROS1 .bag file or a ROS2 bag folder")
 
 
 # --- truncated bags -----------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("fmt", ["ros1", "ros2"])
 def test_truncated_bag_maps_the_readable_part(tmp_path, capsys, base, drive_bag, fmt):
@@ -124,6 +137,7 @@ def test_truncated_bag_maps_the_readable_part(tmp_path, capsys, base, drive_bag,
 
 
 # --- topics -------------------------------------------------------------------------------------
+
 
 def test_missing_lidar_topic_lists_pointcloud_topics(tmp_path, capsys, base_bag, drive_bag):
     def edit(cfg):
@@ -166,6 +180,7 @@ def test_no_imu_runs_lidar_only_or_errors_when_required(tmp_path, capsys, base, 
 
 
 # --- IMU ----------------------------------------------------------------------------------------
+
 
 def test_imu_out_of_order_duplicated_and_backwards_are_dropped_and_counted(tmp_path, capsys, base, drive_bag):
     msgs = [list(m) for m in base]
@@ -215,10 +230,13 @@ def _rescale_imu(base, acc_factor: float, gyr_factor: float):
     return msgs
 
 
-@pytest.mark.parametrize("units, factors, words", [
-    ("g", (1.0 / 9.80665, 1.0), ("reports g", "multiply linear_acceleration by 9.80665")),
-    ("deg/s", (1.0, 180.0 / np.pi), ("deg/s", "multiply angular_velocity by pi/180")),
-])
+@pytest.mark.parametrize(
+    "units, factors, words",
+    [
+        ("g", (1.0 / 9.80665, 1.0), ("reports g", "multiply linear_acceleration by 9.80665")),
+        ("deg/s", (1.0, 180.0 / np.pi), ("deg/s", "multiply angular_velocity by pi/180")),
+    ],
+)
 def test_imu_in_wrong_units_is_named_with_the_fix(tmp_path, capsys, base, drive_bag, units, factors, words):
     bag = write_raw(tmp_path / "units.bag", _rescale_imu(base, *factors))
     rc, err = run(capsys, bag, write_config(tmp_path, drive_bag), tmp_path / "out")
@@ -260,6 +278,7 @@ def test_violent_motion_resets_and_recovers(tmp_path, capsys, base, drive_bag):
 
 # --- scans --------------------------------------------------------------------------------------
 
+
 def test_empty_nan_and_sparse_scans_are_skipped_and_counted(tmp_path, capsys, base, drive_bag):
     msgs = [list(m) for m in base]
     scans = of_type(msgs, PC_T)
@@ -291,10 +310,13 @@ def test_empty_nan_and_sparse_scans_are_skipped_and_counted(tmp_path, capsys, ba
     assert np.linalg.norm(np.diff(est[:, 1:4], axis=0), axis=1).max() < 1.0  # no jump
 
 
-@pytest.mark.parametrize("defect, words", [
-    ("point_step", ("point_step=8", "x:f32@0", "z:f32@8", "does not fit")),
-    ("data_length", ("data=100 bytes", "row_step=", "data length does not match")),
-])
+@pytest.mark.parametrize(
+    "defect, words",
+    [
+        ("point_step", ("point_step=8", "x:f32@0", "z:f32@8", "does not fit")),
+        ("data_length", ("data=100 bytes", "row_step=", "data length does not match")),
+    ],
+)
 def test_inconsistent_pointcloud_layout_names_fields_and_sizes(tmp_path, capsys, base, drive_bag, defect, words):
     msgs = [list(m) for m in base]
     k = of_type(msgs, PC_T)[4]  # a mapped scan: the one between mapped scans is not decoded
@@ -314,6 +336,7 @@ def test_inconsistent_pointcloud_layout_names_fields_and_sizes(tmp_path, capsys,
 
 # --- GPS ----------------------------------------------------------------------------------------
 
+
 def test_bad_gps_fixes_are_skipped_and_counted(tmp_path, capsys, base, drive_bag):
     msgs = [list(m) for m in base]
     good = decode(msgs[of_type(msgs, GPS_T)[5]][3], GPS_T)
@@ -326,19 +349,28 @@ def test_bad_gps_fixes_are_skipped_and_counted(tmp_path, capsys, base, drive_bag
         fix = make_navsatfix(t, **{"lat": lat, "lon": lon, "alt": alt, **kwargs})
         bad.append(["/gps/fix", GPS_T, t, encode_humble(fix, GPS_T)])
     out = tmp_path / "out"
-    rc, err = run(capsys, write_raw(tmp_path / "gps.bag", sorted(msgs + bad, key=lambda m: m[2])),
-                  write_config(tmp_path, drive_bag), out)
+    rc, err = run(
+        capsys,
+        write_raw(tmp_path / "gps.bag", sorted(msgs + bad, key=lambda m: m[2])),
+        write_config(tmp_path, drive_bag),
+        out,
+    )
     assert rc == 0, err
     rep = report(out)
     n_good = len(of_type(base, GPS_T))
-    skipped = rep["gps"].get("skipped_no_fix", 0) + rep["gps"].get("skipped_huge_covariance", 0) \
-        + rep["gps"].get("skipped_nan", 0) + rep["bag_stats"]["skipped"].get("gps_nan", 0)
+    skipped = (
+        rep["gps"].get("skipped_no_fix", 0)
+        + rep["gps"].get("skipped_huge_covariance", 0)
+        + rep["gps"].get("skipped_nan", 0)
+        + rep["bag_stats"]["skipped"].get("gps_nan", 0)
+    )
     assert rep["gps"]["skipped_no_fix"] == 2 and rep["gps"]["skipped_huge_covariance"] == 2
     assert skipped == 6
     assert rep["gps"]["accepted"] + rep["gps"].get("outliers", 0) == n_good
 
 
 # --- signals ------------------------------------------------------------------------------------
+
 
 def test_sigint_saves_results_and_exits_130(tmp_path, capsys, base_bag, drive_bag, monkeypatch):
     import lio.cli
@@ -350,8 +382,9 @@ def test_sigint_saves_results_and_exits_130(tmp_path, capsys, base_bag, drive_ba
 
     monkeypatch.setattr(lio.cli._Progress, "__call__", ctrl_c_at_4s)
     out = tmp_path / "out"
-    rc = main(["run", str(base_bag), "--config", str(write_config(tmp_path, drive_bag)), "--out", str(out),
-               "--no-plots"])
+    rc = main(
+        ["run", str(base_bag), "--config", str(write_config(tmp_path, drive_bag)), "--out", str(out), "--no-plots"]
+    )
     err = capsys.readouterr().err
     assert rc == 130
     assert "interrupted by SIGINT" in err and str(out) in err and "Traceback" not in err
@@ -385,8 +418,18 @@ lio.signals.entry()
 def test_sigterm_in_subprocess_saves_results_and_exits_143(tmp_path, drive_bag):
     # A real SIGTERM to a real process, sent at a fixed bag time so the test does not depend on speed.
     out = tmp_path / "out"
-    cmd = [sys.executable, "-c", SIGTERM_AT_4S, "run", str(drive_bag.bag_path), "--config",
-           str(drive_bag.config_yaml), "--out", str(out), "--no-plots"]
+    cmd = [
+        sys.executable,
+        "-c",
+        SIGTERM_AT_4S,
+        "run",
+        str(drive_bag.bag_path),
+        "--config",
+        str(drive_bag.config_yaml),
+        "--out",
+        str(out),
+        "--no-plots",
+    ]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 143, proc.stderr
     assert "interrupted by SIGTERM" in proc.stderr and "Traceback" not in proc.stderr
@@ -399,6 +442,7 @@ def test_sigterm_in_subprocess_saves_results_and_exits_143(tmp_path, drive_bag):
 
 # --- output folder ------------------------------------------------------------------------------
 
+
 def test_output_folder_not_usable_is_checked_before_processing(tmp_path, capsys, base_bag, drive_bag):
     blocker = tmp_path / "a_file"
     blocker.write_text("mine\n")
@@ -408,8 +452,9 @@ def test_output_folder_not_usable_is_checked_before_processing(tmp_path, capsys,
     assert blocker.read_text() == "mine\n"
 
 
-def test_disk_full_while_saving_keeps_earlier_results_and_says_where_the_new_are(tmp_path, capsys, base_bag,
-                                                                                  drive_bag, monkeypatch):
+def test_disk_full_while_saving_keeps_earlier_results_and_says_where_the_new_are(
+    tmp_path, capsys, base_bag, drive_bag, monkeypatch
+):
     import lio.export
 
     cfg = write_config(tmp_path, drive_bag)

@@ -1,13 +1,14 @@
 """The reader's scan gate: header stamps are read from the raw bytes, before decoding."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from rosmsgs import make_imu, make_pointcloud2, write_bag
 
 from lio.bag import BagReader
 from lio.config import Sensor, Topics
 from lio.records import Scan
-from rosmsgs import make_imu, make_pointcloud2, write_bag
 
 T0_NS = 1_700_000_000_123_456_789
 
@@ -20,8 +21,14 @@ def test_gate_sees_header_stamps_and_skips_unread(tmp_path, fmt):
         stamp = T0_NS + k * 100_000_000
         xyz = rng.uniform(-10, 10, (50, 3)).astype(np.float32)
         # record time deliberately later than the header stamp, as drivers publish after the sweep
-        msgs.append(("/points", "sensor_msgs/msg/PointCloud2", stamp + 105_000_000,
-                     make_pointcloud2(xyz, layout="velodyne", stamp_ns=stamp)))
+        msgs.append(
+            (
+                "/points",
+                "sensor_msgs/msg/PointCloud2",
+                stamp + 105_000_000,
+                make_pointcloud2(xyz, layout="velodyne", stamp_ns=stamp),
+            )
+        )
         msgs.append(("/imu", "sensor_msgs/msg/Imu", stamp, make_imu(stamp)))
     bag = write_bag(tmp_path / ("b.bag" if fmt == "ros1" else "b"), fmt, sorted(msgs, key=lambda m: m[2]))
     seen = []

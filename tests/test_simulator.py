@@ -1,11 +1,12 @@
 """The simulator's ground truth and sensor models: the data every other test relies on."""
+
 from __future__ import annotations
 
 import json
 
 import numpy as np
-import pytest
 import pymap3d
+import pytest
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 from scipy.spatial.transform import Rotation
@@ -55,6 +56,7 @@ def _decode(msg, name, dtype):
 
 # --- LiDAR geometry -----------------------------------------------------------------------
 
+
 def _to_world(traj, t0, xyz, t_rel):
     R, p = traj.pose(t0 + t_rel)
     return np.einsum("nij,nj->ni", R, xyz) + p
@@ -98,6 +100,7 @@ def test_spin_is_clockwise_and_ring0_lowest():
 
 # --- IMU ----------------------------------------------------------------------------------
 
+
 def _strapdown(imu, k0, k1, rate_hz):
     """Integrate from the true state at k0; trapezoidal in rotation rate and specific force."""
     dt = 1.0 / rate_hz
@@ -128,8 +131,11 @@ def test_imu_integrates_to_ground_truth(drive, rotated):
 
 
 def test_imu_extrinsics_follow_liosam_conventions(drive):
-    imu = simulate_imu(drive, ImuModel(noise=False, R_lidar_imu=ROTATED_EXTRINSIC_ROT,
-                                       t_lidar_imu=ROTATED_EXTRINSIC_TRANS), np.random.default_rng(0))
+    imu = simulate_imu(
+        drive,
+        ImuModel(noise=False, R_lidar_imu=ROTATED_EXTRINSIC_ROT, t_lidar_imu=ROTATED_EXTRINSIC_TRANS),
+        np.random.default_rng(0),
+    )
     R_wl, p_wl = drive.pose(imu.t_s[:10])
     # extrinsicTrans: IMU position = LiDAR pose applied to the translation.
     np.testing.assert_allclose(imu.p_world_imu[:10], p_wl + R_wl @ ROTATED_EXTRINSIC_TRANS, atol=1e-9)
@@ -140,8 +146,9 @@ def test_imu_extrinsics_follow_liosam_conventions(drive):
     R_q = Rotation.from_quat(imu.quat_xyzw[:10]).as_matrix()
     np.testing.assert_allclose(R_q @ ROTATED_EXTRINSIC_ROT.T, R_wl, atol=1e-9)
     noisy = simulate_imu(drive, ImuModel(), np.random.default_rng(0))
-    err = Rotation.from_matrix(np.einsum("nji,njk->nik", Rotation.from_quat(noisy.quat_xyzw).as_matrix(),
-                                         noisy.R_world_imu)).magnitude()
+    err = Rotation.from_matrix(
+        np.einsum("nji,njk->nik", Rotation.from_quat(noisy.quat_xyzw).as_matrix(), noisy.R_world_imu)
+    ).magnitude()
     assert 0.05 < np.rad2deg(err).max() < 1.5
     sigma = ImuModel().acc_noise * np.sqrt(200.0)
     resid = noisy.acc_imu - noisy.acc_bias - simulate_imu(drive, ImuModel(noise=False), None).acc_imu
@@ -149,6 +156,7 @@ def test_imu_extrinsics_follow_liosam_conventions(drive):
 
 
 # --- motion -------------------------------------------------------------------------------
+
 
 def _speed(traj, t):
     return np.linalg.norm(traj.kinematics(t)[2], axis=1)
@@ -175,7 +183,7 @@ def test_walk_is_handheld_with_fast_yaw_sweeps(walk):
 def test_drive_speeds_and_length(drive):
     t = np.arange(REST_S + drive.profile.start_s, drive.duration_s, 0.05)
     speed = _speed(drive, t)
-    assert 8.0 <= np.percentile(speed, 90) and speed.max() <= 15.0
+    assert np.percentile(speed, 90) >= 8.0 and speed.max() <= 15.0
     assert np.median(speed) > 6.0
     assert drive.lap_m >= 600.0
     assert np.linalg.norm(drive.kinematics(t)[3][:, :2], axis=1).max() < 5.0  # lateral + longitudinal
@@ -200,6 +208,7 @@ def test_terrain_is_gentle(world):
 
 
 # --- bags and files -----------------------------------------------------------------------
+
 
 def _check_bag(res, typestore, layout):
     meta = json.loads(res.metadata_json.read_text())
@@ -247,12 +256,21 @@ def test_ros1_bag_reads_back(ros1_run):
         msg = reader.deserialize(raw, conn.msgtype)
     assert msg.point_step == 32
     t = _decode(msg, "time", "<f4")
-    assert 0.0 <= t.min() and t.max() < 0.1
+    assert t.min() >= 0.0 and t.max() < 0.1
 
 
 def test_ros2_bag_reads_back_with_gps_and_six_axis(tmp_path):
-    res = simulate(tmp_path, profile="walk", seed=1, duration_s=4.0, fmt="ros2", layout="ouster",
-                   horizon_scan=512, six_axis=True, imu_rotated=True)
+    res = simulate(
+        tmp_path,
+        profile="walk",
+        seed=1,
+        duration_s=4.0,
+        fmt="ros2",
+        layout="ouster",
+        horizon_scan=512,
+        six_axis=True,
+        imu_rotated=True,
+    )
     assert res.bag_path.is_dir()
     _check_bag(res, get_typestore(Stores.ROS2_HUMBLE), "ouster")
     with AnyReader([res.bag_path]) as reader:
@@ -268,8 +286,9 @@ def test_ros2_bag_reads_back_with_gps_and_six_axis(tmp_path):
 
 
 def test_gps_fixes_match_truth_with_an_outage(world, tmp_path):
-    res = simulate(tmp_path, profile="drive", seed=2, duration_s=20.0, fmt="mcap", layout="xyzi",
-                   horizon_scan=90, n_scan=4)
+    res = simulate(
+        tmp_path, profile="drive", seed=2, duration_s=20.0, fmt="mcap", layout="xyzi", horizon_scan=90, n_scan=4
+    )
     meta = json.loads(res.metadata_json.read_text())
     traj = Trajectory("drive", build_world(2).terrain, 2, laps=None, duration_s=20.0)
     t, enu = [], []

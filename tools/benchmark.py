@@ -10,6 +10,7 @@ subprocess, so the wall time includes start-up, bag reading and writing results)
 duration / wall time of the whole command. When kiss-icp is installed, it runs on the same
 bag and its row is printed beside ours.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -79,8 +80,20 @@ def run_case(case: Case, work: Path, laps: int, seed: int, duration_s: float | N
     out = work / "runs" / f"{data.name}_{case.name}"
     cfg_path = _case_config(data, case, work / "runs")
     bag = data / "sim.bag"
-    cmd = [sys.executable, "-m", "lio", "run", str(bag), "--config", str(cfg_path), "--out", str(out),
-           "--overwrite", "--quiet", "--no-plots"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "lio",
+        "run",
+        str(bag),
+        "--config",
+        str(cfg_path),
+        "--out",
+        str(out),
+        "--overwrite",
+        "--quiet",
+        "--no-plots",
+    ]
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -92,9 +105,15 @@ def run_case(case: Case, work: Path, laps: int, seed: int, duration_s: float | N
     duration = float(meta.get("duration_s", 0.0))
     rpe = next((r for r in m.get("rpe", []) if r.get("segment_m") == 100.0), {})
     return {
-        "case": case.name, "length_m": m["gt_path_length_m"], "duration_s": duration, "wall_s": wall,
-        "rtf": duration / wall, "rel_err_pct": rpe.get("trans_pct"), "ate_rmse_m": m["ate_rmse_m"],
-        "end_to_end_m": m["end_to_end_aligned_m"], "loops": report.get("loops_accepted", 0),
+        "case": case.name,
+        "length_m": m["gt_path_length_m"],
+        "duration_s": duration,
+        "wall_s": wall,
+        "rtf": duration / wall,
+        "rel_err_pct": rpe.get("trans_pct"),
+        "ate_rmse_m": m["ate_rmse_m"],
+        "end_to_end_m": m["end_to_end_aligned_m"],
+        "loops": report.get("loops_accepted", 0),
         "gps_factors": report.get("gps", {}).get("factors_added", 0),
         "peak_rss_mb": timing.get("peak_rss_mb"),
     }
@@ -115,8 +134,13 @@ def run_kiss_icp(work: Path, laps: int, seed: int, duration_s: float | None, pro
     out = work / "runs" / f"{data.name}_kiss_icp"
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    proc = subprocess.run([exe, "--topic", "/points_raw", str(data / "sim.bag")], capture_output=True, text=True,
-                          cwd=out, env={**os.environ, "kiss_icp_out_dir": str(out / "results")})
+    proc = subprocess.run(
+        [exe, "--topic", "/points_raw", str(data / "sim.bag")],
+        capture_output=True,
+        text=True,
+        cwd=out,
+        env={**os.environ, "kiss_icp_out_dir": str(out / "results")},
+    )
     wall = time.perf_counter() - t0
     tums = sorted(out.rglob("*_tum.txt"))
     meta = json.loads((data / "metadata.json").read_text())
@@ -130,15 +154,33 @@ def run_kiss_icp(work: Path, laps: int, seed: int, duration_s: float | None, pro
     write_tum(est, gt_ns, poses)
     m = evaluate(data / "gt_lidar.tum", est)
     rpe = next((r for r in m.get("rpe", []) if r.get("segment_m") == 100.0), {})
-    return {"case": f"{profile} (kiss-icp)", "length_m": m["gt_path_length_m"], "duration_s": meta["duration_s"],
-            "wall_s": wall, "rtf": meta["duration_s"] / wall, "rel_err_pct": rpe.get("trans_pct"),
-            "ate_rmse_m": m["ate_rmse_m"], "end_to_end_m": m["end_to_end_aligned_m"], "loops": 0, "gps_factors": 0}
+    return {
+        "case": f"{profile} (kiss-icp)",
+        "length_m": m["gt_path_length_m"],
+        "duration_s": meta["duration_s"],
+        "wall_s": wall,
+        "rtf": meta["duration_s"] / wall,
+        "rel_err_pct": rpe.get("trans_pct"),
+        "ate_rmse_m": m["ate_rmse_m"],
+        "end_to_end_m": m["end_to_end_aligned_m"],
+        "loops": 0,
+        "gps_factors": 0,
+    }
 
 
 def format_rows(rows: list[dict]) -> str:
-    cols = [("case", "{:<18}"), ("length_m", "{:>8.0f}"), ("duration_s", "{:>7.0f}"), ("wall_s", "{:>7.1f}"),
-            ("rtf", "{:>5.2f}"), ("rel_err_pct", "{:>8.2f}"), ("ate_rmse_m", "{:>7.3f}"), ("end_to_end_m", "{:>8.3f}"),
-            ("loops", "{:>5}"), ("gps_factors", "{:>5}")]
+    cols = [
+        ("case", "{:<18}"),
+        ("length_m", "{:>8.0f}"),
+        ("duration_s", "{:>7.0f}"),
+        ("wall_s", "{:>7.1f}"),
+        ("rtf", "{:>5.2f}"),
+        ("rel_err_pct", "{:>8.2f}"),
+        ("ate_rmse_m", "{:>7.3f}"),
+        ("end_to_end_m", "{:>8.3f}"),
+        ("loops", "{:>5}"),
+        ("gps_factors", "{:>5}"),
+    ]
     head = " ".join(f"{k:>{max(len(k), 5)}}" if k != "case" else f"{k:<18}" for k, _ in cols)
     lines = [head]
     for r in rows:
@@ -173,8 +215,9 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(run_case(case, args.work, laps, args.seed, args.duration))
         print(format_rows(rows[-1:]), flush=True)
     for profile in sorted({CASES[n].profile for n in names}):
-        row = run_kiss_icp(args.work, args.laps if profile == "drive" else args.walk_laps, args.seed,
-                           args.duration, profile)
+        row = run_kiss_icp(
+            args.work, args.laps if profile == "drive" else args.walk_laps, args.seed, args.duration, profile
+        )
         if row is not None:
             rows.append(row)
     print("\n" + format_rows(rows))

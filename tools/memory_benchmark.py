@@ -11,6 +11,7 @@ printed table shows whether memory follows keyframes (expected: the map is held 
 bag time (a leak: something kept per scan). The standstill bag repeats the drive's 3 s rest at
 the start, shifted in time, so it has many scans and almost no keyframes.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,8 +28,19 @@ import psutil
 def _simulate(work: Path, minutes: float, laps: int | None, seed: int) -> Path:
     data = work / (f"drive_{minutes:g}min_seed{seed}" + (f"_laps{laps}" if laps else ""))
     if not (data / "config.yaml").is_file():
-        cmd = [sys.executable, "-m", "lio", "simulate", str(data), "--profile", "drive", "--seed", str(seed),
-               "--duration", str(60.0 * minutes)]
+        cmd = [
+            sys.executable,
+            "-m",
+            "lio",
+            "simulate",
+            str(data),
+            "--profile",
+            "drive",
+            "--seed",
+            str(seed),
+            "--duration",
+            str(60.0 * minutes),
+        ]
         if laps:
             cmd += ["--laps", str(laps)]
         print(f"simulating {data.name} ...", flush=True)
@@ -76,8 +88,20 @@ def _bag_offset(proc: psutil.Process, bag: Path) -> int | None:
 
 
 def measure(bag: Path, config: Path, out: Path, interval_s: float) -> dict:
-    cmd = [sys.executable, "-m", "lio", "run", str(bag), "--config", str(config), "--out", str(out),
-           "--overwrite", "--no-plots", "-q"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "lio",
+        "run",
+        str(bag),
+        "--config",
+        str(config),
+        "--out",
+        str(out),
+        "--overwrite",
+        "--no-plots",
+        "-q",
+    ]
     t_start = time.perf_counter()
     child = subprocess.Popen(cmd)
     proc = psutil.Process(child.pid)
@@ -108,17 +132,23 @@ def measure(bag: Path, config: Path, out: Path, interval_s: float) -> dict:
 
 def _print(name: str, res: dict, length_m: float | None, every: int) -> None:
     rep = res["report"]
-    print(f"\n== {name}: {rep['bag_time_processed_s']:.0f} s of bag, {rep['scans']['read']} scans, "
-          f"{rep['keyframes']} keyframes, wall {rep['wall_time_s']:.0f} s")
+    print(
+        f"\n== {name}: {rep['bag_time_processed_s']:.0f} s of bag, {rep['scans']['read']} scans, "
+        f"{rep['keyframes']} keyframes, wall {rep['wall_time_s']:.0f} s"
+    )
     print(f"{'wall s':>8} {'RSS MB':>8} {'bag s':>8} {'keyframes':>10}")
     for k, (wall, rss, bag_t, kfs) in enumerate(res["rows"]):
         if k % every == 0 or k == len(res["rows"]) - 1:
-            print(f"{wall:8.1f} {rss:8.0f} {'?' if bag_t is None else f'{bag_t:8.1f}':>8} {'?' if kfs is None else kfs:>10}")
+            print(
+                f"{wall:8.1f} {rss:8.0f} {'?' if bag_t is None else f'{bag_t:8.1f}':>8} {'?' if kfs is None else kfs:>10}"
+            )
     peak = rep.get("peak_rss_mb", res["peak_sampled_mb"])
     print(f"peak RSS {peak:.0f} MB (report.json), {res['peak_sampled_mb']:.0f} MB (sampled)")
     if length_m:
-        print(f"{peak / (length_m / 1000.0):.0f} MB per km over {length_m:.0f} m; "
-              f"{peak / max(rep['keyframes'], 1):.2f} MB per keyframe")
+        print(
+            f"{peak / (length_m / 1000.0):.0f} MB per km over {length_m:.0f} m; "
+            f"{peak / max(rep['keyframes'], 1):.2f} MB per keyframe"
+        )
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -6,20 +6,22 @@ IMU (imu.py) and GPS (gps.py) from the same smooth trajectory and writes a bag (
 together with ground truth (TUM), metadata.json and a config.yaml for ``lio run``.
 Run time t = 0 is header stamp EPOCH_NS; every stamp is an exact integer nanosecond.
 """
+
 from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from lio.config import Config
 from lio.errors import LioError
-from lio.sim import bagout, gps as gps_mod
+from lio.sim import bagout
+from lio.sim import gps as gps_mod
 from lio.sim.imu import GRAVITY_MPS2, ROTATED_EXTRINSIC_ROT, ROTATED_EXTRINSIC_TRANS, ImuModel, simulate_imu
 from lio.sim.lidar import FRAME_IDS, LAYOUTS, SENSOR_TYPES, LidarModel, pack_points, point_fields, render_scan
 from lio.sim.trajectory import PROFILES, REST_S, Trajectory
@@ -52,8 +54,10 @@ def _stamp_str(stamp_ns: int) -> str:
 def write_tum(path: Path, stamps_ns: np.ndarray, R: np.ndarray, p: np.ndarray) -> None:
     """TUM trajectory: 'stamp x y z qx qy qz qw', stamps with all 9 decimals."""
     q = Rotation.from_matrix(R).as_quat()
-    lines = [f"{_stamp_str(int(s))} {x:.6f} {y:.6f} {z:.6f} {a:.9f} {b:.9f} {c:.9f} {d:.9f}"
-             for s, (x, y, z), (a, b, c, d) in zip(stamps_ns, p, q)]
+    lines = [
+        f"{_stamp_str(int(s))} {x:.6f} {y:.6f} {z:.6f} {a:.9f} {b:.9f} {c:.9f} {d:.9f}"
+        for s, (x, y, z), (a, b, c, d) in zip(stamps_ns, p, q)
+    ]
     path.write_text("\n".join(lines) + "\n")
 
 
@@ -80,13 +84,30 @@ def _config(layout: str, lidar: LidarModel, imu: ImuModel, gps: bool) -> Config:
     return cfg
 
 
-def simulate(out_dir, profile: str = "drive", seed: int = 0, duration_s: float | None = None,
-             laps: float | None = None, fmt: str = "ros1", layout: str = "velodyne", n_scan: int = 16,
-             horizon_scan: int = 1800, vfov_deg: tuple[float, float] = (-15.0, 15.0), imu_rate_hz: float = 200.0,
-             six_axis: bool = False, imu_rotated: bool = False, gps: bool = True, gps_rate_hz: float = 5.0,
-             progress: Callable[[int, int], None] | None = None, noise: bool = True,
-             overwrite: bool = False, lidar_rate_hz: float = 10.0, imu: bool = True,
-             imu_clock_offset_s: float = 0.0, spin: str = "cw") -> SimResult:
+def simulate(
+    out_dir,
+    profile: str = "drive",
+    seed: int = 0,
+    duration_s: float | None = None,
+    laps: float | None = None,
+    fmt: str = "ros1",
+    layout: str = "velodyne",
+    n_scan: int = 16,
+    horizon_scan: int = 1800,
+    vfov_deg: tuple[float, float] = (-15.0, 15.0),
+    imu_rate_hz: float = 200.0,
+    six_axis: bool = False,
+    imu_rotated: bool = False,
+    gps: bool = True,
+    gps_rate_hz: float = 5.0,
+    progress: Callable[[int, int], None] | None = None,
+    noise: bool = True,
+    overwrite: bool = False,
+    lidar_rate_hz: float = 10.0,
+    imu: bool = True,
+    imu_clock_offset_s: float = 0.0,
+    spin: str = "cw",
+) -> SimResult:
     """Simulate a run and write bag, ground truth, metadata and config into out_dir.
 
     progress(done_scans, total_scans) is called after every scan. noise=False gives perfect
@@ -113,11 +134,15 @@ def simulate(out_dir, profile: str = "drive", seed: int = 0, duration_s: float |
         laps = 1
     world = build_corridor(seed) if profile == "corridor" else build_world(seed)
     traj = Trajectory(profile, world.terrain, seed, laps, duration_s)
-    lidar = LidarModel(n_scan=n_scan, horizon_scan=horizon_scan, vfov_deg=tuple(vfov_deg), period_s=1.0 / lidar_rate_hz,
-                       spin=spin)
-    imu_model = ImuModel(rate_hz=imu_rate_hz, noise=noise,
-                         R_lidar_imu=ROTATED_EXTRINSIC_ROT if imu_rotated else np.eye(3),
-                         t_lidar_imu=ROTATED_EXTRINSIC_TRANS if imu_rotated else np.zeros(3))
+    lidar = LidarModel(
+        n_scan=n_scan, horizon_scan=horizon_scan, vfov_deg=tuple(vfov_deg), period_s=1.0 / lidar_rate_hz, spin=spin
+    )
+    imu_model = ImuModel(
+        rate_hz=imu_rate_hz,
+        noise=noise,
+        R_lidar_imu=ROTATED_EXTRINSIC_ROT if imu_rotated else np.eye(3),
+        t_lidar_imu=ROTATED_EXTRINSIC_TRANS if imu_rotated else np.zeros(3),
+    )
     imu_data = simulate_imu(traj, imu_model, np.random.default_rng([seed, 4]))
     with_imu, imu = imu, imu_data
     fix = gps_mod.simulate_gps(traj, gps_rate_hz, np.random.default_rng([seed, 5])) if gps else None
@@ -136,8 +161,25 @@ def simulate(out_dir, profile: str = "drive", seed: int = 0, duration_s: float |
     elif path.exists():
         path.unlink()
     imu_stamp_offset_ns = int(round(imu_clock_offset_s * 1e9))
-    _write_bag(path, fmt, layout, world, traj, lidar, imu if with_imu else None, imu_model, fix, scan_ns, imu_ns,
-               period_ns, six_axis, noise, np.random.default_rng([seed, 3]), progress, imu_stamp_offset_ns)
+    _write_bag(
+        path,
+        fmt,
+        layout,
+        world,
+        traj,
+        lidar,
+        imu if with_imu else None,
+        imu_model,
+        fix,
+        scan_ns,
+        imu_ns,
+        period_ns,
+        six_axis,
+        noise,
+        np.random.default_rng([seed, 3]),
+        progress,
+        imu_stamp_offset_ns,
+    )
 
     R_l, p_l = traj.pose((scan_ns - EPOCH_NS) * 1e-9)
     gt_lidar, gt_imu = out / "gt_lidar.tum", out / "gt_imu.tum"
@@ -147,37 +189,93 @@ def simulate(out_dir, profile: str = "drive", seed: int = 0, duration_s: float |
     cfg_path, meta_path = out / "config.yaml", out / "metadata.json"
     cfg_path.write_text(_config(layout, lidar, imu_model, gps).to_yaml())
     meta = {
-        "profile": profile, "seed": seed, "laps": laps, "requested_duration_s": duration_s,
-        "duration_s": traj.duration_s, "length_m": traj.length_m, "lap_length_m": traj.lap_m,
-        "rest_at_start_s": REST_S, "epoch_ns": EPOCH_NS, "format": fmt, "noise": noise,
-        "world": {"frame": "ENU, z up, metres", "origin_lat_lon_alt": list(gps_mod.ORIGIN_LAT_LON_ALT),
-                  "bounds_xy_m": list(world.bounds_xy), "classes": list(CLASSES),
-                  "max_grade": world.terrain.max_grade()},
-        "lidar": {"layout": layout, "frame_id": FRAME_IDS[layout], "topic": bagout.POINTS_TOPIC,
-                  "n_scan": n_scan, "horizon_scan": horizon_scan, "vfov_deg": list(vfov_deg),
-                  "scan_period_s": lidar.period_s, "spin": spin, "max_range_m": lidar.max_range_m,
-                  "range_sigma_m": lidar.range_sigma_m if noise else 0.0, "n_scans": n_scans,
-                  "no_return": "dropped (unorganised cloud, height 1)", "ring0": "lowest beam",
-                  "stamp": "sweep start; per-point time relative to it (hesai: absolute)"},
-        "imu": {"topic": bagout.IMU_TOPIC, "frame_id": bagout.IMU_FRAME, "rate_hz": imu_rate_hz,
-                "six_axis": six_axis, "rotated": imu_rotated,
-                "extrinsic_rot": imu_model.R_lidar_imu.tolist(), "extrinsic_rpy": imu_model.R_lidar_imu.tolist(),
-                "extrinsic_trans": imu_model.t_lidar_imu.tolist(), "gravity": GRAVITY_MPS2,
-                "acc_noise": imu_model.acc_noise, "gyr_noise": imu_model.gyr_noise,
-                "acc_bias_n": imu_model.acc_bias_n, "gyr_bias_n": imu_model.gyr_bias_n,
-                "initial_acc_bias": imu.acc_bias[0].tolist(), "initial_gyr_bias": imu.gyr_bias[0].tolist(),
-                "in_bag": with_imu, "header_clock_offset_s": imu_clock_offset_s},
-        "gps": None if fix is None else {
-            "topic": bagout.GPS_TOPIC, "rate_hz": gps_rate_hz, "antenna": "at the LiDAR origin",
+        "profile": profile,
+        "seed": seed,
+        "laps": laps,
+        "requested_duration_s": duration_s,
+        "duration_s": traj.duration_s,
+        "length_m": traj.length_m,
+        "lap_length_m": traj.lap_m,
+        "rest_at_start_s": REST_S,
+        "epoch_ns": EPOCH_NS,
+        "format": fmt,
+        "noise": noise,
+        "world": {
+            "frame": "ENU, z up, metres",
+            "origin_lat_lon_alt": list(gps_mod.ORIGIN_LAT_LON_ALT),
+            "bounds_xy_m": list(world.bounds_xy),
+            "classes": list(CLASSES),
+            "max_grade": world.terrain.max_grade(),
+        },
+        "lidar": {
+            "layout": layout,
+            "frame_id": FRAME_IDS[layout],
+            "topic": bagout.POINTS_TOPIC,
+            "n_scan": n_scan,
+            "horizon_scan": horizon_scan,
+            "vfov_deg": list(vfov_deg),
+            "scan_period_s": lidar.period_s,
+            "spin": spin,
+            "max_range_m": lidar.max_range_m,
+            "range_sigma_m": lidar.range_sigma_m if noise else 0.0,
+            "n_scans": n_scans,
+            "no_return": "dropped (unorganised cloud, height 1)",
+            "ring0": "lowest beam",
+            "stamp": "sweep start; per-point time relative to it (hesai: absolute)",
+        },
+        "imu": {
+            "topic": bagout.IMU_TOPIC,
+            "frame_id": bagout.IMU_FRAME,
+            "rate_hz": imu_rate_hz,
+            "six_axis": six_axis,
+            "rotated": imu_rotated,
+            "extrinsic_rot": imu_model.R_lidar_imu.tolist(),
+            "extrinsic_rpy": imu_model.R_lidar_imu.tolist(),
+            "extrinsic_trans": imu_model.t_lidar_imu.tolist(),
+            "gravity": GRAVITY_MPS2,
+            "acc_noise": imu_model.acc_noise,
+            "gyr_noise": imu_model.gyr_noise,
+            "acc_bias_n": imu_model.acc_bias_n,
+            "gyr_bias_n": imu_model.gyr_bias_n,
+            "initial_acc_bias": imu.acc_bias[0].tolist(),
+            "initial_gyr_bias": imu.gyr_bias[0].tolist(),
+            "in_bag": with_imu,
+            "header_clock_offset_s": imu_clock_offset_s,
+        },
+        "gps": None
+        if fix is None
+        else {
+            "topic": bagout.GPS_TOPIC,
+            "rate_hz": gps_rate_hz,
+            "antenna": "at the LiDAR origin",
             "sigma_enu_m": [gps_mod.HORIZONTAL_SIGMA_M] * 2 + [gps_mod.VERTICAL_SIGMA_M],
-            "outage_s": list(fix.outage_s), "n_fixes": len(fix.t_s)},
+            "outage_s": list(fix.outage_s),
+            "n_fixes": len(fix.t_s),
+        },
     }
     meta_path.write_text(json.dumps(meta, indent=2))
     return SimResult(path, gt_lidar, gt_imu, meta_path, cfg_path, traj.duration_s, traj.length_m, n_scans)
 
 
-def _write_bag(path, fmt, layout, world, traj, lidar, imu, imu_model, fix, scan_ns, imu_ns, period_ns,
-               six_axis, noise, rng, progress, imu_stamp_offset_ns: int = 0) -> None:
+def _write_bag(
+    path,
+    fmt,
+    layout,
+    world,
+    traj,
+    lidar,
+    imu,
+    imu_model,
+    fix,
+    scan_ns,
+    imu_ns,
+    period_ns,
+    six_axis,
+    noise,
+    rng,
+    progress,
+    imu_stamp_offset_ns: int = 0,
+) -> None:
     """Stream all messages in record-time order; scans are rendered one at a time."""
     fields, _ = point_fields(layout)
     frame_id = FRAME_IDS[layout]
@@ -197,10 +295,27 @@ def _write_bag(path, fmt, layout, world, traj, lidar, imu, imu_model, fix, scan_
         for e in order:
             k, i, r = kind[e], int(index[e]), int(rec[e])
             if k == 0:
-                bag.imu(int(imu_ns[i]) + imu_stamp_offset_ns, r, imu.acc_imu[i], imu.gyr_imu[i], imu.quat_xyzw[i], var_acc, var_gyr, var_ori)
+                bag.imu(
+                    int(imu_ns[i]) + imu_stamp_offset_ns,
+                    r,
+                    imu.acc_imu[i],
+                    imu.gyr_imu[i],
+                    imu.quat_xyzw[i],
+                    var_acc,
+                    var_gyr,
+                    var_ori,
+                )
             elif k == 1:
-                bag.navsat(int(gps_ns[i]), r, fix.lat_deg[i], fix.lon_deg[i], fix.alt_m[i], fix.covariance,
-                           gps_mod.COVARIANCE_TYPE_DIAGONAL_KNOWN, gps_mod.STATUS_FIX)
+                bag.navsat(
+                    int(gps_ns[i]),
+                    r,
+                    fix.lat_deg[i],
+                    fix.lon_deg[i],
+                    fix.alt_m[i],
+                    fix.covariance,
+                    gps_mod.COVARIANCE_TYPE_DIAGONAL_KNOWN,
+                    gps_mod.STATUS_FIX,
+                )
             else:
                 pts = render_scan(world, traj, (int(scan_ns[i]) - EPOCH_NS) * 1e-9, lidar, rng, noise=noise)
                 data, step = pack_points(layout, pts, int(scan_ns[i]))

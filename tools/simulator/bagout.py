@@ -3,6 +3,7 @@
 Messages are serialised one at a time with rosbags' typestores (ROS1 Noetic, ROS2 Humble) and
 written as they come, so memory stays bounded. The caller hands them in record-time order.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -37,7 +38,7 @@ class BagOut:
         T = self.ts.types
         self.T = T
         self.conn = {
-            "points": self.writer.add_connection(POINTS_TOPIC, "sensor_msgs/msg/PointCloud2", typestore=self.ts),
+            "points": self.writer.add_connection(POINTS_TOPIC, "sensor_msgs/msg/PointCloud2", typestore=self.ts)
         }
         if imu:
             self.conn["imu"] = self.writer.add_connection(IMU_TOPIC, "sensor_msgs/msg/Imu", typestore=self.ts)
@@ -60,27 +61,36 @@ class BagOut:
         PF = self.T["sensor_msgs/msg/PointField"]
         n = len(data) // point_step
         msg = self.T["sensor_msgs/msg/PointCloud2"](
-            header=self._header("points", stamp_ns, frame_id), height=1, width=n,
+            header=self._header("points", stamp_ns, frame_id),
+            height=1,
+            width=n,
             fields=[PF(name=name, offset=off, datatype=dt, count=1) for name, off, dt in fields],
-            is_bigendian=False, point_step=point_step, row_step=point_step * n,
-            data=np.frombuffer(data, dtype=np.uint8), is_dense=True,
+            is_bigendian=False,
+            point_step=point_step,
+            row_step=point_step * n,
+            data=np.frombuffer(data, dtype=np.uint8),
+            is_dense=True,
         )
         self._write("points", msg, "sensor_msgs/msg/PointCloud2", record_ns)
 
-    def imu(self, stamp_ns: int, record_ns: int, acc, gyr, quat_xyzw, cov_acc: float, cov_gyr: float,
-            cov_ori: float | None) -> None:
+    def imu(
+        self, stamp_ns: int, record_ns: int, acc, gyr, quat_xyzw, cov_acc: float, cov_gyr: float, cov_ori: float | None
+    ) -> None:
         T = self.T
         if cov_ori is None:  # 6-axis: ROS convention for "no orientation"
             q = T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=0.0)
             ori_cov = np.zeros(9)
             ori_cov[0] = -1.0
         else:
-            q = T["geometry_msgs/msg/Quaternion"](x=float(quat_xyzw[0]), y=float(quat_xyzw[1]),
-                                                  z=float(quat_xyzw[2]), w=float(quat_xyzw[3]))
+            q = T["geometry_msgs/msg/Quaternion"](
+                x=float(quat_xyzw[0]), y=float(quat_xyzw[1]), z=float(quat_xyzw[2]), w=float(quat_xyzw[3])
+            )
             ori_cov = np.diag([cov_ori] * 3).ravel()
         V = T["geometry_msgs/msg/Vector3"]
         msg = T["sensor_msgs/msg/Imu"](
-            header=self._header("imu", stamp_ns, IMU_FRAME), orientation=q, orientation_covariance=ori_cov,
+            header=self._header("imu", stamp_ns, IMU_FRAME),
+            orientation=q,
+            orientation_covariance=ori_cov,
             angular_velocity=V(x=float(gyr[0]), y=float(gyr[1]), z=float(gyr[2])),
             angular_velocity_covariance=np.diag([cov_gyr] * 3).ravel(),
             linear_acceleration=V(x=float(acc[0]), y=float(acc[1]), z=float(acc[2])),
@@ -88,14 +98,18 @@ class BagOut:
         )
         self._write("imu", msg, "sensor_msgs/msg/Imu", record_ns)
 
-    def navsat(self, stamp_ns: int, record_ns: int, lat: float, lon: float, alt: float, cov9, cov_type: int,
-               status: int) -> None:
+    def navsat(
+        self, stamp_ns: int, record_ns: int, lat: float, lon: float, alt: float, cov9, cov_type: int, status: int
+    ) -> None:
         T = self.T
         msg = T["sensor_msgs/msg/NavSatFix"](
             header=self._header("gps", stamp_ns, GPS_FRAME),
             status=T["sensor_msgs/msg/NavSatStatus"](status=status, service=1),  # SERVICE_GPS
-            latitude=float(lat), longitude=float(lon), altitude=float(alt),
-            position_covariance=np.asarray(cov9, dtype=np.float64), position_covariance_type=cov_type,
+            latitude=float(lat),
+            longitude=float(lon),
+            altitude=float(alt),
+            position_covariance=np.asarray(cov9, dtype=np.float64),
+            position_covariance_type=cov_type,
         )
         self._write("gps", msg, "sensor_msgs/msg/NavSatFix", record_ns)
 

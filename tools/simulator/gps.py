@@ -5,6 +5,7 @@ pymap3d from the world origin. Noise is white, horizontal sigma HORIZONTAL_SIGMA
 twice that (GNSS geometry makes height worse); the covariance reported is exactly that noise
 (DIAGONAL_KNOWN). During the outage no messages are sent at all.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -8,6 +8,7 @@ Mounting, in LIO-SAM's conventions (see docs/DESIGN.md):
 Specific force f_imu = R_world_imu^T (a_world - g_world) at the IMU's own position (lever arm).
 Noise figures are continuous-time densities: per-sample sigma = density * sqrt(rate).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field

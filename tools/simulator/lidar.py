@@ -8,6 +8,7 @@ Rays without a return (nothing within max_range) are dropped, for every layout: 
 unorganised (height 1), points in firing order (column by column, rings ascending).
 Ring 0 is the lowest beam, in every layout.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -26,12 +27,42 @@ SENSOR_TYPES = {"velodyne": "velodyne", "ouster": "ouster", "hesai": "hesai", "x
 _PF = {"i1": 1, "u1": 2, "i2": 3, "u2": 4, "i4": 5, "u4": 6, "f4": 7, "f8": 8}
 # name -> (numpy type, byte offset); the offsets are those of each vendor's ROS driver.
 _LAYOUT_FIELDS = {
-    "velodyne": ({"x": ("f4", 0), "y": ("f4", 4), "z": ("f4", 8), "intensity": ("f4", 16),
-                  "ring": ("u2", 20), "time": ("f4", 24)}, 32),
-    "ouster": ({"x": ("f4", 0), "y": ("f4", 4), "z": ("f4", 8), "intensity": ("f4", 16), "t": ("u4", 20),
-                "reflectivity": ("u2", 24), "ring": ("u2", 26), "ambient": ("u2", 28), "range": ("u4", 32)}, 48),
-    "hesai": ({"x": ("f4", 0), "y": ("f4", 4), "z": ("f4", 8), "intensity": ("f4", 12),
-               "timestamp": ("f8", 16), "ring": ("u2", 24)}, 32),
+    "velodyne": (
+        {
+            "x": ("f4", 0),
+            "y": ("f4", 4),
+            "z": ("f4", 8),
+            "intensity": ("f4", 16),
+            "ring": ("u2", 20),
+            "time": ("f4", 24),
+        },
+        32,
+    ),
+    "ouster": (
+        {
+            "x": ("f4", 0),
+            "y": ("f4", 4),
+            "z": ("f4", 8),
+            "intensity": ("f4", 16),
+            "t": ("u4", 20),
+            "reflectivity": ("u2", 24),
+            "ring": ("u2", 26),
+            "ambient": ("u2", 28),
+            "range": ("u4", 32),
+        },
+        48,
+    ),
+    "hesai": (
+        {
+            "x": ("f4", 0),
+            "y": ("f4", 4),
+            "z": ("f4", 8),
+            "intensity": ("f4", 12),
+            "timestamp": ("f8", 16),
+            "ring": ("u2", 24),
+        },
+        32,
+    ),
     "xyzi": ({"x": ("f4", 0), "y": ("f4", 4), "z": ("f4", 8), "intensity": ("f4", 12)}, 16),
 }
 
@@ -78,8 +109,9 @@ class ScanPoints:
     class_id: np.ndarray  # (N,) uint32, index into world.CLASSES
 
 
-def render_scan(world: World, traj: Trajectory, t0_s: float, model: LidarModel,
-                rng: np.random.Generator, noise: bool = True) -> ScanPoints:
+def render_scan(
+    world: World, traj: Trajectory, t0_s: float, model: LidarModel, rng: np.random.Generator, noise: bool = True
+) -> ScanPoints:
     """One sweep starting at t0_s (seconds from the start of the run)."""
     t_rel = model.column_t_rel_s
     R_wl, p_wl = traj.pose(t0_s + t_rel)
@@ -114,8 +146,14 @@ def pack_points(layout: str, pts: ScanPoints, stamp_ns: int) -> tuple[bytes, int
     if layout not in _LAYOUT_FIELDS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     fields, step = _LAYOUT_FIELDS[layout]
-    dt = np.dtype({"names": list(fields), "formats": ["<" + t for t, _ in fields.values()],
-                   "offsets": [o for _, o in fields.values()], "itemsize": step})
+    dt = np.dtype(
+        {
+            "names": list(fields),
+            "formats": ["<" + t for t, _ in fields.values()],
+            "offsets": [o for _, o in fields.values()],
+            "itemsize": step,
+        }
+    )
     arr = np.zeros(len(pts.ring), dtype=dt)
     arr["x"], arr["y"], arr["z"] = pts.xyz_lidar[:, 0], pts.xyz_lidar[:, 1], pts.xyz_lidar[:, 2]
     arr["intensity"] = pts.intensity

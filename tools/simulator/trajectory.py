@@ -9,14 +9,15 @@ ground truth (central differences with a 1 ms step: error ~1e-6 m/s^2, far below
 
 Rotations are R_world_lidar = Rz(yaw) Ry(pitch) Rx(roll); LiDAR x forward, y left, z up.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 from scipy.interpolate import make_interp_spline
 from scipy.ndimage import gaussian_filter1d, minimum_filter1d
+from scipy.spatial.transform import Rotation
 
 from lio.sim.world import BLOCK_X_M, BLOCK_Y_M, Terrain
 
@@ -42,7 +43,11 @@ class Profile:
 DRIVE = Profile(
     "drive",
     ((0.5, 0), (1, 0), (2, 0), (3, 0), (3, 1), (2, 1), (2, 0), (1, 0), (1, 1), (0, 1), (0, 0)),
-    smooth_sigma_m=6.0, cruise_mps=14.0, lat_acc_mps2=3.0, long_acc_mps2=2.0, start_s=8.0,
+    smooth_sigma_m=6.0,
+    cruise_mps=14.0,
+    lat_acc_mps2=3.0,
+    long_acc_mps2=2.0,
+    start_s=8.0,
     sensor_height_m=1.8,
 )
 # One block, then down the street x = 0 to a small square, round it and back: that street is
@@ -50,16 +55,37 @@ DRIVE = Profile(
 _SQ = 4.0 / BLOCK_X_M, 4.0 / BLOCK_Y_M
 WALK = Profile(
     "walk",
-    ((0.5, 0), (1, 0), (1, 1), (0, 1), (0, 0), (0, -0.25), (_SQ[0], -0.25 - _SQ[1]), (0, -0.25 - 2 * _SQ[1]),
-     (-_SQ[0], -0.25 - _SQ[1]), (0, -0.25), (0, 0)),
-    smooth_sigma_m=2.0, cruise_mps=1.4, lat_acc_mps2=0.8, long_acc_mps2=0.5, start_s=2.5,
+    (
+        (0.5, 0),
+        (1, 0),
+        (1, 1),
+        (0, 1),
+        (0, 0),
+        (0, -0.25),
+        (_SQ[0], -0.25 - _SQ[1]),
+        (0, -0.25 - 2 * _SQ[1]),
+        (-_SQ[0], -0.25 - _SQ[1]),
+        (0, -0.25),
+        (0, 0),
+    ),
+    smooth_sigma_m=2.0,
+    cruise_mps=1.4,
+    lat_acc_mps2=0.8,
+    long_acc_mps2=0.5,
+    start_s=2.5,
     sensor_height_m=1.5,
 )
 # Straight down the corridor world's hallway (x from 0), at walking speed, without the
 # handheld yaw sweeps; the far end of the closed route is never reached in a short run.
 CORRIDOR = Profile(
-    "corridor", ((0.0, 0.0), (6.0, 0.0), (6.0, 0.02), (-1.0, 0.02), (-1.0, 0.0)),
-    smooth_sigma_m=2.0, cruise_mps=1.4, lat_acc_mps2=0.8, long_acc_mps2=0.5, start_s=2.5, sensor_height_m=1.5,
+    "corridor",
+    ((0.0, 0.0), (6.0, 0.0), (6.0, 0.02), (-1.0, 0.02), (-1.0, 0.0)),
+    smooth_sigma_m=2.0,
+    cruise_mps=1.4,
+    lat_acc_mps2=0.8,
+    long_acc_mps2=0.5,
+    start_s=2.5,
+    sensor_height_m=1.5,
 )
 PROFILES = {"drive": DRIVE, "walk": WALK, "corridor": CORRIDOR}
 

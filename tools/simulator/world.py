@@ -5,6 +5,7 @@ the way a real one does (occlusion, grazing ground, gaps between houses). The fr
 (x east, y north, z up), metres. Streets run along x = i * BLOCK_X_M and y = j * BLOCK_Y_M;
 routes drive their centre lines (see trajectory.py).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -199,7 +200,11 @@ def _add_street_furniture(parts, terrain, rng):
     kerb = ROAD_HALF_WIDTH_M
     for axis in ("x", "y"):
         lines = range(GRID_J[0], GRID_J[1] + 1) if axis == "x" else range(GRID_I[0], GRID_I[1] + 1)
-        span = (GRID_I[0] * BLOCK_X_M, GRID_I[1] * BLOCK_X_M) if axis == "x" else (GRID_J[0] * BLOCK_Y_M, GRID_J[1] * BLOCK_Y_M)
+        span = (
+            (GRID_I[0] * BLOCK_X_M, GRID_I[1] * BLOCK_X_M)
+            if axis == "x"
+            else (GRID_J[0] * BLOCK_Y_M, GRID_J[1] * BLOCK_Y_M)
+        )
         block = BLOCK_X_M if axis == "x" else BLOCK_Y_M
         for line in lines:
             c = line * (BLOCK_Y_M if axis == "x" else BLOCK_X_M)

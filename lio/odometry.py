@@ -1,0 +1,322 @@
+"""The odometry stage: each scan's motion prior (LIO-SAM's IMU odometry), and its correction.
+
+``ImuOdometry`` runs LIO-SAM's imuPreintegration: start-up checks and attitude from the first
+IMU samples, IMU-rate prediction of the sweep for deskew and of the pose guess for
+scan-to-map, and the correction by every mapped LiDAR pose. ``ConstantVelocityOdometry`` is
+the same interface without an IMU: the last two mapped poses' motion, continued.
+
+Frames: the IMU filter lives in an "odometry" frame that never jumps; loop and GPS corrections
+land in the map frame. ``T_map_odom`` bridges the two, as LIO-SAM's incremental odometry does,
+so a loop closure never shocks the filter.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+
+import numpy as np
+
+from lio import alignment, geometry
+from lio.config import Imu as ImuConfig
+from lio.errors import SensorError
+from lio.factors.imu import ImuNoise, ImuPreintegrator
+from lio.factors.imu_init import check_gyro_units_at_rest, check_imu_units, initial_attitude, orientation_from_imu
+from lio.features.deskew import constant_velocity_poses
+from lio.features.voxel import voxel_downsample
+from lio.records import ImuSample, Scan, SweepMotion
+
+log = logging.getLogger("lio")
+
+STARTUP_IMU_S = 0.5  # IMU collected before the first scan is mapped: unit checks, attitude
+IMU_COVER_SLACK_S = 0.05  # a sweep whose end the IMU misses by more is predicted without it
+IMU_GUESS_MAX_ACC_MPS2 = 50.0  # 5 g: an IMU guess implying more than this vs the LiDAR's motion is a glitch
+ORIENTATION_MATCH_S = 0.05  # an orientation sample this close to a scan serves for imuRPYWeight
+# The first two scans of a bag that starts moving: voxel, first ICP gate (0.15-0.2 s at up to
+# 30 m/s), plausible speed, and the speed below which the start counts as rest.
+BOOTSTRAP_LEAF_M = 0.5
+BOOTSTRAP_GATE_M = 6.0
+BOOTSTRAP_ICP_ITERATIONS = 100
+BOOTSTRAP_MAX_SPEED_M_S = 40.0
+BOOTSTRAP_REST_SPEED_M_S = 0.2
+
+
+class ConstantVelocityOdometry:
+    """LiDAR-only motion prior: the last two mapped poses' motion, continued over the sweep."""
+
+    def __init__(self) -> None:
+        self.last_T: np.ndarray | None = None  # last mapped pose, map frame
+        self.last_t: float | None = None
+        self.prev_T: np.ndarray | None = None
+        self.prev_t: float | None = None
+
+    def sweep(self, t0: float, times_rel: np.ndarray, T_now: np.ndarray | None = None) -> SweepMotion:
+        """The guess at ``t0`` and the sweep's poses; with ``T_now`` (this scan's registered
+        pose), the motion from the last mapped pose to it instead."""
+        if self.last_T is None:
+            return SweepMotion(np.eye(4), times_rel, np.repeat(np.eye(4)[None], len(times_rel), axis=0))
+        if T_now is not None:
+            T_prev_curr, dt_prev = geometry.inv(self.last_T) @ T_now, max(t0 - self.last_t, 1e-3)
+        elif self.prev_T is None:
+            T_prev_curr, dt_prev = np.eye(4), 1.0
+        else:
+            T_prev_curr, dt_prev = geometry.inv(self.prev_T) @ self.last_T, self.last_t - self.prev_t
+        T_step = constant_velocity_poses(T_prev_curr, dt_prev, np.array([t0 - self.last_t]))[0]
+        return SweepMotion(self.last_T @ T_step, times_rel, constant_velocity_poses(T_prev_curr, dt_prev, times_rel))
+
+    # -- the odometry interface ---------------------------------------------------------------
+    has_imu = False
+    started = True
+    last_imu_s = -np.inf
+
+    def on_imu(self, imu: ImuSample) -> None:  # pragma: no cover - no IMU in this mode
+        pass
+
+    def start(self) -> None:
+        pass
+
+    def predict(self, scan: Scan, times_rel: np.ndarray) -> tuple[SweepMotion | None, str | None]:
+        return self.sweep(scan.stamp_s, times_rel), None
+
+    def correct(self, t_s: float, T_map_lidar: np.ndarray, registration=None) -> None:
+        self.prev_T, self.prev_t = self.last_T, self.last_t
+        self.last_T, self.last_t = T_map_lidar, t_s
+
+    def on_map_correction(self, T_before: np.ndarray, T_after: np.ndarray) -> None:
+        pass
+
+    def roll_pitch(self, t_s: float) -> tuple[float, float] | None:
+        return None
+
+    def report(self) -> dict:
+        return {"samples": 0, "mode": "lidar-only", "resets": []}
+
+
+class ImuOdometry:
+    """LIO-SAM's IMU odometry over one run; see the module docstring."""
+
+    has_imu = True
+
+    def __init__(self, cfg: ImuConfig) -> None:
+        self.cfg = cfg
+        self.R_lidar_imu = cfg.R_lidar_imu
+        self.cv = ConstantVelocityOdometry()  # for a scan the IMU does not cover, and for glitches
+        self.preint: ImuPreintegrator | None = None
+        self.T_init: np.ndarray | None = None  # attitude (map frame) for the first scan
+        self.T_map_odom = np.eye(4)
+        self.last_imu_s = -np.inf
+        self._startup: list[ImuSample] = []
+        self._recent_quats: deque[tuple[float, np.ndarray]] = deque(maxlen=400)
+        self._blend = True  # imuRPYWeight may use the orientation
+        self._boot: tuple[float, np.ndarray] | None = None  # the first scan, held for the velocity
+        self.nine_axis: bool | None = None
+        self.attitude = None
+        self.warnings: list[str] = []
+        self._report = {"samples": 0, "mode": "imu", "resets": []}
+
+    @property
+    def started(self) -> bool:
+        return self.preint is not None
+
+    @property
+    def last_t(self) -> float | None:
+        """Header stamp (s) of the last mapped scan."""
+        return self.cv.last_t
+
+    # -- IMU stream ------------------------------------------------------------------------
+    def on_imu(self, imu: ImuSample) -> None:
+        self._report["samples"] += 1
+        if self.nine_axis is None:
+            self.nine_axis = imu.quat_xyzw is not None
+            self._report["axes"] = 9 if self.nine_axis else 6
+        if imu.quat_xyzw is not None:
+            self._recent_quats.append((imu.stamp_s, imu.quat_xyzw))
+        self.last_imu_s = imu.stamp_s
+        if self.preint is None:
+            self._startup.append(imu)
+            if imu.stamp_s - self._startup[0].stamp_s >= STARTUP_IMU_S:
+                self.start()
+            return
+        self.preint.add_imu(imu.stamp_s, self.R_lidar_imu @ imu.acc_imu, self.R_lidar_imu @ imu.gyr_imu)
+
+    def start(self) -> None:
+        """Unit and extrinsic checks, then the initial attitude, from the first IMU samples."""
+        if self.preint is not None or not self._startup:
+            return
+        samples = self._startup
+        t = np.array([s.stamp_s for s in samples])
+        acc_imu = np.array([s.acc_imu for s in samples])
+        gyr_imu = np.array([s.gyr_imu for s in samples])
+        check_imu_units(acc_imu, gyr_imu, self.cfg.gravity)
+        check_gyro_units_at_rest(acc_imu, gyr_imu)
+        acc_lidar = acc_imu @ self.R_lidar_imu.T
+        gyr_lidar = gyr_imu @ self.R_lidar_imu.T
+        quat0 = samples[0].quat_xyzw if self.nine_axis else None
+        self.attitude = initial_attitude(t, acc_lidar, gyr_lidar, quat0, self.cfg.R_rpy, self.cfg.use_heading_init)
+        self._blend = self.attitude.blend_orientation
+        self._report["attitude_from"] = self.attitude.source
+        if self.attitude.orientation_vs_gravity_deg is not None:
+            self._report["orientation_vs_gravity_deg"] = self.attitude.orientation_vs_gravity_deg
+        for message in self.attitude.warnings:
+            self.warnings.append(message)
+            log.warning(message)
+        self.T_init = geometry.make_pose(self.attitude.R_map_lidar)
+        noise = ImuNoise(
+            self.cfg.acc_noise, self.cfg.gyr_noise, self.cfg.acc_bias_n, self.cfg.gyr_bias_n, self.cfg.gravity
+        )
+        self.preint = ImuPreintegrator(noise, np.asarray(self.cfg.extrinsic_trans))
+        # Buffered now, before any later sample: the filter keeps them for the first scan even
+        # when that scan ends after the start-up window.
+        self.preint.add_imu_batch(t, acc_lidar, gyr_lidar)
+        self._startup = []
+
+    @property
+    def heading_from_imu(self) -> bool:
+        """The map frame has the IMU's (magnetic, ENU) heading (useImuHeadingInitialization)."""
+        return bool(self.cfg.use_heading_init and self.nine_axis)
+
+    # -- prediction ------------------------------------------------------------------------
+    def predict(self, scan: Scan, times_rel: np.ndarray) -> tuple[SweepMotion | None, str | None]:
+        """The scan's motion prior, or (None, reason) when it cannot be mapped yet."""
+        if self.preint is None:
+            return None, "before_imu"
+        t0 = scan.stamp_s
+        first = self.cv.last_T is None
+        if first and not self._bootstrap_velocity(scan, t0):
+            return None, "velocity_bootstrap"
+        imu_covers = self.last_imu_s >= t0 + times_rel[-1] - IMU_COVER_SLACK_S
+        if not imu_covers and self.cv.last_T is not None:
+            # The IMU stream stopped (or has a long gap): holding its last sample would turn the
+            # vehicle at a stale rate, so the LiDAR's own recent motion carries this scan.
+            self._count("scans_without_imu")
+            return self.cv.sweep(t0, times_rel), None
+        T_odom, _ = self.preint.predict(t0 + times_rel)
+        k0 = int(np.argmin(np.abs(times_rel)))
+        T_ref = np.einsum("ij,kjl->kil", geometry.inv(T_odom[k0]), T_odom)
+        if first or self.cv.last_T is None:
+            return SweepMotion(self.T_init.copy(), times_rel, T_ref), None
+        # As LIO-SAM's incremental IMU odometry: only the motion the IMU predicts since the
+        # last mapped scan is applied to that scan's registered pose. The filter's absolute
+        # attitude wanders by tenths of a degree (the LiDAR prior is loose, 0.05 rad), but
+        # its increment over 0.1-0.2 s is as good as the gyro.
+        T_state, _ = self.preint.predict(np.array([self.preint.state_time_s]))
+        T_guess = self.cv.last_T @ geometry.inv(T_state[0]) @ T_odom[k0]
+        # A knock or a blown-up velocity/bias: the IMU guess departs from the LiDAR's recent
+        # motion by more than any vehicle or hand accelerates. Register from the constant-
+        # velocity guess instead; correct() then resets the preintegration at that pose.
+        # (Only once two mapped poses give the constant-velocity guess a velocity at all.)
+        cv = self.cv.sweep(t0, times_rel)
+        dt_s = t0 - self.cv.last_t
+        if self.cv.prev_T is not None and np.linalg.norm(T_guess[:3, 3] - cv.T_map_lidar[:3, 3]) > max(
+            1.0, 0.5 * IMU_GUESS_MAX_ACC_MPS2 * dt_s**2
+        ):
+            self._count("implausible_predictions")
+            return cv, None
+        return SweepMotion(T_guess, times_rel, T_ref), None
+
+    def _bootstrap_velocity(self, scan: Scan, t0: float) -> bool:
+        """A bag that starts while moving: LIO-SAM starts the IMU filter at zero velocity, and
+        at car speed the first guesses are then metres off, beyond what scan matching recovers.
+        The first scan is held back; the second is aligned to it by coarse-to-fine ICP from the
+        gyro's rotation, and the filter starts at the second scan with the velocity that gives.
+        (An IMU cannot tell cruising at constant velocity from rest: the first two scans tell.)
+        Returns True when mapping can start with this scan."""
+        xyz = voxel_downsample(scan.xyz.astype(np.float64), scan.intensity, BOOTSTRAP_LEAF_M)[0]
+        if self._boot is None:
+            self.preint.initialize(t0, self.T_init)
+            self._boot = (t0, geometry.transform(self.T_init, xyz))
+            return False
+        t_boot, target = self._boot
+        T_pred = self.preint.predict(np.array([t0]))[0][0]  # gyro rotation, no velocity yet
+        # Two single sweeps, not deskewed, overlap only partly: judged on the inliers at the fine
+        # gate (overlap and RMSE), not on LIO-SAM's fitness score over the coarse one.
+        result = alignment.align(
+            geometry.transform(T_pred, xyz),
+            target,
+            np.eye(4),
+            coarse_gate_m=BOOTSTRAP_GATE_M,
+            iterations=BOOTSTRAP_ICP_ITERATIONS,
+            leaf_m=BOOTSTRAP_LEAF_M,
+        )
+        T_now = (result.T_correction if result is not None else np.eye(4)) @ T_pred
+        velocity = (T_now[:3, 3] - self.T_init[:3, 3]) / max(t0 - t_boot, 1e-3)
+        speed = float(np.linalg.norm(velocity))
+        message = None
+        if not alignment.good_overlap(result) or speed > BOOTSTRAP_MAX_SPEED_M_S:
+            why = (
+                "too few points"
+                if result is None
+                else f"inlier RMSE {result.inlier_rmse_m:.3f} m, overlap {result.overlap:.2f}"
+            )
+            message = (
+                f"the first two scans could not be aligned ({why}, {speed:.1f} m/s): the IMU filter starts "
+                "at zero velocity, which fails if the bag starts while moving"
+            )
+            velocity = np.zeros(3)
+        elif speed < BOOTSTRAP_REST_SPEED_M_S:
+            velocity = np.zeros(3)  # at rest: zero is exact, ICP noise is not
+        else:
+            message = f"the bag starts while moving: initial velocity {speed:.1f} m/s from the first two scans"
+        self._report["initial_velocity_m_s"] = velocity.tolist()
+        if message is not None:
+            self.warnings.append(message)
+            log.warning(message)
+        # The map frame stays the LiDAR frame at the first mapped scan (this one), levelled.
+        self.T_init = geometry.make_pose(T_now[:3, :3])
+        self.preint.initialize(t0, self.T_init, velocity_map=velocity)
+        return True
+
+    # -- correction ------------------------------------------------------------------------
+    def correct(self, t_s: float, T_map_lidar: np.ndarray, registration=None) -> None:
+        """Fuse a mapped pose (map frame): the filter sees it in its own odometry frame. A
+        degenerate ``registration`` (lio.registration.RegistrationResult) loosens the prior
+        along its free directions only."""
+        self.cv.correct(t_s, T_map_lidar)
+        degenerate = registration is not None and registration.degenerate
+        weak = registration.weak_directions if degenerate else None
+        ok = self.preint.correct(t_s, geometry.inv(self.T_map_odom) @ T_map_lidar, degenerate, weak)
+        if not ok:
+            reason = self.preint.resets[-1][1] if self.preint.resets else "reset"
+            self._report["resets"].append({"t_s": t_s, "reason": reason})
+            log.warning("IMU preintegration reset at t = %.2f s: %s", t_s, reason)
+
+    def on_map_correction(self, T_before: np.ndarray, T_after: np.ndarray) -> None:
+        """A loop or GPS factor moved the newest keyframe: the odometry bridge moves with it."""
+        self.T_map_odom = T_after @ geometry.inv(T_before) @ self.T_map_odom
+
+    def roll_pitch(self, t_s: float) -> tuple[float, float] | None:
+        """The 9-axis orientation's roll and pitch at ``t_s``, for imuRPYWeight; None without."""
+        if not self.nine_axis or not self._recent_quats or not self._blend:
+            return None
+        times = np.fromiter((q[0] for q in self._recent_quats), float)
+        k = int(np.argmin(np.abs(times - t_s)))
+        if abs(times[k] - t_s) > ORIENTATION_MATCH_S:
+            return None
+        roll, pitch, _ = geometry.rpy_from_rotation(
+            orientation_from_imu(self._recent_quats[k][1], self.cfg.R_rpy, keep_yaw=True)
+        )
+        return roll, pitch
+
+    def _count(self, key: str) -> None:
+        self._report[key] = self._report.get(key, 0) + 1
+
+    def report(self) -> dict:
+        out = dict(self._report)
+        if self.preint is not None:
+            acc_b, gyr_b = self.preint.bias
+            out["final_bias"] = {"acc": np.asarray(acc_b).tolist(), "gyr": np.asarray(gyr_b).tolist()}
+        return out
+
+
+def make_odometry(cfg, imu_topic: bool, imu_messages: int) -> tuple[ImuOdometry | ConstantVelocityOdometry, list[str]]:
+    """The run's odometry, and the warnings its choice gives (``cfg`` is the whole Config;
+    ``imu_topic``: the bag has the configured IMU topic, with ``imu_messages`` messages)."""
+    if imu_topic and imu_messages > 0:
+        return ImuOdometry(cfg.imu), []
+    if cfg.imu.required:
+        raise SensorError(
+            f"the bag has no IMU messages on '{cfg.topics.imu}' and imu.required is set; set topics.imu to the "
+            "bag's sensor_msgs/Imu topic (see `lio info BAG`)"
+        )
+    warnings = [f"IMU topic '{cfg.topics.imu}' has no messages"] if imu_topic else []
+    return ConstantVelocityOdometry(), [*warnings, "no IMU: running LiDAR-only with a constant-velocity motion prior"]

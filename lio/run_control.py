@@ -1,0 +1,105 @@
+"""What a run needs around its stages: stage timers, the stop flag that signals set, and the
+run's own log file."""
+
+from __future__ import annotations
+
+import logging
+import signal
+import time
+from pathlib import Path
+
+log = logging.getLogger("lio")
+
+
+class Timers:
+    """Wall-clock seconds per stage: in total, and per scan (for timing.json and timing.png)."""
+
+    def __init__(self) -> None:
+        self.total_s: dict[str, float] = {}
+        self.per_scan_ms: dict[str, list[float]] = {}
+        self._current: dict[str, float] = {}
+
+    def add(self, stage: str, dt_s: float) -> None:
+        self.total_s[stage] = self.total_s.get(stage, 0.0) + dt_s
+        self._current[stage] = self._current.get(stage, 0.0) + dt_s
+
+    def end_scan(self) -> None:
+        for stage in set(self.per_scan_ms) | set(self._current):
+            self.per_scan_ms.setdefault(stage, []).append(1e3 * self._current.get(stage, 0.0))
+        self._current = {}
+
+    def clock(self, stage: str) -> _Clock:
+        """``with timers.clock("registration"): ...`` adds the block's wall time to the stage."""
+        return _Clock(self, stage)
+
+
+class _Clock:
+    def __init__(self, timers: Timers, stage: str) -> None:
+        self.timers, self.stage = timers, stage
+
+    def __enter__(self) -> None:
+        self.t0 = time.perf_counter()
+
+    def __exit__(self, *exc) -> None:
+        self.timers.add(self.stage, time.perf_counter() - self.t0)
+
+
+class StopFlag:
+    """SIGINT/SIGTERM only set a flag: the run stops at the next message, and saving, which
+    checks ``again`` between files, skips what is left of the optional outputs (plots) on a
+    second signal. Nothing is interrupted half-way through a file."""
+
+    def __init__(self) -> None:
+        self.signal: int | None = None
+        self.count = 0
+        self._old: dict[int, object] = {}
+
+    def __enter__(self) -> StopFlag:
+        try:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handle)
+        except ValueError:  # not the main thread: no signal handling
+            self._old = {}
+        return self
+
+    @property
+    def again(self) -> bool:
+        return self.count > 1
+
+    def _handle(self, signum, frame) -> None:
+        self.count += 1
+        if self.signal is None:
+            self.signal = signum
+            log.warning("%s received: finishing the current scan, then saving results", signal.Signals(signum).name)
+        else:
+            log.warning("%s received again: saving only the essential files", signal.Signals(signum).name)
+
+    def __exit__(self, *exc) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+class RunLog:
+    """run.log in the staging folder: INFO and above from the ``lio`` logger, for one run."""
+
+    def __init__(self, path: Path | None) -> None:
+        self.handler = None
+        if path is not None:
+            self.handler = logging.FileHandler(path, mode="w", encoding="utf-8")
+            self.handler.setLevel(logging.INFO)
+            self.handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+
+    def __enter__(self) -> RunLog:
+        if self.handler is not None:
+            if log.level == logging.NOTSET or log.level > logging.INFO:
+                self._old_level = log.level
+                log.setLevel(logging.INFO)
+            log.addHandler(self.handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.handler is not None:
+            log.removeHandler(self.handler)
+            self.handler.close()
+            if hasattr(self, "_old_level"):
+                log.setLevel(self._old_level)

@@ -1,0 +1,150 @@
+"""The loop-closure stage (LIO-SAM's loop thread, run in line): at loopClosureFrequency, find
+candidates for the newest keyframe, verify the best of each method by ICP against the
+candidate's submap, and hand the first accepted one back as a ``LoopConstraint``.
+
+The detector and the verifier are passed in, so a test (or a user) substitutes either
+without reaching into the pipeline. The keyframes come from an object with LIO-SAM's
+keyframe store interface: ``len``, ``[k]`` (``T_map_lidar``, ``corner_lidar``,
+``surf_lidar``), ``positions()`` and ``stamps_s``.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+
+import numpy as np
+
+from lio import geometry
+from lio.config import Loop
+from lio.features.voxel import voxel_downsample
+from lio.loop.detector import LoopCandidate, LoopDetector, LoopRecord
+from lio.loop.icp import build_submap, loop_noise_sigmas, relative_loop_pose, verify_loop
+from lio.records import LoopConstraint
+
+log = logging.getLogger("lio")
+
+SCAN_CONTEXT_LEAF_M = 0.5  # voxel of the deskewed scan a Scan Context is made from
+# LIO-SAM gates loop ICP at 2 x historyKeyframeSearchRadius (30 m); point-to-plane ICP needs a
+# tighter start, then lio.alignment refines at 1 m and 0.5 m.
+LOOP_ICP_COARSE_GATE_M = 5.0
+LOOP_ICP_RANGE_M = 40.0  # points kept around the query and candidate keyframes for loop ICP
+LOOP_ICP_ITERATIONS = 30  # per stage of the coarse-to-fine schedule
+
+
+class LoopClosure:
+    def __init__(
+        self,
+        cfg: Loop,
+        surf_leaf_m: float,
+        bag_start_s: float = 0.0,
+        detector: LoopDetector | None = None,
+        verifier: Callable = verify_loop,
+    ) -> None:
+        self.cfg = cfg
+        self.surf_leaf_m = surf_leaf_m
+        self.bag_start_s = bag_start_s
+        self.detector = detector if detector is not None else LoopDetector(cfg)
+        self.verifier = verifier
+        self.records: list[LoopRecord] = []
+        self.queries: list[int] = []
+        self.query_times_s: list[float] = []
+        self.relative_poses: dict[int, np.ndarray] = {}  # record index -> T_match_query of accepted loops
+        self._pending_sc: tuple[int, np.ndarray] | None = None
+        self._last_check_s = -np.inf
+
+    def add_keyframe(
+        self, index: int, cloud_xyz: np.ndarray, cloud_intensity: np.ndarray, T_map_lidar: np.ndarray
+    ) -> None:
+        """A new keyframe's deskewed scan, for its Scan Context (levelled by its roll and pitch)."""
+        if not (self.cfg.enable and self.detector.uses_scan_context):
+            return
+        xyz, _ = voxel_downsample(np.asarray(cloud_xyz, dtype=np.float64), cloud_intensity, SCAN_CONTEXT_LEAF_M)
+        self._pending_sc = (index, (xyz @ geometry.level(T_map_lidar[:3, :3]).T).astype(np.float32))
+
+    def check(self, keyframes, now_s: float, force: bool = False) -> LoopConstraint | None:
+        """Look for a loop of the newest keyframe, at most once per 1 / loopClosureFrequency of
+        bag time (always when ``force``); as LIO-SAM, one loop per query."""
+        cfg = self.cfg
+        if not cfg.enable or len(keyframes) < 2:
+            return None
+        i = len(keyframes) - 1
+        if self._pending_sc is not None and self._pending_sc[0] == i:
+            self.detector.add_keyframe(i, self._pending_sc[1])
+            self._pending_sc = None
+        if not force and now_s - self._last_check_s < 1.0 / cfg.frequency_hz:
+            return None
+        self._last_check_s = now_s
+        stamps = keyframes.stamps_s
+        candidates = self.detector.find_candidates(i, keyframes.positions(), stamps)
+        self.queries.append(i)
+        self.query_times_s.append(self.detector.last_query_time_s)
+        # As SC-LIO-SAM, only the best candidate of each method is verified (ICP is the cost), and
+        # Scan Context candidates obey historyKeyframeSearchTimeDiff like radius ones.
+        best: dict[str, LoopCandidate] = {}
+        for cand in candidates:
+            if stamps[cand.query] - stamps[cand.match] < cfg.time_diff_s:
+                continue
+            best.setdefault(cand.method, cand)
+        for cand in best.values():
+            constraint = self._verify(cand, keyframes)
+            if constraint is not None:
+                return constraint
+        return None
+
+    def _verify(self, cand: LoopCandidate, keyframes) -> LoopConstraint | None:
+        cfg = self.cfg
+        q, m = cand.query, cand.match
+        T_q, T_m = keyframes[q].T_map_lidar, keyframes[m].T_map_lidar
+        lo, hi = max(0, m - cfg.search_num), min(len(keyframes) - 1, m + cfg.search_num)
+        # The submap never includes the query's own recent keyframes, or the loop would close on itself.
+        target = build_submap(
+            [_cloud_map(keyframes[k]) for k in range(lo, hi + 1) if q - k > cfg.search_num], leaf_m=self.surf_leaf_m
+        )
+        T_init = self.detector.initial_correction(cand, T_q, T_m)
+        # Far points are sparse and rarely overlap between two visits; they cost normal
+        # estimation and ICP time without adding constraint.
+        source = _cloud_map(keyframes[q])
+        source = source[np.linalg.norm(source - T_q[:3, 3], axis=1) < LOOP_ICP_RANGE_M]
+        target = target[np.linalg.norm(target - T_m[:3, 3], axis=1) < LOOP_ICP_RANGE_M + LOOP_ICP_COARSE_GATE_M]
+        v = self.verifier(
+            source,
+            target,
+            T_init,
+            max_correspondence_m=LOOP_ICP_COARSE_GATE_M,
+            fitness_threshold=cfg.fitness_score,
+            max_rmse_m=cfg.max_inlier_rmse_m,
+            leaf_m=self.surf_leaf_m,
+            T_map_source_est=T_q,
+            iterations=LOOP_ICP_ITERATIONS,
+        )
+        record = LoopRecord.from_verification(cand, v, self.detector.last_query_time_s)
+        record.t_query_s = float(cand.t_query_s - self.bag_start_s)
+        self.records.append(record)
+        if not v.accepted:
+            return None
+        T_m_q = relative_loop_pose(T_m, T_q, v.T_correction)
+        self.detector.mark_closed(q, m)
+        self.relative_poses[len(self.records) - 1] = T_m_q
+        log.info("loop closed: keyframe %d -> %d (%s, fitness %.3f)", q, m, cand.method, v.fitness_score)
+        return LoopConstraint(m, q, T_m_q, loop_noise_sigmas(v), cfg.robust_kernel)
+
+    def report(self) -> dict:
+        """The loops section of report.json (wall-clock times go to timing.json)."""
+        loops = []
+        for k, r in enumerate(self.records):
+            entry = {key: v for key, v in vars(r).items() if key not in ("query_time_s", "verify_time_s")}
+            if k in self.relative_poses:
+                entry["T_match_query"] = self.relative_poses[k].tolist()
+            loops.append(entry)
+        return {
+            "loops": loops,
+            "loop_queries": list(self.queries),
+            "loops_accepted": sum(r.accepted for r in self.records),
+        }
+
+
+def _cloud_map(kf) -> np.ndarray:
+    """A keyframe's corner and surface features in the map frame."""
+    xyz = np.concatenate([kf.corner_lidar, kf.surf_lidar]).astype(np.float64)
+    return geometry.transform(kf.T_map_lidar, xyz)
