@@ -67,8 +67,11 @@ def scan_context_initial_correction(T_map_curr: np.ndarray, T_map_cand: np.ndarr
 
 
 def relative_loop_pose(T_map_cand: np.ndarray, T_map_curr: np.ndarray, T_correction: np.ndarray) -> np.ndarray:
-    """T_cand_curr, the measurement of the loop factor between candidate and current."""
-    return geometry.inv(T_map_cand) @ (T_correction @ T_map_curr)
+    """T_cand_curr, the measurement of the loop factor between candidate and current.
+
+    The candidate's pose comes from the graph, a rotation only to rounding: the general inverse
+    inverts the matrix as it is (the loop results are sensitive to the last digit)."""
+    return np.linalg.inv(T_map_cand) @ (T_correction @ T_map_curr)
 
 
 def _point_to_plane_information(
