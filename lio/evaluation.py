@@ -30,7 +30,7 @@ from evo.core.geometry import GeometryException
 from evo.core.trajectory import PoseTrajectory3D
 
 from lio.errors import LioError, TrajectoryError
-from lio.trajfile import read_tum, to_evo
+from lio.trajfile import read_kitti, read_tum, sniff_kitti, to_evo
 
 ALIGN_MODES = ("se3", "sim3", "none", "origin")
 
@@ -38,8 +38,16 @@ ALIGN_MODES = ("se3", "sim3", "none", "origin")
 MIN_POSES = 2
 
 
+KITTI_PERIOD_NS = 100_000_000  # a KITTI pose file has no times: pose k is given time k * 0.1 s
+
+
 def load_tum(path: str | os.PathLike, option: str = "") -> PoseTrajectory3D:
-    """A TUM file ("t x y z qx qy qz qw") as an evo trajectory, checked by lio.trajfile."""
+    """A trajectory file as an evo trajectory, checked by lio.trajfile: TUM ("t x y z qx qy qz
+    qw"), or a KITTI pose file (12 numbers per line), whose poses get times by their index so
+    two KITTI files of the same run compare pose by pose."""
+    if sniff_kitti(path):
+        poses = read_kitti(path, option, min_poses=MIN_POSES)
+        return to_evo(np.arange(len(poses), dtype=np.int64) * KITTI_PERIOD_NS, poses)
     stamps_ns, poses = read_tum(path, option, min_poses=MIN_POSES)
     return to_evo(stamps_ns, poses)
 

@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -298,11 +297,3 @@ def write_report(path: str | os.PathLike, report: dict) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     _write_text_atomic(path, json.dumps(_json_safe(report), indent=2, allow_nan=False) + "\n")
     return path
-
-
-def free_space_mb(out_dir: str | os.PathLike) -> float:
-    """Free space in MiB on the file system holding ``out_dir`` (or its nearest existing parent)."""
-    path = Path(out_dir).absolute()
-    while not path.exists() and path != path.parent:
-        path = path.parent
-    return shutil.disk_usage(path).free / 2**20

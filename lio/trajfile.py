@@ -131,6 +131,16 @@ def read_kitti(path: str | os.PathLike, option: str = "", min_poses: int = 1) ->
     return np.asarray(poses).reshape(-1, 4, 4)
 
 
+def sniff_kitti(path: str | os.PathLike) -> bool:
+    """True when the first data line of a readable text file has 12 values (KITTI), not 8 (TUM)."""
+    try:
+        for _, fields in _lines(path, ""):
+            return len(fields) == 12
+    except TrajectoryError:
+        return False
+    return False
+
+
 def to_evo(stamps_ns: np.ndarray, poses: np.ndarray):
     """An evo PoseTrajectory3D from stamps (ns) and (N,4,4) poses."""
     from evo.core.trajectory import PoseTrajectory3D

@@ -254,12 +254,6 @@ def test_report_is_numpy_safe_json(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["report.json"]  # no temp file left
 
 
-def test_free_space_of_missing_folder_uses_parent(tmp_path):
-    free = export.free_space_mb(tmp_path / "not" / "yet")
-    assert free > 0.0
-    assert free == pytest.approx(export.free_space_mb(tmp_path), rel=0.05)
-
-
 def test_g2o_file_loads_in_gtsam(tmp_path):
     import gtsam
 

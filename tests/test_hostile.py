@@ -486,7 +486,7 @@ BAD_TUM = {
     "inf": GOOD_TUM + "1700000099.0 1 inf 0 0 0 0 1\n",
     "too_few": "1700000000.0 1 2 3\n" * 3,
     "too_many": "1700000000.0 1 2 3 0 0 0 1 9\n",
-    "kitti": "1 0 0 0 0 1 0 0 0 0 1 0\n" * 5,
+    "kitti_against_tum": "1 0 0 0 0 1 0 0 0 0 1 0\n" * 5,
     "one_pose": "1700000000.0 0 0 0 0 0 0 1\n",
     "zero_quaternion": GOOD_TUM.replace(" 0 0 0 1\n", " 0 0 0 0\n"),
     "duplicate_stamp": GOOD_TUM + GOOD_TUM.splitlines(keepends=True)[-1],
@@ -514,6 +514,16 @@ def test_eval_malformed_trajectories(capsys, tmp_path, case):
     assert_user_error(rc, err)
     rc, _, err = lio(capsys, "eval", est, gt)  # the same file as ground truth
     assert_user_error(rc, err)
+
+
+def test_eval_compares_two_kitti_files_pose_by_pose(capsys, tmp_path):
+    rows = [f"1 0 0 {k} 0 1 0 {0.1 * k * k} 0 0 1 0\n" for k in range(20)]
+    gt, est = tmp_path / "gt.txt", tmp_path / "est.txt"
+    gt.write_text("".join(rows))
+    est.write_text("".join(r.replace(" 0 0 1 0\n", " 0 0 1 0.05\n") for r in rows))  # 5 cm off in z
+    rc, out, err = lio(capsys, "eval", gt, est, "--align", "none")
+    assert rc == 0, err
+    assert re.search(r"ATE RMSE\s+0\.0500 m", out), out
 
 
 def test_eval_of_a_robot_at_rest_aligns_the_first_poses(capsys, tmp_path):
