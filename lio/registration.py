@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
-from scipy.spatial import cKDTree
+from pykdtree.kdtree import KDTree
 
 from lio import geometry
 
@@ -50,9 +50,10 @@ MAX_IMU_PITCH_FOR_BLEND_RAD = 1.4
 # --- local map ----------------------------------------------------------------------------
 
 
-def _tree(xyz: np.ndarray) -> cKDTree | None:
-    # Unbalanced trees build ~2x faster and query as fast on voxelised maps.
-    return cKDTree(xyz, balanced_tree=False, compact_nodes=False) if len(xyz) >= NUM_NEIGHBOURS else None
+def _tree(xyz: np.ndarray) -> KDTree | None:
+    # pykdtree: measured on the drive's local maps (57k points, 6k queries) it builds in 7 ms and
+    # answers in 4.6 ms, where scipy's cKDTree takes 10 ms and 8.6 ms (7.2 ms on 2 workers).
+    return KDTree(xyz, leafsize=16) if len(xyz) >= NUM_NEIGHBOURS else None
 
 
 @dataclass
@@ -65,8 +66,8 @@ class LocalMap:
 
     corner_xyz: np.ndarray  # (Nc, 3) float64, map frame
     surf_xyz: np.ndarray  # (Ns, 3) float64, map frame
-    corner_tree: cKDTree | None
-    surf_tree: cKDTree | None
+    corner_tree: KDTree | None
+    surf_tree: KDTree | None
 
     @classmethod
     def from_points(cls, corner_xyz: np.ndarray, surf_xyz: np.ndarray) -> LocalMap:
@@ -101,20 +102,20 @@ class _Matches:
     axis: np.ndarray  # (M, 3) unit line direction or plane normal
 
 
-def _query(points_map: np.ndarray, tree: cKDTree | None, workers: int) -> tuple[np.ndarray, np.ndarray] | None:
+def _query(points_map: np.ndarray, tree: KDTree | None) -> tuple[np.ndarray, np.ndarray] | None:
     """Scan points whose 5th map neighbour lies within 1 m, and those 5 neighbours' indices."""
     if tree is None or len(points_map) == 0:
         return None
-    dist, idx = tree.query(points_map, k=NUM_NEIGHBOURS, distance_upper_bound=MAX_NEIGHBOUR_DIST_M, workers=workers)
+    dist, idx = tree.query(np.ascontiguousarray(points_map), k=NUM_NEIGHBOURS, distance_upper_bound=MAX_NEIGHBOUR_DIST_M)
     sel = np.flatnonzero(dist[:, -1] < MAX_NEIGHBOUR_DIST_M)
     if len(sel) == 0:
         return None
     return sel, np.ascontiguousarray(idx[sel], dtype=np.int64)
 
 
-def _match(points_map, map_xyz: np.ndarray, tree: cKDTree | None, line: bool, workers: int) -> _Matches | None:
+def _match(points_map, map_xyz: np.ndarray, tree: KDTree | None, line: bool) -> _Matches | None:
     """Lines through the corner map (``line``) or planes through the surface map, per scan point."""
-    found = _query(points_map, tree, workers)
+    found = _query(points_map, tree)
     if found is None:
         return None
     sel, idx = found
@@ -208,38 +209,63 @@ def _fit_neighbourhoods(map_xyz, idx, line, limit):  # pragma: no cover - compil
 # --- residuals and Jacobians --------------------------------------------------------------
 
 
-def _line_rows(points_lidar, R, t, m: _Matches):
-    """Weighted point-to-line rows: residual s*d, Jacobian s*[(R p) x n, n], n = unit normal
-    from the line to the point (LIO-SAM's la, lb, lc)."""
-    p_rot = points_lidar[m.index] @ R.T
-    off = p_rot + t - m.centre
-    perp = off - np.sum(off * m.axis, axis=1)[:, None] * m.axis
-    d = np.linalg.norm(perp, axis=1)
-    s = 1.0 - WEIGHT_SLOPE * d
-    keep = (s > MIN_WEIGHT) & (d > 1e-12)
-    n = perp[keep] / d[keep, None]
-    return p_rot[keep], n, s[keep], d[keep]
+@njit(cache=True, nogil=True)
+def _accumulate(points, index, centre, axis, R, t, scale, line, H, g):  # pragma: no cover - compiled
+    """Add the weighted point-to-line (``line``) or point-to-plane rows of the matches to the
+    normal equations H (6,6) and g (6,); returns how many rows were kept.
+
+    Row: residual s*d, Jacobian s*[(R p) x n, n] (LIO-SAM's la, lb, lc and coeff.intensity),
+    with n the unit normal from the line to the point, or the plane's normal, and
+    s = 1 - 0.9 d (lines) or 1 - 0.9 |d| / scale[i] (planes: scale = sqrt of the point's
+    range, far points tolerate more). Rows with s <= 0.1 are dropped. One pass, no temporaries.
+    """
+    kept = 0
+    J = np.empty(6)
+    for m in range(index.shape[0]):
+        i = index[m]
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+        rx = R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz
+        ry = R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz
+        rz = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz
+        ox, oy, oz = rx + t[0] - centre[m, 0], ry + t[1] - centre[m, 1], rz + t[2] - centre[m, 2]
+        ax, ay, az = axis[m, 0], axis[m, 1], axis[m, 2]
+        if line:
+            along = ox * ax + oy * ay + oz * az
+            nx, ny, nz = ox - along * ax, oy - along * ay, oz - along * az
+            d = np.sqrt(nx * nx + ny * ny + nz * nz)
+            s = 1.0 - WEIGHT_SLOPE * d
+            if not (s > MIN_WEIGHT and d > 1e-12):
+                continue
+            nx, ny, nz = nx / d, ny / d, nz / d
+        else:
+            d = ox * ax + oy * ay + oz * az
+            s = 1.0 - WEIGHT_SLOPE * abs(d) / scale[i]
+            if not s > MIN_WEIGHT:
+                continue
+            nx, ny, nz = ax, ay, az
+        J[0] = s * (ry * nz - rz * ny)
+        J[1] = s * (rz * nx - rx * nz)
+        J[2] = s * (rx * ny - ry * nx)
+        J[3], J[4], J[5] = s * nx, s * ny, s * nz
+        r = s * d
+        for a in range(6):
+            g[a] += J[a] * r
+            for b in range(a, 6):
+                H[a, b] += J[a] * J[b]
+        kept += 1
+    return kept
 
 
-def _plane_rows(points_lidar, R, t, m: _Matches, sqrt_range):
-    p_rot = points_lidar[m.index] @ R.T
-    d = np.sum((p_rot + t - m.centre) * m.axis, axis=1)
-    # LIO-SAM divides by sqrt of the point's range in the LiDAR frame: far points tolerate more.
-    s = 1.0 - WEIGHT_SLOPE * np.abs(d) / sqrt_range[m.index]
-    keep = s > MIN_WEIGHT
-    return p_rot[keep], m.axis[keep], s[keep], d[keep]
-
-
-def _normal_equations(rows: list[tuple]) -> tuple[np.ndarray, np.ndarray]:
-    p_rot = np.concatenate([r[0] for r in rows])
-    n = np.concatenate([r[1] for r in rows])
-    s = np.concatenate([r[2] for r in rows])
-    d = np.concatenate([r[3] for r in rows])
-    J = np.empty((len(s), 6))
-    J[:, :3] = np.cross(p_rot, n)
-    J[:, 3:] = n
-    J *= s[:, None]
-    return J.T @ J, J.T @ (s * d)
+def _normal_equations(corner, surf, sqrt_range, R, t, lines, planes) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """(H, g, corner rows, surface rows) of the current pose's weighted residuals."""
+    H, g = np.zeros((6, 6)), np.zeros(6)
+    n_corner = n_surf = 0
+    if lines is not None:
+        n_corner = _accumulate(corner, lines.index, lines.centre, lines.axis, R, t, sqrt_range, True, H, g)
+    if planes is not None:
+        n_surf = _accumulate(surf, planes.index, planes.centre, planes.axis, R, t, sqrt_range, False, H, g)
+    H = np.triu(H) + np.triu(H, 1).T
+    return H, g, n_corner, n_surf
 
 
 # --- Gauss-Newton -------------------------------------------------------------------------
@@ -265,7 +291,6 @@ def register_scan(
     T_init = np.asarray(T_init, dtype=np.float64)
     corner = np.ascontiguousarray(np.asarray(corner_lidar, dtype=np.float64).reshape(-1, 3))
     surf = np.ascontiguousarray(np.asarray(surf_lidar, dtype=np.float64).reshape(-1, 3))
-    workers = threads if threads >= 1 else -1
 
     def fail(reason: str, iterations: int = 0, n_corner: int = 0, n_surf: int = 0, eig=None) -> RegistrationResult:
         return RegistrationResult(T_init.copy(), False, iterations, False, False, n_corner, n_surf, reason, eig)
@@ -292,17 +317,10 @@ def register_scan(
     for iteration in range(1, max_iterations + 1):
         moved_m = np.linalg.norm(t - t_assoc) + geometry.rotation_angle(R @ R_assoc.T) * far_range
         if iteration == 1 or moved_m > REASSOCIATE_DISPLACEMENT_M:
-            lines = _match(corner @ R.T + t, local_map.corner_xyz, local_map.corner_tree, True, workers)
-            planes = _match(surf @ R.T + t, local_map.surf_xyz, local_map.surf_tree, False, workers)
+            lines = _match(corner @ R.T + t, local_map.corner_xyz, local_map.corner_tree, True)
+            planes = _match(surf @ R.T + t, local_map.surf_xyz, local_map.surf_tree, False)
             R_assoc, t_assoc = R, t
-        rows = []
-        num_corner = num_surf = 0
-        if lines is not None:
-            rows.append(_line_rows(corner, R, t, lines))
-            num_corner = len(rows[-1][2])
-        if planes is not None:
-            rows.append(_plane_rows(surf, R, t, planes, sqrt_range))
-            num_surf = len(rows[-1][2])
+        H, g, num_corner, num_surf = _normal_equations(corner, surf, sqrt_range, R, t, lines, planes)
         if num_corner + num_surf < MIN_CORRESPONDENCES:
             return fail(
                 f"too few correspondences: {num_corner} corner + {num_surf} surface "
@@ -313,7 +331,6 @@ def register_scan(
                 eigenvalues,
             )
 
-        H, g = _normal_equations(rows)
         if projector is None:
             eigenvalues, vectors = np.linalg.eigh(H)
             strong = vectors[:, eigenvalues >= degeneracy_eigen_threshold]
