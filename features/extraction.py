@@ -99,7 +99,7 @@ def _regions(cloud: OrganizedCloud, regions: int) -> tuple[np.ndarray, np.ndarra
     return sp[valid], ep[valid]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _suppress(ind, picked, column):
     n = len(picked)
     for k in range(1, HALF_WINDOW + 1):
@@ -112,7 +112,7 @@ def _suppress(ind, picked, column):
         picked[ind - k] = True
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _select(order, seg_offsets, curv, picked, column, edge_threshold, surf_threshold, max_edges):
     """Sequential pick with suppression; label 1 = edge, -1 = flat, 0 = other."""
     label = np.zeros(len(curv), dtype=np.int8)
@@ -151,29 +151,12 @@ def extract_features(
     Thresholds are on the LOAM range curvature (m²); surf_leaf_m is LIO-SAM's
     odometrySurfLeafSize. The surface cloud is voxelised per ring, like LIO-SAM.
     """
-    curv = curvature(cloud.range_m)
-    picked = unreliable_mask(cloud.range_m, cloud.column)
     sp, ep = _regions(cloud, regions)
-
-    # Compact list of region members, region after region (regions are disjoint, ascending).
-    lengths = ep - sp + 1
-    seg_offsets = np.concatenate([[0], np.cumsum(lengths)])
-    seg_id = np.repeat(np.arange(len(sp)), lengths)
-    members = np.arange(seg_offsets[-1]) - seg_offsets[:-1][seg_id] + sp[seg_id]
-    # LIO-SAM sorts each region on [sp, ep) only, so its last member stays last (visited
-    # first for edges, last for flats). Sort by curvature, then stably by (region, is_last):
-    # a small-integer stable sort is a radix sort in numpy.
-    group = 2 * seg_id + (members == ep[seg_id])
-    by_curv = np.argsort(curv[members], kind="stable")
-    group = group.astype(np.min_scalar_type(max(int(group.max(initial=0)), 0)))
-    order = members[by_curv[np.argsort(group[by_curv], kind="stable")]]
-
-    label = _select(
-        order,
-        seg_offsets,
-        curv,
-        picked,
+    label, members = _label_points(
+        cloud.range_m,
         cloud.column.astype(np.int64),
+        sp,
+        ep,
         float(edge_threshold),
         float(surf_threshold),
         int(max_edges_per_region),
@@ -189,6 +172,57 @@ def extract_features(
         surf_xyz=surf_xyz.astype(np.float32, copy=False),
         surf_intensity=surf_intensity.astype(np.float32, copy=False),
     )
+
+
+@njit(cache=True, nogil=True)
+def _label_points(range_m, column, sp, ep, edge_threshold, surf_threshold, max_edges):  # pragma: no cover
+    """curvature, unreliable_mask and the per-region pick in one compiled pass; returns the
+    labels (1 edge, -1 flat, 0 other) and the region members, region after region.
+
+    Each region [sp, ep] is sorted by curvature on [sp, ep) only (stable: ties keep cloud
+    order), its last member ep kept last, as LIO-SAM's std::sort on [sp, ep) leaves it."""
+    n = range_m.shape[0]
+    r = range_m.astype(np.float64)
+    curv = np.zeros(n)
+    if n > 2 * HALF_WINDOW:
+        c = np.zeros(n + 1)
+        for i in range(n):
+            c[i + 1] = c[i] + r[i]
+        for i in range(HALF_WINDOW, n - HALF_WINDOW):
+            window = c[i + HALF_WINDOW + 1] - c[i - HALF_WINDOW]  # includes r_i itself
+            curv[i] = (window - (2 * HALF_WINDOW + 1) * r[i]) ** 2
+    picked = np.zeros(n, dtype=np.bool_)
+    for i in range(HALF_WINDOW, n - HALF_WINDOW - 1):
+        d1, d2 = r[i], r[i + 1]
+        if abs(column[i + 1] - column[i]) < OCCLUSION_MAX_COLUMN_GAP:
+            # The far side of a jump is hidden behind the near object from nearby viewpoints.
+            if d1 - d2 > OCCLUSION_DEPTH_M:
+                for k in range(HALF_WINDOW + 1):
+                    picked[i - k] = True
+            elif d2 - d1 > OCCLUSION_DEPTH_M:
+                for k in range(HALF_WINDOW + 1):
+                    picked[i + 1 + k] = True
+    for i in range(HALF_WINDOW, n - HALF_WINDOW - 1):
+        d1 = r[i]
+        if abs(r[i - 1] - d1) > PARALLEL_BEAM_RATIO * d1 and abs(r[i + 1] - d1) > PARALLEL_BEAM_RATIO * d1:
+            picked[i] = True
+    n_regions = sp.shape[0]
+    seg_offsets = np.zeros(n_regions + 1, dtype=np.int64)
+    for s in range(n_regions):
+        seg_offsets[s + 1] = seg_offsets[s] + ep[s] - sp[s] + 1
+    members = np.empty(seg_offsets[n_regions], dtype=np.int64)
+    order = np.empty(seg_offsets[n_regions], dtype=np.int64)
+    for s in range(n_regions):
+        lo = seg_offsets[s]
+        length = ep[s] - sp[s]
+        by_curv = np.argsort(curv[sp[s] : ep[s]], kind="mergesort")
+        for k in range(length):
+            members[lo + k] = sp[s] + k
+            order[lo + k] = sp[s] + by_curv[k]
+        members[lo + length] = ep[s]
+        order[lo + length] = ep[s]
+    label = _select(order, seg_offsets, curv, picked, column, edge_threshold, surf_threshold, max_edges)
+    return label, members
 
 
 def cloud_info(

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from lio.errors import SensorError
 
@@ -76,31 +77,56 @@ def project(
     if downsample_rate < 1:
         raise SensorError(f"downsample_rate must be >= 1, got {downsample_rate}")
 
-    range_m = np.linalg.norm(xyz.astype(np.float32, copy=False), axis=1)
-    keep = (
-        (range_m >= min_range_m)
-        & (range_m <= max_range_m)
-        & (ring >= 0)
-        & (ring < n_scan)
-        & (ring % downsample_rate == 0)
-        & np.isfinite(range_m)
+    xyz32 = np.ascontiguousarray(xyz, dtype=np.float32)
+    range_m, column_all, index = _range_image(
+        xyz32, ring, int(n_scan), int(horizon_scan), float(min_range_m), float(max_range_m), int(downsample_rate)
     )
-    candidates = np.flatnonzero(keep)
-    column = azimuth_columns(xyz[candidates], horizon_scan)
-    cell = ring[candidates] * horizon_scan + column
-    # np.unique returns the first occurrence of each key and sorts by key = (ring, column).
-    _, first = np.unique(cell, return_index=True)
-    index = candidates[first]
-
     ring_kept = ring[index]
     rings = np.arange(n_scan)
     return OrganizedCloud(
-        xyz=xyz[index].astype(np.float32, copy=False),
+        xyz=xyz32[index],
         intensity=intensity[index].astype(np.float32, copy=False),
         ring=ring_kept.astype(np.int32),
-        column=column[first].astype(np.int32),
+        column=column_all[index].astype(np.int32),
         range_m=range_m[index],
         ring_start=np.searchsorted(ring_kept, rings, side="left"),
         ring_end=np.searchsorted(ring_kept, rings, side="right"),
         index=index,
     )
+
+
+@njit(cache=True, nogil=True)
+def _range_image(xyz, ring, n_scan, horizon_scan, min_range_m, max_range_m, downsample_rate):  # pragma: no cover
+    """(range (N,) float32, column (N,), kept indices in (ring, column) order): one pass fills
+    the image with the first point reaching each cell, a second reads it out row by row."""
+    n = xyz.shape[0]
+    range_m = np.empty(n, dtype=np.float32)
+    column = np.full(n, -1, dtype=np.int64)
+    image = np.full(n_scan * horizon_scan, -1, dtype=np.int64)
+    res_deg = 360.0 / horizon_scan
+    half = horizon_scan // 2
+    for i in range(n):
+        x, y, z = xyz[i, 0], xyz[i, 1], xyz[i, 2]
+        r = np.float32(np.sqrt(np.float32(x * x + y * y + z * z)))
+        range_m[i] = r
+        rg = ring[i]
+        if not (r >= min_range_m and r <= max_range_m and rg >= 0 and rg < n_scan and rg % downsample_rate == 0):
+            continue
+        v = (np.degrees(np.arctan2(np.float64(x), np.float64(y))) - 90.0) / res_deg
+        rounded = np.trunc(v + np.copysign(0.5, v))  # C's round(): halves away from zero
+        c = (-np.int64(rounded) + half) % horizon_scan
+        column[i] = c
+        cell = rg * horizon_scan + c
+        if image[cell] < 0:
+            image[cell] = i
+    count = 0
+    for cell in range(image.shape[0]):
+        if image[cell] >= 0:
+            count += 1
+    index = np.empty(count, dtype=np.int64)
+    k = 0
+    for cell in range(image.shape[0]):
+        if image[cell] >= 0:
+            index[k] = image[cell]
+            k += 1
+    return range_m, column, index
