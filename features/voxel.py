@@ -9,6 +9,7 @@ intensity, ordered by cell (deterministic: the output depends on the input value
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 # Above this many distinct cells a single int64 key could overflow; fall back to row-unique.
 _MAX_FLAT_KEY = 2**62
@@ -79,14 +80,94 @@ def voxel_downsample(
     intensity = np.asarray(intensity)
     if leaf_m <= 0 or len(xyz) == 0:
         return xyz, intensity
-    xyz64 = xyz.astype(np.float64, copy=False)
+    xyz64 = np.ascontiguousarray(xyz, dtype=np.float64)
+    weights = np.ascontiguousarray(intensity, dtype=np.float64).reshape(-1)
+    group = np.zeros(0, dtype=np.int64) if groups is None else np.ascontiguousarray(groups, dtype=np.int64).reshape(-1)
+    out = _voxel_centroids(xyz64, weights, 1.0 / leaf_m, group, groups is not None)
+    if out is not None:
+        centroids, mean_intensity = out
+        return centroids.astype(xyz.dtype, copy=False), mean_intensity.astype(np.float32)
+    # Huge extent at a tiny leaf (keys past 2^62): label the rows instead (slower, same voxels).
     keys = _voxel_keys(xyz64, leaf_m, groups)
-
     inverse, n_voxels = _voxel_labels(keys)
     counts = np.bincount(inverse, minlength=n_voxels).astype(np.float64)
     centroids = (
         np.column_stack([np.bincount(inverse, weights=xyz64[:, axis], minlength=n_voxels) for axis in range(3)])
         / counts[:, None]
     )
-    mean_intensity = np.bincount(inverse, weights=intensity.astype(np.float64), minlength=n_voxels) / counts
+    mean_intensity = np.bincount(inverse, weights=weights, minlength=n_voxels) / counts
     return centroids.astype(xyz.dtype, copy=False), mean_intensity.astype(np.float32)
+
+
+@njit(cache=True, nogil=True)
+def _voxel_centroids(xyz, intensity, inv_leaf, groups, has_groups):  # pragma: no cover - compiled
+    """Centroids and mean intensity per occupied cell, ordered by cell key; None when the
+    keys would pass 2^62 (the caller labels rows instead). Sums run in input order, as
+    np.bincount's: the result is the numpy version's to the last bit."""
+    n = xyz.shape[0]
+    n_axes = 4 if has_groups else 3
+    cols = np.empty((n_axes, n), dtype=np.int64)
+    for i in range(n):
+        for a in range(3):
+            cols[a, i] = np.int64(np.floor(xyz[i, a] * inv_leaf))
+        if has_groups:
+            cols[3, i] = groups[i]
+    sizes = np.empty(n_axes, dtype=np.int64)
+    span = 1.0
+    for a in range(n_axes):
+        lo = cols[a, 0]
+        hi = cols[a, 0]
+        for i in range(n):
+            lo = min(lo, cols[a, i])
+            hi = max(hi, cols[a, i])
+        for i in range(n):
+            cols[a, i] -= lo
+        sizes[a] = hi - lo + 1
+        span *= float(sizes[a])
+    if span >= 4.611686018427388e18:  # 2^62
+        return None
+    keys = cols[0].copy()
+    stride = sizes[0]
+    for a in range(1, n_axes):
+        for i in range(n):
+            keys[i] += cols[a, i] * stride
+        stride *= sizes[a]
+    n_cells = 0
+    for i in range(n):
+        n_cells = max(n_cells, keys[i] + 1)
+    inverse = np.empty(n, dtype=np.int64)
+    if n_cells <= 2 * n + 65536:  # few cells: a dense occupancy table labels without a sort
+        rank = np.zeros(n_cells, dtype=np.int64)
+        for i in range(n):
+            rank[keys[i]] = 1
+        n_voxels = 0
+        for c in range(n_cells):
+            if rank[c]:
+                rank[c] = n_voxels
+                n_voxels += 1
+        for i in range(n):
+            inverse[i] = rank[keys[i]]
+    else:
+        order = np.argsort(keys)
+        n_voxels = 0
+        for k in range(n):
+            if k > 0 and keys[order[k]] != keys[order[k - 1]]:
+                n_voxels += 1
+            inverse[order[k]] = n_voxels
+        n_voxels += 1
+    sums = np.zeros((n_voxels, 3))
+    sum_i = np.zeros(n_voxels)
+    counts = np.zeros(n_voxels)
+    for i in range(n):
+        v = inverse[i]
+        sums[v, 0] += xyz[i, 0]
+        sums[v, 1] += xyz[i, 1]
+        sums[v, 2] += xyz[i, 2]
+        sum_i[v] += intensity[i]
+        counts[v] += 1.0
+    for v in range(n_voxels):
+        sums[v, 0] /= counts[v]
+        sums[v, 1] /= counts[v]
+        sums[v, 2] /= counts[v]
+        sum_i[v] /= counts[v]
+    return sums, sum_i
