@@ -106,7 +106,9 @@ def _query(points_map: np.ndarray, tree: KDTree | None) -> tuple[np.ndarray, np.
     """Scan points whose 5th map neighbour lies within 1 m, and those 5 neighbours' indices."""
     if tree is None or len(points_map) == 0:
         return None
-    dist, idx = tree.query(np.ascontiguousarray(points_map), k=NUM_NEIGHBOURS, distance_upper_bound=MAX_NEIGHBOUR_DIST_M)
+    dist, idx = tree.query(
+        np.ascontiguousarray(points_map), k=NUM_NEIGHBOURS, distance_upper_bound=MAX_NEIGHBOUR_DIST_M
+    )
     sel = np.flatnonzero(dist[:, -1] < MAX_NEIGHBOUR_DIST_M)
     if len(sel) == 0:
         return None
@@ -123,7 +125,7 @@ def _match(points_map, map_xyz: np.ndarray, tree: KDTree | None, line: bool) -> 
     return _Matches(sel[ok], centre[ok], axis[ok])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _fit_neighbourhoods(map_xyz, idx, line, limit):  # pragma: no cover - compiled
     """Per scan point, the mean and covariance of its 5 map neighbours, fitted as a line
     (largest eigenvalue > ``limit`` x the middle one; axis = its eigenvector) or as a plane
