@@ -204,6 +204,8 @@ def _simulate_staged(out: Path, overwrite: bool, **kwargs):
     stage.open()
     try:
         res = sim(stage.path, **kwargs)
+        if signals.received:  # the KeyboardInterrupt was swallowed inside a library callback
+            raise KeyboardInterrupt
     except BaseException:
         stage.discard()
         raise

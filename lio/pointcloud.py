@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 
 import numpy as np
+from numba import njit
 
 from lio.config import Sensor
 from lio.errors import LayoutError
@@ -147,10 +148,11 @@ POINT_TIME_MAX_OFFSET_S = 1.0  # point times further from the header stamp are o
 
 def _checked_times(t_rel_s: np.ndarray, stats: DecodeStats) -> np.ndarray | None:
     """Point times that can serve for deskew, or None to derive them from azimuth instead."""
-    if len(t_rel_s) < 10:
+    if len(t_rel_s) == 0:
         return t_rel_s
     lo, hi = float(np.min(t_rel_s)), float(np.max(t_rel_s))
-    if hi - lo <= 0.0 or hi - lo > POINT_TIME_MAX_OFFSET_S:
+    too_few = len(t_rel_s) < 10  # a handful of points may well share one time
+    if (hi - lo <= 0.0 and not too_few) or hi - lo > POINT_TIME_MAX_OFFSET_S:
         stats.count("scans_time_field_unusable")
         stats.warn_once(
             "time_span", f"per-point times span {hi - lo:.3g} s, not one sweep: derived from azimuth instead"
@@ -175,6 +177,7 @@ def rings_from_elevation(xyz: np.ndarray, sensor: Sensor, stats: DecodeStats | N
     deg), the field of view is measured from the first such scan and kept in ``stats`` for the
     rest of the run (the report and the run's config.yaml show it). The config is not changed.
     """
+    xyz = np.asarray(xyz, dtype=np.float64)
     elev_deg = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
     if sensor.beam_angles_deg is not None:
         angles = np.asarray(sensor.beam_angles_deg, dtype=np.float64)
@@ -203,35 +206,40 @@ def rings_from_elevation(xyz: np.ndarray, sensor: Sensor, stats: DecodeStats | N
     return np.clip(ring, 0, sensor.n_scan - 1).astype(np.uint16)
 
 
-def _unwrapped_ring_azimuth(xyz: np.ndarray, ring: np.ndarray):
-    """Per ring in storage order: the azimuth steps wrapped into [-pi, pi), and the sort."""
-    az = np.arctan2(xyz[:, 1], xyz[:, 0]).astype(np.float64)
-    order = np.argsort(ring, kind="stable")
-    az_sorted, ring_sorted = az[order], ring[order]
-    step = np.diff(az_sorted)
-    step = (step + np.pi) % (2 * np.pi) - np.pi
-    new_ring = np.flatnonzero(ring_sorted[1:] != ring_sorted[:-1]) + 1
-    step[new_ring - 1] = 0.0
-    return az, order, az_sorted, step, new_ring
+def _swept(xyz: np.ndarray, ring: np.ndarray) -> tuple[np.ndarray, int, int]:
+    """Per point, the azimuth swept since the scan's first point (radians, counter-clockwise
+    positive), unwrapped ring by ring in storage order; and the counts of moving and of
+    negative azimuth steps along the rings (the spin's evidence)."""
+    xyz = np.asarray(xyz, dtype=np.float64)
+    az = np.arctan2(xyz[:, 1], xyz[:, 0])  # numpy's vectorised loop: twice numba's scalar calls
+    ring64 = np.ascontiguousarray(ring, dtype=np.int64)
+    return _swept_azimuth(az, ring64, int(ring64.max()) + 1 if len(ring64) else 1)
+
+
+def _spin_from_counts(n_points: int, moving: int, negative: int) -> str | None:
+    if n_points < 100 or moving < 50:
+        return None
+    share = negative / moving
+    if share > 0.8:
+        return "cw"
+    if share < 0.2:
+        return "ccw"
+    return None
 
 
 def spin_from_azimuth(xyz: np.ndarray, ring: np.ndarray) -> str | None:
-    """ "cw" or "ccw" from the sign of the median azimuth step along each ring in storage order
+    """ "cw" or "ccw" from the sign of the azimuth step along each ring in storage order
     (points in firing order turn with the sensor), None when the cloud is too small or unordered."""
     if len(xyz) < 100:
         return None
-    _, _, _, step, new_ring = _unwrapped_ring_azimuth(xyz, ring)
-    inner = np.ones(len(step), dtype=bool)
-    inner[new_ring - 1] = False
-    moving = step[inner & (np.abs(step) > 1e-6)]
-    if len(moving) < 50:
-        return None
-    negative = float(np.mean(moving < 0.0))
-    if negative > 0.8:
-        return "cw"
-    if negative < 0.2:
-        return "ccw"
-    return None
+    _, moving, negative = _swept(xyz, ring)
+    return _spin_from_counts(len(xyz), moving, negative)
+
+
+def _times_from_swept(swept: np.ndarray, sensor: Sensor, spin: str | None) -> np.ndarray:
+    if (spin or sensor.spin) == "cw":  # clockwise seen from above: azimuth atan2(y, x) decreases with time
+        swept = -swept
+    return np.clip(swept / (2 * np.pi), 0.0, 1.0) * sensor.scan_period_s
 
 
 def times_from_azimuth(xyz: np.ndarray, ring: np.ndarray, sensor: Sensor, spin: str | None = None) -> np.ndarray:
@@ -241,22 +249,76 @@ def times_from_azimuth(xyz: np.ndarray, ring: np.ndarray, sensor: Sensor, spin: 
     clouds and for clouds stored ring by ring; each ring starts at its own first point's azimuth
     offset from the first point of the scan. ``spin`` overrides ``sensor.spin``.
     """
-    n = len(xyz)
-    if n == 0:
+    if len(xyz) == 0:
         return np.zeros(0, dtype=np.float64)
-    az, order, az_sorted, step, new_ring = _unwrapped_ring_azimuth(xyz, ring)
-    cum = np.concatenate(([0.0], np.cumsum(step)))
-    starts = np.concatenate(([0], new_ring))
-    counts = np.diff(np.concatenate((starts, [n])))
-    start_of = np.repeat(starts, counts)
-    first_offset = (az_sorted[start_of] - az[0] + np.pi) % (2 * np.pi) - np.pi
-    swept = cum - cum[start_of] + first_offset
-    if (spin or sensor.spin) == "cw":  # clockwise seen from above: azimuth atan2(y, x) decreases with time
-        swept = -swept
-    t_sorted = np.clip(swept / (2 * np.pi), 0.0, 1.0) * sensor.scan_period_s
-    t = np.empty(n, dtype=np.float64)
-    t[order] = t_sorted
-    return t
+    return _times_from_swept(_swept(xyz, ring)[0], sensor, spin)
+
+
+@njit(cache=True, nogil=True)
+def _usable(x, y, z, max_range_m):  # pragma: no cover - compiled
+    """Keep mask (finite, not all-zero, range <= max_range_m) and the counts of non-finite,
+    all-zero and too-far points, in one pass over the raw fields."""
+    n = x.shape[0]
+    keep = np.zeros(n, dtype=np.bool_)
+    nonfinite = zero = far = 0
+    for i in range(n):
+        px, py, pz = np.float64(x[i]), np.float64(y[i]), np.float64(z[i])
+        if not (np.isfinite(px) and np.isfinite(py) and np.isfinite(pz)):
+            nonfinite += 1
+        elif px == 0.0 and py == 0.0 and pz == 0.0:
+            zero += 1
+        elif not (np.sqrt(px * px + py * py + pz * pz) <= max_range_m):
+            far += 1
+        else:
+            keep[i] = True
+    return keep, nonfinite, zero, far
+
+
+@njit(cache=True, nogil=True)
+def _gather_xyz(x, y, z, keep, count):  # pragma: no cover - compiled
+    out = np.empty((count, 3), dtype=np.float32)
+    k = 0
+    for i in range(x.shape[0]):
+        if keep[i]:
+            out[k, 0], out[k, 1], out[k, 2] = x[i], y[i], z[i]
+            k += 1
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _wrap_pi(a):  # pragma: no cover - compiled
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+@njit(cache=True, nogil=True)
+def _swept_azimuth(az_all, ring, n_rings):  # pragma: no cover - compiled
+    n = az_all.shape[0]
+    swept = np.empty(n)
+    prev = np.zeros(n_rings)
+    cum = np.zeros(n_rings)
+    offset = np.zeros(n_rings)
+    seen = np.zeros(n_rings, dtype=np.bool_)
+    moving = negative = 0
+    if n == 0:
+        return swept, moving, negative
+    az0 = az_all[0]
+    for i in range(n):
+        r = ring[i]
+        az = az_all[i]
+        if not seen[r]:  # a ring starts at its own azimuth offset from the scan's first point
+            seen[r] = True
+            offset[r] = _wrap_pi(az - az0)
+            swept[i] = offset[r]
+        else:
+            step = _wrap_pi(az - prev[r])
+            cum[r] += step
+            swept[i] = cum[r] + offset[r]
+            if abs(step) > 1e-6:
+                moving += 1
+                if step < 0.0:
+                    negative += 1
+        prev[r] = az
+    return swept, moving, negative
 
 
 def decode_pointcloud2(
@@ -273,20 +335,14 @@ def decode_pointcloud2(
     """
     stats = stats if stats is not None else DecodeStats()
     points, roles = read_points(msg)
-    xyz = np.stack([points["x"], points["y"], points["z"]], axis=1).astype(np.float64)
     filled = []
-    finite = np.isfinite(xyz).all(axis=1)
     # (0,0,0) is what Ouster and others publish for "no return".
-    keep = finite & np.any(xyz != 0.0, axis=1)
-    with np.errstate(over="ignore", invalid="ignore"):
-        range_m = np.linalg.norm(np.where(finite[:, None], xyz, 0.0), axis=1)
-    far = keep & ~(range_m <= sensor.max_range_m)
-    keep &= ~far
-    stats.count("points_nonfinite", int((~finite).sum()))
-    stats.count("points_zero", int((finite & ~np.any(xyz != 0.0, axis=1)).sum()))
-    stats.count("points_beyond_max_range", int(far.sum()))
-    dropped = int(len(points) - keep.sum())
-    xyz = xyz[keep]
+    keep, nonfinite, zero, far = _usable(points["x"], points["y"], points["z"], float(sensor.max_range_m))
+    stats.count("points_nonfinite", nonfinite)
+    stats.count("points_zero", zero)
+    stats.count("points_beyond_max_range", far)
+    dropped = nonfinite + zero + far
+    xyz = _gather_xyz(points["x"], points["y"], points["z"], keep, len(points) - dropped)
     if "intensity" in roles:
         intensity = points["intensity"][keep].astype(np.float64)
         bad = ~np.isfinite(intensity)
@@ -336,7 +392,8 @@ def decode_pointcloud2(
             t_rel_s = _checked_times(t_raw, stats)
     if t_rel_s is None:
         stats.warn_once("time", "PointCloud2 has no usable per-point time field: times derived from azimuth for deskew")
-        spin = spin_from_azimuth(xyz, ring)
+        swept, moving, negative = _swept(xyz, ring) if len(xyz) else (np.zeros(0), 0, 0)
+        spin = _spin_from_counts(len(xyz), moving, negative)
         if spin is not None and spin != sensor.spin and stats.spin is None:
             stats.warn_once(
                 "spin",
@@ -346,7 +403,7 @@ def decode_pointcloud2(
             )
         if spin is not None and stats.spin is None:
             stats.spin = spin
-        t_rel_s = times_from_azimuth(xyz, ring, sensor, stats.spin)
+        t_rel_s = _times_from_swept(swept, sensor, stats.spin)
         filled.append("time")
         absolute = False
     if stamp_from_record and len(t_rel_s) and not absolute:
@@ -356,7 +413,7 @@ def decode_pointcloud2(
     return Scan(
         stamp_ns=int(stamp_ns),
         frame_id=str(msg.header.frame_id),
-        xyz=xyz.astype(np.float32),
+        xyz=xyz,
         intensity=intensity,
         ring=ring,
         t_rel_s=np.asarray(t_rel_s, dtype=np.float64).astype(np.float32),

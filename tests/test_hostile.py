@@ -282,8 +282,9 @@ def test_second_ctrl_c_while_saving_keeps_the_essentials_and_exits_130(tmp_path,
     rep = json.loads((out / "report.json").read_text())
     assert rep["interrupted"] == "SIGINT" and any("interrupted again" in w for w in rep["warnings"])
     assert (out / "poses.tum").stat().st_size > 0 and (out / "GlobalMap.pcd").is_file()
-    assert not (out / "trajectory.png").exists()
-    _complete_or_absent(out)
+    _complete_or_absent(out)  # a plot the helper finished is listed; one it was stopped in is gone
+    for png in out.glob("*.png"):
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
 
 
 @pytest.mark.parametrize("command", ["simulate", "loops"])
