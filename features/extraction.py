@@ -137,20 +137,24 @@ def _select(order, seg_offsets, curv, picked, column, edge_threshold, surf_thres
     return label
 
 
-def extract_features(
+@dataclass
+class Selection:
+    """Which points of an organised cloud are features: LOAM's choice depends on the ranges and
+    columns only, so it is made before deskew (and can be made while another scan is matched)."""
+
+    corner: np.ndarray  # (Nc,) int64 indices into the cloud: edges
+    surf: np.ndarray  # (Ns,) int64: every other region point, in region order
+
+
+def select_features(
     cloud: OrganizedCloud,
     *,
     edge_threshold: float = 1.0,
     surf_threshold: float = 0.1,
-    surf_leaf_m: float = 0.4,
     max_edges_per_region: int = 20,
     regions: int = 6,
-) -> Features:
-    """Corner (edge) and surface features of one organised, deskewed scan.
-
-    Thresholds are on the LOAM range curvature (m²); surf_leaf_m is LIO-SAM's
-    odometrySurfLeafSize. The surface cloud is voxelised per ring, like LIO-SAM.
-    """
+) -> Selection:
+    """LIO-SAM's edge and surface choice on one organised scan (its raw ranges)."""
     sp, ep = _regions(cloud, regions)
     label, members = _label_points(
         cloud.range_m,
@@ -161,8 +165,34 @@ def extract_features(
         float(surf_threshold),
         int(max_edges_per_region),
     )
-    corner = np.flatnonzero(label == 1)
-    surf = members[label[members] <= 0]
+    return Selection(np.flatnonzero(label == 1), members[label[members] <= 0])
+
+
+def extract_features(
+    cloud: OrganizedCloud,
+    *,
+    edge_threshold: float = 1.0,
+    surf_threshold: float = 0.1,
+    surf_leaf_m: float = 0.4,
+    max_edges_per_region: int = 20,
+    regions: int = 6,
+    selection: Selection | None = None,
+) -> Features:
+    """Corner (edge) and surface features of one organised, deskewed scan.
+
+    Thresholds are on the LOAM range curvature (m²); surf_leaf_m is LIO-SAM's
+    odometrySurfLeafSize. The surface cloud is voxelised per ring, like LIO-SAM. ``selection``:
+    the cloud's ``select_features``, when it was made already.
+    """
+    if selection is None:
+        selection = select_features(
+            cloud,
+            edge_threshold=edge_threshold,
+            surf_threshold=surf_threshold,
+            max_edges_per_region=max_edges_per_region,
+            regions=regions,
+        )
+    corner, surf = selection.corner, selection.surf
     surf_xyz, surf_intensity = voxel_downsample(
         cloud.xyz[surf], cloud.intensity[surf], surf_leaf_m, groups=cloud.ring[surf]
     )
@@ -225,16 +255,27 @@ def _label_points(range_m, column, sp, ep, edge_threshold, surf_threshold, max_e
     return label, members
 
 
+def selection(cloud: OrganizedCloud, features_cfg: FeaturesConfig) -> Selection:
+    """The stage's feature choice with the config's thresholds."""
+    return select_features(
+        cloud, edge_threshold=features_cfg.edge_threshold, surf_threshold=features_cfg.surf_threshold
+    )
+
+
 def cloud_info(
-    stamp_ns: int, cloud: OrganizedCloud, features_cfg: FeaturesConfig, mapping_cfg: MappingConfig
+    stamp_ns: int,
+    cloud: OrganizedCloud,
+    features_cfg: FeaturesConfig,
+    mapping_cfg: MappingConfig,
+    chosen: Selection | None = None,
 ) -> CloudInfo:
     """The feature-extraction stage: LOAM features of a deskewed cloud, voxelised at LIO-SAM's
-    mapping leaf sizes (mappingCornerLeafSize, mappingSurfLeafSize), as scan-to-map uses them."""
+    mapping leaf sizes (mappingCornerLeafSize, mappingSurfLeafSize), as scan-to-map uses them.
+    ``chosen``: the cloud's ``selection``, when it was made already (before deskew)."""
     feats = extract_features(
         cloud,
-        edge_threshold=features_cfg.edge_threshold,
-        surf_threshold=features_cfg.surf_threshold,
         surf_leaf_m=features_cfg.odometry_surf_leaf_m,
+        selection=chosen if chosen is not None else selection(cloud, features_cfg),
     )
     corner, corner_i = voxel_downsample(feats.corner_xyz, feats.corner_intensity, mapping_cfg.corner_leaf_m)
     surf, surf_i = voxel_downsample(feats.surf_xyz, feats.surf_intensity, mapping_cfg.surf_leaf_m)

@@ -1,7 +1,14 @@
 """The image-projection stage (LIO-SAM's imageProjection): one scan into the range image, the
-kept points deskewed with the sweep's motion into the LiDAR frame at the header stamp."""
+kept points deskewed with the sweep's motion into the LiDAR frame at the header stamp.
+
+The range image is built from the raw points (as LIO-SAM: ranges before deskew), so it, and
+the feature choice made on its ranges, do not depend on the motion: ``project_scan`` can run
+ahead of the scan-to-map stage; ``deskew_cloud`` needs the sweep's motion.
+"""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 
@@ -11,9 +18,9 @@ from lio.features.projection import OrganizedCloud, project
 from lio.records import Scan, SweepMotion
 
 
-def image_projection(scan: Scan, motion: SweepMotion, sensor: Sensor) -> OrganizedCloud:
-    """As LIO-SAM: the range image is built from the raw ranges, then the kept points are deskewed."""
-    cloud = project(
+def project_scan(scan: Scan, sensor: Sensor) -> OrganizedCloud:
+    """The scan's range image, raw (not deskewed) points."""
+    return project(
         scan.xyz,
         scan.intensity,
         scan.ring,
@@ -23,7 +30,14 @@ def image_projection(scan: Scan, motion: SweepMotion, sensor: Sensor) -> Organiz
         max_range_m=sensor.max_range_m,
         downsample_rate=sensor.downsample_rate,
     )
-    cloud.xyz = deskew_points(
-        cloud.xyz.astype(np.float64), scan.t_rel_s[cloud.index], motion.times_rel_s, motion.T_ref_pose
-    ).astype(np.float32)
-    return cloud
+
+
+def deskew_cloud(raw: OrganizedCloud, scan: Scan, motion: SweepMotion) -> OrganizedCloud:
+    """A copy of ``raw`` with its points deskewed by the sweep's motion (ranges stay raw)."""
+    xyz = deskew_points(raw.xyz.astype(np.float64), scan.t_rel_s[raw.index], motion.times_rel_s, motion.T_ref_pose)
+    return dataclasses.replace(raw, xyz=xyz.astype(np.float32))
+
+
+def image_projection(scan: Scan, motion: SweepMotion, sensor: Sensor) -> OrganizedCloud:
+    """As LIO-SAM: the range image is built from the raw ranges, then the kept points are deskewed."""
+    return deskew_cloud(project_scan(scan, sensor), scan, motion)
