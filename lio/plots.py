@@ -19,7 +19,7 @@ import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 
-MAX_MAP_POINTS = 300_000
+MAP_WIDTH_PX = 1000  # top-view grid across the map's longer side (the figure is ~1100 px wide)
 LOOP_COLOURS = {"radius": "tab:red", "scancontext": "tab:purple", "scan_context": "tab:purple"}
 _OTHER_LOOP_COLOUR = "tab:orange"
 _DPI = 110
@@ -170,34 +170,46 @@ def plot_trajectory(
     return _save(fig, path, tight=False)
 
 
-def plot_map(
-    path: str | os.PathLike, xyz: np.ndarray, title_suffix: str = "", max_points: int = MAX_MAP_POINTS, seed: int = 0
-) -> Path:
-    """The map from above, coloured by elevation; a random subset when it has more points."""
+def _top_view(xyz: np.ndarray, width_px: int) -> tuple[np.ndarray, tuple[float, float, float, float]]:
+    """Highest elevation per pixel of a top-down grid about ``width_px`` wide (NaN where empty),
+    and its extent (x0, x1, y0, y1) in metres: every point counts, at any map size."""
+    lo, hi = xyz[:, :2].min(axis=0), xyz[:, :2].max(axis=0)
+    cell_m = max(float((hi - lo).max()) / width_px, 1e-3)
+    ij = np.floor((xyz[:, :2] - lo) / cell_m).astype(np.int64)
+    shape = (int(ij[:, 1].max()) + 1, int(ij[:, 0].max()) + 1)  # rows are y
+    top = np.full(shape[0] * shape[1], -np.inf)
+    np.maximum.at(top, ij[:, 1] * shape[1] + ij[:, 0], xyz[:, 2])
+    top[np.isneginf(top)] = np.nan
+    extent = (float(lo[0]), float(lo[0] + shape[1] * cell_m), float(lo[1]), float(lo[1] + shape[0] * cell_m))
+    return top.reshape(shape), extent
+
+
+def plot_map(path: str | os.PathLike, xyz: np.ndarray, title_suffix: str = "", width_px: int = MAP_WIDTH_PX) -> Path:
+    """The map from above, each pixel coloured by the highest point in it (elevation z).
+
+    Drawn as an image, not as markers: every point counts and a map of millions of points is
+    drawn as fast as a small one.
+    """
     xyz = np.asarray(xyz, dtype=float).reshape(-1, 3)
-    n_total = len(xyz)
-    if n_total > max_points:
-        xyz = xyz[np.random.default_rng(seed).choice(n_total, max_points, replace=False)]
-    fig, ax = plt.subplots(figsize=(9, 8))
-    if len(xyz):
+    xyz = xyz[np.isfinite(xyz).all(axis=1)]
+    top, extent = _top_view(xyz, width_px) if len(xyz) else (None, (0.0, 1.0, 0.0, 1.0))
+    aspect = (extent[3] - extent[2]) / max(extent[1] - extent[0], 1e-9)
+    fig, ax = plt.subplots(figsize=(9, float(np.clip(1.8 + 7.0 * aspect, 4.0, 11.0))))
+    if top is not None:
         # Clip colours to the 2-98 % elevation range so a few outliers do not wash out the map.
-        lo, hi = np.percentile(xyz[:, 2], [2, 98])
-        # Square markers of about one pixel: smaller ones antialias into invisible tints.
-        sc = ax.scatter(
-            xyz[:, 0],
-            xyz[:, 1],
-            c=xyz[:, 2],
-            s=0.6,
-            marker="s",
-            linewidths=0,
+        lo, hi = np.nanpercentile(top, [2, 98])
+        image = ax.imshow(
+            top,
+            origin="lower",
+            extent=extent,
             cmap="turbo",
             vmin=lo,
             vmax=hi if hi > lo else lo + 1e-3,
+            interpolation="nearest",
         )
-        fig.colorbar(sc, ax=ax, label="elevation z (m)")
-    _plan_axes(ax)
-    shown = f"{len(xyz):,} of {n_total:,} points" if n_total > max_points else f"{n_total:,} points"
-    ax.set_title(_title(f"Map from above ({shown})", title_suffix))
+        fig.colorbar(image, ax=ax, label="highest point, elevation z (m)", shrink=0.9)
+    _plan_axes(ax, adjustable="box")
+    ax.set_title(_title(f"Map from above ({len(xyz):,} points)", title_suffix))
     return _save(fig, path, dpi=150)
 
 

@@ -16,10 +16,13 @@ import numpy as np
 from lio import export
 from lio.config import Config
 from lio.errors import LioError
+from lio.plot_worker import PlotJob, PlotWorker
 
 log = logging.getLogger("lio")
 
-STAGE_ORDER = ("deskew", "features", "local_map", "registration", "graph", "imu", "loop")  # as a scan meets them
+# As a scan meets them: bag_read and projection (range image and feature choice) run in the
+# front end's worker thread (lio.frontend), the rest in the main thread.
+STAGE_ORDER = ("bag_read", "projection", "deskew", "features", "local_map", "registration", "graph", "imu", "loop")
 
 
 @dataclass
@@ -59,19 +62,29 @@ def _title(report: dict) -> str:
 
 
 def save_run(
-    out: Path, result: RunResult, *, gt_path=None, write_plots: bool = True, skip_optional=lambda: False
+    out: Path,
+    result: RunResult,
+    *,
+    gt_path=None,
+    write_plots: bool = True,
+    skip_optional=lambda: False,
+    plot_worker: PlotWorker | None = None,
 ) -> dict[str, str]:
     """Write every result file into ``out`` (the staging folder). ``skip_optional()`` is asked
-    before the evaluation and the plots: True (a second Ctrl-C) leaves them out."""
+    before the evaluation and the plots: True (a second Ctrl-C) leaves them out.
+    ``plot_worker`` draws the plots while the other files are written (lio.plot_worker)."""
     files: dict[str, str] = {}
     out.mkdir(parents=True, exist_ok=True)
     report = result.report
+    worker = plot_worker if plot_worker is not None else PlotWorker.in_process()
     try:
+        result.timing["timing_per_scan_ms"] = timing_per_scan(result.timing.pop("per_scan_ms", {}))
+        if write_plots and len(result.keyframe_poses) and not skip_optional():
+            worker.submit(_plot_jobs(out, result))
         files.update(_save_poses(out, result))
         files.update(_save_maps(out, result))
         (out / export.CONFIG_FILE).write_text(result.config.to_yaml(), encoding="utf-8")
         files["config"] = str(out / export.CONFIG_FILE)
-        result.timing["timing_per_scan_ms"] = timing_per_scan(result.timing.pop("per_scan_ms", {}))
         export.write_report(out / export.TIMING_FILE, result.timing)  # `lio plot` redraws timing.png from it
         files["timing"] = str(out / export.TIMING_FILE)
         if gt_path is not None and len(result.stamps_ns) >= 2 and not skip_optional():
@@ -81,10 +94,16 @@ def save_run(
                 report["evaluation"] = evaluate(gt_path, out / export.TUM_FILE)
             except LioError as exc:  # a ground truth that does not fit the run must not lose its results
                 report["warnings"].append(f"evaluation against {gt_path} failed: {exc}")
-        if write_plots and len(result.keyframe_poses):
-            files.update(_save_plots(out, result, skip_optional))
+        for name, error in worker.collect(skip_optional).items():
+            if error is None:
+                files[name] = str(out / name)
+            else:
+                report["warnings"].append(f"plot {name} failed: {error.splitlines()[0]}")
+                log.warning("plot %s failed: %s", name, error)
         if skip_optional():
-            report["warnings"].append("interrupted again while saving: evaluation and plots were left out")
+            report["warnings"].append(
+                "interrupted again while saving: the evaluation and the plots not yet drawn were left out"
+            )
     finally:
         names = {Path(p).name for p in files.values()} | {export.REPORT_FILE}
         if (out / export.RUN_LOG_FILE).exists():
@@ -120,10 +139,7 @@ def _save_maps(out: Path, result: RunResult) -> dict[str, str]:
     return {k: str(v) for k, v in paths.items()}
 
 
-def _save_plots(out: Path, result: RunResult, skip_optional) -> dict[str, str]:
-    from lio import plots
-
-    files = {}
+def _plot_jobs(out: Path, result: RunResult) -> list[PlotJob]:
     title = _title(result.report)
     kf_xyz = result.keyframe_poses[:, :3, 3]
     kf_t = result.keyframe_stamps_ns * 1e-9
@@ -131,28 +147,31 @@ def _save_plots(out: Path, result: RunResult, skip_optional) -> dict[str, str]:
     loop_edges = [(r.query, r.match, r.method) for r in result.loops if r.accepted]
     gps_xy = result.gps_fixes_map[:, :2] if result.gps_fixes_map is not None and len(result.gps_fixes_map) else None
     odom = result.odometry_keyframe_poses[:, :3, 3] if len(result.odometry_keyframe_poses) else None
-    jobs = {
-        "trajectory.png": lambda p: plots.plot_trajectory(
-            p, kf_xyz, t_rel, loop_edges=loop_edges, gps_xy=gps_xy, odom_positions=odom, title_suffix=title
+    jobs = [
+        PlotJob(
+            "trajectory.png",
+            str(out / "trajectory.png"),
+            "plot_trajectory",
+            (kf_xyz, t_rel),
+            {"loop_edges": loop_edges, "gps_xy": gps_xy, "odom_positions": odom, "title_suffix": title},
         ),
-        "elevation.png": lambda p: plots.plot_elevation(p, t_rel, kf_xyz[:, 2], title_suffix=title),
-    }
+        PlotJob(
+            "elevation.png",
+            str(out / "elevation.png"),
+            "plot_elevation",
+            (t_rel, kf_xyz[:, 2]),
+            {"title_suffix": title},
+        ),
+    ]
     map_xyz = result.global_map[0]
     if len(map_xyz):
-        jobs["map.png"] = lambda p: plots.plot_map(p, map_xyz, title_suffix=title)
+        jobs.append(PlotJob("map.png", str(out / "map.png"), "plot_map", (map_xyz,), {"title_suffix": title}))
     per_scan = result.timing.get("timing_per_scan_ms") or {}
     if per_scan:
-        jobs["timing.png"] = lambda p: plots.plot_timing(p, None, per_scan, title_suffix=title)
-    for name, job in jobs.items():
-        if skip_optional():
-            break
-        try:
-            job(out / name)
-            files[name] = str(out / name)
-        except Exception as exc:  # noqa: BLE001 - a plot must never cost the user the run
-            result.report["warnings"].append(f"plot {name} failed: {exc}")
-            log.warning("plot %s failed: %s", name, exc)
-    return files
+        jobs.append(
+            PlotJob("timing.png", str(out / "timing.png"), "plot_timing", (None, per_scan), {"title_suffix": title})
+        )
+    return jobs
 
 
 def timing_per_scan(per_scan_ms: dict[str, list[float]]) -> dict[str, list[float]]:

@@ -48,13 +48,25 @@ def test_trajectory_two_panels_are_wider(tmp_path, run):
     assert _ink_fraction(two) > 0.03
 
 
-def test_map_subsamples_large_clouds(tmp_path):
+def test_map_draws_every_point_as_a_top_view(tmp_path):
     rng = np.random.default_rng(0)
     xyz = rng.uniform([-50, -50, 0], [50, 50, 5], (400_000, 3))
-    dense = plots.plot_map(tmp_path / "dense.png", xyz, title_suffix="walk.bag", max_points=50_000)
-    sparse = plots.plot_map(tmp_path / "sparse.png", xyz, title_suffix="walk.bag", max_points=5_000)
-    assert _ink_fraction(dense) > 0.08  # ~50k pixel-sized markers over the 100 m square
-    assert _ink_fraction(dense) > 2 * _ink_fraction(sparse)  # the cap is honoured
+    full = plots.plot_map(tmp_path / "full.png", xyz, title_suffix="walk.bag")
+    # A 10 m wide street only: the same figure with most of the square empty.
+    street = plots.plot_map(tmp_path / "street.png", np.vstack([xyz[np.abs(xyz[:, 1]) < 5], [[0, -50, 0], [0, 50, 0]]]))
+    assert _ink_fraction(full) > 0.15  # 400k points fill the 100 m square
+    assert _ink_fraction(full) > 2 * _ink_fraction(street)
+    nan_row = plots.plot_map(tmp_path / "nan.png", np.vstack([xyz[:1000], [[np.nan, 0, 0]]]))
+    assert nan_row.is_file()
+
+
+def test_top_view_keeps_the_highest_point():
+    xyz = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 3.0], [10.0, 5.0, -2.0]])
+    top, extent = plots._top_view(xyz, width_px=10)
+    assert np.nanmax(top) == 3.0 and np.nanmin(top) == -2.0
+    assert top[0, 0] == 3.0 and top[-1, -1] == -2.0
+    assert np.isnan(top).sum() == top.size - 2
+    assert extent[0] == 0.0 and extent[1] >= 10.0 and extent[2] == 0.0 and extent[3] >= 5.0
 
 
 def test_map_empty_cloud_still_writes(tmp_path):

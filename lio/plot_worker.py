@@ -1,0 +1,171 @@
+"""PNG plots drawn by a helper process, beside the run.
+
+matplotlib takes about a second to load and each figure about half a second to draw. A run
+starts the helper when mapping starts, so the import happens on the core the front end leaves
+free; at the end the helper draws the figures while the run writes its maps and poses. The
+figures are the same bytes as when drawn in the run's own process (``draw_here``), which is
+also the fallback when the helper cannot start or dies.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import multiprocessing
+import os
+import signal
+import traceback
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+log = logging.getLogger("lio")
+
+START_TIMEOUT_S = 60.0  # the helper loads matplotlib; a machine that slow draws in the run instead
+
+
+@dataclass
+class PlotJob:
+    """One figure: ``lio.plots.<function>(path, *args, **kwargs)``."""
+
+    name: str  # file name, e.g. "map.png"
+    path: str
+    function: str
+    args: tuple = ()
+    kwargs: dict = field(default_factory=dict)
+
+
+def _draw(job: PlotJob) -> None:
+    from lio import plots
+
+    getattr(plots, job.function)(job.path, *job.args, **job.kwargs)
+
+
+def draw_here(job: PlotJob) -> str | None:
+    """Draw in this process; the error text, or None."""
+    try:
+        _draw(job)
+        return None
+    except Exception as exc:  # noqa: BLE001 - a plot must never cost the user the run
+        return str(exc) or type(exc).__name__
+
+
+def _serve(conn) -> None:  # pragma: no cover - runs in the helper process
+    # Ctrl-C reaches the whole process group: the run decides what happens, the helper waits.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        from lio import plots  # noqa: F401 - loading matplotlib is the point of starting early
+
+        conn.send("ready")
+        while True:
+            jobs = conn.recv()  # one message with every job, so the run never waits on the pipe
+            if jobs is None:
+                return
+            for job in jobs:
+                try:
+                    _draw(job)
+                    conn.send((job.name, None))
+                except Exception as exc:  # noqa: BLE001 - reported to the run, which records it
+                    conn.send((job.name, f"{exc or type(exc).__name__}\n{traceback.format_exc(limit=3)}"))
+    except (EOFError, OSError, KeyboardInterrupt):  # the run went away
+        return
+
+
+class PlotWorker:
+    """The helper process. ``submit(jobs)`` hands the figures over; ``collect()`` returns
+    {name: error or None}, each job drawn by the helper or, when it is not there, here."""
+
+    @classmethod
+    def in_process(cls) -> PlotWorker:
+        """No helper: ``collect`` draws every job in this process."""
+        return cls(start=False)
+
+    def __init__(self, start: bool = True) -> None:
+        self._proc = None
+        self._conn = None
+        self._jobs: list[PlotJob] = []
+        self._sent = False
+        self._checked = False
+        if not start:
+            return
+        try:
+            ctx = multiprocessing.get_context("spawn")  # never fork a process that runs threads
+            self._conn, child = ctx.Pipe()
+            self._proc = ctx.Process(target=_serve, args=(child,), name="lio-plots", daemon=True)
+            self._proc.start()
+            child.close()
+        except (OSError, RuntimeError, ValueError) as exc:
+            log.debug("plot helper not started (%s): plots are drawn in the run", exc)
+            self.close()
+
+    def submit(self, jobs: Sequence[PlotJob]) -> None:
+        """Hand the figures to the helper, which starts drawing; ``collect`` waits for them."""
+        self._jobs = list(jobs)
+        self._sent = False
+        if self._proc is not None and self._ready():
+            try:
+                self._conn.send(self._jobs)
+                self._sent = True
+            except (OSError, BrokenPipeError, ValueError) as exc:
+                log.debug("plot helper gone (%s): plots are drawn in the run", exc)
+                self.close()
+
+    def collect(self, skip=lambda: False) -> dict[str, str | None]:
+        """{file name: error or None} for the submitted jobs; what the helper did not draw is
+        drawn here. ``skip()`` True stops drawing (the helper is stopped)."""
+        done: dict[str, str | None] = {}
+        pending = list(self._jobs)
+        if self._sent:
+            try:
+                while pending and not skip():
+                    if self._conn.poll(0.1):
+                        name, error = self._conn.recv()
+                        done[name] = error
+                        pending = [j for j in pending if j.name != name]
+                    elif not self._proc.is_alive():
+                        raise EOFError("the helper exited")
+            except (EOFError, OSError) as exc:
+                log.debug("plot helper gone (%s): drawing the rest in the run", exc)
+            self.close(wait=not pending)
+        for job in pending:
+            if skip():
+                break
+            done[job.name] = draw_here(job)
+        for job in self._jobs:  # a figure the helper was stopped in, or that failed, leaves no file
+            if done.get(job.name, "") is not None:
+                with contextlib.suppress(OSError):
+                    os.unlink(job.path)
+        self._jobs = []
+        return done
+
+    def _ready(self) -> bool:
+        if self._checked:
+            return True
+        try:
+            if self._conn.poll(START_TIMEOUT_S) and self._conn.recv() == "ready":
+                self._checked = True
+                return True
+        except (EOFError, OSError):
+            pass
+        self.close()
+        return False
+
+    def close(self, wait: bool = True) -> None:
+        """Stop the helper; ``wait`` False stops it at once, in the middle of a figure."""
+        if self._conn is not None:
+            with contextlib.suppress(OSError, ValueError):
+                self._conn.send(None)
+            self._conn.close()
+            self._conn = None
+        if self._proc is not None:
+            self._proc.join(timeout=(2.0 if self._sent else 0.2) if wait else 0.0)
+            if self._proc.is_alive():
+                self._proc.terminate()
+                self._proc.join(timeout=2.0)
+            self._proc = None
+
+    def __enter__(self) -> PlotWorker:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
