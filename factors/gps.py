@@ -23,7 +23,6 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 import pymap3d
-from filterpy.kalman import KalmanFilter
 from gtsam.symbol_shorthand import X
 
 from lio.config import Gps
@@ -141,12 +140,21 @@ class GpsOutlierFilter:
         self.max_consecutive_rejections = int(max_consecutive_rejections)
         self.accel_psd = float(accel_psd)  # white-acceleration spectral density, m²/s³
         self.init_velocity_sigma = float(init_velocity_sigma)  # m/s
-        self.kf = KalmanFilter(dim_x=6, dim_z=3)  # state: x y z vx vy vz (ENU)
-        self.kf.H = np.hstack([np.eye(3), np.zeros((3, 3))])
+        self._kf = None  # made at the first fix: filterpy (and scipy.stats) load only when GPS is used
         self._t_s: float | None = None
         self._rejections_in_row = 0
         self.last_chi2 = 0.0
         self.counts: Counter[str] = Counter()
+
+    @property
+    def kf(self):
+        """The filterpy Kalman filter, state x y z vx vy vz (ENU)."""
+        if self._kf is None:
+            from filterpy.kalman import KalmanFilter
+
+            self._kf = KalmanFilter(dim_x=6, dim_z=3)
+            self._kf.H = np.hstack([np.eye(3), np.zeros((3, 3))])
+        return self._kf
 
     def _reinit(self, t_s: float, position: np.ndarray, cov: np.ndarray, why: str) -> None:
         self.kf.x = np.concatenate([position, np.zeros(3)]).reshape(6, 1)

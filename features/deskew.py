@@ -74,7 +74,7 @@ def deskew_points(xyz: np.ndarray, t_rel_s: np.ndarray, pose_times_s: np.ndarray
     return out.astype(xyz.dtype, copy=False)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _deskew_kernel(p, k, frac, R, step_rotvec, trans, out):  # pragma: no cover - compiled
     # Per point: Rodrigues rotation by frac * the segment's rotation vector, then the segment's
     # start pose, plus the linearly interpolated translation: slerp and lerp between the poses,

@@ -19,7 +19,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pypcd4 import Encoding, PointCloud
 
 from lio import geometry
 from lio.trajfile import read_tum  # noqa: F401 - the reader of the files written here
@@ -90,6 +89,8 @@ def _write_text_atomic(path: Path, text: str) -> None:
 def _save_pcd(
     path: str | os.PathLike, columns: Sequence[np.ndarray], fields: Sequence[str], types: Sequence[type]
 ) -> Path:
+    from pypcd4 import Encoding, PointCloud  # loaded when results are written, not at start-up
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     columns = [np.ascontiguousarray(c, dtype=t).reshape(-1) for c, t in zip(columns, types)]

@@ -30,10 +30,12 @@ from lio.bag import BagReader
 from lio.config import Config
 from lio.errors import ConfigError, Interrupted, NothingMapped, OutputError, SensorError
 from lio.features.extraction import cloud_info
-from lio.features.image_projection import image_projection
+from lio.features.image_projection import deskew_cloud
+from lio.frontend import ReadAhead, prepare_scan
 from lio.loop.closure import LoopClosure
 from lio.mapping import MapOptimizer
 from lio.odometry import make_odometry
+from lio.plot_worker import PlotWorker
 from lio.records import GpsFix, GpsOdom, ImuSample, Scan
 from lio.report import ScanReport, build_result, nothing_mapped_reason
 from lio.results import RunResult
@@ -103,7 +105,8 @@ class Pipeline:
                 )
             if stage is not None:
                 stage.open()
-            with RunLog(stage.path / export.RUN_LOG_FILE if stage is not None else None):
+            plotter = PlotWorker(start=stage is not None and write_plots)  # loads matplotlib while we map
+            with plotter, RunLog(stage.path / export.RUN_LOG_FILE if stage is not None else None):
                 log.info("lio run %s --config %s --out %s", bag_path, config_path, out)
                 run = _Run(self.config, reader, self.loop_detector, self.loop_verifier)
                 run.warnings.extend(notes or [])
@@ -122,7 +125,7 @@ class Pipeline:
                 )
                 if stage is not None:
                     result.out_dir = out
-                    _save(stage, result, gt_path, write_plots, stop)
+                    _save(stage, result, gt_path, write_plots, stop, plotter)
             if stage is not None:
                 result.files = {name: str(out / name) for name in stage.commit()}
         if error is not None:
@@ -146,13 +149,16 @@ class Pipeline:
             lead_s = min(IMU_LEAD_S, start_s) if start_s else 0.0  # IMU from before --start
             read_s = duration_s + lead_s if duration_s is not None else None
             start = (start_s - lead_s) if start_s else start_s
-            for msg in reader.messages(start_s=start, duration_s=read_s, scan_gate=run.sync.gate):
-                run.on_message(msg)
-                if self.progress is not None and run.progressed():
-                    self.progress(run.bag_t_s, run.bag_start_s, run.bag_end_s, run.progress_info(wall0))
-                if stop.signal is not None:
-                    interrupted = stop.signal
-                    break
+            messages = reader.messages(start_s=start, duration_s=read_s, scan_gate=run.sync.gate)
+            threaded = self.config.mapping.threads != 1  # numberOfCores 1: everything in this thread
+            with ReadAhead(messages, lambda scan: prepare_scan(scan, self.config), threaded) as ahead:
+                for msg in ahead:
+                    run.on_message(msg)
+                    if self.progress is not None and run.progressed():
+                        self.progress(run.bag_t_s, run.bag_start_s, run.bag_end_s, run.progress_info(wall0))
+                    if stop.signal is not None:
+                        interrupted = stop.signal
+                        break
             run.finish(flush=interrupted is None)
         except (SensorError, ConfigError):  # the data contradicts the config: no result
             if stage is not None:
@@ -178,9 +184,18 @@ class Pipeline:
         return interrupted, error
 
 
-def _save(stage: outputs.ResultStage, result: RunResult, gt_path, write_plots: bool, stop: StopFlag) -> None:
+def _save(
+    stage: outputs.ResultStage, result: RunResult, gt_path, write_plots: bool, stop: StopFlag, plotter: PlotWorker
+) -> None:
     try:
-        results.save_run(stage.path, result, gt_path=gt_path, write_plots=write_plots, skip_optional=lambda: stop.again)
+        results.save_run(
+            stage.path,
+            result,
+            gt_path=gt_path,
+            write_plots=write_plots,
+            skip_optional=lambda: stop.again,
+            plot_worker=plotter,
+        )
     except OSError as exc:  # disk full, folder removed or made read-only during the run
         raise OutputError(
             f"writing results to {stage.out_dir} failed ({exc.strerror or exc}); saved: "
@@ -215,6 +230,9 @@ class _Run:
             with self.timers.clock("imu"):
                 self.odometry.on_imu(msg)
         elif isinstance(msg, Scan):
+            if msg.prepared is not None:  # the front end's work on it, in its worker thread
+                self.timers.add("bag_read", msg.prepared.read_s)
+                self.timers.add("projection", msg.prepared.projection_s)
             self.sync.add(msg)
         elif isinstance(msg, (GpsFix, GpsOdom)):
             self.mapper.gps.add_measurement(msg)
@@ -282,6 +300,7 @@ class _Run:
                 return
             T = self.mapper.transform_update(res, self.odometry.roll_pitch(t0))
         self.scans.mapped += 1
+        self.timers.first_scan_mapped()
         if not self._heading_seeded and getattr(self.odometry, "heading_from_imu", False):
             # The map frame has the IMU's (magnetic, ENU) heading: GPS alignment starts from yaw 0
             # and refines it once the track has spread.
@@ -298,11 +317,16 @@ class _Run:
             self._close_loop(force=False)
 
     def cloud_info(self, scan: Scan, motion):
-        """Image projection and feature extraction of one scan with its sweep's motion."""
+        """Feature extraction of one scan deskewed with its sweep's motion; the range image and
+        the feature choice come from the front end (lio.frontend)."""
+        prepared = scan.prepared
+        if prepared is None:  # a scan that did not come through the front end
+            with self.timers.clock("projection"):
+                prepared = scan.prepared = prepare_scan(scan, self.cfg)
         with self.timers.clock("deskew"):
-            cloud = image_projection(scan, motion, self.cfg.sensor)
+            cloud = deskew_cloud(prepared.cloud, scan, motion)
         with self.timers.clock("features"):
-            return cloud_info(scan.stamp_ns, cloud, self.cfg.features, self.cfg.mapping)
+            return cloud_info(scan.stamp_ns, cloud, self.cfg.features, self.cfg.mapping, prepared.chosen)
 
     def register(self, info, local_map, guess):
         with self.timers.clock("registration"):

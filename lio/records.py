@@ -14,6 +14,7 @@ import numpy as np
 
 if TYPE_CHECKING:
     from lio.features.projection import OrganizedCloud
+    from lio.frontend import PreparedScan
 
 
 @dataclass
@@ -32,6 +33,9 @@ class Scan:
     t_rel_s: np.ndarray  # (N,) float32, seconds relative to stamp
     filled: tuple[str, ...] = ()  # fields computed rather than read: "ring", "time", "intensity"
     dropped_nonfinite: int = 0
+    # The front end's range image and feature choice (lio.frontend.PreparedScan), made before
+    # the scan's motion is known; None until then.
+    prepared: PreparedScan | None = field(default=None, repr=False, compare=False)
 
     @property
     def stamp_s(self) -> float:

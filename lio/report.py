@@ -107,6 +107,7 @@ def timing_report(*, wall_s: float, processed_s: float, timers, loops) -> dict:
         "real_time_factor": processed_s / max(wall_s, 1e-9),
         # ru_maxrss is in KiB on Linux: the high-water mark of the whole process, this run included.
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "startup": dict(timers.first_mapped),
         "time_per_stage_s": dict(timers.total_s),
         "loop_query_times_s": list(loops.query_times_s),
         "loop_verify_times_s": [r.verify_time_s for r in loops.records],

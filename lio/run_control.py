@@ -4,6 +4,7 @@ run's own log file."""
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import time
 from pathlib import Path
@@ -11,13 +12,35 @@ from pathlib import Path
 log = logging.getLogger("lio")
 
 
+def process_age_s() -> float | None:
+    """Seconds since this process started (Linux: /proc, 10 ms steps), None where unknown.
+    Interpreter start and imports included: what a user waits for after typing the command."""
+    try:
+        start_ticks = float(Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()[19])
+        uptime_s = float(Path("/proc/uptime").read_text().split()[0])
+        return max(uptime_s - start_ticks / os.sysconf("SC_CLK_TCK"), 0.0)
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 class Timers:
-    """Wall-clock seconds per stage: in total, and per scan (for timing.json and timing.png)."""
+    """Wall-clock seconds per stage: in total, and per scan (for timing.json and timing.png),
+    and when the first scan was mapped (start-up)."""
 
     def __init__(self) -> None:
         self.total_s: dict[str, float] = {}
         self.per_scan_ms: dict[str, list[float]] = {}
         self._current: dict[str, float] = {}
+        self.created = time.perf_counter()
+        self.first_mapped: dict[str, float | None] = {}
+
+    def first_scan_mapped(self) -> None:
+        """Start-up ends here: seconds since the process started and since the run started."""
+        if not self.first_mapped:
+            self.first_mapped = {
+                "process_start_to_first_scan_mapped_s": process_age_s(),
+                "run_start_to_first_scan_mapped_s": time.perf_counter() - self.created,
+            }
 
     def add(self, stage: str, dt_s: float) -> None:
         self.total_s[stage] = self.total_s.get(stage, 0.0) + dt_s

@@ -3,12 +3,15 @@
     python -m tools.benchmark                       # drive + walk, odometry only (GPS, loops off)
     python -m tools.benchmark --cases drive_loops,drive_gps_loops --laps 2
     python -m tools.benchmark --cases all --work /tmp/lio_bench
+    python -m tools.benchmark --cases hdl64 --duration 20     # 64 beams, xyz+intensity only, no IMU
 
 Each case simulates a bag (kept in --work and reused), runs ``lio run`` as a user would (a
 subprocess, so the wall time includes start-up, bag reading and writing results), and scores
 ``poses.tum`` against the ground truth with evo (SE(3) alignment). Real-time factor = bag
-duration / wall time of the whole command. When kiss-icp is installed, it runs on the same
-bag and its row is printed beside ours.
+duration / wall time of the whole command, plots included unless --no-plots. Below each row:
+start-up (process start to the first scan mapped), peak RSS, and milliseconds per mapped scan
+for each stage, from ``timing.json``. When kiss-icp is installed, it runs on the same bag and
+its row is printed beside ours.
 """
 
 from __future__ import annotations
@@ -36,7 +39,17 @@ class Case:
     loops: bool
     gps: bool
     imu: bool = True
-    layout: str = "velodyne"
+    sensor: str = "vlp16"  # a key of SENSORS
+
+
+# ``lio simulate`` options per simulated LiDAR. hdl64: an HDL-64E-like sensor whose driver
+# publishes x, y, z and intensity only (no ring, no per-point time), as KITTI's bags do.
+SENSORS = {
+    "vlp16": (),
+    "hdl64": (
+        "--layout", "xyzi", "--n-scan", "64", "--horizon-scan", "2083", "--vfov", "-24.9", "2.0", "--no-imu",
+    ),
+}  # fmt: skip
 
 
 CASES = {
@@ -46,16 +59,19 @@ CASES = {
     "drive_loops": Case("drive_loops", "drive", loops=True, gps=False),
     "drive_gps_loops": Case("drive_gps_loops", "drive", loops=True, gps=True),
     "walk_loops": Case("walk_loops", "walk", loops=True, gps=False),
+    "hdl64": Case("hdl64", "drive", loops=False, gps=False, imu=False, sensor="hdl64"),
 }
 DEFAULT_CASES = "drive,walk,drive_lidar_only,drive_loops,drive_gps_loops"
 
 
-def _simulate(work: Path, profile: str, laps: int, seed: int, duration_s: float | None) -> Path:
+def _simulate(work: Path, profile: str, laps: int, seed: int, duration_s: float | None, sensor: str = "vlp16") -> Path:
     tag = f"{profile}_laps{laps}_seed{seed}" + (f"_{duration_s:.0f}s" if duration_s else "")
+    tag += f"_{sensor}" if sensor != "vlp16" else ""
     data = work / tag
     if not (data / "config.yaml").is_file():
         cmd = [sys.executable, "-m", "lio", "simulate", str(data), "--profile", profile, "--seed", str(seed)]
         cmd += ["--duration", str(duration_s)] if duration_s else ["--laps", str(laps)]
+        cmd += list(SENSORS[sensor])
         print(f"simulating {tag} ...", flush=True)
         subprocess.run(cmd, check=True)
     return data
@@ -74,8 +90,8 @@ def _case_config(data: Path, case: Case, out: Path) -> Path:
     return path
 
 
-def run_case(case: Case, work: Path, laps: int, seed: int, duration_s: float | None) -> dict:
-    data = _simulate(work, case.profile, laps, seed, duration_s)
+def run_case(case: Case, work: Path, laps: int, seed: int, duration_s: float | None, plots: bool = True) -> dict:
+    data = _simulate(work, case.profile, laps, seed, duration_s, case.sensor)
     meta = json.loads((data / "metadata.json").read_text())
     out = work / "runs" / f"{data.name}_{case.name}"
     cfg_path = _case_config(data, case, work / "runs")
@@ -92,8 +108,7 @@ def run_case(case: Case, work: Path, laps: int, seed: int, duration_s: float | N
         str(out),
         "--overwrite",
         "--quiet",
-        "--no-plots",
-    ]
+    ] + ([] if plots else ["--no-plots"])
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -116,6 +131,11 @@ def run_case(case: Case, work: Path, laps: int, seed: int, duration_s: float | N
         "loops": report.get("loops_accepted", 0),
         "gps_factors": report.get("gps", {}).get("factors_added", 0),
         "peak_rss_mb": timing.get("peak_rss_mb"),
+        "startup_s": (timing.get("startup") or {}).get("process_start_to_first_scan_mapped_s"),
+        "scans_mapped": report["scans"]["mapped"],
+        "ms_per_mapped_scan": {
+            k: 1e3 * v / max(report["scans"]["mapped"], 1) for k, v in timing.get("time_per_stage_s", {}).items()
+        },
     }
 
 
@@ -192,6 +212,12 @@ def format_rows(rows: list[dict]) -> str:
             v = r.get(k)
             cells.append(f.format(v) if v is not None else f"{'-':>8}")
         lines.append(" ".join(cells))
+        if r.get("ms_per_mapped_scan"):
+            startup = f"{r['startup_s']:.2f} s" if r.get("startup_s") is not None else "-"
+            rss = f"{r['peak_rss_mb']:.0f} MB" if r.get("peak_rss_mb") is not None else "-"
+            stages = ", ".join(f"{k} {v:.1f}" for k, v in r["ms_per_mapped_scan"].items() if v >= 0.05)
+            lines.append(f"{'':<18} start-up {startup}, peak RSS {rss}, {r['scans_mapped']} scans mapped")
+            lines.append(f"{'':<18} ms per mapped scan: {stages}")
     return "\n".join(lines)
 
 
@@ -204,6 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--duration", type=float, default=None, help="seconds instead of laps")
     ap.add_argument("--json", type=Path, default=None, help="also write the rows here")
+    ap.add_argument("--no-plots", action="store_true", help="run without the PNG plots")
     args = ap.parse_args(argv)
     names = list(CASES) if args.cases == "all" else [c.strip() for c in args.cases.split(",") if c.strip()]
     rows = []
@@ -212,9 +239,9 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"unknown case {name}; known: {', '.join(CASES)}")
         case = CASES[name]
         laps = args.laps if case.profile == "drive" else args.walk_laps
-        rows.append(run_case(case, args.work, laps, args.seed, args.duration))
+        rows.append(run_case(case, args.work, laps, args.seed, args.duration, plots=not args.no_plots))
         print(format_rows(rows[-1:]), flush=True)
-    for profile in sorted({CASES[n].profile for n in names}):
+    for profile in sorted({CASES[n].profile for n in names if CASES[n].sensor == "vlp16"}):
         row = run_kiss_icp(
             args.work, args.laps if profile == "drive" else args.walk_laps, args.seed, args.duration, profile
         )
