@@ -18,6 +18,7 @@ This module wires them, owns the stop flag and the timers, and returns a ``RunRe
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import signal
 import time
@@ -31,7 +32,7 @@ from lio.config import Config
 from lio.errors import ConfigError, Interrupted, NothingMapped, OutputError, SensorError
 from lio.features.extraction import cloud_info
 from lio.features.image_projection import deskew_cloud
-from lio.frontend import ReadAhead, prepare_scan
+from lio.frontend import prepare_scan, timed
 from lio.loop.closure import LoopClosure
 from lio.mapping import MapOptimizer
 from lio.odometry import make_odometry
@@ -150,9 +151,8 @@ class Pipeline:
             read_s = duration_s + lead_s if duration_s is not None else None
             start = (start_s - lead_s) if start_s else start_s
             messages = reader.messages(start_s=start, duration_s=read_s, scan_gate=run.sync.gate)
-            threaded = self.config.mapping.threads != 1  # numberOfCores 1: everything in this thread
-            with ReadAhead(messages, lambda scan: prepare_scan(scan, self.config), threaded) as ahead:
-                for msg in ahead:
+            with contextlib.closing(messages):  # a loop left early closes the bag's reader
+                for msg in timed(messages):
                     run.on_message(msg)
                     if self.progress is not None and run.progressed():
                         self.progress(run.bag_t_s, run.bag_start_s, run.bag_end_s, run.progress_info(wall0))
@@ -230,9 +230,7 @@ class _Run:
             with self.timers.clock("imu"):
                 self.odometry.on_imu(msg)
         elif isinstance(msg, Scan):
-            if msg.prepared is not None:  # the front end's work on it, in its worker thread
-                self.timers.add("bag_read", msg.prepared.read_s)
-                self.timers.add("projection", msg.prepared.projection_s)
+            self.timers.add("bag_read", msg.read_s)
             self.sync.add(msg)
         elif isinstance(msg, (GpsFix, GpsOdom)):
             self.mapper.gps.add_measurement(msg)
@@ -319,10 +317,10 @@ class _Run:
     def cloud_info(self, scan: Scan, motion):
         """Feature extraction of one scan deskewed with its sweep's motion; the range image and
         the feature choice come from the front end (lio.frontend)."""
-        prepared = scan.prepared
-        if prepared is None:  # a scan that did not come through the front end
-            with self.timers.clock("projection"):
-                prepared = scan.prepared = prepare_scan(scan, self.cfg)
+        prepared = scan.prepared  # made once: the LiDAR-only re-deskew (lio.scan_matching) reuses it
+        if prepared is None:
+            prepared = scan.prepared = prepare_scan(scan, self.cfg)
+            self.timers.add("projection", prepared.projection_s)
         with self.timers.clock("deskew"):
             cloud = deskew_cloud(prepared.cloud, scan, motion)
         with self.timers.clock("features"):

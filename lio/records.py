@@ -36,6 +36,7 @@ class Scan:
     # The front end's range image and feature choice (lio.frontend.PreparedScan), made before
     # the scan's motion is known; None until then.
     prepared: PreparedScan | None = field(default=None, repr=False, compare=False)
+    read_s: float = field(default=0.0, repr=False, compare=False)  # bag read and decode since the scan before
 
     @property
     def stamp_s(self) -> float:

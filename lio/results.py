@@ -20,8 +20,8 @@ from lio.plot_worker import PlotJob, PlotWorker
 
 log = logging.getLogger("lio")
 
-# As a scan meets them: bag_read and projection (range image and feature choice) run in the
-# front end's worker thread (lio.frontend), the rest in the main thread.
+# As a scan meets them: bag_read (read and decode), projection (range image and feature
+# choice, lio.frontend), then the motion-dependent stages.
 STAGE_ORDER = ("bag_read", "projection", "deskew", "features", "local_map", "registration", "graph", "imu", "loop")
 
 

@@ -26,12 +26,8 @@ class SensorSync:
     def __init__(self, process_interval_s: float, first_scan_s: float = -np.inf) -> None:
         self.process_interval_s = process_interval_s
         self.first_scan_s = first_scan_s  # --start: scans before this are read past (IMU is kept)
-        # The gate runs in the front end's thread (lio.frontend), the queue in the main thread:
-        # each keeps its own counts, so neither overwrites the other's.
-        self._gate_read = 0
-        self._gate_skipped: Counter[str] = Counter()
-        self._queue_read = 0
-        self._queue_skipped: Counter[str] = Counter()
+        self.read = 0
+        self.skipped: Counter[str] = Counter()
         self._pending: deque[Scan] = deque()
         self._last_gate_s = -np.inf  # header stamp of the last scan let through the gate
 
@@ -43,29 +39,20 @@ class SensorSync:
         if stamp_s < self.first_scan_s:
             return False
         if stamp_s <= self._last_gate_s:
-            self._gate_read += 1
-            self._gate_skipped["stamp_not_increasing"] += 1
+            self.read += 1
+            self.skipped["stamp_not_increasing"] += 1
             return False
         if stamp_s - self._last_gate_s < self.process_interval_s:
-            self._gate_read += 1
-            self._gate_skipped["process_interval"] += 1
+            self.read += 1
+            self.skipped["process_interval"] += 1
             return False
         self._last_gate_s = stamp_s
         return True
 
-    @property
-    def read(self) -> int:
-        """Scans read from --start on: gated and queued."""
-        return self._gate_read + self._queue_read
-
-    @property
-    def skipped(self) -> Counter[str]:
-        return self._gate_skipped + self._queue_skipped
-
     def add(self, scan: Scan) -> None:
         if scan.stamp_s < self.first_scan_s:
             return
-        self._queue_read += 1
+        self.read += 1
         self._pending.append(scan)
 
     def ready(self, has_imu: bool, imu_started: bool, last_imu_s: float, bag_t_s: float) -> Iterator[Scan]:
@@ -76,7 +63,7 @@ class SensorSync:
                 if not imu_started:
                     if len(self._pending) > MAX_SCANS_WAITING_FOR_IMU:
                         self._pending.popleft()
-                        self._queue_skipped["before_imu"] += 1
+                        self.skipped["before_imu"] += 1
                         continue
                     return
                 sweep_end_s = scan.stamp_s + (float(scan.t_rel_s.max()) if len(scan) else 0.0)

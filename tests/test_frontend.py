@@ -1,18 +1,12 @@
-"""The parallel parts of a run: the front-end worker thread and the plot helper process.
-
-Both must change nothing but the wall time: the same messages in the same order, an error raised
-where it happened, no thread or process left behind, and the same figure bytes.
-"""
+"""The front end's timed read, and the plot helper process: it must change nothing but the
+wall time (the same figure bytes), report a failed figure instead of raising, and leave the
+figures to the run when it is gone."""
 
 from __future__ import annotations
 
-import threading
-
 import numpy as np
-import pytest
 
-from lio import frontend
-from lio.frontend import PreparedScan, ReadAhead
+from lio.frontend import timed
 from lio.plot_worker import PlotJob, PlotWorker, draw_here
 from lio.records import Scan
 
@@ -22,64 +16,14 @@ def _scan(i: int) -> Scan:
     return Scan(i, "lidar", xyz, np.zeros(4, np.float32), np.zeros(4, np.uint16), np.zeros(4, np.float32))
 
 
-def _messages(n: int, fail_at: int | None = None):
-    """n messages, every third one a Scan and the others IMU-like tuples."""
-    for i in range(n):
-        if i == fail_at:
-            raise ValueError(f"corrupt chunk at message {i}")
-        yield _scan(i) if i % 3 == 0 else ("imu", i)
+def test_timed_reading_keeps_the_order_and_times_each_scan():
+    def messages():
+        for i in range(100):
+            yield _scan(i) if i % 3 == 0 else ("imu", i)
 
-
-def _prepare(scan: Scan) -> PreparedScan:
-    return PreparedScan(cloud=("cloud", scan.stamp_ns), chosen=("chosen", scan.stamp_ns))
-
-
-def _key(msg):
-    return ("scan", msg.stamp_ns, msg.prepared.cloud) if isinstance(msg, Scan) else msg
-
-
-@pytest.mark.parametrize("threaded", [False, True])
-def test_read_ahead_keeps_the_order_and_prepares_every_scan(threaded, monkeypatch):
-    monkeypatch.setattr(frontend, "BATCH_MESSAGES", 5)  # batches end on a scan and on the size
-    with ReadAhead(_messages(1000), _prepare, threaded) as ahead:
-        got = [_key(m) for m in ahead]
-    expected = [("scan", i, ("cloud", i)) if i % 3 == 0 else ("imu", i) for i in range(1000)]
-    assert got == expected
-
-
-def test_an_error_in_the_worker_is_raised_after_the_messages_before_it():
-    seen = []
-    with (
-        pytest.raises(ValueError, match="message 500"),
-        ReadAhead(_messages(1000, fail_at=500), _prepare, True) as ahead,
-    ):
-        for msg in ahead:
-            seen.append(_key(msg))
-    assert len(seen) == 500 and seen[-1] == ("imu", 499)
-
-
-def test_leaving_early_stops_the_worker_and_closes_the_source():
-    closed = threading.Event()
-
-    def source():
-        try:
-            yield from _messages(100_000)
-        finally:
-            closed.set()
-
-    before = {t.name for t in threading.enumerate()}
-    with ReadAhead(source(), _prepare, True) as ahead:
-        for i, _ in enumerate(ahead):
-            if i == 10:
-                break
-    assert closed.is_set()
-    assert not [t for t in threading.enumerate() if t.name == "lio-front-end" and t.name not in before]
-
-
-def test_the_worker_times_reading_and_preparing():
-    with ReadAhead(_messages(30), _prepare, True) as ahead:
-        scans = [m for m in ahead if isinstance(m, Scan)]
-    assert all(s.prepared.read_s >= 0.0 and s.prepared.projection_s >= 0.0 for s in scans)
+    got = list(timed(messages()))
+    assert [m.stamp_ns if isinstance(m, Scan) else m[1] for m in got] == list(range(100))
+    assert all(m.read_s >= 0.0 for m in got if isinstance(m, Scan))
 
 
 # --- plots in a helper process ----------------------------------------------------------------------------------

@@ -517,31 +517,3 @@ def test_same_bag_and_config_give_identical_files(tmp_path, capsys, base_bag, dr
     differ = [name for name in first if name not in MEASURED_FILES and first[name] != second[name]]
     assert differ == []
     assert report(outs[0])["loops"], "no loop candidate was verified: the test no longer covers loop ICP"
-
-
-def test_the_front_end_thread_changes_nothing(tmp_path, capsys, base_bag, drive_bag):
-    """numberOfCores 1 runs the bag read and the range images in the main thread; 2 (the default)
-    in a worker. Every result file is the same, down to the byte."""
-    outs = {}
-    for threads in (1, 2):
-        folder = tmp_path / f"threads{threads}"
-        folder.mkdir()
-
-        def edit(cfg, threads=threads):
-            cfg.mapping.threads = threads
-            cfg.output.save_scans = True
-
-        cfg = write_config(folder, drive_bag, edit)
-        outs[threads] = folder / "out"
-        rc = main(["run", str(base_bag), "--config", str(cfg), "--out", str(outs[threads]), "-q", "--no-plots"])
-        assert rc == 0, capsys.readouterr().err
-
-    def files(out: Path) -> dict[str, bytes]:
-        return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
-
-    one, two = files(outs[1]), files(outs[2])
-    assert one.keys() == two.keys() and "Scans/000000.pcd" in one
-    same_config = {"config.yaml", "report.json"}  # these name the config file and its numberOfCores
-    assert [n for n in one if n not in MEASURED_FILES | same_config and one[n] != two[n]] == []
-    rep1, rep2 = report(outs[1]), report(outs[2])
-    assert {k: v for k, v in rep1.items() if k != "config"} == {k: v for k, v in rep2.items() if k != "config"}
