@@ -40,6 +40,7 @@ class Case:
     gps: bool
     imu: bool = True
     sensor: str = "vlp16"  # a key of SENSORS
+    duration_s: float | None = None  # seconds instead of --laps (a 64-beam bag of two laps is 4 GB)
 
 
 # ``lio simulate`` options per simulated LiDAR. hdl64: an HDL-64E-like sensor whose driver
@@ -59,7 +60,7 @@ CASES = {
     "drive_loops": Case("drive_loops", "drive", loops=True, gps=False),
     "drive_gps_loops": Case("drive_gps_loops", "drive", loops=True, gps=True),
     "walk_loops": Case("walk_loops", "walk", loops=True, gps=False),
-    "hdl64": Case("hdl64", "drive", loops=False, gps=False, imu=False, sensor="hdl64"),
+    "hdl64": Case("hdl64", "drive", loops=False, gps=False, imu=False, sensor="hdl64", duration_s=20.0),
 }
 DEFAULT_CASES = "drive,walk,drive_lidar_only,drive_loops,drive_gps_loops"
 
@@ -239,7 +240,8 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"unknown case {name}; known: {', '.join(CASES)}")
         case = CASES[name]
         laps = args.laps if case.profile == "drive" else args.walk_laps
-        rows.append(run_case(case, args.work, laps, args.seed, args.duration, plots=not args.no_plots))
+        duration_s = args.duration if args.duration is not None else case.duration_s
+        rows.append(run_case(case, args.work, laps, args.seed, duration_s, plots=not args.no_plots))
         print(format_rows(rows[-1:]), flush=True)
     for profile in sorted({CASES[n].profile for n in names if CASES[n].sensor == "vlp16"}):
         row = run_kiss_icp(
