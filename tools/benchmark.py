@@ -8,7 +8,9 @@
 Each case simulates a bag (kept in --work and reused), runs ``lio run`` as a user would (a
 subprocess, so the wall time includes start-up, bag reading and writing results), and scores
 ``poses.tum`` against the ground truth with evo (SE(3) alignment). Real-time factor = bag
-duration / wall time of the whole command, plots included unless --no-plots. Below each row:
+duration / wall time of the whole command, plots included unless --no-plots; cpu_s is the
+command's CPU time (user + system, its plot helper included), steadier than wall time on a
+shared machine. Below each row:
 start-up (process start to the first scan mapped), peak RSS, and milliseconds per mapped scan
 for each stage, from ``timing.json``. When kiss-icp is installed, it runs on the same bag and
 its row is printed beside ours.
@@ -19,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -110,9 +113,10 @@ def run_case(case: Case, work: Path, laps: int, seed: int, duration_s: float | N
         "--overwrite",
         "--quiet",
     ] + ([] if plots else ["--no-plots"])
-    t0 = time.perf_counter()
+    t0, r0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
     proc = subprocess.run(cmd, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
+    wall, r1 = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu_s = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)  # the plot helper included
     if proc.returncode != 0:
         return {"case": case.name, "error": (proc.stderr or proc.stdout).strip().splitlines()[-1:]}
     m = evaluate(data / "gt_lidar.tum", out / "poses.tum")
@@ -125,6 +129,7 @@ def run_case(case: Case, work: Path, laps: int, seed: int, duration_s: float | N
         "length_m": m["gt_path_length_m"],
         "duration_s": duration,
         "wall_s": wall,
+        "cpu_s": cpu_s,
         "rtf": duration / wall,
         "rel_err_pct": rpe.get("trans_pct"),
         "ate_rmse_m": m["ate_rmse_m"],
@@ -195,6 +200,7 @@ def format_rows(rows: list[dict]) -> str:
         ("length_m", "{:>8.0f}"),
         ("duration_s", "{:>7.0f}"),
         ("wall_s", "{:>7.1f}"),
+        ("cpu_s", "{:>7.1f}"),
         ("rtf", "{:>5.2f}"),
         ("rel_err_pct", "{:>8.2f}"),
         ("ate_rmse_m", "{:>7.3f}"),
