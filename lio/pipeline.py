@@ -34,6 +34,7 @@ from lio.features.extraction import cloud_info
 from lio.features.image_projection import deskew_cloud
 from lio.frontend import prepare_scan, timed
 from lio.loop.closure import LoopClosure
+from lio.loop.worker import LoopWorker
 from lio.mapping import MapOptimizer
 from lio.odometry import make_odometry
 from lio.plot_worker import PlotWorker
@@ -107,9 +108,15 @@ class Pipeline:
             if stage is not None:
                 stage.open()
             plotter = PlotWorker(start=stage is not None and write_plots)  # loads matplotlib while we map
-            with plotter, RunLog(stage.path / export.RUN_LOG_FILE if stage is not None else None):
+            # Loop ICP beside the odometry; numberOfCores 1 keeps everything in this process.
+            looper = LoopWorker() if self.config.loop.enable and self.config.mapping.threads != 1 else None
+            with (
+                plotter,
+                contextlib.closing(looper) if looper is not None else contextlib.nullcontext(),
+                RunLog(stage.path / export.RUN_LOG_FILE if stage is not None else None),
+            ):
                 log.info("lio run %s --config %s --out %s", bag_path, config_path, out)
-                run = _Run(self.config, reader, self.loop_detector, self.loop_verifier)
+                run = _Run(self.config, reader, self.loop_detector, self.loop_verifier, looper)
                 run.warnings.extend(notes or [])
                 interrupted, error = self._read(run, reader, stop, stage, start_s, duration_s, wall0)
                 result = build_result(
@@ -207,14 +214,18 @@ def _save(
 class _Run:
     """One run's stages and the scan chain between them, fed message by message."""
 
-    def __init__(self, cfg: Config, reader: BagReader, loop_detector=None, loop_verifier=None) -> None:
+    def __init__(
+        self, cfg: Config, reader: BagReader, loop_detector=None, loop_verifier=None, loop_worker=None
+    ) -> None:
         self.cfg = cfg
         self.timers = Timers()
         self.sync = SensorSync(cfg.mapping.process_interval_s)
         self.odometry, self.warnings = make_odometry(cfg, reader.has_imu, reader.topic_count("imu"))
         self.mapper = MapOptimizer(cfg, gps_enabled=reader.has_gps)
         verifier = {} if loop_verifier is None else {"verifier": loop_verifier}
-        self.loops = LoopClosure(cfg.loop, cfg.mapping.surf_leaf_m, reader.start_s, loop_detector, **verifier)
+        self.loops = LoopClosure(
+            cfg.loop, cfg.mapping.surf_leaf_m, reader.start_s, loop_detector, worker=loop_worker, **verifier
+        )
         self.bag_start_s, self.bag_end_s = reader.start_s, reader.start_s + reader.duration_s
         self.bag_t_s, self.bag_first_s = 0.0, None
         self.scans = ScanReport()
@@ -245,7 +256,10 @@ class _Run:
         else:
             self.sync.drop_pending()
         if len(self.mapper.store):
+            pending = self.loops.pending
             self._close_loop(force=True)
+            if pending:  # that took the pending query's answer: now the last keyframe's own query
+                self._close_loop(force=True)
 
     def _run_ready(self, scans) -> None:
         for scan in scans:

@@ -1,6 +1,7 @@
-"""The loop-closure stage (LIO-SAM's loop thread, run in line): at loopClosureFrequency, find
-candidates for the newest keyframe, verify the best of each method by ICP against the
-candidate's submap, and hand the first accepted one back as a ``LoopConstraint``.
+"""The loop-closure stage (LIO-SAM's loop thread): at loopClosureFrequency, find candidates
+for the newest keyframe, verify the best of each method by ICP against the candidate's submap
+(in a helper process beside the odometry, lio.loop.worker), and hand the first accepted one
+back as a ``LoopConstraint`` at the next check, one loop period later in bag time.
 
 The detector and the verifier are passed in, so a test (or a user) substitutes either
 without reaching into the pipeline. The keyframes come from an object with LIO-SAM's
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -20,6 +22,7 @@ from lio.config import Loop
 from lio.features.voxel import voxel_downsample
 from lio.loop.detector import LoopCandidate, LoopDetector, LoopRecord
 from lio.loop.icp import build_submap, loop_noise_sigmas, relative_loop_pose, verify_loop
+from lio.loop.worker import LoopWorker, verify_in_order
 from lio.records import LoopConstraint
 
 log = logging.getLogger("lio")
@@ -32,6 +35,17 @@ LOOP_ICP_RANGE_M = 40.0  # points kept around the query and candidate keyframes 
 LOOP_ICP_ITERATIONS = 30  # per stage of the coarse-to-fine schedule
 
 
+@dataclass
+class _Pending:
+    """A query whose candidates are being verified."""
+
+    candidates: list[LoopCandidate]
+    jobs: list[dict]  # the verifier's arguments, one per candidate
+    poses: list[tuple[np.ndarray, np.ndarray]]  # (T_query, T_match) as the query saw them
+    query_time_s: float
+    handed: bool  # the worker has the jobs
+
+
 class LoopClosure:
     def __init__(
         self,
@@ -40,12 +54,15 @@ class LoopClosure:
         bag_start_s: float = 0.0,
         detector: LoopDetector | None = None,
         verifier: Callable = verify_loop,
+        worker: LoopWorker | None = None,
     ) -> None:
         self.cfg = cfg
         self.surf_leaf_m = surf_leaf_m
         self.bag_start_s = bag_start_s
         self.detector = detector if detector is not None else LoopDetector(cfg)
         self.verifier = verifier
+        self.worker = worker  # runs verify_loop beside the odometry; None: the run verifies
+        self._pending: _Pending | None = None
         self.records: list[LoopRecord] = []
         self.queries: list[int] = []
         self.query_times_s: list[float] = []
@@ -62,9 +79,21 @@ class LoopClosure:
         xyz, _ = voxel_downsample(np.asarray(cloud_xyz, dtype=np.float64), cloud_intensity, SCAN_CONTEXT_LEAF_M)
         self._pending_sc = (index, (xyz @ geometry.level(T_map_lidar[:3, :3]).T).astype(np.float32))
 
+    @property
+    def pending(self) -> bool:
+        """A query's verification is under way; its answer joins at the next check."""
+        return self._pending is not None
+
     def check(self, keyframes, now_s: float, force: bool = False) -> LoopConstraint | None:
         """Look for a loop of the newest keyframe, at most once per 1 / loopClosureFrequency of
-        bag time (always when ``force``); as LIO-SAM, one loop per query."""
+        bag time (always when ``force``); as LIO-SAM, one loop per query.
+
+        A query's ICP runs beside the odometry (``worker``, lio.loop.worker) and its answer is
+        taken at the next check, a fixed point in bag time, with or without the worker: the
+        same bag gives the same graph. An accepted loop is returned there; the check's own
+        query then waits for the next keyframe, so that it sees the corrected poses.
+        ``force`` (the end of the bag) takes the pending answer, else queries and verifies now.
+        """
         cfg = self.cfg
         if not cfg.enable or len(keyframes) < 2:
             return None
@@ -74,6 +103,12 @@ class LoopClosure:
             self._pending_sc = None
         if not force and now_s - self._last_check_s < 1.0 / cfg.frequency_hz:
             return None
+        if self._pending is not None:
+            constraint = self._join()
+            if constraint is not None:
+                return constraint
+        if force and self.queries and self.queries[-1] == i:
+            return None  # this keyframe was queried already
         self._last_check_s = now_s
         stamps = keyframes.stamps_s
         candidates = self.detector.find_candidates(i, keyframes.positions(), stamps)
@@ -86,13 +121,18 @@ class LoopClosure:
             if stamps[cand.query] - stamps[cand.match] < cfg.time_diff_s:
                 continue
             best.setdefault(cand.method, cand)
-        for cand in best.values():
-            constraint = self._verify(cand, keyframes)
-            if constraint is not None:
-                return constraint
-        return None
+        if not best:
+            return None
+        cands = list(best.values())
+        jobs = [self._icp_inputs(cand, keyframes) for cand in cands]
+        poses = [(keyframes[c.query].T_map_lidar.copy(), keyframes[c.match].T_map_lidar.copy()) for c in cands]
+        handed = not force and self.worker is not None and self.verifier is verify_loop and self.worker.submit(jobs)
+        self._pending = _Pending(cands, jobs, poses, self.detector.last_query_time_s, handed)
+        return self._join() if force else None
 
-    def _verify(self, cand: LoopCandidate, keyframes) -> LoopConstraint | None:
+    def _icp_inputs(self, cand: LoopCandidate, keyframes) -> dict:
+        """The verifier's arguments for one candidate: the query keyframe's points and the
+        candidate's submap, map frame, and the initial correction."""
         cfg = self.cfg
         q, m = cand.query, cand.match
         T_q, T_m = keyframes[q].T_map_lidar, keyframes[m].T_map_lidar
@@ -107,27 +147,39 @@ class LoopClosure:
         source = _cloud_map(keyframes[q])
         source = source[np.linalg.norm(source - T_q[:3, 3], axis=1) < LOOP_ICP_RANGE_M]
         target = target[np.linalg.norm(target - T_m[:3, 3], axis=1) < LOOP_ICP_RANGE_M + LOOP_ICP_COARSE_GATE_M]
-        v = self.verifier(
-            source,
-            target,
-            T_init,
-            max_correspondence_m=LOOP_ICP_COARSE_GATE_M,
-            fitness_threshold=cfg.fitness_score,
-            max_rmse_m=cfg.max_inlier_rmse_m,
-            leaf_m=self.surf_leaf_m,
-            T_map_source_est=T_q,
-            iterations=LOOP_ICP_ITERATIONS,
-        )
-        record = LoopRecord.from_verification(cand, v, self.detector.last_query_time_s)
-        record.t_query_s = float(cand.t_query_s - self.bag_start_s)
-        self.records.append(record)
-        if not v.accepted:
-            return None
-        T_m_q = relative_loop_pose(T_m, T_q, v.T_correction)
-        self.detector.mark_closed(q, m)
-        self.relative_poses[len(self.records) - 1] = T_m_q
-        log.info("loop closed: keyframe %d -> %d (%s, fitness %.3f)", q, m, cand.method, v.fitness_score)
-        return LoopConstraint(m, q, T_m_q, loop_noise_sigmas(v), cfg.robust_kernel)
+        return {
+            "source_xyz_map": source,
+            "target_xyz_map": target,
+            "T_init_correction": T_init,
+            "max_correspondence_m": LOOP_ICP_COARSE_GATE_M,
+            "fitness_threshold": cfg.fitness_score,
+            "max_rmse_m": cfg.max_inlier_rmse_m,
+            "leaf_m": self.surf_leaf_m,
+            "T_map_source_est": T_q.copy(),
+            "iterations": LOOP_ICP_ITERATIONS,
+        }
+
+    def _join(self) -> LoopConstraint | None:
+        """The pending query's answer: its records, and the constraint of the first accepted
+        candidate (made from the poses the query saw)."""
+        pending, self._pending = self._pending, None
+        done = self.worker.result() if pending.handed else None
+        if done is None:  # no helper, or it failed: the same verifications, here
+            done = verify_in_order(pending.jobs, self.verifier)
+        cfg = self.cfg
+        for cand, (T_q, T_m), v in zip(pending.candidates, pending.poses, done):
+            record = LoopRecord.from_verification(cand, v, pending.query_time_s)
+            record.t_query_s = float(cand.t_query_s - self.bag_start_s)
+            self.records.append(record)
+            if not v.accepted:
+                continue
+            q, m = cand.query, cand.match
+            T_m_q = relative_loop_pose(T_m, T_q, v.T_correction)
+            self.detector.mark_closed(q, m)
+            self.relative_poses[len(self.records) - 1] = T_m_q
+            log.info("loop closed: keyframe %d -> %d (%s, fitness %.3f)", q, m, cand.method, v.fitness_score)
+            return LoopConstraint(m, q, T_m_q, loop_noise_sigmas(v), cfg.robust_kernel)
+        return None
 
     def report(self) -> dict:
         """The loops section of report.json (wall-clock times go to timing.json)."""

@@ -31,6 +31,7 @@ from lio.loop.scan_context import (
     sector_key,
     shift_to_yaw,
 )
+from lio.loop.worker import LoopWorker, verify_in_order
 
 SENSOR_HEIGHT_M = 2.0
 SECTOR_RAD = 2.0 * np.pi / 60
@@ -368,3 +369,40 @@ def test_detector_methods_and_closed_pairs(trajectory_scans):
     ver_fields = dict(fitness_score=0.01, inlier_rmse_m=0.05, overlap=0.9, accepted=True, reason="accepted", time_s=0.1)
     record = LoopRecord.from_verification(radius[0], type("V", (), ver_fields)(), query_time_s=0.002)
     assert (record.query, record.match, record.method, record.accepted) == (49, 0, "radius", True)
+
+
+# --- the loop helper process -----------------------------------------------------------------
+
+
+def _jobs(town, loop_scene) -> list[dict]:
+    T_true = loop_scene["T_same"]
+    T_est = pose(0.6, -0.8, 5.0, z=0.0) @ T_true
+    good = transform(T_est, town.scan(T_true))
+    far = transform(pose(0.0, 0.0, 0.0), town.scan(pose(150.0, 40.0, 0.0)))  # another place
+    return [
+        {"source_xyz_map": far, "target_xyz_map": loop_scene["target"], "T_init_correction": np.eye(4)},
+        {"source_xyz_map": good, "target_xyz_map": loop_scene["target"], "T_init_correction": np.eye(4)},
+        {"source_xyz_map": good, "target_xyz_map": loop_scene["target"], "T_init_correction": np.eye(4)},
+    ]
+
+
+def test_the_helper_verifies_as_the_run_would(town, loop_scene):
+    jobs = _jobs(town, loop_scene)
+    here = verify_in_order(jobs, verify_loop)
+    assert [v.accepted for v in here] == [False, True]  # stops at the first accepted, as the run
+    with LoopWorker() as worker:
+        assert worker.submit(jobs)
+        assert not worker.submit(jobs)  # one query at a time
+        there = worker.result()
+    assert there is not None and len(there) == len(here)
+    for a, b in zip(here, there):
+        assert a.accepted == b.accepted and a.reason == b.reason
+        assert np.array_equal(a.T_correction, b.T_correction) and np.array_equal(a.information, b.information)
+
+
+def test_a_dead_helper_hands_the_query_back(town, loop_scene):
+    worker = LoopWorker()
+    worker._proc.kill()
+    worker._proc.join()
+    assert not worker.submit(_jobs(town, loop_scene)) and not worker.alive
+    assert worker.result() is None

@@ -517,3 +517,33 @@ def test_same_bag_and_config_give_identical_files(tmp_path, capsys, base_bag, dr
     differ = [name for name in first if name not in MEASURED_FILES and first[name] != second[name]]
     assert differ == []
     assert report(outs[0])["loops"], "no loop candidate was verified: the test no longer covers loop ICP"
+
+
+def test_loop_icp_beside_the_odometry_changes_nothing(tmp_path, capsys, base_bag, drive_bag):
+    """numberOfCores 2 verifies loops in a helper process (lio.loop.worker), 1 in the run; the
+    answer joins the graph at the same bag time either way, so every result file is the same."""
+    outs = {}
+    for threads in (1, 2):
+        folder = tmp_path / f"threads{threads}"
+        folder.mkdir()
+
+        def edit(cfg, threads=threads):
+            cfg.mapping.threads = threads
+            cfg.loop.time_diff_s = 1.0
+            cfg.loop.search_num = 2
+
+        cfg = write_config(folder, drive_bag, edit)
+        outs[threads] = folder / "out"
+        rc = main(["run", str(base_bag), "--config", str(cfg), "--out", str(outs[threads]), "-q", "--no-plots"])
+        assert rc == 0, capsys.readouterr().err
+
+    def files(out: Path) -> dict[str, bytes]:
+        return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+
+    one, two = files(outs[1]), files(outs[2])
+    assert one.keys() == two.keys()
+    names_the_config = {"config.yaml", "report.json"}  # the config's path and its numberOfCores
+    assert [n for n in one if n not in MEASURED_FILES | names_the_config and one[n] != two[n]] == []
+    rep1, rep2 = report(outs[1]), report(outs[2])
+    assert {k: v for k, v in rep1.items() if k != "config"} == {k: v for k, v in rep2.items() if k != "config"}
+    assert rep1["loops"], "no loop candidate was verified: the test no longer covers loop ICP"

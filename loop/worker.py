@@ -1,0 +1,130 @@
+"""Loop ICP in a helper process, beside the odometry (LIO-SAM's loop thread).
+
+A thread would not overlap: small_gicp holds the GIL while it aligns (a pure-Python loop took
+1.0 s alone and 4.1 s beside an ICP thread). The helper runs ``verify_loop`` on the inputs the
+run hands it, in order, and stops at the first accepted candidate, as the run would. The run
+applies the answer at a fixed point in bag time (``lio.loop.closure``), so when the helper is
+missing or dies the run computes the same answer itself and nothing else changes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import multiprocessing
+import signal
+
+log = logging.getLogger("lio")
+
+START_TIMEOUT_S = 60.0
+
+
+def verify_in_order(jobs: list[dict], verifier) -> list:
+    """``verifier(source, target, T_init, **options)`` for each job (a dict of ``verify_loop``'s
+    arguments) until one is accepted; the verifications made."""
+    done = []
+    for job in jobs:
+        options = dict(job)
+        source, target = options.pop("source_xyz_map"), options.pop("target_xyz_map")
+        done.append(verifier(source, target, options.pop("T_init_correction"), **options))
+        if done[-1].accepted:
+            break
+    return done
+
+
+def _serve(conn) -> None:  # pragma: no cover - runs in the helper process
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the run's to handle
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        from lio.loop.icp import verify_loop
+
+        conn.send("ready")
+        while True:
+            jobs = conn.recv()
+            if jobs is None:
+                return
+            try:
+                conn.send(("ok", verify_in_order(jobs, verify_loop)))
+            except Exception as exc:  # noqa: BLE001 - the run verifies these itself
+                conn.send(("error", f"{type(exc).__name__}: {exc}"))
+    except (EOFError, OSError, KeyboardInterrupt):
+        return
+
+
+class LoopWorker:
+    """The helper process. ``submit(jobs)`` starts verifying; ``result()`` waits for the list of
+    verifications, or returns None when the helper failed (the caller then verifies)."""
+
+    def __init__(self) -> None:
+        self._proc = None
+        self._conn = None
+        self._ready = False
+        self._busy = False
+        try:
+            ctx = multiprocessing.get_context("spawn")  # never fork a process that runs threads
+            self._conn, child = ctx.Pipe()
+            self._proc = ctx.Process(target=_serve, args=(child,), name="lio-loops", daemon=True)
+            self._proc.start()
+            child.close()
+        except (OSError, RuntimeError, ValueError) as exc:
+            log.debug("loop helper not started (%s): loops are verified in the run", exc)
+            self.close()
+
+    @property
+    def alive(self) -> bool:
+        return self._proc is not None
+
+    def submit(self, jobs: list[dict]) -> bool:
+        """True when the helper took the jobs."""
+        if self._proc is None or self._busy:
+            return False
+        try:
+            if not self._ready:
+                if not (self._conn.poll(START_TIMEOUT_S) and self._conn.recv() == "ready"):
+                    raise EOFError("the helper did not start")
+                self._ready = True
+            self._conn.send(jobs)
+            self._busy = True
+            return True
+        except (EOFError, OSError, ValueError) as exc:
+            log.debug("loop helper gone (%s): loops are verified in the run", exc)
+            self.close()
+            return False
+
+    def result(self) -> list | None:
+        if self._proc is None or not self._busy:
+            return None
+        try:
+            while not self._conn.poll(0.1):
+                if not self._proc.is_alive():
+                    raise EOFError("the helper exited")
+            status, value = self._conn.recv()
+            self._busy = False
+        except (EOFError, OSError) as exc:
+            log.debug("loop helper gone (%s): verifying in the run", exc)
+            self.close()
+            return None
+        if status != "ok":
+            log.debug("loop helper failed (%s): verifying in the run", value)
+            return None
+        return value
+
+    def close(self) -> None:
+        if self._conn is not None:
+            with contextlib.suppress(OSError, ValueError):
+                self._conn.send(None)
+            self._conn.close()
+            self._conn = None
+        if self._proc is not None:
+            self._proc.join(timeout=0.5)
+            if self._proc.is_alive():
+                self._proc.terminate()
+                self._proc.join(timeout=2.0)
+            self._proc = None
+        self._busy = False
+
+    def __enter__(self) -> LoopWorker:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
