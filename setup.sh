@@ -26,4 +26,6 @@ fi
 echo "setup: installing the project${extras:+ with $extras} (first time takes a few minutes)"
 .venv/bin/python -m pip install -q -e ".${extras}"
 .venv/bin/python -c "import open3d, gtsam, rosbags" >/dev/null
+echo "setup: compiling the numba kernels once, on two short simulated bags (about a minute)"
+.venv/bin/python -m lio.warmup || echo "setup: warm-up failed; the first run compiles its kernels instead"
 echo "setup: done. Run: .venv/bin/lio --help"
