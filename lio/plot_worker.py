@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import multiprocessing
 import os
 import signal
 import traceback
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+
+from lio import helper_process
 
 log = logging.getLogger("lio")
 
@@ -89,11 +90,7 @@ class PlotWorker:
         if not start:
             return
         try:
-            ctx = multiprocessing.get_context("spawn")  # never fork a process that runs threads
-            self._conn, child = ctx.Pipe()
-            self._proc = ctx.Process(target=_serve, args=(child,), name="lio-plots", daemon=True)
-            self._proc.start()
-            child.close()
+            self._proc, self._conn = helper_process.start("lio.plot_worker")
         except (OSError, RuntimeError, ValueError) as exc:
             log.debug("plot helper not started (%s): plots are drawn in the run", exc)
             self.close()
@@ -122,7 +119,7 @@ class PlotWorker:
                         name, error = self._conn.recv()
                         done[name] = error
                         pending = [j for j in pending if j.name != name]
-                    elif not self._proc.is_alive():
+                    elif self._proc.poll() is not None:
                         raise EOFError("the helper exited")
             except (EOFError, OSError) as exc:
                 log.debug("plot helper gone (%s): drawing the rest in the run", exc)
@@ -158,10 +155,7 @@ class PlotWorker:
             self._conn.close()
             self._conn = None
         if self._proc is not None:
-            self._proc.join(timeout=(2.0 if self._sent else 0.2) if wait else 0.0)
-            if self._proc.is_alive():
-                self._proc.terminate()
-                self._proc.join(timeout=2.0)
+            helper_process.stop(self._proc, (2.0 if self._sent else 0.2) if wait else 0.0)
             self._proc = None
 
     def __enter__(self) -> PlotWorker:
@@ -169,3 +163,7 @@ class PlotWorker:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+if __name__ == "__main__":  # pragma: no cover - the helper, started by PlotWorker
+    _serve(helper_process.connection_from_argv())

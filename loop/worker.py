@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import multiprocessing
 import signal
+
+from lio import helper_process
 
 log = logging.getLogger("lio")
 
@@ -61,11 +62,7 @@ class LoopWorker:
         self._ready = False
         self._busy = False
         try:
-            ctx = multiprocessing.get_context("spawn")  # never fork a process that runs threads
-            self._conn, child = ctx.Pipe()
-            self._proc = ctx.Process(target=_serve, args=(child,), name="lio-loops", daemon=True)
-            self._proc.start()
-            child.close()
+            self._proc, self._conn = helper_process.start("lio.loop.worker")
         except (OSError, RuntimeError, ValueError) as exc:
             log.debug("loop helper not started (%s): loops are verified in the run", exc)
             self.close()
@@ -96,7 +93,7 @@ class LoopWorker:
             return None
         try:
             while not self._conn.poll(0.1):
-                if not self._proc.is_alive():
+                if self._proc.poll() is not None:
                     raise EOFError("the helper exited")
             status, value = self._conn.recv()
             self._busy = False
@@ -116,10 +113,7 @@ class LoopWorker:
             self._conn.close()
             self._conn = None
         if self._proc is not None:
-            self._proc.join(timeout=0.5)
-            if self._proc.is_alive():
-                self._proc.terminate()
-                self._proc.join(timeout=2.0)
+            helper_process.stop(self._proc, 0.5)
             self._proc = None
         self._busy = False
 
@@ -128,3 +122,7 @@ class LoopWorker:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+if __name__ == "__main__":  # pragma: no cover - the helper, started by LoopWorker
+    _serve(helper_process.connection_from_argv())

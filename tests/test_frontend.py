@@ -65,7 +65,7 @@ def test_without_a_helper_every_figure_is_drawn_in_the_run(tmp_path):
 def test_a_helper_that_dies_leaves_the_figures_to_the_run(tmp_path):
     worker = PlotWorker()
     worker._proc.kill()  # the helper is gone before it was handed anything
-    worker._proc.join()
+    worker._proc.wait()
     worker.submit(_jobs(tmp_path, "dead"))
     done = worker.collect()
     assert done["map.png"] is None and (tmp_path / "dead" / "map.png").is_file()
@@ -76,3 +76,25 @@ def test_skip_stops_drawing(tmp_path):
     worker.submit(_jobs(tmp_path, "skip"))
     assert worker.collect(skip=lambda: True) == {}
     assert not (tmp_path / "skip" / "map.png").exists()
+
+
+def test_a_script_without_a_main_guard_runs_once(tmp_path, drive_bag):
+    """The helpers start as ``python -m lio...``: a user's script that calls the API at module
+    level is not run again inside them (multiprocessing's spawn would do that)."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "out"
+    script = tmp_path / "map_my_bag.py"
+    script.write_text(
+        "from lio.config import load_config\n"
+        "from lio.pipeline import Pipeline\n"
+        "print('script ran', flush=True)\n"
+        f"cfg, _ = load_config({str(drive_bag.config_yaml)!r})\n"
+        "cfg.loop.enable = True\n"
+        f"Pipeline(cfg).run({str(drive_bag.bag_path)!r}, {str(out)!r}, duration_s=4.0)\n"
+    )
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.count("script ran") == 1
+    assert (out / "map.png").is_file() and (out / "trajectory.png").is_file()

@@ -403,6 +403,6 @@ def test_the_helper_verifies_as_the_run_would(town, loop_scene):
 def test_a_dead_helper_hands_the_query_back(town, loop_scene):
     worker = LoopWorker()
     worker._proc.kill()
-    worker._proc.join()
+    worker._proc.wait()
     assert not worker.submit(_jobs(town, loop_scene)) and not worker.alive
     assert worker.result() is None
