@@ -11,10 +11,14 @@ user's Ctrl-C reaches the run alone. It exits when the run closes the connection
 from __future__ import annotations
 
 import contextlib
+import signal
 import socket
 import subprocess
 import sys
 from multiprocessing.connection import Connection
+
+START_TIMEOUT_S = 60.0  # a helper loads matplotlib or small_gicp; a machine that slow works in the run
+READY = "ready"
 
 
 def start(module: str) -> tuple[subprocess.Popen, Connection]:
@@ -40,6 +44,30 @@ def start(module: str) -> tuple[subprocess.Popen, Connection]:
 def connection_from_argv() -> Connection:
     """In the helper: its end of the connection (the file descriptor in argv[1])."""
     return Connection(int(sys.argv[1]))
+
+
+def serving(conn: Connection) -> None:
+    """In the helper, once its imports are done: Ctrl-C is the run's to handle; tell the run."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    conn.send(READY)
+
+
+def ready(conn: Connection, timeout_s: float = START_TIMEOUT_S) -> bool:
+    """In the run: the helper said READY within ``timeout_s``."""
+    try:
+        return bool(conn.poll(timeout_s)) and conn.recv() == READY
+    except (EOFError, OSError):
+        return False
+
+
+def close(proc: subprocess.Popen | None, conn: Connection | None, wait_s: float) -> None:
+    """Tell the helper to leave (None on the connection), close it, and stop the process."""
+    if conn is not None:
+        with contextlib.suppress(OSError, ValueError):
+            conn.send(None)
+        conn.close()
+    stop(proc, wait_s)
 
 
 def stop(proc: subprocess.Popen | None, wait_s: float) -> None:

@@ -12,7 +12,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import signal
 import traceback
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -20,8 +19,6 @@ from dataclasses import dataclass, field
 from lio import helper_process
 
 log = logging.getLogger("lio")
-
-START_TIMEOUT_S = 60.0  # the helper loads matplotlib; a machine that slow draws in the run instead
 
 
 @dataclass
@@ -52,12 +49,10 @@ def draw_here(job: PlotJob) -> str | None:
 
 def _serve(conn) -> None:  # pragma: no cover - runs in the helper process
     # Ctrl-C reaches the whole process group: the run decides what happens, the helper waits.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:
         from lio import plots  # noqa: F401 - loading matplotlib is the point of starting early
 
-        conn.send("ready")
+        helper_process.serving(conn)
         while True:
             jobs = conn.recv()  # one message with every job, so the run never waits on the pipe
             if jobs is None:
@@ -138,25 +133,16 @@ class PlotWorker:
     def _ready(self) -> bool:
         if self._checked:
             return True
-        try:
-            if self._conn.poll(START_TIMEOUT_S) and self._conn.recv() == "ready":
-                self._checked = True
-                return True
-        except (EOFError, OSError):
-            pass
+        if helper_process.ready(self._conn):
+            self._checked = True
+            return True
         self.close()
         return False
 
     def close(self, wait: bool = True) -> None:
         """Stop the helper; ``wait`` False stops it at once, in the middle of a figure."""
-        if self._conn is not None:
-            with contextlib.suppress(OSError, ValueError):
-                self._conn.send(None)
-            self._conn.close()
-            self._conn = None
-        if self._proc is not None:
-            helper_process.stop(self._proc, (2.0 if self._sent else 0.2) if wait else 0.0)
-            self._proc = None
+        helper_process.close(self._proc, self._conn, (2.0 if self._sent else 0.2) if wait else 0.0)
+        self._proc = self._conn = None
 
     def __enter__(self) -> PlotWorker:
         return self

@@ -9,15 +9,11 @@ missing or dies the run computes the same answer itself and nothing else changes
 
 from __future__ import annotations
 
-import contextlib
 import logging
-import signal
 
 from lio import helper_process
 
 log = logging.getLogger("lio")
-
-START_TIMEOUT_S = 60.0
 
 
 def verify_in_order(jobs: list[dict], verifier) -> list:
@@ -34,12 +30,10 @@ def verify_in_order(jobs: list[dict], verifier) -> list:
 
 
 def _serve(conn) -> None:  # pragma: no cover - runs in the helper process
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the run's to handle
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:
         from lio.loop.icp import verify_loop
 
-        conn.send("ready")
+        helper_process.serving(conn)
         while True:
             jobs = conn.recv()
             if jobs is None:
@@ -77,7 +71,7 @@ class LoopWorker:
             return False
         try:
             if not self._ready:
-                if not (self._conn.poll(START_TIMEOUT_S) and self._conn.recv() == "ready"):
+                if not helper_process.ready(self._conn):
                     raise EOFError("the helper did not start")
                 self._ready = True
             self._conn.send(jobs)
@@ -107,14 +101,8 @@ class LoopWorker:
         return value
 
     def close(self) -> None:
-        if self._conn is not None:
-            with contextlib.suppress(OSError, ValueError):
-                self._conn.send(None)
-            self._conn.close()
-            self._conn = None
-        if self._proc is not None:
-            helper_process.stop(self._proc, 0.5)
-            self._proc = None
+        helper_process.close(self._proc, self._conn, 0.5)
+        self._proc = self._conn = None
         self._busy = False
 
     def __enter__(self) -> LoopWorker:
