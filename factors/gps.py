@@ -313,34 +313,58 @@ class EnuMapAlignment:
             return
         m, e, var = np.asarray(self._map), np.asarray(self._enu), np.asarray(self._var)
         free_yaw = self._seed_yaw is None or self.spread_m >= self.min_distance_m
-        robust = np.ones(len(m))
-        for _ in range(iterations):
-            w = robust / var[:, 0]
-            mc = (w[:, None] * m[:, :2]).sum(0) / w.sum()
-            ec = (w[:, None] * e[:, :2]).sum(0) / w.sum()
-            if free_yaw:
-                dm, de = m[:, :2] - mc, e[:, :2] - ec
-                # argmin_yaw Σ w |dm − R(yaw) de|²: the angle of Σ w (de · dm, de × dm).
-                cos_sum = np.sum(w * (de[:, 0] * dm[:, 0] + de[:, 1] * dm[:, 1]))
-                sin_sum = np.sum(w * (de[:, 0] * dm[:, 1] - de[:, 1] * dm[:, 0]))
-                yaw = float(np.arctan2(sin_sum, cos_sum))
-            else:
-                yaw = self._seed_yaw
-            R2 = rot_z(yaw)[:2, :2]
-            t_xy = mc - R2 @ ec
-            wz = robust / var[:, 1]
-            t_z = float(np.sum(wz * (m[:, 2] - e[:, 2])) / wz.sum())
-            residual = m - (e @ rot_z(yaw).T + np.array([*t_xy, t_z]))
-            r = np.linalg.norm(residual, axis=1)
-            # Huber weights with a scale from the median residual: drift inflates every
-            # residual alike and keeps its weight; a few pairs far beyond the rest lose theirs.
-            k = max(1.0, 3.0 * 1.4826 * float(np.median(r)))
-            robust = np.minimum(1.0, k / np.maximum(r, 1e-12))
-        self.yaw_rad, self.translation_m = yaw, np.array([*t_xy, t_z])
-        self.residual_rms_m = float(np.sqrt(np.mean(r**2)))
+        fit = fit_yaw_translation(m, e, var, None if free_yaw else self._seed_yaw, iterations)
+        self.yaw_rad, self.translation_m = fit.yaw_rad, fit.translation_m
+        self.residual_rms_m = fit.residual_rms_m
         self.ready = True
         self._last_fit_n = len(m)
         self.fits += 1
+
+
+@dataclass
+class YawTranslationFit:
+    """p_map = Rz(yaw) p_enu + t, fitted by ``fit_yaw_translation``."""
+
+    yaw_rad: float
+    translation_m: np.ndarray  # (3,)
+    residual_m: np.ndarray  # (N,3) p_map - (Rz p_enu + t)
+    weight: np.ndarray  # (N,) final robust weights, 0..1
+    residual_rms_m: float
+
+
+def fit_yaw_translation(
+    p_map: np.ndarray, p_enu: np.ndarray, var: np.ndarray, fixed_yaw_rad: float | None = None, iterations: int = 5
+) -> YawTranslationFit:
+    """Robust weighted fit of map <- ENU as a yaw and a translation (both frames gravity-aligned).
+
+    ``var`` (N,2) holds each pair's horizontal and vertical variance. Closed form per iteration:
+    a weighted 2D Kabsch for the yaw (unless ``fixed_yaw_rad``), the weighted mean z offset,
+    then Huber weights with a scale from the median residual, so drift, which inflates every
+    residual alike, keeps its weight and a few pairs far beyond the rest lose theirs.
+    """
+    m, e, var = np.asarray(p_map, float), np.asarray(p_enu, float), np.asarray(var, float)
+    robust = np.ones(len(m))
+    for _ in range(iterations):
+        w = robust / var[:, 0]
+        mc = (w[:, None] * m[:, :2]).sum(0) / w.sum()
+        ec = (w[:, None] * e[:, :2]).sum(0) / w.sum()
+        if fixed_yaw_rad is None:
+            dm, de = m[:, :2] - mc, e[:, :2] - ec
+            # argmin_yaw Σ w |dm − R(yaw) de|²: the angle of Σ w (de · dm, de × dm).
+            cos_sum = np.sum(w * (de[:, 0] * dm[:, 0] + de[:, 1] * dm[:, 1]))
+            sin_sum = np.sum(w * (de[:, 0] * dm[:, 1] - de[:, 1] * dm[:, 0]))
+            yaw = float(np.arctan2(sin_sum, cos_sum))
+        else:
+            yaw = float(fixed_yaw_rad)
+        R2 = rot_z(yaw)[:2, :2]
+        t_xy = mc - R2 @ ec
+        wz = robust / var[:, 1]
+        t_z = float(np.sum(wz * (m[:, 2] - e[:, 2])) / wz.sum())
+        residual = m - (e @ rot_z(yaw).T + np.array([*t_xy, t_z]))
+        r = np.linalg.norm(residual, axis=1)
+        k = max(1.0, 3.0 * 1.4826 * float(np.median(r)))
+        robust = np.minimum(1.0, k / np.maximum(r, 1e-12))
+    return YawTranslationFit(yaw, np.array([*t_xy, t_z]), residual, robust, float(np.sqrt(np.mean(r**2))))
 
 
 def _pose_cov_xy(pose_cov: np.ndarray | None) -> np.ndarray | None:
@@ -371,15 +395,20 @@ class GpsFactorizer:
         origin_lla: tuple[float, float, float] | None = None,
         outlier_filter: GpsOutlierFilter | None = None,
         alignment: EnuMapAlignment | None = None,
+        lever_arm_m=(0.0, 0.0, 0.0),
     ):
         self.cfg = gps_cfg
         self.converter = EnuConverter(origin_lla)
         self.outlier_filter = outlier_filter or GpsOutlierFilter(gate_chi2=gps_cfg.outlier_gate_chi2)
         self.alignment = alignment or EnuMapAlignment(min_distance_m=gps_cfg.alignment_min_distance_m)
+        # The antenna in the keyframe's (LiDAR's) frame: the factors constrain the antenna, not
+        # the LiDAR, when it is not at the LiDAR.
+        self.lever_arm_m = np.asarray(lever_arm_m, dtype=float).reshape(3).copy()
         self.counts: Counter[str] = Counter()
         self._buffer: list[GpsMeasurement] = []  # sorted by stamp
         self._accepted: list[GpsMeasurement] = []
         self._outliers: list[GpsMeasurement] = []
+        self.rejected: list[tuple[float, str, np.ndarray | None]] = []  # (stamp_s, reason, ENU or None)
         self._first_kf_map: np.ndarray | None = None
         self._last_factor_map: np.ndarray | None = None
 
@@ -390,6 +419,7 @@ class GpsFactorizer:
         reason = validate_fix(msg)
         if reason is not None:
             self.counts[f"skipped_{reason}"] += 1
+            self.rejected.append((float(msg.stamp_s), reason, None))
             return False
         cov_enu, unknown = covariance_or_default(_covariance(msg))
         if isinstance(msg, GpsFix):
@@ -402,37 +432,84 @@ class GpsFactorizer:
         if not self.outlier_filter.accept(m.stamp_s, position_enu, cov_enu):
             self.counts["outliers"] += 1
             self._outliers.append(m)
+            self.rejected.append((m.stamp_s, "outlier", position_enu))
             return False
         self.counts["accepted"] += 1
         self._accepted.append(m)
         bisect.insort(self._buffer, m, key=lambda g: g.stamp_s)
         return True
 
+    def _usable(self, g: GpsMeasurement) -> bool:
+        return max(g.cov_enu[0, 0], g.cov_enu[1, 1]) <= self.cfg.cov_threshold
+
     def _window(self, stamp_s: float) -> list[GpsMeasurement]:
-        """Messages within ±max_time_diff_s of the stamp, nearest first; older ones are dropped."""
+        """Messages within ±max_time_diff_s of the stamp, nearest first. Messages too old to
+        bracket a later keyframe are dropped."""
         dt = self.cfg.max_time_diff_s
-        start = bisect.bisect_left(self._buffer, stamp_s - dt, key=lambda g: g.stamp_s)
+        keep_s = max(dt, self.cfg.max_interpolation_gap_s)
+        start = bisect.bisect_left(self._buffer, stamp_s - keep_s, key=lambda g: g.stamp_s)
         del self._buffer[:start]
+        lo = bisect.bisect_left(self._buffer, stamp_s - dt, key=lambda g: g.stamp_s)
         stop = bisect.bisect_right(self._buffer, stamp_s + dt, key=lambda g: g.stamp_s)
-        return sorted(self._buffer[:stop], key=lambda g: abs(g.stamp_s - stamp_s))
+        return sorted(self._buffer[lo:stop], key=lambda g: abs(g.stamp_s - stamp_s))
+
+    def _interpolated(self, stamp_s: float) -> GpsMeasurement | None:
+        """The antenna position at ``stamp_s``, linear between the usable fixes just before and
+        just after it when they are at most max_interpolation_gap_s apart (a keyframe between
+        two 5 Hz fixes is up to 0.1 s from the nearest: 1 m at 10 m/s). Its covariance is the
+        larger of the two."""
+        i = bisect.bisect_right(self._buffer, stamp_s, key=lambda g: g.stamp_s)
+        if i == 0 or i == len(self._buffer):
+            return None
+        before, after = self._buffer[i - 1], self._buffer[i]
+        if before.stamp_s == stamp_s:
+            return before if self._usable(before) else None
+        gap = after.stamp_s - before.stamp_s
+        if gap > self.cfg.max_interpolation_gap_s or not (self._usable(before) and self._usable(after)):
+            return None
+        w = (stamp_s - before.stamp_s) / gap
+        position = (1.0 - w) * before.position_enu + w * after.position_enu
+        cov = before.cov_enu if np.trace(before.cov_enu) >= np.trace(after.cov_enu) else after.cov_enu
+        return GpsMeasurement(stamp_s, position, cov)
+
+    def antenna_map(self, position_map: np.ndarray, R_map_lidar: np.ndarray | None) -> np.ndarray:
+        """The antenna's map position for a LiDAR at ``position_map`` with attitude ``R_map_lidar``."""
+        if R_map_lidar is None or not self.lever_arm_m.any():
+            return np.asarray(position_map, dtype=float).reshape(3).copy()
+        return np.asarray(position_map, dtype=float).reshape(3) + np.asarray(R_map_lidar) @ self.lever_arm_m
 
     # --- keyframes ------------------------------------------------------------------
     def factor_for_keyframe(
-        self, i: int, stamp_s: float, position_map: np.ndarray, pose_cov: np.ndarray | None
-    ) -> gtsam.GPSFactor | None:
-        """A GPSFactor on X(i), or None with the reason counted.
+        self,
+        i: int,
+        stamp_s: float,
+        position_map: np.ndarray,
+        pose_cov: np.ndarray | None,
+        R_map_lidar: np.ndarray | None = None,
+    ) -> gtsam.NonlinearFactor | None:
+        """A GPS factor on X(i), or None with the reason counted.
 
-        ``position_map`` is keyframe i's current position estimate (map frame, m);
+        ``position_map`` is keyframe i's current position estimate (map frame, m) and
+        ``R_map_lidar`` its attitude (needed for an antenna lever arm; None: no lever arm);
         ``pose_cov`` its marginal covariance: x/y variances (2,), a (3,3) position block or the
         (6,6) Pose3 marginal; None when the graph has none (the gate then passes).
+
+        The GPS position is interpolated to the keyframe's time between the fixes either side
+        (``_interpolated``); without such a pair, the nearest usable fix within
+        ±max_time_diff_s is taken, as LIO-SAM does.
         """
         position_map = np.asarray(position_map, dtype=float).reshape(3)
+        antenna = self.antenna_map(position_map, R_map_lidar)
         self.counts["keyframes"] += 1
         if self._first_kf_map is None:
             self._first_kf_map = position_map.copy()
         window = self._window(stamp_s)
-        if window and not self.alignment.stable:
-            self.alignment.add_pair(position_map, window[0].position_enu, window[0].cov_enu)
+        interpolated = self._interpolated(stamp_s)
+        if interpolated is not None:
+            self.counts["interpolated"] += 1
+        paired = interpolated if interpolated is not None else (window[0] if window else None)
+        if paired is not None and not self.alignment.stable:
+            self.alignment.add_pair(antenna, paired.position_enu, paired.cov_enu)
             self.counts["alignment_pairs"] += 1
 
         # LIO-SAM's gates, in its order.
@@ -441,9 +518,9 @@ class GpsFactorizer:
         cov_xy = _pose_cov_xy(pose_cov)
         if cov_xy is not None and np.all(cov_xy < self.cfg.pose_cov_threshold):
             return self._skip("gate_pose_cov_small")
-        if not window:
+        if not window and interpolated is None:
             return self._skip("gate_no_gps_in_window")
-        usable = [g for g in window if max(g.cov_enu[0, 0], g.cov_enu[1, 1]) <= self.cfg.cov_threshold]
+        usable = [interpolated] if interpolated is not None else [g for g in window if self._usable(g)]
         if not usable:
             return self._skip("gate_gps_cov_too_large")
         if not self.alignment.ready:
@@ -454,7 +531,7 @@ class GpsFactorizer:
         var_map = np.diag(R @ gps.cov_enu @ R.T).copy()
         if not self.cfg.use_elevation:
             # GPS altitude is poor; LIO-SAM keeps the keyframe's own z with a loose noise.
-            point_map[2] = position_map[2]
+            point_map[2] = antenna[2]
             var_map[2] = 0.01
         if (
             self._last_factor_map is not None
@@ -464,6 +541,8 @@ class GpsFactorizer:
         self._last_factor_map = point_map.copy()
         self.counts["factors_added"] += 1
         noise = gtsam.noiseModel.Diagonal.Variances(np.maximum(var_map, GPS_NOISE_FLOOR_M2))
+        if R_map_lidar is not None and self.lever_arm_m.any():
+            return gtsam.GPSFactorArm(X(i), point_map, self.lever_arm_m, noise)
         return gtsam.GPSFactor(X(i), point_map, noise)
 
     def _skip(self, reason: str) -> None:
@@ -475,6 +554,11 @@ class GpsFactorizer:
     def fixes_enu(self) -> np.ndarray:
         """(N,3) accepted GPS positions, ENU metres."""
         return np.array([m.position_enu for m in self._accepted]).reshape(-1, 3)
+
+    @property
+    def accepted(self) -> list[GpsMeasurement]:
+        """Every fix the filters accepted, in bag order (ENU about ``converter.origin_lla``)."""
+        return list(self._accepted)
 
     @property
     def fix_times_s(self) -> np.ndarray:

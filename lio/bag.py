@@ -256,6 +256,12 @@ class BagReader:
         return "gps" in self._kind.values()
 
     @property
+    def gps_type(self) -> str | None:
+        """The GPS topic's message type (NavSatFix or Odometry), None without GPS."""
+        topics = [t for t, k in self._kind.items() if k == "gps"]
+        return self.topics[topics[0]][0] if topics else None
+
+    @property
     def start_s(self) -> float:
         return self._source.start_ns * 1e-9
 

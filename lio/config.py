@@ -211,13 +211,34 @@ class Gps(_Section):
     pose_cov_threshold: float = Field(25.0, ge=0.0, description="LIO-SAM poseCovThreshold, m^2")
     min_spacing_m: float = Field(5.0, ge=0.0, description="distance between GPS factors")
     max_time_diff_s: float = Field(0.2, gt=0.0, description="nearest-in-time match window")
+    max_interpolation_gap_s: float = Field(
+        1.0, ge=0.0, description="fixes at most this far apart are interpolated to the keyframe's time"
+    )
     alignment_min_distance_m: float = Field(20.0, gt=0.0, description="travel before ENU-to-map alignment")
     outlier_gate_chi2: float = Field(16.27, gt=0.0, description="innovation gate (chi-square, 3 dof, 99.9 %)")
+    antenna_offset_m: list[float] = Field(
+        default_factory=lambda: [0.0, 0.0, 0.0],
+        description="GPS antenna position in the base (IMU) frame, m: origin at the IMU, axes the LiDAR's",
+    )
+
+    @field_validator("antenna_offset_m")
+    @classmethod
+    def _three_finite(cls, v: list[float]) -> list[float]:
+        if len(v) != 3 or not all(math.isfinite(float(x)) for x in v):
+            raise ValueError(f"antenna_offset_m must be 3 finite numbers (x, y, z in metres), got {v}")
+        return [float(x) for x in v]
 
 
 class Output(_Section):
     map_resolution_m: float = Field(0.0, ge=0.0, description="voxel size for the map PCDs; 0 keeps every point")
     save_scans: bool = Field(False, description="write each keyframe's deskewed scan in the map frame to Scans/")
+    frame: Literal["map", "enu", "utm"] = Field(
+        "map", description="frame of the written maps and poses: map (the first scan's, as LIO-SAM), enu or utm (GPS)"
+    )
+    utm_epsg: int | None = Field(
+        None, description="EPSG code of the projected CRS for frame utm; default: the UTM zone of the first fix"
+    )
+    las: Literal["las", "laz", "none"] = Field("las", description="GlobalMap as LAS 1.4 (or LAZ) in frames enu and utm")
 
 
 class Config(_Section):

@@ -39,7 +39,11 @@ KITTI_FILE = "poses_kitti.txt"
 G2O_FILE = "pose_graph.g2o"
 LOOPS_SUMMARY_FILE = "loops_summary.json"
 SCANS_DIR = "Scans"
-PLOT_FILES = ("trajectory.png", "map.png", "elevation.png", "timing.png", "loops.png")
+GEOREF_FILE = "georef.json"
+GEOJSON_FILE = "trajectory.geojson"
+LAS_FILE = "GlobalMap.las"
+LAZ_FILE = "GlobalMap.laz"
+PLOT_FILES = ("trajectory.png", "map.png", "elevation.png", "timing.png", "loops.png", "gps.png")
 
 # Every name a run may write into --out; lio.outputs refuses a folder holding any of them
 # without --overwrite, and with it replaces exactly these.
@@ -60,6 +64,10 @@ RESULT_FILES: tuple[str, ...] = (
     G2O_FILE,
     LOOPS_SUMMARY_FILE,
     SCANS_DIR,
+    GEOREF_FILE,
+    GEOJSON_FILE,
+    LAS_FILE,
+    LAZ_FILE,
     *PLOT_FILES,
 )
 
@@ -109,18 +117,31 @@ def _save_pcd(
 # ---------------------------------------------------------------------------------------------
 # PCD
 # ---------------------------------------------------------------------------------------------
-def write_pcd_xyzi(path: str | os.PathLike, xyz: np.ndarray, intensity: np.ndarray) -> Path:
-    """Binary PCD with fields x y z intensity, all float32 (PCL's PointXYZI)."""
-    xyz = np.asarray(xyz, dtype=np.float32).reshape(-1, 3)
+def write_pcd_xyzi(
+    path: str | os.PathLike, xyz: np.ndarray, intensity: np.ndarray, xyz_type: type = np.float32
+) -> Path:
+    """Binary PCD with fields x y z intensity, all float32 (PCL's PointXYZI); ``xyz_type``
+    np.float64 keeps UTM coordinates (about 10^6 m) to the millimetre."""
+    xyz = np.asarray(xyz, dtype=xyz_type).reshape(-1, 3)
     intensity = np.asarray(intensity, dtype=np.float32).reshape(-1)
     if intensity.shape[0] != xyz.shape[0]:
         raise ValueError(f"{len(intensity)} intensities for {len(xyz)} points")
     f4 = np.float32
-    return _save_pcd(path, [xyz[:, 0], xyz[:, 1], xyz[:, 2], intensity], ("x", "y", "z", "intensity"), (f4, f4, f4, f4))
+    return _save_pcd(
+        path,
+        [xyz[:, 0], xyz[:, 1], xyz[:, 2], intensity],
+        ("x", "y", "z", "intensity"),
+        (xyz_type, xyz_type, xyz_type, f4),
+    )
 
 
 def write_transformations_pcd(
-    path: str | os.PathLike, xyz: np.ndarray, index: np.ndarray, rpy: np.ndarray, time_s: np.ndarray
+    path: str | os.PathLike,
+    xyz: np.ndarray,
+    index: np.ndarray,
+    rpy: np.ndarray,
+    time_s: np.ndarray,
+    xyz_type: type = np.float32,
 ) -> Path:
     """LIO-SAM's PointXYZIRPYT: x y z intensity(=keyframe index) roll pitch yaw float32, time float64.
 
@@ -134,14 +155,14 @@ def write_transformations_pcd(
         path,
         [xyz[:, 0], xyz[:, 1], xyz[:, 2], index, rpy[:, 0], rpy[:, 1], rpy[:, 2], time_s],
         ("x", "y", "z", "intensity", "roll", "pitch", "yaw", "time"),
-        (f4, f4, f4, f4, f4, f4, f4, f8),
+        (xyz_type, xyz_type, xyz_type, f4, f4, f4, f4, f8),
     )
 
 
-def write_trajectory_pcd(path: str | os.PathLike, positions: np.ndarray) -> Path:
+def write_trajectory_pcd(path: str | os.PathLike, positions: np.ndarray, xyz_type: type = np.float32) -> Path:
     """One point per keyframe position, intensity = keyframe index (LIO-SAM's trajectory.pcd)."""
     positions = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
-    return write_pcd_xyzi(path, positions, np.arange(len(positions), dtype=np.float32))
+    return write_pcd_xyzi(path, positions, np.arange(len(positions), dtype=np.float32), xyz_type)
 
 
 def write_map_files(
@@ -150,33 +171,71 @@ def write_map_files(
     stamps_s: np.ndarray,
     corner_map: tuple[np.ndarray, np.ndarray],
     surf_map: tuple[np.ndarray, np.ndarray],
+    xyz_type: type = np.float32,
 ) -> dict[str, Path]:
-    """LIO-SAM's save_map: the corner and surface maps (map frame, as the run built them:
-    ``RunResult.corner_map``/``surf_map``), their union as GlobalMap, and the keyframe poses
-    (``keyframe_poses`` (N,4,4) T_map_lidar, ``stamps_s`` their ROS times). Returns {name: path}.
+    """LIO-SAM's save_map: the corner and surface maps (as the run built them:
+    ``RunResult.corner_map``/``surf_map``, or moved into the output frame), their union as
+    GlobalMap, and the keyframe poses (``keyframe_poses`` (N,4,4) in the same frame,
+    ``stamps_s`` their ROS times). Returns {name: path}.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     poses = np.asarray(keyframe_poses, dtype=np.float64).reshape(-1, 4, 4)
     (corner_xyz, corner_i), (surf_xyz, surf_i) = corner_map, surf_map
     paths = {
-        CORNER_MAP_FILE: write_pcd_xyzi(out_dir / CORNER_MAP_FILE, corner_xyz, corner_i),
-        SURF_MAP_FILE: write_pcd_xyzi(out_dir / SURF_MAP_FILE, surf_xyz, surf_i),
+        CORNER_MAP_FILE: write_pcd_xyzi(out_dir / CORNER_MAP_FILE, corner_xyz, corner_i, xyz_type),
+        SURF_MAP_FILE: write_pcd_xyzi(out_dir / SURF_MAP_FILE, surf_xyz, surf_i, xyz_type),
         GLOBAL_MAP_FILE: write_pcd_xyzi(
             out_dir / GLOBAL_MAP_FILE,
             np.concatenate([np.asarray(corner_xyz).reshape(-1, 3), np.asarray(surf_xyz).reshape(-1, 3)]),
             np.concatenate([np.ravel(corner_i), np.ravel(surf_i)]),
+            xyz_type,
         ),
-        TRAJECTORY_PCD_FILE: write_trajectory_pcd(out_dir / TRAJECTORY_PCD_FILE, poses[:, :3, 3]),
+        TRAJECTORY_PCD_FILE: write_trajectory_pcd(out_dir / TRAJECTORY_PCD_FILE, poses[:, :3, 3], xyz_type),
         TRANSFORMATIONS_PCD_FILE: write_transformations_pcd(
             out_dir / TRANSFORMATIONS_PCD_FILE,
             poses[:, :3, 3],
             np.arange(len(poses), dtype=np.float32),
             geometry.rpy_from_rotations(poses[:, :3, :3]),
             np.asarray(stamps_s, dtype=np.float64),
+            xyz_type,
         ),
     }
     return paths
+
+
+def write_las(
+    path: str | os.PathLike, xyz: np.ndarray, intensity: np.ndarray, crs, *, compress: bool, scale_m: float = 0.001
+) -> Path:
+    """LAS 1.4 (point format 6; LAZ when ``compress``) with x/y/z stored as integers of
+    ``scale_m`` about an offset (the whole metre below the smallest coordinate), and ``crs``
+    (a pyproj CRS) as WKT in the header. Intensity is rounded and clipped to LAS's 0..65535."""
+    import laspy  # loaded only when a georeferenced map is written
+
+    path = Path(path)
+    xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.scales = np.full(3, scale_m)
+    header.offsets = np.floor(xyz.min(axis=0)) if len(xyz) else np.zeros(3)
+    header.add_crs(crs)
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    las.intensity = np.clip(np.rint(np.asarray(intensity, dtype=np.float64).reshape(-1)), 0, 65535).astype(np.uint16)
+    tmp = _temp_path(path)
+    try:
+        with open(tmp, "wb") as f:
+            las.write(f, do_compress=compress)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def write_json(path: str | os.PathLike, content: dict) -> Path:
+    """Any JSON result (georef.json, trajectory.geojson), atomically."""
+    path = Path(path)
+    _write_text_atomic(path, json.dumps(_json_safe(content), indent=1, allow_nan=False) + "\n")
+    return path
 
 
 def write_scans(
@@ -184,15 +243,20 @@ def write_scans(
     keyframe_poses: np.ndarray,
     scan_clouds: Sequence[np.ndarray],
     intensities: Sequence[np.ndarray],
+    *,
+    transform=None,
+    xyz_type: type = np.float32,
 ) -> list[Path]:
-    """SC-LIO-SAM's Scans/: each keyframe's deskewed scan in the map frame, 000000.pcd, ..."""
+    """SC-LIO-SAM's Scans/: each keyframe's deskewed scan in the map frame (``keyframe_poses``
+    T_map_lidar), then through ``transform`` (map-frame points -> output frame) when given."""
     scans_dir = Path(scans_dir)
     scans_dir.mkdir(parents=True, exist_ok=True)
     poses = np.asarray(keyframe_poses, dtype=np.float64).reshape(-1, 4, 4)
     if len(scan_clouds) != len(poses) or len(intensities) != len(poses):
         raise ValueError(f"{len(poses)} poses but {len(scan_clouds)} scans")
+    move = transform if transform is not None else (lambda xyz: xyz)
     return [
-        write_pcd_xyzi(scans_dir / f"{k:06d}.pcd", geometry.transform(T, xyz), inten)
+        write_pcd_xyzi(scans_dir / f"{k:06d}.pcd", move(geometry.transform(T, xyz)), inten, xyz_type)
         for k, (T, xyz, inten) in enumerate(zip(poses, scan_clouds, intensities))
     ]
 

@@ -80,7 +80,7 @@ class MapOptimizer:
         self.cfg = cfg
         self.store = KeyframeStore(cfg.mapping)
         self.graph = PoseGraph()
-        self.gps = GpsFactorizer(cfg.gps)
+        self.gps = GpsFactorizer(cfg.gps, lever_arm_m=np.add(cfg.imu.extrinsic_trans, cfg.gps.antenna_offset_m))
         self.gps_enabled = gps_enabled
         self.degeneracy = Degeneracy()
         self.scan_poses: list[ScanPose] = []
@@ -157,7 +157,7 @@ class MapOptimizer:
             self.saved_scans[i] = voxel_downsample(cloud.xyz.astype(np.float64), cloud.intensity, SAVED_SCAN_LEAF_M)
         if self.gps_enabled and i > 0:
             cov = self.graph.position_covariance(i - 1) if self.graph.num_keys > 1 else np.eye(3) * 1e3
-            factor = self.gps.factor_for_keyframe(i, info.stamp_s, T[:3, 3], cov)
+            factor = self.gps.factor_for_keyframe(i, info.stamp_s, T[:3, 3], cov, T[:3, :3])
             if factor is not None:
                 self.graph.add_factor(factor, "gps", i, i)
         correction = None

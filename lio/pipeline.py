@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lio import export, outputs, results, validate
+from lio import export, georef, outputs, results, validate
 from lio.bag import BagReader
 from lio.config import Config
 from lio.errors import ConfigError, Interrupted, NothingMapped, OutputError, SensorError
@@ -100,6 +100,7 @@ class Pipeline:
         with StopFlag() as stop, BagReader(bag_path, self.config.topics, self.config.sensor) as reader:
             validate.window(start_s, duration_s, reader.duration_s)
             preflight(reader, self.config, start_s)
+            georef.check_frame(self.config, reader.has_gps, reader.gps_type, self.config.topics.gps)
             if stop.signal is not None:
                 raise Interrupted(
                     f"interrupted by {signal.Signals(stop.signal).name} before mapping started; nothing was written",
@@ -138,6 +139,13 @@ class Pipeline:
                 result.files = {name: str(out / name) for name in stage.commit()}
         if error is not None:
             raise error
+        if interrupted is None and result.frame != self.config.output.frame:
+            where = f" in {out}" if out is not None else ""
+            raise georef.GeorefError(
+                f"output.frame is '{self.config.output.frame}', but the GPS did not place the map "
+                f"({result.report['gps'].get('georeference_error', 'no fit')}); the results{where} "
+                "are in the map frame"
+            )
         if interrupted is not None:
             where = f"; results for the part processed are in {out}" if out is not None else ""
             raise Interrupted(

@@ -292,3 +292,41 @@ def plot_loops(
     ax.legend(handles=handles, loc="best", fontsize=8)
     ax.set_title(_title(f"Loop closures: {len(accepted)} accepted, {len(rejected)} rejected", title_suffix))
     return _save(fig, path)
+
+
+def plot_gps(
+    path: str | os.PathLike,
+    trajectory_en: np.ndarray,
+    fixes_en: np.ndarray,
+    outliers_en: np.ndarray,
+    agreement: dict,
+    title_suffix: str = "",
+) -> Path:
+    """The optimised trajectory over the GPS fixes, in metres east and north of the ENU origin
+    (the first fix), with the fixes the outlier gate rejected and the agreement figures."""
+    fig, ax = plt.subplots(figsize=(9, 8))
+    fixes_en, outliers_en = np.asarray(fixes_en).reshape(-1, 2), np.asarray(outliers_en).reshape(-1, 2)
+    ax.scatter(fixes_en[:, 0], fixes_en[:, 1], marker="x", s=10, c="tab:orange", linewidths=0.7, alpha=0.6, zorder=1)
+    handles = [Line2D([], [], marker="x", linestyle="", color="tab:orange", label=f"accepted fixes ({len(fixes_en)})")]
+    if len(outliers_en):
+        ax.scatter(outliers_en[:, 0], outliers_en[:, 1], marker="o", s=18, facecolors="none", edgecolors="tab:red")
+        handles.append(
+            Line2D(
+                [], [], marker="o", linestyle="", markerfacecolor="none", color="tab:red",
+                label=f"rejected as outliers ({len(outliers_en)})",
+            )
+        )  # fmt: skip
+    (line,) = ax.plot(trajectory_en[:, 0], trajectory_en[:, 1], "-", color="tab:blue", lw=1.2, zorder=2)
+    line.set_label("optimised trajectory (antenna)")
+    handles.insert(0, line)
+    ax.legend(handles=handles, loc="best", fontsize=8)
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    figures = (
+        f"horizontal RMS {agreement.get('horizontal_rms_m', float('nan')):.2f} m, "
+        f"max {agreement.get('horizontal_max_m', float('nan')):.2f} m over {agreement.get('fixes_compared', 0)} fixes"
+    )
+    ax.set_title(_title(f"Trajectory over GPS (ENU): {figures}", title_suffix))
+    return _save(fig, path)

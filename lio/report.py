@@ -11,6 +11,8 @@ import resource
 import signal
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from lio.results import RunResult
 
 
@@ -153,6 +155,7 @@ def build_result(run, reader, bag_path, config_path, wall_s: float, interrupted,
         config.sensor.vertical_fov_deg = tuple(measured["vertical_fov_deg"])
     if "spin" in measured:
         config.sensor.spin = measured["spin"]
+    georef = _georeference(run, stamps, poses, report)
     return RunResult(
         stamps_ns=stamps,
         poses=poses,
@@ -168,4 +171,30 @@ def build_result(run, reader, bag_path, config_path, wall_s: float, interrupted,
         saved_scans=dict(run.mapper.saved_scans),
         gps_fixes_map=run.mapper.gps.fixes_map() if run.mapper.gps_enabled else None,
         loops=list(run.loops.records),
+        georef=georef,
+        gps=run.mapper.gps if run.mapper.gps_enabled else None,
     )
+
+
+def _georeference(run, stamps_ns: np.ndarray, poses: np.ndarray, report: dict):
+    """Map -> ENU from the optimised trajectory and the accepted fixes (lio.georef), with the
+    GPS agreement and the rejected fixes in the report; None without GPS or a usable fit."""
+    if not run.mapper.gps_enabled:
+        return None
+    from lio import georef
+
+    gps = run.mapper.gps
+    report["gps"]["rejected_fixes"] = georef.rejected_fixes(gps)
+    try:
+        geo = georef.fit_georeference(gps, stamps_ns, poses, None)
+    except georef.GeorefError as exc:
+        report["gps"]["georeference_error"] = str(exc)
+        report["warnings"].append(f"the map could not be georeferenced: {exc}")
+        return None
+    out = run.cfg.output
+    if out.utm_epsg is not None:
+        geo.epsg = int(out.utm_epsg)
+    elif geo.origin_lla is not None:
+        geo.epsg = georef.utm_epsg_for(geo.origin_lla[0], geo.origin_lla[1])
+    report["gps"]["agreement"] = geo.agreement()
+    return geo

@@ -16,6 +16,8 @@ import numpy as np
 from lio import export
 from lio.config import Config
 from lio.errors import LioError
+from lio.factors.gps import GpsFactorizer
+from lio.georef import Georeference
 from lio.plot_worker import PlotJob, PlotWorker
 
 log = logging.getLogger("lio")
@@ -43,8 +45,16 @@ class RunResult:
     saved_scans: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # keyframe -> scan
     gps_fixes_map: np.ndarray | None = None  # (M,3) accepted GPS fixes in the map frame, for the plot
     loops: list = field(default_factory=list)  # LoopRecord of every verified candidate
+    georef: Georeference | None = None  # map -> ENU from the GPS (lio.georef); None without
+    gps: GpsFactorizer | None = None  # the run's GPS fixes, for trajectory.geojson and gps.png
     out_dir: Path | None = None
     files: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def frame(self) -> str:
+        """The frame the files are written in: output.frame, or map when no georeference was found."""
+        wanted = self.config.output.frame if self.config is not None else "map"
+        return wanted if self.georef is not None else "map"
 
     @property
     def global_map(self) -> tuple[np.ndarray, np.ndarray]:
@@ -83,6 +93,9 @@ def save_run(
             worker.submit(_plot_jobs(out, result))
         files.update(_save_poses(out, result))
         files.update(_save_maps(out, result))
+        if result.georef is not None:
+            files.update(_save_georef(out, result))
+        report["output_frame"] = result.frame
         (out / export.CONFIG_FILE).write_text(result.config.to_yaml(), encoding="utf-8")
         files["config"] = str(out / export.CONFIG_FILE)
         export.write_report(out / export.TIMING_FILE, result.timing)  # `lio plot` redraws timing.png from it
@@ -114,11 +127,31 @@ def save_run(
     return files
 
 
+def _framed_poses(result: RunResult, poses: np.ndarray) -> np.ndarray:
+    return result.georef.poses(poses, result.frame) if result.frame != "map" else poses
+
+
+def _framed_cloud(result: RunResult, cloud: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    if result.frame == "map":
+        return cloud
+    return result.georef.points(cloud[0], result.frame), cloud[1]
+
+
+def _xyz_type(frame: str) -> type:
+    # UTM coordinates are about 10^6 m: float32 would keep only decimetres.
+    return np.float64 if frame == "utm" else np.float32
+
+
 def _save_poses(out: Path, result: RunResult) -> dict[str, str]:
-    export.write_tum(out / export.TUM_FILE, result.stamps_ns, result.poses)
-    export.write_kitti(out / export.KITTI_FILE, result.poses)
-    export.write_tum(out / export.KEYFRAMES_TUM_FILE, result.keyframe_stamps_ns, result.keyframe_poses)
-    export.write_tum(out / export.ODOMETRY_TUM_FILE, result.keyframe_stamps_ns, result.odometry_keyframe_poses)
+    """Poses in the output frame; the g2o pose graph stays in the map frame it was solved in."""
+    export.write_tum(out / export.TUM_FILE, result.stamps_ns, _framed_poses(result, result.poses))
+    export.write_kitti(out / export.KITTI_FILE, _framed_poses(result, result.poses))
+    export.write_tum(
+        out / export.KEYFRAMES_TUM_FILE, result.keyframe_stamps_ns, _framed_poses(result, result.keyframe_poses)
+    )
+    export.write_tum(
+        out / export.ODOMETRY_TUM_FILE, result.keyframe_stamps_ns, _framed_poses(result, result.odometry_keyframe_poses)
+    )
     export.write_g2o(out / export.G2O_FILE, result.keyframe_poses, result.graph_edges)
     names = (export.TUM_FILE, export.KITTI_FILE, export.KEYFRAMES_TUM_FILE, export.ODOMETRY_TUM_FILE, export.G2O_FILE)
     return {name: str(out / name) for name in names}
@@ -126,7 +159,15 @@ def _save_poses(out: Path, result: RunResult) -> dict[str, str]:
 
 def _save_maps(out: Path, result: RunResult) -> dict[str, str]:
     stamps_s = result.keyframe_stamps_ns * 1e-9
-    paths = export.write_map_files(out, result.keyframe_poses, stamps_s, result.corner_map, result.surf_map)
+    kf_poses = _framed_poses(result, result.keyframe_poses)
+    paths = export.write_map_files(
+        out,
+        kf_poses,
+        stamps_s,
+        _framed_cloud(result, result.corner_map),
+        _framed_cloud(result, result.surf_map),
+        _xyz_type(result.frame),
+    )
     if result.saved_scans:
         idx = sorted(result.saved_scans)
         export.write_scans(
@@ -134,9 +175,34 @@ def _save_maps(out: Path, result: RunResult) -> dict[str, str]:
             result.keyframe_poses[idx],
             [result.saved_scans[k][0] for k in idx],
             [result.saved_scans[k][1] for k in idx],
+            transform=(lambda xyz: result.georef.points(xyz, result.frame)) if result.frame != "map" else None,
+            xyz_type=_xyz_type(result.frame),
         )
         paths[export.SCANS_DIR] = out / export.SCANS_DIR
     return {k: str(v) for k, v in paths.items()}
+
+
+def _save_georef(out: Path, result: RunResult) -> dict[str, str]:
+    """georef.json, trajectory.geojson (WGS84) and, in frames enu and utm, GlobalMap.las/.laz."""
+    from lio import georef
+
+    geo, frame = result.georef, result.frame
+    files = {}
+    export.write_json(out / export.GEOREF_FILE, geo.to_json(frame, np.dtype(_xyz_type(frame)).name))
+    files[export.GEOREF_FILE] = str(out / export.GEOREF_FILE)
+    if geo.origin_lla is not None and result.gps is not None and len(result.poses):
+        content = georef.geojson(
+            geo, result.stamps_ns, result.poses, result.keyframe_stamps_ns, result.keyframe_poses, result.gps
+        )
+        export.write_json(out / export.GEOJSON_FILE, content)
+        files[export.GEOJSON_FILE] = str(out / export.GEOJSON_FILE)
+    las = result.config.output.las if result.config is not None else "none"
+    if frame != "map" and las != "none":
+        name = export.LAZ_FILE if las == "laz" else export.LAS_FILE
+        xyz, intensity = _framed_cloud(result, result.global_map)
+        export.write_las(out / name, xyz, intensity, georef.crs_for(geo, frame), compress=las == "laz")
+        files[name] = str(out / name)
+    return files
 
 
 def _plot_jobs(out: Path, result: RunResult) -> list[PlotJob]:
@@ -166,6 +232,22 @@ def _plot_jobs(out: Path, result: RunResult) -> list[PlotJob]:
     map_xyz = result.global_map[0]
     if len(map_xyz):
         jobs.append(PlotJob("map.png", str(out / "map.png"), "plot_map", (map_xyz,), {"title_suffix": title}))
+    if result.georef is not None and result.gps is not None and len(result.poses):
+        antenna = result.poses[:, :3, 3] + result.poses[:, :3, :3] @ result.gps.lever_arm_m
+        jobs.append(
+            PlotJob(
+                "gps.png",
+                str(out / "gps.png"),
+                "plot_gps",
+                (
+                    result.georef.enu(antenna)[:, :2],
+                    result.gps.fixes_enu[:, :2],
+                    result.gps.outliers_enu[:, :2],
+                    result.georef.agreement(),
+                ),
+                {"title_suffix": title},
+            )
+        )
     per_scan = result.timing.get("timing_per_scan_ms") or {}
     if per_scan:
         jobs.append(

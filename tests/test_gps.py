@@ -66,11 +66,11 @@ def odom(t_s: float, p: np.ndarray, var_m2: float = 0.25) -> GpsOdom:
     return GpsOdom(int(round(t_s * 1e9)), np.asarray(p, dtype=float), np.eye(3) * var_m2)
 
 
-def ready_factorizer(cfg: Gps) -> GpsFactorizer:
+def ready_factorizer(cfg: Gps, lever_arm_m=(0.0, 0.0, 0.0)) -> GpsFactorizer:
     """A factorizer fed GpsOdom equal to the map frame, with the alignment held at identity."""
     alignment = EnuMapAlignment()
     alignment.set_transform(0.0, np.zeros(3))
-    return GpsFactorizer(cfg, alignment=alignment)
+    return GpsFactorizer(cfg, alignment=alignment, lever_arm_m=lever_arm_m)
 
 
 # --- ENU conversion and validation -----------------------------------------------------
@@ -234,13 +234,51 @@ def test_factorizer_spacing_time_window_and_covariance_gates():
     fz.add_measurement(odom(25.0, [125.0, 0, 0], var_m2=3.0))
     assert _kf(fz, 102, 25.0, np.array([125.0, 0, 0])) is None
     assert fz.counts["gate_gps_cov_too_large"] == 1
-    # The nearest message in time wins, within the window.
+    # Fixes either side of the keyframe: interpolated to its time (the nearest, 30.05 s, says 150.25).
     fz.add_measurement(odom(29.85, [149.25, 0, 0]))
     fz.add_measurement(odom(30.05, [150.25, 0, 0]))
     factor = _kf(fz, 103, 30.0, np.array([150.0, 0, 0]))
-    np.testing.assert_allclose(factor.measurementIn()[:2], [150.25, 0.0])
+    np.testing.assert_allclose(factor.measurementIn()[:2], [150.0, 0.0])
+    # No fix after the keyframe: the nearest within the window, as LIO-SAM.
+    fz.add_measurement(odom(35.0, [175.0, 0, 0]))
+    factor = _kf(fz, 104, 35.1, np.array([175.5, 0, 0]))
+    np.testing.assert_allclose(factor.measurementIn()[:2], [175.0, 0.0])
     # LIO-SAM's noise floor: max(variance, 1) m² per axis.
     np.testing.assert_allclose(factor.noiseModel().sigmas(), [1.0, 1.0, 1.0])
+
+
+def test_factorizer_interpolates_across_a_1hz_gap_and_not_across_an_outage():
+    cfg = Gps(max_time_diff_s=0.2, max_interpolation_gap_s=1.0)
+    fz = ready_factorizer(cfg)
+    fz.add_measurement(odom(10.0, [50.0, 0, 0]))
+    fz.add_measurement(odom(11.0, [55.0, 0, 0]))  # 1 Hz receiver: nearest 0.4 s away
+    assert _kf(fz, 1, 10.4, np.array([52.0, 0, 0])) is None  # the first keyframe: span gate
+    factor = _kf(fz, 2, 10.6, np.array([58.0, 0, 0]))
+    np.testing.assert_allclose(factor.measurementIn()[:2], [53.0, 0.0])
+    assert fz.counts["interpolated"] == 2
+    fz.add_measurement(odom(30.0, [150.0, 0, 0]))  # 19 s outage: nothing to interpolate
+    assert _kf(fz, 3, 20.0, np.array([100.0, 0, 0])) is None
+    assert fz.counts["gate_no_gps_in_window"] == 1
+
+
+def test_factorizer_lever_arm_constrains_the_antenna():
+    """An antenna 1 m left of a LiDAR that is yawed 90°: the factor (GPSFactorArm) is satisfied
+    by the LiDAR pose, not by a pose at the antenna."""
+    lever = np.array([0.0, 1.0, 0.0])  # LiDAR frame
+    fz = ready_factorizer(Gps(use_elevation=True), lever_arm_m=lever)
+    R = _yaw(np.pi / 2)
+    factor = None
+    for i, x in enumerate([0.0, 10.0]):
+        lidar = np.array([x, 0.0, 2.0])
+        antenna = lidar + R @ lever  # (x - 1, 0, 2)
+        fz.add_measurement(odom(float(i), antenna))
+        factor = fz.factor_for_keyframe(i, float(i), lidar, np.array([100.0, 100.0]), R)
+    assert isinstance(factor, gtsam.GPSFactorArm)
+    values = gtsam.Values()
+    values.insert(X(1), gtsam.Pose3(gtsam.Rot3(R), np.array([10.0, 0.0, 2.0])))
+    assert factor.error(values) < 1e-12
+    values.update(X(1), gtsam.Pose3(gtsam.Rot3(R), np.array([9.0, 0.0, 2.0])))
+    assert factor.error(values) > 0.1
 
 
 def test_factorizer_use_elevation():

@@ -61,12 +61,15 @@ def write_tum(path: Path, stamps_ns: np.ndarray, R: np.ndarray, p: np.ndarray) -
     path.write_text("\n".join(lines) + "\n")
 
 
-def _config(layout: str, lidar: LidarModel, imu: ImuModel, gps: bool) -> Config:
+def _config(layout: str, lidar: LidarModel, imu: ImuModel, gps: bool, antenna_lidar_m=(0.0, 0.0, 0.0)) -> Config:
     cfg = Config()
     cfg.topics.pointcloud = bagout.POINTS_TOPIC
     cfg.topics.imu = bagout.IMU_TOPIC
     if gps:
         cfg.topics.gps = bagout.GPS_TOPIC
+        # gps.antenna_offset_m is measured from the IMU (the base frame), the antenna sits at
+        # antenna_lidar_m in the LiDAR frame, and the IMU at t_lidar_imu.
+        cfg.gps.antenna_offset_m = [float(v) for v in np.asarray(antenna_lidar_m) - imu.t_lidar_imu]
     cfg.sensor.type = SENSOR_TYPES[layout]
     cfg.sensor.n_scan = lidar.n_scan
     cfg.sensor.horizon_scan = lidar.horizon_scan
@@ -100,6 +103,8 @@ def simulate(
     imu_rotated: bool = False,
     gps: bool = True,
     gps_rate_hz: float = 5.0,
+    gps_sigma_m: float = gps_mod.HORIZONTAL_SIGMA_M,
+    gps_antenna_lidar_m=(0.0, 0.0, 0.0),
     progress: Callable[[int, int], None] | None = None,
     noise: bool = True,
     overwrite: bool = False,
@@ -145,7 +150,10 @@ def simulate(
     )
     imu_data = simulate_imu(traj, imu_model, np.random.default_rng([seed, 4]))
     with_imu, imu = imu, imu_data
-    fix = gps_mod.simulate_gps(traj, gps_rate_hz, np.random.default_rng([seed, 5])) if gps else None
+    antenna = np.asarray(gps_antenna_lidar_m, dtype=float).reshape(3)
+    fix = (
+        gps_mod.simulate_gps(traj, gps_rate_hz, np.random.default_rng([seed, 5]), gps_sigma_m, antenna) if gps else None
+    )
 
     # Scans whose whole sweep lies within the run (the IMU covers every scan's end).
     n_scans = int(np.floor(traj.duration_s / lidar.period_s + 1e-9))
@@ -187,7 +195,7 @@ def simulate(
     write_tum(gt_imu, imu_ns, imu.R_world_imu, imu.p_world_imu)
 
     cfg_path, meta_path = out / "config.yaml", out / "metadata.json"
-    cfg_path.write_text(_config(layout, lidar, imu_model, gps).to_yaml())
+    cfg_path.write_text(_config(layout, lidar, imu_model, gps, antenna).to_yaml())
     meta = {
         "profile": profile,
         "seed": seed,
@@ -247,8 +255,8 @@ def simulate(
         else {
             "topic": bagout.GPS_TOPIC,
             "rate_hz": gps_rate_hz,
-            "antenna": "at the LiDAR origin",
-            "sigma_enu_m": [gps_mod.HORIZONTAL_SIGMA_M] * 2 + [gps_mod.VERTICAL_SIGMA_M],
+            "antenna_lidar_m": antenna.tolist(),
+            "sigma_enu_m": [gps_sigma_m] * 2 + [gps_sigma_m * gps_mod.VERTICAL_SIGMA_M / gps_mod.HORIZONTAL_SIGMA_M],
             "outage_s": list(fix.outage_s),
             "n_fixes": len(fix.t_s),
         },

@@ -1,6 +1,6 @@
 """GPS fixes (sensor_msgs/NavSatFix) from the true antenna position, with an outage.
 
-The antenna is at the LiDAR. ENU positions are turned into latitude/longitude/altitude with
+The antenna is at the LiDAR unless an offset (LiDAR frame) is given. ENU positions are turned into latitude/longitude/altitude with
 pymap3d from the world origin. Noise is white, horizontal sigma HORIZONTAL_SIGMA_M and vertical
 twice that (GNSS geometry makes height worse); the covariance reported is exactly that noise
 (DIAGONAL_KNOWN). During the outage no messages are sent at all.
@@ -41,14 +41,25 @@ def outage_window(duration_s: float) -> tuple[float, float]:
     return start, start + length
 
 
-def simulate_gps(traj: Trajectory, rate_hz: float, rng: np.random.Generator) -> GpsData:
+def simulate_gps(
+    traj: Trajectory,
+    rate_hz: float,
+    rng: np.random.Generator,
+    horizontal_sigma_m: float = HORIZONTAL_SIGMA_M,
+    antenna_lidar_m=(0.0, 0.0, 0.0),
+) -> GpsData:
+    """Fixes at ``rate_hz`` of the antenna at ``antenna_lidar_m`` (LiDAR frame), horizontal noise
+    ``horizontal_sigma_m`` (vertical twice that)."""
     if not 1.0 <= rate_hz <= 10.0:
         raise ValueError(f"gps_rate_hz must be within 1-10 Hz, got {rate_hz}")
+    if not 0.0 < horizontal_sigma_m <= 10.0:
+        raise ValueError(f"gps_sigma_m must be within (0, 10] m, got {horizontal_sigma_m}")
     k = np.arange(int(np.floor(traj.duration_s * rate_hz + 1e-9)) + 1)
     t = k / rate_hz
     outage = outage_window(traj.duration_s)
-    sigma = np.array([HORIZONTAL_SIGMA_M, HORIZONTAL_SIGMA_M, VERTICAL_SIGMA_M])
-    _, p = traj.pose(t)
+    sigma = horizontal_sigma_m * np.array([1.0, 1.0, VERTICAL_SIGMA_M / HORIZONTAL_SIGMA_M])
+    R, p = traj.pose(t)
+    p = p + R @ np.asarray(antenna_lidar_m, dtype=float)
     noisy = p + rng.normal(0.0, 1.0, p.shape) * sigma  # drawn for all, then the outage is cut
     keep = (t < outage[0]) | (t >= outage[1])
     lat0, lon0, alt0 = ORIGIN_LAT_LON_ALT
