@@ -327,7 +327,6 @@ class YawTranslationFit:
 
     yaw_rad: float
     translation_m: np.ndarray  # (3,)
-    residual_m: np.ndarray  # (N,3) p_map - (Rz p_enu + t)
     weight: np.ndarray  # (N,) final robust weights, 0..1
     residual_rms_m: float
 
@@ -364,7 +363,7 @@ def fit_yaw_translation(
         r = np.linalg.norm(residual, axis=1)
         k = max(1.0, 3.0 * 1.4826 * float(np.median(r)))
         robust = np.minimum(1.0, k / np.maximum(r, 1e-12))
-    return YawTranslationFit(yaw, np.array([*t_xy, t_z]), residual, robust, float(np.sqrt(np.mean(r**2))))
+    return YawTranslationFit(yaw, np.array([*t_xy, t_z]), robust, float(np.sqrt(np.mean(r**2))))
 
 
 def _pose_cov_xy(pose_cov: np.ndarray | None) -> np.ndarray | None:

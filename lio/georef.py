@@ -181,6 +181,11 @@ def _rot_z_many(angles: np.ndarray) -> np.ndarray:
 # --- the fit -------------------------------------------------------------------------------
 
 
+def antenna_positions(poses: np.ndarray, lever_arm_m: np.ndarray) -> np.ndarray:
+    """(N,3) antenna positions of LiDAR poses (N,4,4), the antenna at ``lever_arm_m`` in the LiDAR frame."""
+    return poses[:, :3, 3] + poses[:, :3, :3] @ np.asarray(lever_arm_m, dtype=float)
+
+
 def _trajectory_at(stamps_s: np.ndarray, poses: np.ndarray, t_s: np.ndarray, lever_arm_m: np.ndarray):
     """The antenna's map position at each time in ``t_s``, linear between the two mapped scans
     either side (at most MAX_TRAJECTORY_GAP_S apart); (positions (M,3), which of t_s (M,))."""
@@ -190,13 +195,12 @@ def _trajectory_at(stamps_s: np.ndarray, poses: np.ndarray, t_s: np.ndarray, lev
     t0, t1 = stamps_s[i - 1], stamps_s[i]
     ok &= (t1 - t0) <= MAX_TRAJECTORY_GAP_S
     w = np.where(t1 > t0, (t_s - t0) / np.where(t1 > t0, t1 - t0, 1.0), 0.0)[:, None]
-    antenna0 = poses[i - 1, :3, 3] + poses[i - 1, :3, :3] @ lever_arm_m
-    antenna1 = poses[i, :3, 3] + poses[i, :3, :3] @ lever_arm_m
-    position = (1.0 - w) * antenna0 + w * antenna1
+    antenna = antenna_positions(poses, lever_arm_m)
+    position = (1.0 - w) * antenna[i - 1] + w * antenna[i]
     return position[ok], np.flatnonzero(ok)
 
 
-def fit_georeference(gps: GpsFactorizer, stamps_ns: np.ndarray, poses: np.ndarray, epsg: int | None) -> Georeference:
+def fit_georeference(gps: GpsFactorizer, stamps_ns: np.ndarray, poses: np.ndarray) -> Georeference:
     """Fit map -> ENU from the run's mapped-scan trajectory (``stamps_ns`` (N,), ``poses``
     (N,4,4) T_map_lidar, optimised) and every fix ``gps`` accepted. Raises GeorefError when
     too few fixes fall on the trajectory or they span too little ground."""
@@ -243,7 +247,6 @@ def fit_georeference(gps: GpsFactorizer, stamps_ns: np.ndarray, poses: np.ndarra
         residual=residual,
         fix_times_s=t_fix[which] + int(stamps_ns[0]) * 1e-9,
         fixes_rejected=rejected,
-        epsg=epsg,
     )
 
 

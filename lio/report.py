@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from lio import georef
 from lio.results import RunResult
 
 
@@ -181,12 +182,10 @@ def _georeference(run, stamps_ns: np.ndarray, poses: np.ndarray, report: dict):
     GPS agreement and the rejected fixes in the report; None without GPS or a usable fit."""
     if not run.mapper.gps_enabled:
         return None
-    from lio import georef
-
     gps = run.mapper.gps
     report["gps"]["rejected_fixes"] = georef.rejected_fixes(gps)
     try:
-        geo = georef.fit_georeference(gps, stamps_ns, poses, None)
+        geo = georef.fit_georeference(gps, stamps_ns, poses)
     except georef.GeorefError as exc:
         report["gps"]["georeference_error"] = str(exc)
         report["warnings"].append(f"the map could not be georeferenced: {exc}")

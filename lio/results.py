@@ -17,7 +17,7 @@ from lio import export
 from lio.config import Config
 from lio.errors import LioError
 from lio.factors.gps import GpsFactorizer
-from lio.georef import Georeference
+from lio.georef import Georeference, antenna_positions, crs_for, geojson
 from lio.plot_worker import PlotJob, PlotWorker
 
 log = logging.getLogger("lio")
@@ -91,10 +91,11 @@ def save_run(
         result.timing["timing_per_scan_ms"] = timing_per_scan(result.timing.pop("per_scan_ms", {}))
         if write_plots and len(result.keyframe_poses) and not skip_optional():
             worker.submit(_plot_jobs(out, result))
-        files.update(_save_poses(out, result))
-        files.update(_save_maps(out, result))
+        framed = _Framed.of(result)
+        files.update(_save_poses(out, result, framed))
+        files.update(_save_maps(out, result, framed))
         if result.georef is not None:
-            files.update(_save_georef(out, result))
+            files.update(_save_georef(out, result, framed))
         report["output_frame"] = result.frame
         (out / export.CONFIG_FILE).write_text(result.config.to_yaml(), encoding="utf-8")
         files["config"] = str(out / export.CONFIG_FILE)
@@ -127,46 +128,55 @@ def save_run(
     return files
 
 
-def _framed_poses(result: RunResult, poses: np.ndarray) -> np.ndarray:
-    return result.georef.poses(poses, result.frame) if result.frame != "map" else poses
+@dataclass
+class _Framed:
+    """The result's poses and clouds in the output frame, converted once for every file."""
+
+    poses: np.ndarray
+    keyframe_poses: np.ndarray
+    odometry_keyframe_poses: np.ndarray
+    corner_map: tuple[np.ndarray, np.ndarray]
+    surf_map: tuple[np.ndarray, np.ndarray]
+    xyz_type: type  # of the PCDs' x/y/z
+
+    @classmethod
+    def of(cls, result: RunResult) -> _Framed:
+        frame, geo = result.frame, result.georef
+        if frame == "map":
+            return cls(
+                result.poses,
+                result.keyframe_poses,
+                result.odometry_keyframe_poses,
+                result.corner_map,
+                result.surf_map,
+                np.float32,
+            )
+        return cls(
+            geo.poses(result.poses, frame),
+            geo.poses(result.keyframe_poses, frame),
+            geo.poses(result.odometry_keyframe_poses, frame),
+            (geo.points(result.corner_map[0], frame), result.corner_map[1]),
+            (geo.points(result.surf_map[0], frame), result.surf_map[1]),
+            # UTM coordinates are about 10^6 m: float32 would keep only decimetres.
+            np.float64 if frame == "utm" else np.float32,
+        )
 
 
-def _framed_cloud(result: RunResult, cloud: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    if result.frame == "map":
-        return cloud
-    return result.georef.points(cloud[0], result.frame), cloud[1]
-
-
-def _xyz_type(frame: str) -> type:
-    # UTM coordinates are about 10^6 m: float32 would keep only decimetres.
-    return np.float64 if frame == "utm" else np.float32
-
-
-def _save_poses(out: Path, result: RunResult) -> dict[str, str]:
+def _save_poses(out: Path, result: RunResult, framed: _Framed) -> dict[str, str]:
     """Poses in the output frame; the g2o pose graph stays in the map frame it was solved in."""
-    export.write_tum(out / export.TUM_FILE, result.stamps_ns, _framed_poses(result, result.poses))
-    export.write_kitti(out / export.KITTI_FILE, _framed_poses(result, result.poses))
-    export.write_tum(
-        out / export.KEYFRAMES_TUM_FILE, result.keyframe_stamps_ns, _framed_poses(result, result.keyframe_poses)
-    )
-    export.write_tum(
-        out / export.ODOMETRY_TUM_FILE, result.keyframe_stamps_ns, _framed_poses(result, result.odometry_keyframe_poses)
-    )
+    export.write_tum(out / export.TUM_FILE, result.stamps_ns, framed.poses)
+    export.write_kitti(out / export.KITTI_FILE, framed.poses)
+    export.write_tum(out / export.KEYFRAMES_TUM_FILE, result.keyframe_stamps_ns, framed.keyframe_poses)
+    export.write_tum(out / export.ODOMETRY_TUM_FILE, result.keyframe_stamps_ns, framed.odometry_keyframe_poses)
     export.write_g2o(out / export.G2O_FILE, result.keyframe_poses, result.graph_edges)
     names = (export.TUM_FILE, export.KITTI_FILE, export.KEYFRAMES_TUM_FILE, export.ODOMETRY_TUM_FILE, export.G2O_FILE)
     return {name: str(out / name) for name in names}
 
 
-def _save_maps(out: Path, result: RunResult) -> dict[str, str]:
+def _save_maps(out: Path, result: RunResult, framed: _Framed) -> dict[str, str]:
     stamps_s = result.keyframe_stamps_ns * 1e-9
-    kf_poses = _framed_poses(result, result.keyframe_poses)
     paths = export.write_map_files(
-        out,
-        kf_poses,
-        stamps_s,
-        _framed_cloud(result, result.corner_map),
-        _framed_cloud(result, result.surf_map),
-        _xyz_type(result.frame),
+        out, framed.keyframe_poses, stamps_s, framed.corner_map, framed.surf_map, framed.xyz_type
     )
     if result.saved_scans:
         idx = sorted(result.saved_scans)
@@ -176,22 +186,20 @@ def _save_maps(out: Path, result: RunResult) -> dict[str, str]:
             [result.saved_scans[k][0] for k in idx],
             [result.saved_scans[k][1] for k in idx],
             transform=(lambda xyz: result.georef.points(xyz, result.frame)) if result.frame != "map" else None,
-            xyz_type=_xyz_type(result.frame),
+            xyz_type=framed.xyz_type,
         )
         paths[export.SCANS_DIR] = out / export.SCANS_DIR
     return {k: str(v) for k, v in paths.items()}
 
 
-def _save_georef(out: Path, result: RunResult) -> dict[str, str]:
+def _save_georef(out: Path, result: RunResult, framed: _Framed) -> dict[str, str]:
     """georef.json, trajectory.geojson (WGS84) and, in frames enu and utm, GlobalMap.las/.laz."""
-    from lio import georef
-
     geo, frame = result.georef, result.frame
     files = {}
-    export.write_json(out / export.GEOREF_FILE, geo.to_json(frame, np.dtype(_xyz_type(frame)).name))
+    export.write_json(out / export.GEOREF_FILE, geo.to_json(frame, np.dtype(framed.xyz_type).name))
     files[export.GEOREF_FILE] = str(out / export.GEOREF_FILE)
     if geo.origin_lla is not None and result.gps is not None and len(result.poses):
-        content = georef.geojson(
+        content = geojson(
             geo, result.stamps_ns, result.poses, result.keyframe_stamps_ns, result.keyframe_poses, result.gps
         )
         export.write_json(out / export.GEOJSON_FILE, content)
@@ -199,8 +207,9 @@ def _save_georef(out: Path, result: RunResult) -> dict[str, str]:
     las = result.config.output.las if result.config is not None else "none"
     if frame != "map" and las != "none":
         name = export.LAZ_FILE if las == "laz" else export.LAS_FILE
-        xyz, intensity = _framed_cloud(result, result.global_map)
-        export.write_las(out / name, xyz, intensity, georef.crs_for(geo, frame), compress=las == "laz")
+        xyz = np.concatenate([framed.corner_map[0], framed.surf_map[0]])
+        intensity = np.concatenate([framed.corner_map[1], framed.surf_map[1]])
+        export.write_las(out / name, xyz, intensity, crs_for(geo, frame), compress=las == "laz")
         files[name] = str(out / name)
     return files
 
@@ -233,7 +242,7 @@ def _plot_jobs(out: Path, result: RunResult) -> list[PlotJob]:
     if len(map_xyz):
         jobs.append(PlotJob("map.png", str(out / "map.png"), "plot_map", (map_xyz,), {"title_suffix": title}))
     if result.georef is not None and result.gps is not None and len(result.poses):
-        antenna = result.poses[:, :3, 3] + result.poses[:, :3, :3] @ result.gps.lever_arm_m
+        antenna = antenna_positions(result.poses, result.gps.lever_arm_m)
         jobs.append(
             PlotJob(
                 "gps.png",

@@ -209,7 +209,7 @@ def test_fit_recovers_yaw_tilt_and_translation_and_leaves_an_unobservable_tilt_a
     R = exp_so3(np.deg2rad([0.4, -0.7, 0.0])) @ rot_z(np.deg2rad(30.0))
     truth = loop @ R.T + [100.0, -50.0, 3.0]
     fixes = truth[::2] + rng.normal(0, [0.5, 0.5, 1.0], truth[::2].shape)
-    geo = fit_georeference(_factorizer_with(fixes, t[::2]), (t * 1e9).astype(np.int64), poses, None)
+    geo = fit_georeference(_factorizer_with(fixes, t[::2]), (t * 1e9).astype(np.int64), poses)
     assert abs(np.rad2deg(geo.yaw_rad) - 30.0) < 0.1
     # 1 m height noise over a 120 x 80 m loop: about 0.08 degrees of tilt sigma.
     assert geo.sigma_tilt_rad < np.deg2rad(0.15)
@@ -220,5 +220,5 @@ def test_fit_recovers_yaw_tilt_and_translation_and_leaves_an_unobservable_tilt_a
     poses = np.tile(np.eye(4), (200, 1, 1))
     poses[:, :3, 3] = line
     fixes = line + rng.normal(0, [0.5, 0.5, 1.0], line.shape)
-    geo = fit_georeference(_factorizer_with(fixes, t[:200]), (t[:200] * 1e9).astype(np.int64), poses, None)
+    geo = fit_georeference(_factorizer_with(fixes, t[:200]), (t[:200] * 1e9).astype(np.int64), poses)
     np.testing.assert_array_equal(geo.tilt_rad, [0.0, 0.0])  # nothing across the road to tilt about
