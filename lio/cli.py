@@ -386,6 +386,63 @@ def loops(
     typer.echo(table)
 
 
+@app.command()
+def batch(
+    bags: list[Path] = typer.Argument(..., help="ROS1 .bag files or ROS2 bag folders"),
+    config: Path | None = typer.Option(None, "--config", "-c", help="our YAML or LIO-SAM's params.yaml"),
+    out: Path = typer.Option(Path("lio_batch"), "--out", "-o", help="one result folder per bag in here"),
+    jobs: int = typer.Option(2, help="worker processes of the local Dask cluster"),
+    scheduler: str | None = typer.Option(None, help="an existing Dask scheduler, e.g. tcp://host:8786"),
+    gt: list[Path] | None = typer.Option(None, "--gt", help="ground truth TUM per bag, in the bags' order"),
+    overwrite: bool = typer.Option(False, help="map again bags whose folder holds a complete run"),
+    quiet: bool = typer.Option(False, "--quiet", "-q"),
+) -> None:
+    """Map many bags with one config in parallel (Dask), one folder each, and summary.csv."""
+    from lio.batch import SUMMARY_FILE
+    from lio.batch import batch as run_batch
+
+    cfg, _ = _load(config)
+    _setup_logging(True)  # the workers' progress is the table below, not each run's log
+
+    def done(row, n_done, total):
+        if not quiet:
+            typer.echo(f"[{n_done}/{total}] {Path(row['bag']).name}: {row['status']}", err=True)
+
+    try:
+        rows = run_batch(bags, cfg, out, jobs=jobs, scheduler=scheduler, gts=gt or None, overwrite=overwrite,
+                         config_path=str(config) if config else None, on_done=done)  # fmt: skip
+    except LioError as exc:
+        from lio.batch import BatchError
+
+        if isinstance(exc, BatchError):
+            _print_batch(out / SUMMARY_FILE)
+        raise
+    _print_batch(out / SUMMARY_FILE)
+    typer.echo(f"{len(rows)} bags; results and {SUMMARY_FILE} in {out}/")
+
+
+def _print_batch(summary: Path) -> None:
+    import csv
+
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table("bag", "status", "length m", "wall s", "real time", "keyframes", "loops", "ATE m", "rel err %")
+    with open(summary, newline="", encoding="utf-8") as f:
+        for r in csv.DictReader(f):
+
+            def num(key: str, fmt: str, r=r) -> str:
+                return format(float(r[key]), fmt) if r[key] else "-"
+
+            status = r["status"] if r["status"] != "failed" else f"failed: {r['error'][:80]}"
+            table.add_row(
+                Path(r["bag"]).name, status, num("length_m", ".0f"), num("wall_s", ".1f"),
+                num("real_time_factor", ".2f") + ("x" if r["real_time_factor"] else ""),
+                r["keyframes"] or "-", r["loops"] or "-", num("ate_rmse_m", ".3f"), num("rel_err_pct", ".2f"),
+            )  # fmt: skip
+    Console(width=140).print(table)
+
+
 @app.command("eval")
 def eval_cmd(
     gt: Path = typer.Argument(..., help="ground truth TUM"),

@@ -85,6 +85,11 @@ def _temp_path(path: Path) -> Path:
     return Path(name)
 
 
+def write_text(path: str | os.PathLike, text: str) -> None:
+    """A text result (summary.csv, ...), written atomically."""
+    _write_text_atomic(Path(path), text)
+
+
 def _write_text_atomic(path: Path, text: str) -> None:
     tmp = _temp_path(path)
     try:

@@ -156,6 +156,7 @@ def build_result(run, reader, bag_path, config_path, wall_s: float, interrupted,
         config.sensor.vertical_fov_deg = tuple(measured["vertical_fov_deg"])
     if "spin" in measured:
         config.sensor.spin = measured["spin"]
+    report["path_length_m"] = float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum())
     georef = _georeference(run, stamps, poses, report)
     return RunResult(
         stamps_ns=stamps,
