@@ -123,7 +123,9 @@ def plan(bags, out_dir: Path, gts=None) -> list[BagTask]:
     ]
 
 
-def _client(jobs: int, scheduler: str | None):
+def dask_client(jobs: int, scheduler: str | None):
+    """A Dask client: of the cluster at ``scheduler``, or of a new LocalCluster with ``jobs``
+    single-threaded worker processes; (client, that cluster or None)."""
     from dask.distributed import Client, LocalCluster
 
     if scheduler:
@@ -165,7 +167,7 @@ def batch(
     if todo:
         from dask.distributed import as_completed
 
-        client, cluster = _client(jobs, scheduler)
+        client, cluster = dask_client(jobs, scheduler)
         try:
             futures = {
                 client.submit(map_bag, tasks[k], cfg, config_path, overwrite, retries=TASK_RETRIES, pure=False): k
@@ -196,10 +198,15 @@ def batch(
 
 
 def write_summary(path: Path, rows: list[dict]) -> Path:
+    return write_csv(path, rows, SUMMARY_COLUMNS)
+
+
+def write_csv(path: Path, rows: list[dict], columns) -> Path:
+    """A CSV of ``rows`` (missing values empty), written atomically."""
     text = io.StringIO(newline="")
-    writer = csv.DictWriter(text, fieldnames=SUMMARY_COLUMNS, lineterminator="\n")
+    writer = csv.DictWriter(text, fieldnames=list(columns), lineterminator="\n", extrasaction="ignore")
     writer.writeheader()
     for row in rows:
-        writer.writerow({c: "" if row.get(c) is None else row.get(c) for c in SUMMARY_COLUMNS})
+        writer.writerow({c: "" if row.get(c) is None else row.get(c) for c in columns})
     export.write_text(path, text.getvalue())
     return path

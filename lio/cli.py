@@ -443,6 +443,52 @@ def _print_batch(summary: Path) -> None:
     Console(width=140).print(table)
 
 
+@app.command()
+def tune(
+    bags: list[Path] = typer.Argument(..., help="bags every trial maps"),
+    config: Path | None = typer.Option(None, "--config", "-c", help="the base config (ours or LIO-SAM's)"),
+    out: Path = typer.Option(Path("lio_tune"), "--out", "-o"),
+    gt: list[Path] | None = typer.Option(None, "--gt", help="ground truth TUM per bag, in the bags' order"),
+    space: Path | None = typer.Option(None, help="YAML of config keys with [low, high]; default: README's list"),
+    trials: int = typer.Option(50, help="trials to run in this call (a resumed study adds them)"),
+    jobs: int = typer.Option(2, help="worker processes of the local Dask cluster; trials run this many at a time"),
+    objective: str = typer.Option("ate", help="ate | rpe (need --gt) | gps (horizontal RMS to the fixes)"),
+    study: str = typer.Option("lio-tune", help="study name: the same name continues it"),
+    storage: str | None = typer.Option(None, help="Optuna storage URL; default sqlite in --out"),
+    scheduler: str | None = typer.Option(None, help="an existing Dask scheduler, e.g. tcp://host:8786"),
+    quiet: bool = typer.Option(False, "--quiet", "-q"),
+) -> None:
+    """Search config values with Optuna (TPE); trials run as tasks on Dask."""
+    from lio import tune as tuning
+
+    cfg, _ = _load(config)
+    params = tuning.load_space(space)
+    _setup_logging(True)
+    t0 = time.perf_counter()
+
+    finished = [0]  # trials of this call
+
+    def report(trial, st):
+        finished[0] += 1
+        if quiet:
+            return
+        best = st.best_value if any(t.value is not None for t in st.trials) else float("nan")
+        eta_s = (time.perf_counter() - t0) / finished[0] * max(trials - finished[0], 0)
+        state = (
+            f"{trial.value:.4g}" if trial.value is not None else f"failed ({trial.user_attrs.get('error', '')[:60]})"
+        )
+        typer.echo(
+            f"[{finished[0]}/{trials}] trial {trial.number}: {state}; best {best:.4g}; ETA {eta_s:.0f} s", err=True
+        )
+
+    st = tuning.tune(bags, cfg, out, gts=gt or None, space=params, trials=trials, jobs=jobs, objective=objective,
+                     study_name=study, storage=storage, scheduler=scheduler, on_trial=report)  # fmt: skip
+    typer.echo(tuning.summary(st, cfg))
+    if not any(t.value is not None for t in st.trials):
+        raise LioError(f"no trial of study '{study}' completed: the reasons are in {out / 'trials.csv'}")
+    typer.echo(f"best.yaml, best_params.yaml, trials.csv and plots in {out}/")
+
+
 @app.command("eval")
 def eval_cmd(
     gt: Path = typer.Argument(..., help="ground truth TUM"),

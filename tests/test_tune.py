@@ -1,0 +1,92 @@
+"""lio tune (issue 13): Optuna studies on a real Dask LocalCluster, stored in SQLite."""
+
+from __future__ import annotations
+
+import csv
+
+import optuna
+import pytest
+import yaml
+
+from lio.cli import main
+from lio.config import load_config
+from lio.errors import ConfigError
+from lio.tune import parse_space, to_liosam_params, tune
+
+SPACE = {"mapping.keyframe_dist_m": [0.3, 3.0], "surroundingkeyframeAddingAngleThreshold": [0.1, 0.4]}
+
+
+@pytest.fixture()
+def bad_config(drive_bag):
+    """The drive's config with keyframes 15 m apart (clipped to the space's 3 m in trial 0)."""
+    cfg, _ = load_config(drive_bag.config_yaml)
+    cfg.mapping.keyframe_dist_m = 15.0
+    cfg.mapping.keyframe_angle_rad = 1.5
+    cfg.loop.enable = False
+    return cfg
+
+
+@pytest.mark.slow
+def test_study_improves_on_a_bad_base_config_and_resumes(drive_bag, bad_config, tmp_path):
+    out = tmp_path / "tune"
+    args = dict(gts=[drive_bag.gt_lidar_tum], space=parse_space(SPACE), jobs=2, objective="ate")
+    study = tune([drive_bag.bag_path], bad_config, out, trials=4, **args)
+    values = [t.value for t in study.trials]
+    assert len(values) == 4 and all(v is not None for v in values)
+    assert study.trials[0].params["mapping.keyframe_dist_m"] == 3.0  # the base, clipped to the space
+    assert study.best_value < values[0]  # the search beat the base config
+    best = yaml.safe_load((out / "best.yaml").read_text())
+    assert best["mapping"]["keyframe_dist_m"] == pytest.approx(study.best_params["mapping.keyframe_dist_m"])
+    liosam = yaml.safe_load((out / "best_params.yaml").read_text())["lio_sam"]
+    assert liosam["surroundingkeyframeAddingDistThreshold"] == pytest.approx(best["mapping"]["keyframe_dist_m"])
+    assert (out / "history.png").stat().st_size > 5000
+    with open(out / "trials.csv", newline="") as f:
+        assert [r["state"] for r in csv.DictReader(f)] == ["COMPLETE"] * 4
+
+    # The same study name and storage continue the study.
+    again = tune([drive_bag.bag_path], bad_config, out, trials=2, **args)
+    assert [t.number for t in again.trials] == list(range(6))
+    stored = optuna.load_study(study_name="lio-tune", storage=f"sqlite:///{out / 'study.db'}")
+    assert len(stored.trials) == 6 and stored.trials[1].params == study.trials[1].params
+
+
+@pytest.mark.slow
+def test_failing_trials_are_recorded_and_the_study_goes_on(drive_bag, bad_config, tmp_path, capsys):
+    """rpe needs a 100 m segment and the 12 s drive is 67 m: every trial fails with that reason."""
+    cfg_path = tmp_path / "bad.yaml"
+    cfg_path.write_text(bad_config.to_yaml())
+    space = tmp_path / "space.yaml"
+    space.write_text(yaml.safe_dump(SPACE))
+    out = tmp_path / "tune"
+    argv = ["tune", str(drive_bag.bag_path), "-c", str(cfg_path), "--gt", str(drive_bag.gt_lidar_tum)]
+    rc = main([*argv, "--space", str(space), "--trials", "2", "--objective", "rpe", "--out", str(out)])
+    captured = capsys.readouterr()
+    assert rc == 2 and "no trial of study 'lio-tune' completed" in captured.err
+    with open(out / "trials.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["state"] for r in rows] == ["FAIL", "FAIL"]
+    assert all("shorter than one 100 m segment" in r["error"] for r in rows)
+
+
+def test_search_space_errors_before_any_trial():
+    with pytest.raises(ConfigError, match="unknown config key 'mapping.keyframe_dist'.*keyframe_dist_m"):
+        parse_space({"mapping.keyframe_dist": [0.5, 1.0]})
+    with pytest.raises(ConfigError, match="empty range"):
+        parse_space({"mapping.keyframe_dist_m": [1.0, 1.0]})
+    with pytest.raises(ConfigError, match="not a number"):
+        parse_space({"loop.method": [0, 1]})
+    with pytest.raises(ConfigError, match="log-scaled"):
+        parse_space({"imu.acc_noise": {"low": 0.0, "high": 1.0, "log": True}})
+    with pytest.raises(ConfigError, match="space is empty"):
+        parse_space({})
+    (p,) = parse_space({"mappingCornerLeafSize": [0.1, 0.3]})  # LIO-SAM's name
+    assert p.key == "mapping.corner_leaf_m"
+
+
+def test_liosam_params_round_trip(drive_config, tmp_path):
+    path = tmp_path / "params.yaml"
+    drive_config.mapping.keyframe_dist_m = 1.7
+    path.write_text(to_liosam_params(drive_config))
+    back, _ = load_config(path)
+    assert back.mapping.keyframe_dist_m == 1.7
+    assert back.imu.acc_noise == drive_config.imu.acc_noise
