@@ -130,7 +130,8 @@ def dask_client(jobs: int, scheduler: str | None):
 
     if scheduler:
         return Client(scheduler), None
-    cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None)
+    # Dashboard on any free port: two studies on one machine must not fight over 8787.
+    cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=":0")
     return Client(cluster), cluster
 
 
