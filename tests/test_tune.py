@@ -90,3 +90,39 @@ def test_liosam_params_round_trip(drive_config, tmp_path):
     back, _ = load_config(path)
     assert back.mapping.keyframe_dist_m == 1.7
     assert back.imu.acc_noise == drive_config.imu.acc_noise
+
+
+@pytest.mark.slow
+def test_a_worker_killed_mid_study_is_retried_and_every_trial_accounted_for(drive_bag, bad_config, tmp_path):
+    import os
+    import signal
+    import threading
+
+    from dask.distributed import LocalCluster
+
+    killed = []
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster:
+
+        def kill_a_worker(trial, study):
+            if trial.number == 1:  # the second round starts now; each trial maps for several seconds
+                pid = next(iter(cluster.workers.values())).process.pid
+
+                def kill():
+                    os.kill(pid, signal.SIGKILL)
+                    killed.append(pid)
+
+                threading.Timer(2.0, kill).start()
+
+        study = tune(
+            [drive_bag.bag_path],
+            bad_config,
+            tmp_path / "tune",
+            gts=[drive_bag.gt_lidar_tum],
+            space=parse_space(SPACE),
+            trials=4,
+            jobs=2,
+            scheduler=cluster.scheduler_address,
+            on_trial=kill_a_worker,
+        )
+    assert killed
+    assert [t.state.name for t in study.trials] == ["COMPLETE"] * 4
