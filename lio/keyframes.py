@@ -3,9 +3,9 @@
 The local map gathers the keyframes near the newest one (their positions thinned to one per
 ``keyframe_density_m`` cell, so a robot that stood still does not stack up copies) plus every
 keyframe of the last ``recent_keyframe_s`` seconds (so turning on the spot still has a map).
-Their features, moved into the map frame, are cached per keyframe until its pose changes; the
-LocalMap itself (voxelised clouds and KD-trees) is rebuilt only when the selected keyframes or
-their poses change, i.e. about once per new keyframe rather than once per scan.
+Their features, moved into the map frame, are cached per keyframe until its pose changes. The
+LocalMap's two voxel-hashed clouds (``lio.voxel_map``) grow in place as keyframes join, and
+are built again from every selected keyframe only when poses moved or many keyframes left.
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ from scipy.spatial import cKDTree
 
 from lio import geometry
 from lio.config import Mapping
-from lio.features.voxel import cell_keys, voxel_downsample
-from lio.registration import LocalMap
+from lio.features.voxel import voxel_downsample
+from lio.registration import LocalMap, new_map
 
 
 @dataclass
@@ -44,32 +44,6 @@ KEYFRAMES_PER_INCREMENT = 2
 # (a tenth of the corner leaf, and an angle that moves a point at 50 m by about 2 cm).
 MOVED_TRANSLATION_M = 0.02
 MOVED_ROTATION_RAD = 4e-4
-
-
-@dataclass
-class _KeyedVoxels:
-    """A voxelised cloud with its points ordered by voxel key, so new points can be merged in:
-    a voxel the map already holds keeps its point, a new voxel adds the new centroid."""
-
-    xyz: np.ndarray
-    keys: np.ndarray  # sorted
-
-    @classmethod
-    def of(cls, xyz: np.ndarray, leaf_m: float) -> _KeyedVoxels:
-        keys = cell_keys(xyz, leaf_m)
-        order = np.argsort(keys, kind="stable")
-        return cls(xyz[order], keys[order])
-
-    def merged(self, new_xyz: np.ndarray, leaf_m: float) -> _KeyedVoxels:
-        keys = cell_keys(new_xyz, leaf_m)
-        pos = np.searchsorted(self.keys, keys)
-        known = (pos < len(self.keys)) & (self.keys[np.minimum(pos, len(self.keys) - 1)] == keys)
-        if known.all():
-            return self
-        keys, xyz = keys[~known], new_xyz[~known]
-        all_keys = np.concatenate([self.keys, keys])
-        order = np.argsort(all_keys, kind="stable")
-        return _KeyedVoxels(np.concatenate([self.xyz, xyz])[order], all_keys[order])
 
 
 def assemble_map(poses: np.ndarray, clouds_lidar, intensities, leaf_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -107,8 +81,9 @@ class KeyframeStore:
         self.local_map_full_builds = 0  # of those, rebuilt from every selected keyframe
         self._built_revs: dict[int, int] = {}  # keyframes in the current LocalMap -> pose revision
         self._built_poses: dict[int, np.ndarray] = {}  # their poses when they joined it
-        self._corner_voxels: _KeyedVoxels | None = None  # the LocalMap's clouds, keyed for merging
-        self._surf_voxels: _KeyedVoxels | None = None
+        # The LocalMap's clouds, grown in place as keyframes join.
+        self._corner_map = new_map(mapping_cfg.corner_leaf_m)
+        self._surf_map = new_map(mapping_cfg.surf_leaf_m)
         self.last_selection = np.empty(0, dtype=np.int64)  # keyframes of the last local map
 
     # --- container ----------------------------------------------------------------------
@@ -198,8 +173,8 @@ class KeyframeStore:
 
         Usually one new keyframe joins and an old one drops out at the radius. Rather than
         voxelising every selected keyframe again (LIO-SAM's cost), the new keyframes' points are
-        merged into the previous map's voxels (a voxel it already holds keeps its point), and keyframes that left the selection stay until the
-        next full rebuild: after ``MAX_STALE_KEYFRAMES`` of them, or when any pose moved (a loop
+        merged into the previous map's voxels (a voxel it already holds keeps its point), and
+        keyframes that left the selection stay until the next full rebuild: after ``MAX_STALE_KEYFRAMES`` of them, or when any pose moved (a loop
         or GPS correction). A few extra keyframes just past the radius do no harm to matching.
         """
         selected = self.select_local_keyframes(stamp_s)
@@ -223,7 +198,7 @@ class KeyframeStore:
             and len(self._keyframes) > KEYFRAMES_PER_INCREMENT * 5
         ):
             # One new keyframe overlaps the map almost entirely (it is 1 m or 0.2 rad from the
-            # last): wait for the next before paying for voxels and KD-trees again.
+            # last): wait for the next before voxelising again.
             return self._local_map
         full = self._local_map is None or kept_moved or stale > MAX_STALE_KEYFRAMES or not new
         if full:
@@ -241,17 +216,12 @@ class KeyframeStore:
         for i in [i for i in self._map_frame_features if i not in keep]:
             del self._map_frame_features[i]
 
-        leaf_c, leaf_s = self._cfg.corner_leaf_m, self._cfg.surf_leaf_m
-        corner = _voxelise(np.concatenate(corners), leaf_c) if corners else np.empty((0, 3))
-        surf = _voxelise(np.concatenate(surfs), leaf_s) if surfs else np.empty((0, 3))
-        if full:
-            self._corner_voxels = _KeyedVoxels.of(corner, leaf_c)
-            self._surf_voxels = _KeyedVoxels.of(surf, leaf_s)
-        else:
-            self._corner_voxels = self._corner_voxels.merged(corner, leaf_c)
-            self._surf_voxels = self._surf_voxels.merged(surf, leaf_s)
-        corner_xyz, surf_xyz = self._corner_voxels.xyz, self._surf_voxels.xyz
-        self._local_map = LocalMap.from_points(corner_xyz, surf_xyz)
+        for voxels, clouds in ((self._corner_map, corners), (self._surf_map, surfs)):
+            if full:
+                voxels.clear()
+            if clouds:
+                voxels.add(_voxelise(np.concatenate(clouds), voxels.leaf_m), skip_known=not full)
+        self._local_map = LocalMap(self._corner_map, self._surf_map)
         self._local_map_key = key
         self.local_map_builds += 1
         self.last_selection = selected

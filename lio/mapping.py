@@ -102,7 +102,6 @@ class MapOptimizer:
             edge_min_valid=f.edge_min_valid,
             surf_min_valid=f.surf_min_valid,
             degeneracy_eigen_threshold=m.degeneracy_eigen_threshold,
-            threads=m.threads,
         )
 
     def transform_update(self, res: RegistrationResult, imu_roll_pitch: tuple[float, float] | None) -> np.ndarray:

@@ -15,8 +15,10 @@ Two departures from LIO-SAM, both deliberate:
   the map origin. The 0.2 m flatness test is LIO-SAM's.
 
 Lines and planes are kept while the pose moves points less than ``REASSOCIATE_DISPLACEMENT_M``
-since they were found; only the residuals are recomputed each iteration (the KD-tree queries
-and the neighbourhood fits are most of the cost).
+since they were found; only the residuals are recomputed each iteration (the neighbour
+queries and the neighbourhood fits are most of the cost). The neighbours come from a
+voxel-hashed map that grows with the keyframes (``lio.voxel_map``): the same 5 a KD-tree
+would find, without building a tree for every new keyframe.
 """
 
 from __future__ import annotations
@@ -25,9 +27,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
-from pykdtree.kdtree import KDTree
 
 from lio import geometry
+from lio.voxel_map import VoxelHashMap
 
 NUM_NEIGHBOURS = 5
 MAX_NEIGHBOUR_DIST_M = 1.0  # LIO-SAM: 5th neighbour's squared distance < 1.0
@@ -38,7 +40,7 @@ MIN_WEIGHT = 0.1
 MIN_CORRESPONDENCES = 50
 CONVERGED_ROT_DEG = 0.05
 CONVERGED_TRANS_CM = 0.05
-# Query the KD-trees again once a far scan point (90th percentile of range) may have moved
+# Query the map again once a far scan point (90th percentile of range) may have moved
 # more than this since the last query: an eighth of the 0.4 m surface leaf, so the 5
 # neighbours and the line/plane through them are still the same.
 REASSOCIATE_DISPLACEMENT_M = 0.05
@@ -50,30 +52,40 @@ MAX_IMU_PITCH_FOR_BLEND_RAD = 1.4
 # --- local map ----------------------------------------------------------------------------
 
 
-def _tree(xyz: np.ndarray) -> KDTree | None:
-    # pykdtree: measured on the drive's local maps (57k points, 6k queries) it builds in 7 ms and
-    # answers in 4.6 ms, where scipy's cKDTree takes 10 ms and 8.6 ms (7.2 ms on 2 workers).
-    return KDTree(xyz, leafsize=16) if len(xyz) >= NUM_NEIGHBOURS else None
-
-
 @dataclass
 class LocalMap:
-    """Corner and surface points of the surrounding keyframes, map frame, with their KD-trees.
+    """Corner and surface points of the surrounding keyframes, map frame, hashed for the
+    5-neighbour queries (``lio.voxel_map``).
 
-    Built once per keyframe-set change (``lio.keyframes.KeyframeStore.local_map``).
-    A tree is None when its cloud has fewer than 5 points.
+    ``lio.keyframes.KeyframeStore.local_map`` grows the same two maps in place from keyframe
+    to keyframe, so a LocalMap it returned is valid until it returns the next one.
     """
 
-    corner_xyz: np.ndarray  # (Nc, 3) float64, map frame
-    surf_xyz: np.ndarray  # (Ns, 3) float64, map frame
-    corner_tree: KDTree | None
-    surf_tree: KDTree | None
+    corner: VoxelHashMap
+    surf: VoxelHashMap
+
+    @property
+    def corner_xyz(self) -> np.ndarray:
+        return self.corner.xyz
+
+    @property
+    def surf_xyz(self) -> np.ndarray:
+        return self.surf.xyz
 
     @classmethod
-    def from_points(cls, corner_xyz: np.ndarray, surf_xyz: np.ndarray) -> LocalMap:
-        corner = np.ascontiguousarray(np.asarray(corner_xyz, dtype=np.float64).reshape(-1, 3))
-        surf = np.ascontiguousarray(np.asarray(surf_xyz, dtype=np.float64).reshape(-1, 3))
-        return cls(corner, surf, _tree(corner), _tree(surf))
+    def from_points(
+        cls, corner_xyz: np.ndarray, surf_xyz: np.ndarray, corner_leaf_m: float = 0.2, surf_leaf_m: float = 0.4
+    ) -> LocalMap:
+        """A map of these points, all kept (the leaves only matter to points added later)."""
+        corner, surf = new_map(corner_leaf_m), new_map(surf_leaf_m)
+        corner.add(corner_xyz, skip_known=False)
+        surf.add(surf_xyz, skip_known=False)
+        return cls(corner, surf)
+
+
+def new_map(leaf_m: float) -> VoxelHashMap:
+    """An empty map for the registration's queries (neighbours within 1 m), one point per leaf."""
+    return VoxelHashMap(MAX_NEIGHBOUR_DIST_M, leaf_m)
 
 
 @dataclass
@@ -102,26 +114,25 @@ class _Matches:
     axis: np.ndarray  # (M, 3) unit line direction or plane normal
 
 
-def _query(points_map: np.ndarray, tree: KDTree | None) -> tuple[np.ndarray, np.ndarray] | None:
+def _query(points_map: np.ndarray, voxels: VoxelHashMap) -> tuple[np.ndarray, np.ndarray] | None:
     """Scan points whose 5th map neighbour lies within 1 m, and those 5 neighbours' indices."""
-    if tree is None or len(points_map) == 0:
+    if len(voxels) < NUM_NEIGHBOURS or len(points_map) == 0:
         return None
-    dist, idx = tree.query(
-        np.ascontiguousarray(points_map), k=NUM_NEIGHBOURS, distance_upper_bound=MAX_NEIGHBOUR_DIST_M
-    )
+    dist, idx = voxels.query(points_map, NUM_NEIGHBOURS)
     sel = np.flatnonzero(dist[:, -1] < MAX_NEIGHBOUR_DIST_M)
     if len(sel) == 0:
         return None
     return sel, np.ascontiguousarray(idx[sel], dtype=np.int64)
 
 
-def _match(points_map, map_xyz: np.ndarray, tree: KDTree | None, line: bool) -> _Matches | None:
+def _match(points_map: np.ndarray, voxels: VoxelHashMap, line: bool) -> _Matches | None:
     """Lines through the corner map (``line``) or planes through the surface map, per scan point."""
-    found = _query(points_map, tree)
+    found = _query(points_map, voxels)
     if found is None:
         return None
     sel, idx = found
-    ok, centre, axis = _fit_neighbourhoods(map_xyz, idx, line, EDGE_EIGEN_RATIO if line else PLANE_MAX_DEVIATION_M)
+    limit = EDGE_EIGEN_RATIO if line else PLANE_MAX_DEVIATION_M
+    ok, centre, axis = _fit_neighbourhoods(voxels.xyz, idx, line, limit)
     return _Matches(sel[ok], centre[ok], axis[ok])
 
 
@@ -283,12 +294,11 @@ def register_scan(
     edge_min_valid: int = 10,
     surf_min_valid: int = 100,
     degeneracy_eigen_threshold: float = 100.0,
-    threads: int = 2,
 ) -> RegistrationResult:
     """Refine ``T_init`` (map <- LiDAR) by matching the scan's features to ``local_map``.
 
     ``corner_lidar`` (n,3) and ``surf_lidar`` (m,3) are the downsampled features in the LiDAR
-    frame. ``threads`` < 1 means all cores (KD-tree queries).
+    frame.
     """
     T_init = np.asarray(T_init, dtype=np.float64)
     corner = np.ascontiguousarray(np.asarray(corner_lidar, dtype=np.float64).reshape(-1, 3))
@@ -319,8 +329,8 @@ def register_scan(
     for iteration in range(1, max_iterations + 1):
         moved_m = np.linalg.norm(t - t_assoc) + geometry.rotation_angle(R @ R_assoc.T) * far_range
         if iteration == 1 or moved_m > REASSOCIATE_DISPLACEMENT_M:
-            lines = _match(corner @ R.T + t, local_map.corner_xyz, local_map.corner_tree, True)
-            planes = _match(surf @ R.T + t, local_map.surf_xyz, local_map.surf_tree, False)
+            lines = _match(corner @ R.T + t, local_map.corner, True)
+            planes = _match(surf @ R.T + t, local_map.surf, False)
             R_assoc, t_assoc = R, t
         H, g, num_corner, num_surf = _normal_equations(corner, surf, sqrt_range, R, t, lines, planes)
         if num_corner + num_surf < MIN_CORRESPONDENCES:

@@ -1,0 +1,223 @@
+"""A voxel-hashed point map that grows in place, for the scan-to-map neighbour queries.
+
+Between two scans LIO-SAM's local map changes by a keyframe or two. A KD-tree has to be built
+again for every change (on the drive that was a third of the mapping time); this map takes
+new points in time proportional to their number and answers the same k-nearest-neighbour
+queries within a radius exactly: with cells of twice the radius, every neighbour closer than
+the radius lies in the query's cell or in one of its 7 neighbours on the near side.
+
+Points are kept one per leaf voxel (the grid of ``features.voxel``: cells floor(p / leaf)):
+a point whose leaf voxel the map already holds is dropped, as the voxelised local map's merge
+did. Everything is deterministic: the result depends on the points and their order only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+KEY_BITS = 21  # per axis: cells -2^20 .. 2^20 - 1 (+-1048 km at 1 m, +-209 km at a 0.2 m leaf)
+_HALF = 1 << (KEY_BITS - 1)
+_EMPTY = -1  # keys are >= 0
+_MIN_BITS = 10
+_MAX_LOAD = 0.5  # open addressing with linear probing: short probe chains
+_FIB = np.uint64(0x9E3779B97F4A7C15)  # Fibonacci hashing: the top bits of key * 2^64 / phi
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _key(i, j, k):  # pragma: no cover - compiled
+    return ((i + _HALF) << (2 * KEY_BITS)) | ((j + _HALF) << KEY_BITS) | (k + _HALF)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _slot(keys, shift, key):  # pragma: no cover - compiled
+    """The slot of ``key``: its own, or the empty one where it would go."""
+    mask = keys.shape[0] - 1
+    h = np.int64((np.uint64(key) * _FIB) >> np.uint64(shift))
+    while keys[h] != _EMPTY and keys[h] != key:
+        h = (h + 1) & mask
+    return h
+
+
+@njit(cache=True, nogil=True)
+def _insert(
+    new_xyz, start, skip_known, inv_cell, inv_leaf, cells, heads, leaves, shifts, xyz, nxt, counts
+):  # pragma: no cover
+    """Append points of ``new_xyz`` from ``start`` to the pool (``xyz``; ``nxt`` links the
+    points of a cell, -1 at the end). A point whose leaf voxel is known is dropped when
+    ``skip_known``. Stops when a table reaches its load limit; returns the next point to add.
+    ``counts`` = [points, cells, leaf voxels] is updated in place."""
+    n, n_cells, n_leaves = counts[0], counts[1], counts[2]
+    cell_limit, leaf_limit = _MAX_LOAD * cells.shape[0], _MAX_LOAD * leaves.shape[0]
+    p = start
+    while p < new_xyz.shape[0] and n_cells < cell_limit and n_leaves < leaf_limit:
+        x, y, z = new_xyz[p, 0], new_xyz[p, 1], new_xyz[p, 2]
+        p += 1
+        leaf = _key(
+            np.int64(np.floor(x * inv_leaf)), np.int64(np.floor(y * inv_leaf)), np.int64(np.floor(z * inv_leaf))
+        )
+        h = _slot(leaves, shifts[1], leaf)
+        if leaves[h] == leaf:
+            if skip_known:
+                continue
+        else:
+            leaves[h] = leaf
+            n_leaves += 1
+        cell = _key(
+            np.int64(np.floor(x * inv_cell)), np.int64(np.floor(y * inv_cell)), np.int64(np.floor(z * inv_cell))
+        )
+        h = _slot(cells, shifts[0], cell)
+        if cells[h] != cell:
+            cells[h] = cell
+            heads[h] = -1
+            n_cells += 1
+        xyz[n, 0], xyz[n, 1], xyz[n, 2] = x, y, z
+        nxt[n] = heads[h]
+        heads[h] = n
+        n += 1
+    counts[0], counts[1], counts[2] = n, n_cells, n_leaves
+    return p
+
+
+@njit(cache=True, nogil=True)
+def _knn(queries, k, radius, cell_m, cells, heads, shift, xyz, nxt, missing):  # pragma: no cover
+    """Per query, its ``k`` nearest map points closer than ``radius`` (at most half a cell),
+    nearest first (distances, indices); slots without a neighbour hold inf and ``missing``.
+    The ball lies in the query's cell and its neighbours on the near side along each axis:
+    8 cells, nearest first; cells wholly farther than the k-th neighbour found are skipped."""
+    m = queries.shape[0]
+    dist = np.full((m, k), np.inf)
+    idx = np.full((m, k), missing, dtype=np.int64)
+    r2 = radius * radius
+    inv_cell = 1.0 / cell_m
+    c = np.empty(3, dtype=np.int64)
+    side = np.empty(3, dtype=np.int64)
+    gap2 = np.empty(3)
+    for q in range(m):
+        for a in range(3):
+            v = queries[q, a]
+            c[a] = np.int64(np.floor(v * inv_cell))
+            lo = v - c[a] * cell_m  # from the cell's lower face
+            if lo < 0.5 * cell_m:
+                side[a], gap2[a] = -1, lo * lo
+            else:
+                side[a], gap2[a] = 1, (cell_m - lo) * (cell_m - lo)
+        x, y, z = queries[q, 0], queries[q, 1], queries[q, 2]
+        worst = r2
+        for o in range(8):  # bit a set: the neighbour along axis a; own cell first
+            g = 0.0
+            for a in range(3):
+                if (o >> a) & 1:
+                    g += gap2[a]
+            if g >= worst:
+                continue
+            key = _key(c[0] + side[0] * (o & 1), c[1] + side[1] * ((o >> 1) & 1), c[2] + side[2] * ((o >> 2) & 1))
+            h = _slot(cells, shift, key)
+            if cells[h] == _EMPTY:
+                continue
+            p = heads[h]
+            while p >= 0:
+                dx, dy, dz = xyz[p, 0] - x, xyz[p, 1] - y, xyz[p, 2] - z
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 < worst:
+                    s = k - 1
+                    while s > 0 and dist[q, s - 1] > d2:
+                        dist[q, s] = dist[q, s - 1]
+                        idx[q, s] = idx[q, s - 1]
+                        s -= 1
+                    dist[q, s] = d2
+                    idx[q, s] = p
+                    if dist[q, k - 1] < r2:
+                        worst = dist[q, k - 1]
+                p = nxt[p]
+        for s in range(k):
+            dist[q, s] = np.sqrt(dist[q, s])
+    return dist, idx
+
+
+class VoxelHashMap:
+    """Points in the map frame, kept one per ``leaf_m`` voxel, for neighbour queries within
+    ``radius_m`` (hashed by cells of twice the radius)."""
+
+    def __init__(self, radius_m: float, leaf_m: float) -> None:
+        if not (radius_m > 0 and leaf_m > 0):
+            raise ValueError(f"radius_m and leaf_m must be > 0, got {radius_m} and {leaf_m}")
+        self.radius_m, self.leaf_m = float(radius_m), float(leaf_m)
+        self.cell_m = 2.0 * self.radius_m
+        # Coordinates whose cells fit KEY_BITS per axis.
+        self.max_abs_m = (_HALF - 2) * min(self.cell_m, self.leaf_m)
+        self.clear()
+
+    def clear(self) -> None:
+        self._xyz = np.zeros((1024, 3))
+        self._next = np.full(1024, -1, dtype=np.int64)
+        self._counts = np.zeros(3, dtype=np.int64)  # points, cells, leaf voxels
+        self._set_tables(_MIN_BITS, _MIN_BITS)
+
+    def __len__(self) -> int:
+        return int(self._counts[0])
+
+    @property
+    def xyz(self) -> np.ndarray:
+        """(N, 3) float64 view of the points, in insertion order (the indices ``query`` returns)."""
+        return self._xyz[: len(self)]
+
+    def add(self, xyz: np.ndarray, *, skip_known: bool = True) -> None:
+        """Add points (N, 3). With ``skip_known`` a point in a leaf voxel the map holds is
+        dropped; without, every point is kept (for points voxelised already)."""
+        new = np.ascontiguousarray(np.asarray(xyz, dtype=np.float64).reshape(-1, 3))
+        if len(new) == 0:
+            return
+        if not np.isfinite(new).all() or np.abs(new).max() > self.max_abs_m:
+            raise ValueError(f"VoxelHashMap.add: points must be finite and within {self.max_abs_m:.0f} m of the origin")
+        if len(self) + len(new) > len(self._xyz):
+            size = max(2 * len(self._xyz), len(self) + len(new))
+            self._xyz = np.concatenate([self._xyz, np.zeros((size - len(self._xyz), 3))])
+            self._next = np.concatenate([self._next, np.full(size - len(self._next), -1, dtype=np.int64)])
+        start = 0
+        while start < len(new):
+            start = self._insert(new, start, skip_known)
+            if start < len(new):  # a table is at its load limit: double it
+                self._grow()
+
+    def query(self, points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The ``k`` nearest map points of each point closer than ``radius_m``, nearest first:
+        (distances (M, k), indices (M, k)); missing neighbours are inf and ``len(self)``, as a
+        KD-tree query with ``distance_upper_bound`` answers."""
+        pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+        return _knn(
+            pts,
+            int(k),
+            self.radius_m,
+            self.cell_m,
+            self._cells,
+            self._heads,
+            self._shifts[0],
+            self._xyz,
+            self._next,
+            len(self),
+        )
+
+    def _insert(self, new: np.ndarray, start: int, skip_known: bool) -> int:
+        return _insert(
+            new, start, skip_known, 1.0 / self.cell_m, 1.0 / self.leaf_m, self._cells, self._heads,
+            self._leaves, self._shifts, self._xyz, self._next, self._counts,
+        )  # fmt: skip
+
+    def _set_tables(self, cell_bits: int, leaf_bits: int) -> None:
+        self._cells = np.full(1 << cell_bits, _EMPTY, dtype=np.int64)
+        self._heads = np.full(1 << cell_bits, -1, dtype=np.int64)
+        self._leaves = np.full(1 << leaf_bits, _EMPTY, dtype=np.int64)
+        self._shifts = np.array([64 - cell_bits, 64 - leaf_bits], dtype=np.uint64)
+
+    def _grow(self) -> None:
+        """Double the full table(s); the same points go in again in the same order, so every
+        cell lists the same points."""
+        n, n_cells, n_leaves = (int(c) for c in self._counts)
+        cell_bits, leaf_bits = (64 - int(s) for s in self._shifts)
+        cell_bits += n_cells >= _MAX_LOAD * (1 << cell_bits)
+        leaf_bits += n_leaves >= _MAX_LOAD * (1 << leaf_bits)
+        points = self._xyz[:n].copy()
+        self._set_tables(cell_bits, leaf_bits)
+        self._counts[:] = 0
+        self._insert(points, 0, False)
