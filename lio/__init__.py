@@ -10,7 +10,7 @@ result.global_map     # (xyz, intensity) of the optimised map; also corner_map, 
 from __future__ import annotations
 
 __version__ = "0.1.0"
-__all__ = ["Pipeline", "RunResult", "Config", "load_config", "LioError", "batch"]
+__all__ = ["Pipeline", "RunResult", "Config", "load_config", "LioError", "batch", "tune"]
 
 
 def __getattr__(name: str):
@@ -23,10 +23,14 @@ def __getattr__(name: str):
         from lio import config
 
         return getattr(config, name)
-    if name == "batch":
-        from lio.batch import batch
+    if name == "batch":  # lio batch; the module is lio.batching
+        from lio.batching import batch
 
         return batch
+    if name == "tune":  # lio tune; the module is lio.tuning
+        from lio.tuning import tune
+
+        return tune
     if name == "LioError":
         from lio.errors import LioError
 

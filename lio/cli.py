@@ -398,8 +398,8 @@ def batch(
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Map many bags with one config in parallel (Dask), one folder each, and summary.csv."""
-    from lio.batch import SUMMARY_FILE
-    from lio.batch import batch as run_batch
+    from lio.batching import SUMMARY_FILE
+    from lio.batching import batch as run_batch
 
     cfg, _ = _load(config)
     _setup_logging(True)  # the workers' progress is the table below, not each run's log
@@ -412,7 +412,7 @@ def batch(
         rows = run_batch(bags, cfg, out, jobs=jobs, scheduler=scheduler, gts=gt or None, overwrite=overwrite,
                          config_path=str(config) if config else None, on_done=done)  # fmt: skip
     except LioError as exc:
-        from lio.batch import BatchError
+        from lio.batching import BatchError
 
         if isinstance(exc, BatchError):
             _print_batch(out / SUMMARY_FILE)
@@ -452,39 +452,54 @@ def tune(
     space: Path | None = typer.Option(None, help="YAML of config keys with [low, high]; default: README's list"),
     trials: int = typer.Option(50, help="trials to run in this call (a resumed study adds them)"),
     jobs: int = typer.Option(2, help="worker processes of the local Dask cluster; trials run this many at a time"),
-    objective: str = typer.Option("ate", help="ate | rpe (need --gt) | gps (horizontal RMS to the fixes)"),
+    objective: str = typer.Option(
+        "ate",
+        help="ate | rpe (need --gt) | gps (RMS to the fixes) | map (map sharpness, no reference); add ',time' "
+        "for a Pareto front of error and wall time",
+    ),
     study: str = typer.Option("lio-tune", help="study name: the same name continues it"),
-    storage: str | None = typer.Option(None, help="Optuna storage URL; default sqlite in --out"),
+    storage: str | None = typer.Option(
+        None, help="Optuna storage URL (sqlite:///..., postgresql://...) or journal:PATH; default sqlite in --out"
+    ),
     scheduler: str | None = typer.Option(None, help="an existing Dask scheduler, e.g. tcp://host:8786"),
+    trial_timeout: float | None = typer.Option(None, help="seconds a bag's run may take; past it the trial fails"),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Search config values with Optuna (TPE); trials run as tasks on Dask."""
-    from lio import tune as tuning
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from lio import tuning
 
     cfg, _ = _load(config)
     params = tuning.load_space(space)
     _setup_logging(True)
-    t0 = time.perf_counter()
-
-    finished = [0]  # trials of this call
+    bar = Progress(
+        TextColumn("[bold]tuning"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[info]}"),
+        TimeRemainingColumn(),
+        disable=quiet,
+    )
 
     def report(trial, st):
-        finished[0] += 1
-        if quiet:
-            return
-        best = st.best_value if any(t.value is not None for t in st.trials) else float("nan")
-        eta_s = (time.perf_counter() - t0) / finished[0] * max(trials - finished[0], 0)
-        state = (
-            f"{trial.value:.4g}" if trial.value is not None else f"failed ({trial.user_attrs.get('error', '')[:60]})"
-        )
-        typer.echo(
-            f"[{finished[0]}/{trials}] trial {trial.number}: {state}; best {best:.4g}; ETA {eta_s:.0f} s", err=True
-        )
+        best = tuning.best_trial(st)
+        best_text = f"best {best.values[0]:.4g} (trial {best.number})" if best is not None else "no trial complete yet"
+        if trial.values is not None:
+            state = ", ".join(f"{v:.4g}" for v in trial.values)
+        else:
+            why = trial.user_attrs.get("error") or trial.user_attrs.get("pruned", "")
+            state = f"{trial.state.name.lower()} ({why[:60]})"
+        bar.console.print(f"trial {trial.number}: {state}", style="dim")
+        bar.update(task, advance=1, info=best_text)
 
-    st = tuning.tune(bags, cfg, out, gts=gt or None, space=params, trials=trials, jobs=jobs, objective=objective,
-                     study_name=study, storage=storage, scheduler=scheduler, on_trial=report)  # fmt: skip
+    with bar:
+        task = bar.add_task("trials", total=trials, info="")
+        st = tuning.tune(bags, cfg, out, gts=gt or None, space=params, trials=trials, jobs=jobs, objective=objective,
+                         study_name=study, storage=storage, scheduler=scheduler, trial_timeout_s=trial_timeout,
+                         on_trial=report)  # fmt: skip
     typer.echo(tuning.summary(st, cfg))
-    if not any(t.value is not None for t in st.trials):
+    if tuning.best_trial(st) is None:
         raise LioError(f"no trial of study '{study}' completed: the reasons are in {out / 'trials.csv'}")
     typer.echo(f"best.yaml, best_params.yaml, trials.csv and plots in {out}/")
 

@@ -7,7 +7,7 @@ import shutil
 
 import pytest
 
-from lio.batch import plan
+from lio.batching import plan
 from lio.cli import main
 from lio.errors import ConfigError
 

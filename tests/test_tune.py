@@ -11,7 +11,7 @@ import yaml
 from lio.cli import main
 from lio.config import load_config
 from lio.errors import ConfigError
-from lio.tune import parse_space, to_liosam_params, tune
+from lio.tuning import parse_space, to_liosam_params, tune
 
 SPACE = {"mapping.keyframe_dist_m": [0.3, 3.0], "surroundingkeyframeAddingAngleThreshold": [0.1, 0.4]}
 
@@ -126,3 +126,98 @@ def test_a_worker_killed_mid_study_is_retried_and_every_trial_accounted_for(driv
         )
     assert killed
     assert [t.state.name for t in study.trials] == ["COMPLETE"] * 4
+
+
+@pytest.mark.slow
+def test_multi_objective_map_scores_and_pareto_front(drive_bag, bad_config, tmp_path):
+    """Error and wall time together: a Pareto front, plotted; every score is kept per trial."""
+    from lio.tuning import summary
+
+    out = tmp_path / "tune"
+    study = tune([drive_bag.bag_path], bad_config, out, gts=[drive_bag.gt_lidar_tum], space=parse_space(SPACE),
+                 trials=3, jobs=2, objective="ate,time")  # fmt: skip
+    assert len(study.directions) == 2 and all(len(t.values) == 2 for t in study.trials)
+    assert (out / "pareto.png").stat().st_size > 5000
+    with open(out / "trials.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert {r["pareto"] for r in rows} <= {"True", "False"} and "True" in {r["pareto"] for r in rows}
+    for r, t in zip(rows, study.trials):
+        assert float(r["value_ate"]) == pytest.approx(t.values[0]) == pytest.approx(float(r["score_ate"]))
+        assert float(r["score_map"]) > 0 and float(r["score_map_entropy"]) < 0
+    text = summary(study, bad_config)
+    assert "Pareto front" in text and "ate" in text and "time" in text
+    with pytest.raises(ConfigError, match="optimises ate,time, not ate"):
+        tune([drive_bag.bag_path], bad_config, out, gts=[drive_bag.gt_lidar_tum], trials=1, objective="ate")
+
+
+@pytest.mark.slow
+def test_map_objective_needs_no_reference_and_a_timeout_fails_the_trial(drive_bag, bad_config, tmp_path, capsys):
+    study = tune([drive_bag.bag_path], bad_config, tmp_path / "m", space=parse_space(SPACE), trials=2, jobs=2,
+                 objective="map")  # fmt: skip
+    assert [t.state.name for t in study.trials] == ["COMPLETE"] * 2
+    assert all(t.value == pytest.approx(t.user_attrs["scores"]["map"]) for t in study.trials)
+    assert all(t.user_attrs["scores"]["ate"] is None for t in study.trials)  # no --gt given
+    cfg_path = tmp_path / "bad.yaml"
+    cfg_path.write_text(bad_config.to_yaml())
+    out = tmp_path / "t"
+    rc = main(["tune", str(drive_bag.bag_path), "-c", str(cfg_path), "--objective", "map", "--trials", "2",
+               "--trial-timeout", "0.2", "--out", str(out)])  # fmt: skip
+    assert rc == 2 and "no trial of study 'lio-tune' completed" in capsys.readouterr().err
+    with open(out / "trials.csv", newline="") as f:
+        assert all("passed --trial-timeout 0.2 s" in r["error"] for r in csv.DictReader(f))
+
+
+class _Done:
+    """A finished Dask future's stand-in for the pruning test."""
+
+    def __init__(self, value):
+        self.value, self.cancelled = value, False
+
+    def result(self):
+        return {"bag": f"b{self.value}.bag", "values": [self.value], "scores": {"ate": self.value}, "wall_s": 1.0}
+
+    def cancel(self):
+        self.cancelled = True
+
+
+def test_a_hopeless_trial_is_pruned_after_its_first_bag(tmp_path):
+    from lio.tuning import PRUNER_STARTUP_TRIALS, _finish, _open_study
+
+    study = _open_study("p", f"sqlite:///{tmp_path / 's.db'}", ["ate"])
+    for k in range(PRUNER_STARTUP_TRIALS + 1):
+        _finish(study, study.ask(), [_Done(1.0 + 0.1 * k), _Done(1.0)], None)
+    trial = study.ask()
+    rest = _Done(1.0)
+    _finish(study, trial, [_Done(50.0), rest], None)
+    assert study.trials[-1].state.name == "PRUNED" and rest.cancelled
+    assert study.trials[-1].user_attrs["pruned"] == "after 1 of 2 bags"
+    good = study.ask()
+    _finish(study, good, [_Done(0.5), _Done(0.5)], None)
+    assert study.trials[-1].state.name == "COMPLETE" and study.trials[-1].value == 0.5
+
+
+def test_objectives_are_checked():
+    from lio.tuning import parse_objectives
+
+    assert parse_objectives("ate,time") == ["ate", "time"]
+    for bad in ("time", "ate,ate", "speed", ""):
+        with pytest.raises(ConfigError, match="--objective"):
+            parse_objectives(bad)
+
+
+def test_package_level_tune_and_batch_are_the_functions():
+    import lio
+    import lio.batching
+    import lio.tuning
+
+    assert lio.tune is lio.tuning.tune and lio.batch is lio.batching.batch
+
+
+def test_a_journal_file_storage_holds_the_study(tmp_path):
+    from lio.tuning import _finish, _open_study
+
+    url = f"journal:{tmp_path / 'j' / 'study.log'}"
+    study = _open_study("j", url, ["ate"])
+    _finish(study, study.ask(), [_Done(0.7)], None)
+    again = _open_study("j", url, ["ate"])
+    assert [t.value for t in again.trials] == [0.7] and (tmp_path / "j" / "study.log").stat().st_size > 0
