@@ -116,6 +116,10 @@ def run(
     no_plots: bool = typer.Option(False, help="skip the PNG plots"),
 ) -> None:
     """Map a bag: poses, maps (PCD), plots and report.json in --out."""
+    from lio import bag_worker
+
+    if bag_worker.worth_prestarting(bag):
+        bag_worker.prestart()  # its imports overlap ours
     from lio.pipeline import Pipeline
 
     # Every input is checked before --out is touched (the pipeline checks the bag and the folder).

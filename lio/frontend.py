@@ -2,10 +2,10 @@
 that does not depend on the motion estimate: the range image (built from the raw points, as
 LIO-SAM does) and the LOAM feature choice (made on its raw ranges).
 
-Both run in the main thread. A worker thread for them was measured and gave nothing on 2 cores:
-rosbags deserialises in Python and held the GIL against the main thread (the 60 s drive took
-26.5 s with the bag read in a worker, 24.3 s without), and with only the range images in the
-worker the run took as long as without it (18.5 s against 18.4-19.9 s on 40 s of the drive).
+With numberOfCores above 1 both run in a helper process (``lio.bag_worker``), beside the
+mapping; with 1, in the run's own thread. A worker thread was measured first and gave nothing
+on 2 cores: rosbags deserialises in Python and held the GIL against the main thread (the 60 s
+drive took 26.5 s with the bag read in a worker, 24.3 s without).
 """
 
 from __future__ import annotations

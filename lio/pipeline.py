@@ -13,7 +13,11 @@ through the small records of ``lio.records``:
    with GPS factors;
 5. loop closure (``lio.loop.closure``): a ``LoopConstraint`` joins the graph.
 
-This module wires them, owns the stop flag and the timers, and returns a ``RunResult``.
+With numberOfCores above 1, the bag read, the gate and each scan's range image and feature
+choice run in a helper process (``lio.bag_worker``) and loop ICP in another
+(``lio.loop.worker``); the records and loop answers join the run at the same points as in one
+process, so the result is the same. This module wires them, owns the stop flag and the
+timers, and returns a ``RunResult``.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lio import export, georef, outputs, results, validate
+from lio import bag_worker, export, georef, outputs, results, validate
 from lio.bag import BagReader
 from lio.config import Config
 from lio.errors import ConfigError, Interrupted, NothingMapped, OutputError, SensorError
@@ -97,8 +101,15 @@ class Pipeline:
             read_tum(gt_path, "--gt")  # a bad ground truth fails now, not after the run
         wall0 = time.perf_counter()
         stage = outputs.ResultStage(out, export.RESULT_FILES, overwrite) if out is not None else None
-        with StopFlag() as stop, BagReader(bag_path, self.config.topics, self.config.sensor) as reader:
+        with (
+            StopFlag() as stop,
+            BagReader(bag_path, self.config.topics, self.config.sensor) as reader,
+            contextlib.ExitStack() as helpers,
+        ):
             validate.window(start_s, duration_s, reader.duration_s)
+            bag_helper = self._bag_helper(reader, start_s, duration_s)  # started before the checks
+            if bag_helper is not None:
+                helpers.callback(bag_helper.close)
             preflight(reader, self.config, start_s)
             georef.check_frame(self.config, reader.has_gps, reader.gps_type, self.config.topics.gps)
             if stop.signal is not None:
@@ -119,7 +130,7 @@ class Pipeline:
                 log.info("lio run %s --config %s --out %s", bag_path, config_path, out)
                 run = _Run(self.config, reader, self.loop_detector, self.loop_verifier, looper)
                 run.warnings.extend(notes or [])
-                interrupted, error = self._read(run, reader, stop, stage, start_s, duration_s, wall0)
+                interrupted, error = self._read(run, reader, stop, stage, start_s, duration_s, wall0, bag_helper)
                 result = build_result(
                     run, reader, bag_path, config_path, time.perf_counter() - wall0, interrupted, error
                 )
@@ -155,7 +166,16 @@ class Pipeline:
             )
         return result
 
-    def _read(self, run: _Run, reader: BagReader, stop: StopFlag, stage, start_s, duration_s, wall0: float):
+    def _bag_helper(self, reader: BagReader, start_s, duration_s) -> bag_worker.BagWorker | None:
+        """The bag read beside the mapping (lio.bag_worker), for numberOfCores above 1 and at
+        least MIN_SPAN_S of bag to read: a shorter run would not repay the helper's start-up."""
+        span_s = duration_s if duration_s is not None else reader.duration_s - (start_s or 0.0)
+        if self.config.mapping.threads == 1 or span_s < bag_worker.MIN_SPAN_S:
+            bag_worker.discard()
+            return None
+        return bag_worker.take()
+
+    def _read(self, run: _Run, reader: BagReader, stop: StopFlag, stage, start_s, duration_s, wall0: float, helper):
         """Stream the bag through the run; returns (signal or None, error or None). A run that
         mapped nothing raises here, with the staging folder removed."""
         interrupted = error = None
@@ -165,7 +185,9 @@ class Pipeline:
             lead_s = min(IMU_LEAD_S, start_s) if start_s else 0.0  # IMU from before --start
             read_s = duration_s + lead_s if duration_s is not None else None
             start = (start_s - lead_s) if start_s else start_s
-            messages = reader.messages(start_s=start, duration_s=read_s, scan_gate=run.sync.gate)
+            messages = helper.messages(reader, self.config, run.sync, start, read_s) if helper is not None else None
+            if messages is None:
+                messages = reader.messages(start_s=start, duration_s=read_s, scan_gate=run.sync.gate)
             with contextlib.closing(messages):  # a loop left early closes the bag's reader
                 for msg in timed(messages):
                     run.on_message(msg)

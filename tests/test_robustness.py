@@ -519,9 +519,15 @@ def test_same_bag_and_config_give_identical_files(tmp_path, capsys, base_bag, dr
     assert report(outs[0])["loops"], "no loop candidate was verified: the test no longer covers loop ICP"
 
 
-def test_loop_icp_beside_the_odometry_changes_nothing(tmp_path, capsys, base_bag, drive_bag):
-    """numberOfCores 2 verifies loops in a helper process (lio.loop.worker), 1 in the run; the
-    answer joins the graph at the same bag time either way, so every result file is the same."""
+def test_loop_icp_and_bag_read_beside_the_odometry_change_nothing(tmp_path, capsys, base_bag, drive_bag, monkeypatch):
+    """numberOfCores 2 reads the bag (lio.bag_worker) and verifies loops (lio.loop.worker) in
+    helper processes, 1 in the run; records and loop answers join at the same points either
+    way, so every result file is the same."""
+    from lio import bag_worker
+
+    monkeypatch.setattr(bag_worker, "MIN_SPAN_S", 0.0)  # the 12 s bag is below the helper's threshold
+    started = []
+    monkeypatch.setattr(bag_worker, "take", lambda take=bag_worker.take: started.append(1) or take())
     outs = {}
     for threads in (1, 2):
         folder = tmp_path / f"threads{threads}"
@@ -546,4 +552,36 @@ def test_loop_icp_beside_the_odometry_changes_nothing(tmp_path, capsys, base_bag
     assert [n for n in one if n not in MEASURED_FILES | names_the_config and one[n] != two[n]] == []
     rep1, rep2 = report(outs[1]), report(outs[2])
     assert {k: v for k, v in rep1.items() if k != "config"} == {k: v for k, v in rep2.items() if k != "config"}
+    assert started == [1]  # the helper read the bag of the numberOfCores 2 run
     assert rep1["loops"], "no loop candidate was verified: the test no longer covers loop ICP"
+
+
+def test_a_bag_helper_that_dies_stops_the_run_with_an_error_and_saves_the_part_mapped(tmp_path, drive_bag, monkeypatch):
+    """numberOfCores 2 reads the bag in a helper process (lio.bag_worker). Killed mid-run, the
+    run says so, names the way out, and keeps what it mapped."""
+    from lio import bag_worker
+    from lio.errors import BagError
+    from lio.pipeline import Pipeline
+
+    helpers = []
+    original = bag_worker.BagWorker.__init__
+
+    def remember(self):
+        original(self)
+        helpers.append(self)
+
+    monkeypatch.setattr(bag_worker.BagWorker, "__init__", remember)
+    monkeypatch.setattr(bag_worker, "MIN_SPAN_S", 0.0)
+
+    def kill_at_6_s(bag_t_s, bag_start_s, bag_end_s, info):
+        if bag_t_s - bag_start_s > 6.0 and helpers[0]._proc is not None and helpers[0]._proc.poll() is None:
+            helpers[0]._proc.kill()
+            helpers[0]._proc.wait()
+
+    cfg, _ = load_config(drive_bag.config_yaml)
+    assert cfg.mapping.threads == 2
+    with pytest.raises(BagError, match="bag-reading helper process stopped.*mapping.threads: 1"):
+        Pipeline(cfg, progress=kill_at_6_s).run(drive_bag.bag_path, tmp_path / "out")
+    stamps_s = tum_stamps_s(tmp_path / "out")
+    assert len(stamps_s) > 20 and stamps_s[-1] - stamps_s[0] < 11.0  # the part before the helper died
+    assert report(tmp_path / "out")["error"]
