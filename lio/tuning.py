@@ -16,8 +16,8 @@ A trial is one config: the base config with the sampled values set. It maps ever
 The trial's value is the mean over its bags (lower is better); every score that can be
 computed is kept with the trial (``trials.csv``), whichever is optimised. With several bags,
 a trial whose first bags already score worse than the median trial is pruned (single
-objective). A trial whose run raises, maps nothing or passes ``trial_timeout_s`` is recorded
-as failed with its reason, and the study goes on. The study lives in
+objective). A trial whose run raises, maps nothing, diverges (``divergence``) or passes
+``trial_timeout_s`` is recorded as failed with its reason, and the study goes on. The study lives in
 Optuna storage: ``study.db`` (SQLite) in ``--out`` by default, or any Optuna storage URL, so a
 second call with the same ``--study`` continues it. TPE is seeded, and trials are asked in
 rounds of ``jobs`` and told in trial order, so a rerun of a study samples the same configs.
@@ -219,6 +219,21 @@ def score_run(result, gt: str | None, poses_tum: Path) -> dict[str, float | None
     return scores
 
 
+# A run whose registration failed on more than this share of the scans it tried has lost track
+# of the map (the scans are skipped and the IMU carries the pose): the trial failed.
+DIVERGED_FAILED_SHARE = 0.1
+
+
+def divergence(report: dict) -> str | None:
+    """Why a run counts as diverged, from its report; None when it did not."""
+    scans = report.get("scans", {})
+    failed = sum(n for reason, n in scans.get("skipped", {}).items() if reason.startswith("registration_failed"))
+    tried = scans.get("mapped", 0) + failed
+    if tried and failed > DIVERGED_FAILED_SHARE * tried:
+        return f"diverged: scan-to-map registration failed on {failed} of {tried} scans"
+    return None
+
+
 _MISSING = {
     "gps": "objective gps: the run has no GPS agreement (no GPS, or it could not be fitted)",
     "rpe": "objective rpe: the trajectory is shorter than one 100 m segment; use ate",
@@ -245,6 +260,9 @@ def score_bag(
         result = Pipeline(cfg, progress=_deadline(timeout_s)).run(bag, None, write_plots=False)
         export.write_tum(out_dir / export.TUM_FILE, result.stamps_ns, result.poses)
         export.write_report(out_dir / export.REPORT_FILE, result.report)
+        diverged = divergence(result.report)
+        if diverged is not None:
+            raise LioError(diverged)
         scores = score_run(result, gt, out_dir / export.TUM_FILE)
         missing = [o for o in objectives if scores[o] is None]
         if missing:

@@ -497,7 +497,12 @@ def test_existing_results_need_overwrite_and_user_files_survive(tmp_path, capsys
 MEASURED_FILES = {"run.log", "timing.json", "timing.png"}
 
 
-def test_same_bag_and_config_give_identical_files(tmp_path, capsys, base_bag, drive_bag):
+def test_same_bag_and_config_give_identical_files(tmp_path, capsys, base_bag, drive_bag, monkeypatch):
+    """With the parallel stages on: loop ICP and the bag read in helper processes."""
+    from lio import bag_worker
+
+    monkeypatch.setattr(bag_worker, "MIN_SPAN_S", 0.0)  # the 12 s bag is below the helper's threshold
+
     def loops_soon(cfg):  # loop candidates within the 6 s cut, so ICP verification runs too
         cfg.loop.time_diff_s = 1.0
         cfg.loop.search_num = 2

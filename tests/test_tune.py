@@ -221,3 +221,12 @@ def test_a_journal_file_storage_holds_the_study(tmp_path):
     _finish(study, study.ask(), [_Done(0.7)], None)
     again = _open_study("j", url, ["ate"])
     assert [t.value for t in again.trials] == [0.7] and (tmp_path / "j" / "study.log").stat().st_size > 0
+
+
+def test_a_run_that_lost_the_map_counts_as_diverged():
+    from lio.tuning import divergence
+
+    lost = {"scans": {"mapped": 150, "skipped": {"process_interval": 200, "registration_failed:too few": 49}}}
+    assert divergence(lost) == "diverged: scan-to-map registration failed on 49 of 199 scans"
+    fine = {"scans": {"mapped": 190, "skipped": {"registration_failed:too few": 9, "few_features": 30}}}
+    assert divergence(fine) is None
