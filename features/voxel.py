@@ -3,7 +3,6 @@ anchored at the map origin (PCL anchors at floor(min / leaf), which gives the sa
 
 ``voxel_downsample`` is PCL's VoxelGrid: one centroid per occupied cell, with the mean
 intensity, ordered by cell (deterministic: the output depends on the input values only).
-``cell_keys`` names the cells with one int64 that compares across calls, for maps that grow.
 """
 
 from __future__ import annotations
@@ -16,15 +15,6 @@ _MAX_FLAT_KEY = 2**62
 # Below this many cells (per point, plus a floor) labelling uses a dense table instead of a sort.
 _DENSE_CELLS_PER_POINT = 2
 _DENSE_MIN_CELLS = 1 << 16
-
-
-CELL_KEY_BITS = 21  # per axis: +-2^20 cells, +-200 km at a 0.2 m leaf
-
-
-def cell_keys(xyz: np.ndarray, leaf_m: float) -> np.ndarray:
-    """One int64 per point naming its cell floor(p / leaf_m), the same in every call."""
-    ijk = np.floor(np.asarray(xyz, dtype=np.float64) * (1.0 / leaf_m)).astype(np.int64) + (1 << (CELL_KEY_BITS - 1))
-    return (ijk[:, 0] << (2 * CELL_KEY_BITS)) | (ijk[:, 1] << CELL_KEY_BITS) | ijk[:, 2]
 
 
 def _voxel_keys(xyz: np.ndarray, leaf_m: float, groups: np.ndarray | None) -> np.ndarray:

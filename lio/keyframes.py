@@ -174,8 +174,9 @@ class KeyframeStore:
         Usually one new keyframe joins and an old one drops out at the radius. Rather than
         voxelising every selected keyframe again (LIO-SAM's cost), the new keyframes' points are
         merged into the previous map's voxels (a voxel it already holds keeps its point), and
-        keyframes that left the selection stay until the next full rebuild: after ``MAX_STALE_KEYFRAMES`` of them, or when any pose moved (a loop
-        or GPS correction). A few extra keyframes just past the radius do no harm to matching.
+        keyframes that left the selection stay until the next full rebuild: after
+        ``MAX_STALE_KEYFRAMES`` of them, or when any pose moved (a loop or GPS correction). A few
+        extra keyframes just past the radius do no harm to matching.
         """
         selected = self.select_local_keyframes(stamp_s)
         key = (selected.tobytes(), self._pose_rev[selected].tobytes())

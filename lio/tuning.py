@@ -401,14 +401,12 @@ def _open_study(name: str, storage_url: str, objectives: list[str]):
                 f"study '{name}' in {storage_url} optimises {','.join(was)}, not {','.join(objectives)}: "
                 "give the same --objective to continue it, or another --study"
             )
-    sampler = optuna.samplers.TPESampler(seed=SEED, multivariate=False)
-    pruner = optuna.pruners.MedianPruner(n_startup_trials=PRUNER_STARTUP_TRIALS, n_warmup_steps=0)
     study = optuna.create_study(
         study_name=name,
         storage=storage,
         directions=["minimize"] * len(objectives),
-        sampler=sampler,
-        pruner=pruner,
+        sampler=optuna.samplers.TPESampler(seed=SEED),
+        pruner=optuna.pruners.MedianPruner(n_startup_trials=PRUNER_STARTUP_TRIALS),
         load_if_exists=True,
     )
     study.set_user_attr("objectives", objectives)

@@ -146,13 +146,17 @@ class VoxelHashMap:
         self.cell_m = 2.0 * self.radius_m
         # Coordinates whose cells fit KEY_BITS per axis.
         self.max_abs_m = (_HALF - 2) * min(self.cell_m, self.leaf_m)
-        self.clear()
-
-    def clear(self) -> None:
         self._xyz = np.zeros((1024, 3))
         self._next = np.full(1024, -1, dtype=np.int64)
         self._counts = np.zeros(3, dtype=np.int64)  # points, cells, leaf voxels
         self._set_tables(_MIN_BITS, _MIN_BITS)
+
+    def clear(self) -> None:
+        """Empty the map, keeping its buffers and table sizes for the points to come (a local
+        map is rebuilt at about the size it had)."""
+        self._counts[:] = 0
+        self._cells.fill(_EMPTY)
+        self._leaves.fill(_EMPTY)
 
     def __len__(self) -> int:
         return int(self._counts[0])
