@@ -33,14 +33,6 @@ def _check_pose_times(pose_times_s: np.ndarray, T_poses: np.ndarray) -> None:
         raise SensorError("deskew pose times must be strictly increasing; sort the motion samples by time")
 
 
-def _segments(pose_times_s: np.ndarray, times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Segment k (pose k → k+1) holding each time, and the fraction along it, clamped."""
-    t = np.clip(times_s, pose_times_s[0], pose_times_s[-1])
-    k = np.clip(np.searchsorted(pose_times_s, t, side="right") - 1, 0, len(pose_times_s) - 2)
-    frac = (t - pose_times_s[k]) / (pose_times_s[k + 1] - pose_times_s[k])
-    return k, frac
-
-
 def deskew_points(xyz: np.ndarray, t_rel_s: np.ndarray, pose_times_s: np.ndarray, T_ref_pose: np.ndarray) -> np.ndarray:
     """Move every point into the LiDAR frame at t_rel = 0.
 
@@ -65,23 +57,25 @@ def deskew_points(xyz: np.ndarray, t_rel_s: np.ndarray, pose_times_s: np.ndarray
 
     # Slerp within segment k: R(t) = R_k exp(frac · log(R_kᵀ R_{k+1})), applied as R_k (exp(·) p),
     # so only K-1 logarithms are taken and the per-point work is one Rodrigues rotation.
-    k, frac = _segments(pose_times_s, t_rel_s)
     R = np.ascontiguousarray(T_ref_pose[:, :3, :3])
     step_rotvec = Rotation.from_matrix(np.transpose(R[:-1], (0, 2, 1)) @ R[1:]).as_rotvec()
     trans = np.ascontiguousarray(T_ref_pose[:, :3, 3])
     out = np.empty_like(p, dtype=np.float64)
-    _deskew_kernel(np.ascontiguousarray(p, dtype=np.float64), k.astype(np.int64), frac, R, step_rotvec, trans, out)
+    _deskew_kernel(np.ascontiguousarray(p, dtype=np.float64), t_rel_s, pose_times_s, R, step_rotvec, trans, out)
     return out.astype(xyz.dtype, copy=False)
 
 
 @njit(cache=True, nogil=True)
-def _deskew_kernel(p, k, frac, R, step_rotvec, trans, out):  # pragma: no cover - compiled
-    # Per point: Rodrigues rotation by frac * the segment's rotation vector, then the segment's
-    # start pose, plus the linearly interpolated translation: slerp and lerp between the poses,
-    # in one pass without (N,3,3) temporaries.
+def _deskew_kernel(p, t_rel, pose_t, R, step_rotvec, trans, out):  # pragma: no cover - compiled
+    # Per point: the segment s (pose s -> s+1) holding its time (clamped to the poses' span)
+    # and the fraction f along it; then Rodrigues rotation by f * the segment's rotation
+    # vector, the segment's start pose, and the linearly interpolated translation: slerp and
+    # lerp between the poses, in one pass without (N,3,3) temporaries.
+    last = pose_t.shape[0] - 1
     for n in range(p.shape[0]):
-        s = k[n]
-        f = frac[n]
+        t = min(max(t_rel[n], pose_t[0]), pose_t[last])
+        s = min(max(np.searchsorted(pose_t, t, side="right") - 1, 0), last - 1)
+        f = (t - pose_t[s]) / (pose_t[s + 1] - pose_t[s])
         wx, wy, wz = f * step_rotvec[s, 0], f * step_rotvec[s, 1], f * step_rotvec[s, 2]
         vx, vy, vz = p[n, 0], p[n, 1], p[n, 2]
         theta = np.sqrt(wx * wx + wy * wy + wz * wz)

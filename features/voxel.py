@@ -89,6 +89,37 @@ def voxel_downsample(
     return centroids.astype(xyz.dtype, copy=False), mean_intensity.astype(np.float32)
 
 
+_RADIX_BITS = 11
+
+
+@njit(cache=True, nogil=True)
+def _radix_argsort(keys, max_key):  # pragma: no cover - compiled
+    """Indices that sort the non-negative ``keys`` (all <= ``max_key``): least significant
+    digit first, 11 bits per pass, stable. O(N) per pass, several times faster than the
+    compiled quicksort of np.argsort on the 10^5 keys of a local map."""
+    n = keys.shape[0]
+    order = np.arange(n)
+    scratch = np.empty(n, dtype=np.int64)
+    buckets = 1 << _RADIX_BITS
+    mask = buckets - 1
+    count = np.empty(buckets + 1, dtype=np.int64)
+    shift = 0
+    while shift == 0 or (max_key >> shift) > 0:
+        count[:] = 0
+        for i in range(n):
+            count[((keys[i] >> shift) & mask) + 1] += 1
+        for b in range(buckets):
+            count[b + 1] += count[b]
+        for i in range(n):
+            o = order[i]
+            d = (keys[o] >> shift) & mask
+            scratch[count[d]] = o
+            count[d] += 1
+        order, scratch = scratch, order
+        shift += _RADIX_BITS
+    return order
+
+
 @njit(cache=True, nogil=True)
 def _voxel_centroids(xyz, intensity, inv_leaf, groups, has_groups):  # pragma: no cover - compiled
     """Centroids and mean intensity per occupied cell, ordered by cell key; None when the
@@ -138,7 +169,7 @@ def _voxel_centroids(xyz, intensity, inv_leaf, groups, has_groups):  # pragma: n
         for i in range(n):
             inverse[i] = rank[keys[i]]
     else:
-        order = np.argsort(keys)
+        order = _radix_argsort(keys, n_cells - 1)
         n_voxels = 0
         for k in range(n):
             if k > 0 and keys[order[k]] != keys[order[k - 1]]:

@@ -12,7 +12,8 @@ interrupted run reports what was read. Warnings it logs are logged again by the 
 whose front end raised in the helper reaches the run unprepared, and the run prepares it (and
 raises) at the same point as without the helper. When the helper cannot start, the run reads
 the bag itself; when it dies during the run, the run stops with an error and saves what it
-mapped. Runs of less than ``MIN_SPAN_S`` of bag read it in the run: the helper would not pay.
+mapped. Runs that read less than ``MIN_READ_BYTES`` of bag read it in the run: the helper
+would not pay.
 """
 
 from __future__ import annotations
@@ -21,21 +22,25 @@ import atexit
 import contextlib
 import logging
 import pickle
+import sys
 from collections import Counter
 from collections.abc import Iterator
 
 from lio import helper_process
 from lio.errors import BagError
+from lio.shared_ring import SharedRing
 
 log = logging.getLogger("lio")
 
 BATCH_RECORDS = 256  # records per message to the run (a scan ends a batch at once)
-# Bag seconds to read below which the run reads the bag itself: the helper's start-up (about
-# 1.5 s of imports, mostly overlapped) and its hand-over are not repaid on a short run.
-MIN_SPAN_S = 30.0
-# ``lio run`` starts the helper before its own imports for bags at least this big (about 30 s
-# of a VLP-16); the run decides from the bag's duration whether to use it.
-PRESTART_MIN_BYTES = 250_000_000
+# Bytes of bag to read below which the run reads the bag itself: the helper's start-up (about
+# 1.5 s of imports, overlapped only when prestarted) and its hand-over are not repaid. Measured
+# whole commands: 12 s of a VLP-16 (105 MB) 6.6 s in the run, 7.4-7.9 s with a prestarted
+# helper; 10 s of an HDL-64E (212 MB) 10.2-10.4 s in the run, 8.7-9.0 s with one.
+MIN_READ_BYTES = 150_000_000
+# ``lio run`` starts the helper before its own imports for bags at least this big; the run then
+# decides from the part of the bag it reads whether to use it.
+PRESTART_MIN_BYTES = MIN_READ_BYTES
 
 
 class _Collect(logging.Handler):
@@ -55,7 +60,7 @@ def _portable(exc: BaseException) -> BaseException:
         return BagError(f"{type(exc).__name__}: {exc}")
 
 
-def _stream(conn, job: dict) -> None:  # pragma: no cover - runs in the helper process
+def _stream(conn, job: dict, ring: SharedRing | None) -> None:  # pragma: no cover - runs in the helper process
     from lio.bag import BagReader
     from lio.frontend import prepare_scan
     from lio.records import Scan
@@ -72,7 +77,11 @@ def _stream(conn, job: dict) -> None:  # pragma: no cover - runs in the helper p
 
         def send(kind: str, payload=None) -> None:
             snapshot = (reader.stats, reader.decode, sync.read, dict(sync.skipped))
-            conn.send((kind, batch, collect.records, snapshot, payload))
+            message = (kind, batch, collect.records, snapshot, payload)
+            if ring is None:
+                conn.send(message)
+            else:
+                ring.send(conn, message)
             batch.clear()
             collect.records = []
 
@@ -114,7 +123,7 @@ def _warm_up() -> None:  # pragma: no cover - runs in the helper process
         prepare_scan(scan, cfg)
 
 
-def _serve(conn) -> None:  # pragma: no cover - runs in the helper process
+def _serve(conn, ring: SharedRing | None) -> None:  # pragma: no cover - runs in the helper process
     try:
         # Imports and the front end's kernels before READY: the run's wait is the start-up.
         import lio.bag  # noqa: F401
@@ -125,8 +134,9 @@ def _serve(conn) -> None:  # pragma: no cover - runs in the helper process
         job = conn.recv()
         if job is None:
             return
-        _stream(conn, job)
-        conn.recv()  # the run's goodbye
+        _stream(conn, job, ring)
+        while conn.recv() is not None:  # acknowledgements still on their way, then the goodbye
+            pass
     except (EOFError, OSError, KeyboardInterrupt):
         return
 
@@ -138,8 +148,10 @@ class BagWorker:
 
     def __init__(self) -> None:
         self._proc = self._conn = None
+        self._ring = SharedRing.create()  # None: records come through the socket
+        fds, args = ((), ()) if self._ring is None else ((self._ring.fd,), (str(self._ring.fd), str(self._ring.size)))
         try:
-            self._proc, self._conn = helper_process.start("lio.bag_worker")
+            self._proc, self._conn = helper_process.start("lio.bag_worker", pass_fds=fds, args=args)
         except (OSError, RuntimeError, ValueError) as exc:
             log.debug("bag helper not started (%s): the run reads the bag", exc)
             self.close()
@@ -172,7 +184,10 @@ class BagWorker:
         gate_read, gate_skipped = 0, Counter()
         while True:
             try:
-                kind, records, logs, snapshot, payload = self._conn.recv()
+                message = self._conn.recv()
+                if self._ring is not None:
+                    message = self._ring.receive(self._conn, message)
+                kind, records, logs, snapshot, payload = message
             except (EOFError, OSError) as exc:
                 self.close()
                 raise BagError(
@@ -196,6 +211,9 @@ class BagWorker:
     def close(self) -> None:
         helper_process.close(self._proc, self._conn, 0.5)
         self._proc = self._conn = None
+        if self._ring is not None:
+            self._ring.close()
+            self._ring = None
 
     def __enter__(self) -> BagWorker:
         return self
@@ -207,16 +225,20 @@ class BagWorker:
 _PRESTARTED: BagWorker | None = None
 
 
-def worth_prestarting(bag_path) -> bool:
-    """The bag (a file, or a ROS2 folder) holds at least PRESTART_MIN_BYTES."""
+def bag_bytes(bag_path) -> int:
+    """Size of the bag (a file, or a ROS2 folder's files); 0 when it cannot be read."""
     from pathlib import Path
 
     p = Path(bag_path)
     try:
-        size = sum(f.stat().st_size for f in p.iterdir() if f.is_file()) if p.is_dir() else p.stat().st_size
+        return sum(f.stat().st_size for f in p.iterdir() if f.is_file()) if p.is_dir() else p.stat().st_size
     except OSError:
-        return False
-    return size >= PRESTART_MIN_BYTES
+        return 0
+
+
+def worth_prestarting(bag_path) -> bool:
+    """The bag holds at least PRESTART_MIN_BYTES."""
+    return bag_bytes(bag_path) >= PRESTART_MIN_BYTES
 
 
 def prestart() -> None:
@@ -244,4 +266,7 @@ def discard() -> None:
 
 
 if __name__ == "__main__":  # pragma: no cover - the helper, started by BagWorker
-    _serve(helper_process.connection_from_argv())
+    _serve(
+        helper_process.connection_from_argv(),
+        SharedRing.attach(int(sys.argv[2]), int(sys.argv[3])) if len(sys.argv) > 3 else None,
+    )

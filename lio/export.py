@@ -276,6 +276,15 @@ def _stamp_text(stamp_ns: int) -> str:
     return f"{sign}{s}.{ns:09d}"
 
 
+def _se3_texts(poses: np.ndarray) -> list[str]:
+    """ "x y z qx qy qz qw" per pose (N,4,4); one rotation conversion for all of them."""
+    if len(poses) == 0:
+        return []
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    rows = np.hstack([poses[:, :3, 3], geometry.quat_from_matrix(poses[:, :3, :3])])
+    return [" ".join(f"{v:.9f}" for v in row) for row in rows]
+
+
 def write_tum(path: str | os.PathLike, stamps_ns: np.ndarray, poses: np.ndarray) -> Path:
     """TUM file "t x y z qx qy qz qw"; t in seconds with all nine decimals of the stamp."""
     path = Path(path)
@@ -283,11 +292,7 @@ def write_tum(path: str | os.PathLike, stamps_ns: np.ndarray, poses: np.ndarray)
     stamps = np.asarray(stamps_ns).reshape(-1)
     if len(stamps) != len(poses):
         raise ValueError(f"{len(stamps)} stamps for {len(poses)} poses")
-    lines = []
-    for stamp, T in zip(stamps, poses):
-        x, y, z = T[:3, 3]
-        qx, qy, qz, qw = geometry.quat_from_matrix(T[:3, :3])
-        lines.append(f"{_stamp_text(stamp)} {x:.9f} {y:.9f} {z:.9f} {qx:.9f} {qy:.9f} {qz:.9f} {qw:.9f}\n")
+    lines = [f"{_stamp_text(stamp)} {text}\n" for stamp, text in zip(stamps, _se3_texts(poses))]
     _write_text_atomic(path, "".join(lines))
     return path
 
@@ -326,15 +331,15 @@ def write_g2o(
     path = Path(path)
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
 
-    def se3_text(T: np.ndarray) -> str:
-        return " ".join(f"{v:.9f}" for v in (*T[:3, 3], *geometry.quat_from_matrix(T[:3, :3])))
-
-    lines = [f"VERTEX_SE3:QUAT {k} {se3_text(T)}\n" for k, T in enumerate(poses)]
-    for i, j, T_i_j, information in edges:
+    edges = list(edges)
+    vertex_text = _se3_texts(poses)
+    edge_text = _se3_texts(np.array([np.asarray(T_i_j, dtype=np.float64) for _, _, T_i_j, _ in edges]))
+    lines = [f"VERTEX_SE3:QUAT {k} {text}\n" for k, text in enumerate(vertex_text)]
+    for (i, j, _, information), text in zip(edges, edge_text):
         info = information_to_g2o(information)
         info = 0.5 * (info + info.T)
         upper = " ".join(f"{v:.9g}" for v in info[_UPPER])
-        lines.append(f"EDGE_SE3:QUAT {int(i)} {int(j)} {se3_text(np.asarray(T_i_j))} {upper}\n")
+        lines.append(f"EDGE_SE3:QUAT {int(i)} {int(j)} {text} {upper}\n")
     if len(poses):
         lines.append("FIX 0\n")
     _write_text_atomic(path, "".join(lines))

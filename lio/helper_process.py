@@ -21,13 +21,16 @@ START_TIMEOUT_S = 60.0  # a helper loads matplotlib or small_gicp; a machine tha
 READY = "ready"
 
 
-def start(module: str) -> tuple[subprocess.Popen, Connection]:
-    """Start ``python -m module`` and return it with the run's end of the connection."""
+def start(
+    module: str, pass_fds: tuple[int, ...] = (), args: tuple[str, ...] = ()
+) -> tuple[subprocess.Popen, Connection]:
+    """Start ``python -m module <fd> *args`` and return it with the run's end of the connection;
+    ``pass_fds`` are more descriptors the helper keeps open."""
     ours, theirs = socket.socketpair()
     try:
         proc = subprocess.Popen(
-            [sys.executable, "-m", module, str(theirs.fileno())],
-            pass_fds=(theirs.fileno(),),
+            [sys.executable, "-m", module, str(theirs.fileno()), *args],
+            pass_fds=(theirs.fileno(), *pass_fds),
             stdin=subprocess.DEVNULL,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,

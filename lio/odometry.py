@@ -55,14 +55,22 @@ class ConstantVelocityOdometry:
         pose), the motion from the last mapped pose to it instead."""
         if self.last_T is None:
             return SweepMotion(np.eye(4), times_rel, np.repeat(np.eye(4)[None], len(times_rel), axis=0))
-        if T_now is not None:
-            T_prev_curr, dt_prev = geometry.inv(self.last_T) @ T_now, max(t0 - self.last_t, 1e-3)
-        elif self.prev_T is None:
-            T_prev_curr, dt_prev = np.eye(4), 1.0
-        else:
-            T_prev_curr, dt_prev = geometry.inv(self.prev_T) @ self.last_T, self.last_t - self.prev_t
+        T_prev_curr, dt_prev = self._motion(t0, T_now)
         T_step = constant_velocity_poses(T_prev_curr, dt_prev, np.array([t0 - self.last_t]))[0]
         return SweepMotion(self.last_T @ T_step, times_rel, constant_velocity_poses(T_prev_curr, dt_prev, times_rel))
+
+    def guess(self, t0: float) -> np.ndarray:
+        """The pose guess at ``t0`` alone (``sweep(t0, ...).T_map_lidar``); needs a mapped pose."""
+        T_prev_curr, dt_prev = self._motion(t0, None)
+        return self.last_T @ constant_velocity_poses(T_prev_curr, dt_prev, np.array([t0 - self.last_t]))[0]
+
+    def _motion(self, t0: float, T_now: np.ndarray | None) -> tuple[np.ndarray, float]:
+        """The motion to continue, over its interval (s)."""
+        if T_now is not None:
+            return geometry.inv(self.last_T) @ T_now, max(t0 - self.last_t, 1e-3)
+        if self.prev_T is None:
+            return np.eye(4), 1.0
+        return geometry.inv(self.prev_T) @ self.last_T, self.last_t - self.prev_t
 
     # -- the odometry interface ---------------------------------------------------------------
     has_imu = False
@@ -205,13 +213,12 @@ class ImuOdometry:
         # motion by more than any vehicle or hand accelerates. Register from the constant-
         # velocity guess instead; correct() then resets the preintegration at that pose.
         # (Only once two mapped poses give the constant-velocity guess a velocity at all.)
-        cv = self.cv.sweep(t0, times_rel)
         dt_s = t0 - self.cv.last_t
-        if self.cv.prev_T is not None and np.linalg.norm(T_guess[:3, 3] - cv.T_map_lidar[:3, 3]) > max(
+        if self.cv.prev_T is not None and np.linalg.norm(T_guess[:3, 3] - self.cv.guess(t0)[:3, 3]) > max(
             1.0, 0.5 * IMU_GUESS_MAX_ACC_MPS2 * dt_s**2
         ):
             self._count("implausible_predictions")
-            return cv, None
+            return self.cv.sweep(t0, times_rel), None
         return SweepMotion(T_guess, times_rel, T_ref), None
 
     def _bootstrap_velocity(self, scan: Scan, t0: float) -> bool:
@@ -288,13 +295,18 @@ class ImuOdometry:
         """The 9-axis orientation's roll and pitch at ``t_s``, for imuRPYWeight; None without."""
         if not self.nine_axis or not self._recent_quats or not self._blend:
             return None
-        times = np.fromiter((q[0] for q in self._recent_quats), float)
-        k = int(np.argmin(np.abs(times - t_s)))
-        if abs(times[k] - t_s) > ORIENTATION_MATCH_S:
+        # The nearest sample (the earlier of two as near), searched from the newest back: the
+        # scan's stamp is a sweep or two behind the IMU stream.
+        best_gap, quat = np.inf, None
+        for stamp_s, q in reversed(self._recent_quats):
+            gap = abs(stamp_s - t_s)
+            if gap <= best_gap:
+                best_gap, quat = gap, q
+            elif stamp_s < t_s:
+                break
+        if best_gap > ORIENTATION_MATCH_S:
             return None
-        roll, pitch, _ = geometry.rpy_from_rotation(
-            orientation_from_imu(self._recent_quats[k][1], self.cfg.R_rpy, keep_yaw=True)
-        )
+        roll, pitch, _ = geometry.rpy_from_rotation(orientation_from_imu(quat, self.cfg.R_rpy, keep_yaw=True))
         return roll, pitch
 
     def _count(self, key: str) -> None:

@@ -168,9 +168,10 @@ class Pipeline:
 
     def _bag_helper(self, reader: BagReader, start_s, duration_s) -> bag_worker.BagWorker | None:
         """The bag read beside the mapping (lio.bag_worker), for numberOfCores above 1 and at
-        least MIN_SPAN_S of bag to read: a shorter run would not repay the helper's start-up."""
+        least MIN_READ_BYTES of bag to read: less would not repay the helper's start-up."""
         span_s = duration_s if duration_s is not None else reader.duration_s - (start_s or 0.0)
-        if self.config.mapping.threads == 1 or span_s < bag_worker.MIN_SPAN_S:
+        fraction = min(max(span_s, 0.0) / reader.duration_s, 1.0) if reader.duration_s > 0 else 1.0
+        if self.config.mapping.threads == 1 or fraction * bag_worker.bag_bytes(reader.path) < bag_worker.MIN_READ_BYTES:
             bag_worker.discard()
             return None
         return bag_worker.take()

@@ -13,10 +13,10 @@ from scipy.linalg import expm
 from scipy.spatial.transform import Rotation, Slerp
 
 from lio import geometry
-from lio.features.deskew import _check_pose_times, _segments, constant_velocity_poses, deskew_points
+from lio.features.deskew import _check_pose_times, constant_velocity_poses, deskew_points
 from lio.features.extraction import curvature, extract_features, unreliable_mask
 from lio.features.projection import OrganizedCloud, project
-from lio.features.voxel import voxel_downsample
+from lio.features.voxel import _radix_argsort, voxel_downsample
 
 N_SCAN = 16
 HORIZON_SCAN = 1800
@@ -41,8 +41,9 @@ def interpolate_poses(pose_times_s: np.ndarray, T_poses: np.ndarray, times_s: np
     _check_pose_times(pose_times_s, T_poses)
     if len(pose_times_s) == 1:
         return np.repeat(T_poses, len(times_s), axis=0)
-    k, frac = _segments(pose_times_s, times_s)
     t_clamped = np.clip(times_s, pose_times_s[0], pose_times_s[-1])
+    k = np.clip(np.searchsorted(pose_times_s, t_clamped, side="right") - 1, 0, len(pose_times_s) - 2)
+    frac = (t_clamped - pose_times_s[k]) / (pose_times_s[k + 1] - pose_times_s[k])
     R = Slerp(pose_times_s, Rotation.from_matrix(T_poses[:, :3, :3]))(t_clamped)
     out = np.tile(np.eye(4), (len(times_s), 1, 1))
     out[:, :3, :3] = R.as_matrix()
@@ -205,6 +206,15 @@ def test_voxel_of_100k_points_matches_a_plain_reference():
     ref /= np.bincount(inverse)[:, None]
     assert len(out) == len(cells)
     np.testing.assert_allclose(np.sort(out[:, 0]), np.sort(ref[:, 0]).astype(np.float32), atol=1e-5)
+
+
+@pytest.mark.parametrize("high", [1, 2048, 2049, 1 << 22, (1 << 62) - 1])
+def test_radix_argsort_is_a_stable_argsort(high):
+    rng = np.random.default_rng(high % 1000)
+    for n in (0, 1, 7, 20_000):
+        keys = rng.integers(0, high, n) if high > 1 else np.zeros(n, dtype=np.int64)
+        order = _radix_argsort(keys, int(keys.max()) if n else 0)
+        np.testing.assert_array_equal(order, np.argsort(keys, kind="stable"))
 
 
 # --- projection ------------------------------------------------------------------------------

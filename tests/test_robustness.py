@@ -501,7 +501,7 @@ def test_same_bag_and_config_give_identical_files(tmp_path, capsys, base_bag, dr
     """With the parallel stages on: loop ICP and the bag read in helper processes."""
     from lio import bag_worker
 
-    monkeypatch.setattr(bag_worker, "MIN_SPAN_S", 0.0)  # the 12 s bag is below the helper's threshold
+    monkeypatch.setattr(bag_worker, "MIN_READ_BYTES", 0)  # the 12 s bag is below the helper's threshold
 
     def loops_soon(cfg):  # loop candidates within the 6 s cut, so ICP verification runs too
         cfg.loop.time_diff_s = 1.0
@@ -530,7 +530,7 @@ def test_loop_icp_and_bag_read_beside_the_odometry_change_nothing(tmp_path, caps
     way, so every result file is the same."""
     from lio import bag_worker
 
-    monkeypatch.setattr(bag_worker, "MIN_SPAN_S", 0.0)  # the 12 s bag is below the helper's threshold
+    monkeypatch.setattr(bag_worker, "MIN_READ_BYTES", 0)  # the 12 s bag is below the helper's threshold
     started = []
     monkeypatch.setattr(bag_worker, "take", lambda take=bag_worker.take: started.append(1) or take())
     outs = {}
@@ -576,7 +576,7 @@ def test_a_bag_helper_that_dies_stops_the_run_with_an_error_and_saves_the_part_m
         helpers.append(self)
 
     monkeypatch.setattr(bag_worker.BagWorker, "__init__", remember)
-    monkeypatch.setattr(bag_worker, "MIN_SPAN_S", 0.0)
+    monkeypatch.setattr(bag_worker, "MIN_READ_BYTES", 0)
 
     def kill_at_6_s(bag_t_s, bag_start_s, bag_end_s, info):
         if bag_t_s - bag_start_s > 6.0 and helpers[0]._proc is not None and helpers[0]._proc.poll() is None:

@@ -1,0 +1,63 @@
+"""The shared-memory ring that carries the bag helper's records (lio.shared_ring)."""
+
+from __future__ import annotations
+
+import socket
+import threading
+from multiprocessing.connection import Connection
+
+import numpy as np
+import pytest
+
+from lio.shared_ring import SharedRing
+
+pytestmark = pytest.mark.skipif(SharedRing.create(4096) is None, reason="no memfd on this system")
+
+
+def _pair():
+    a, b = socket.socketpair()
+    return Connection(a.detach()), Connection(b.detach())
+
+
+def test_messages_arrive_equal_through_a_ring_that_wraps_and_fills():
+    run_ring = SharedRing.create(1 << 20)
+    helper_ring = SharedRing.attach(run_ring.fd, run_ring.size)  # same memory, as in the helper
+    run_conn, helper_conn = _pair()
+    rng = np.random.default_rng(0)
+    # 40 messages of ~0.3 MB through a 1 MB ring: it wraps, and the sender waits for the run.
+    sent = [
+        ("records", [rng.normal(size=(rng.integers(1000, 12000), 3)).astype(np.float32), np.arange(k)], {"k": k})
+        for k in range(40)
+    ]
+    sender = threading.Thread(target=lambda: [helper_ring.send(helper_conn, m) for m in sent])
+    sender.start()
+    got = [run_ring.receive(run_conn, run_conn.recv()) for _ in sent]
+    sender.join(timeout=30)
+    assert not sender.is_alive()
+    for (kind, arrays, meta), (kind2, arrays2, meta2) in zip(sent, got):
+        assert (kind2, meta2) == (kind, meta)
+        for a, b in zip(arrays, arrays2):
+            np.testing.assert_array_equal(a, b)
+            assert b.dtype == a.dtype and b.flags.writeable
+    # Every byte the ring handed out was acknowledged: the helper could reuse it all.
+    while helper_conn.poll(0):
+        helper_ring._drain(helper_conn, wait=False)
+    assert helper_ring._acked == helper_ring._written > run_ring.size
+    for c in (run_conn, helper_conn):
+        c.close()
+
+
+def test_messages_too_big_for_the_ring_or_without_arrays_take_the_socket():
+    run_ring = SharedRing.create(64 << 10)
+    helper_ring = SharedRing.attach(run_ring.fd, run_ring.size)
+    run_conn, helper_conn = _pair()
+    big = np.arange(20_000, dtype=np.float64)  # 160 kB > half the ring
+    for message in (("records", big), ("end", None)):
+        helper_ring.send(helper_conn, message)
+        raw = run_conn.recv()
+        assert raw[0] != "ring"  # the whole message came through the socket
+        out = run_ring.receive(run_conn, raw)
+        assert out[0] == message[0]
+        if message[1] is not None:
+            np.testing.assert_array_equal(out[1], big)
+    assert not helper_conn.poll(0)  # nothing to acknowledge
