@@ -206,6 +206,7 @@ class BagWorker:
             if kind == "error":
                 raise payload
             if kind == "end":
+                self.close()  # its memory (the reader's caches) is not needed while the run saves
                 return
 
     def close(self) -> None:

@@ -99,15 +99,25 @@ def _write_text_atomic(path: Path, text: str) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def _pcd_cloud(columns: Sequence[np.ndarray], fields: Sequence[str], types: Sequence[type]):
+    """A pypcd4 PointCloud of these per-field columns."""
+    from pypcd4 import PointCloud  # loaded when results are written, not at start-up
+
+    columns = [np.ascontiguousarray(c, dtype=t).reshape(-1) for c, t in zip(columns, types)]
+    return PointCloud.from_points(columns, fields, types)
+
+
 def _save_pcd(
     path: str | os.PathLike, columns: Sequence[np.ndarray], fields: Sequence[str], types: Sequence[type]
 ) -> Path:
-    from pypcd4 import Encoding, PointCloud  # loaded when results are written, not at start-up
+    return _save_cloud(path, _pcd_cloud(columns, fields, types))
+
+
+def _save_cloud(path: str | os.PathLike, cloud) -> Path:
+    from pypcd4 import Encoding
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    columns = [np.ascontiguousarray(c, dtype=t).reshape(-1) for c, t in zip(columns, types)]
-    cloud = PointCloud.from_points(columns, fields, types)
     tmp = _temp_path(path)
     try:
         # With 0 points pypcd4 writes the header only (WIDTH 0, POINTS 0), which PCL reads as
@@ -127,16 +137,18 @@ def write_pcd_xyzi(
 ) -> Path:
     """Binary PCD with fields x y z intensity, all float32 (PCL's PointXYZI); ``xyz_type``
     np.float64 keeps UTM coordinates (about 10^6 m) to the millimetre."""
+    return _save_cloud(path, _xyzi_cloud(xyz, intensity, xyz_type))
+
+
+def _xyzi_cloud(xyz: np.ndarray, intensity: np.ndarray, xyz_type: type):
     xyz = np.asarray(xyz, dtype=xyz_type).reshape(-1, 3)
     intensity = np.asarray(intensity, dtype=np.float32).reshape(-1)
     if intensity.shape[0] != xyz.shape[0]:
         raise ValueError(f"{len(intensity)} intensities for {len(xyz)} points")
-    f4 = np.float32
-    return _save_pcd(
-        path,
+    return _pcd_cloud(
         [xyz[:, 0], xyz[:, 1], xyz[:, 2], intensity],
         ("x", "y", "z", "intensity"),
-        (xyz_type, xyz_type, xyz_type, f4),
+        (xyz_type, xyz_type, xyz_type, np.float32),
     )
 
 
@@ -186,16 +198,12 @@ def write_map_files(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     poses = np.asarray(keyframe_poses, dtype=np.float64).reshape(-1, 4, 4)
-    (corner_xyz, corner_i), (surf_xyz, surf_i) = corner_map, surf_map
+    corner, surf = (_xyzi_cloud(xyz, i, xyz_type) for xyz, i in (corner_map, surf_map))
     paths = {
-        CORNER_MAP_FILE: write_pcd_xyzi(out_dir / CORNER_MAP_FILE, corner_xyz, corner_i, xyz_type),
-        SURF_MAP_FILE: write_pcd_xyzi(out_dir / SURF_MAP_FILE, surf_xyz, surf_i, xyz_type),
-        GLOBAL_MAP_FILE: write_pcd_xyzi(
-            out_dir / GLOBAL_MAP_FILE,
-            np.concatenate([np.asarray(corner_xyz).reshape(-1, 3), np.asarray(surf_xyz).reshape(-1, 3)]),
-            np.concatenate([np.ravel(corner_i), np.ravel(surf_i)]),
-            xyz_type,
-        ),
+        CORNER_MAP_FILE: _save_cloud(out_dir / CORNER_MAP_FILE, corner),
+        SURF_MAP_FILE: _save_cloud(out_dir / SURF_MAP_FILE, surf),
+        # The union of the two PCDs' points, without building it again from the columns.
+        GLOBAL_MAP_FILE: _save_cloud(out_dir / GLOBAL_MAP_FILE, corner + surf),
         TRAJECTORY_PCD_FILE: write_trajectory_pcd(out_dir / TRAJECTORY_PCD_FILE, poses[:, :3, 3], xyz_type),
         TRANSFORMATIONS_PCD_FILE: write_transformations_pcd(
             out_dir / TRANSFORMATIONS_PCD_FILE,

@@ -55,11 +55,18 @@ def assemble_map(poses: np.ndarray, clouds_lidar, intensities, leaf_m: float = 0
         raise ValueError(f"{len(poses)} poses but {len(clouds_lidar)} clouds and {len(intensities)} intensity arrays")
     if len(poses) == 0:
         return np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
-    xyz = np.concatenate([geometry.transform(T, c) for T, c in zip(poses, clouds_lidar)])
+    # Into one array, keyframe by keyframe: the whole map in float64 pieces and their
+    # concatenation was the peak memory of the whole run. The points
+    # are moved in float64 either way; voxelising needs them in float64.
+    sizes = [len(c) for c in clouds_lidar]
+    ends = np.cumsum(sizes)
+    xyz = np.empty((int(ends[-1]), 3), dtype=np.float64 if leaf_m > 0 else np.float32)
+    for T, c, end, size in zip(poses, clouds_lidar, ends, sizes):
+        xyz[end - size : end] = geometry.transform(T, c)
     inten = np.concatenate([np.asarray(i, dtype=np.float32).reshape(-1) for i in intensities])
     if leaf_m > 0 and len(xyz):
         xyz, inten = voxel_downsample(xyz, inten, leaf_m)
-    return xyz.astype(np.float32), np.asarray(inten, dtype=np.float32)
+    return xyz.astype(np.float32, copy=False), np.asarray(inten, dtype=np.float32)
 
 
 def _voxelise(xyz: np.ndarray, leaf_m: float) -> np.ndarray:

@@ -213,6 +213,13 @@ def plot_map(path: str | os.PathLike, xyz: np.ndarray, title_suffix: str = "", w
     return _save(fig, path, dpi=150)
 
 
+def plot_map_file(path: str | os.PathLike, pcd_path: str | os.PathLike, title_suffix: str = "") -> Path:
+    """``plot_map`` of a PCD map that `lio run` wrote (GlobalMap.pcd)."""
+    from lio.replot import read_map_xyz
+
+    return plot_map(path, read_map_xyz(Path(pcd_path)), title_suffix=title_suffix)
+
+
 def plot_elevation(
     path: str | os.PathLike,
     times_s: np.ndarray,

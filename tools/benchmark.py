@@ -11,8 +11,9 @@ subprocess, so the wall time includes start-up, bag reading and writing results)
 duration / wall time of the whole command, plots included unless --no-plots; cpu_s is the
 command's CPU time (user + system, its plot helper included), steadier than wall time on a
 shared machine. Below each row:
-start-up (process start to the first scan mapped), peak RSS, and milliseconds per mapped scan
-for each stage, from ``timing.json``. When kiss-icp is installed, it runs on the same bag and
+start-up (process start to the first scan mapped), peak RSS (while mapping, from
+``timing.json``, and over the whole command, results written included: the run's largest
+process), and milliseconds per mapped scan for each stage, from ``timing.json``. When kiss-icp is installed, it runs on the same bag and
 its row is printed beside ours.
 """
 
@@ -94,6 +95,13 @@ def _case_config(data: Path, case: Case, out: Path) -> Path:
     return path
 
 
+_PEAK_WRAPPER = (
+    "import json, resource, subprocess, sys; r = subprocess.run(sys.argv[1:]); "
+    "print(json.dumps({'peak_rss_kib': resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss}), file=sys.stderr); "
+    "sys.exit(r.returncode)"
+)
+
+
 def run_case(case: Case, work: Path, laps: int, seed: int, duration_s: float | None, plots: bool = True) -> dict:
     data = _simulate(work, case.profile, laps, seed, duration_s, case.sensor)
     meta = json.loads((data / "metadata.json").read_text())
@@ -113,12 +121,18 @@ def run_case(case: Case, work: Path, laps: int, seed: int, duration_s: float | N
         "--overwrite",
         "--quiet",
     ] + ([] if plots else ["--no-plots"])
+    # Through a small wrapper whose children are this run's processes only: its ru_maxrss is
+    # the peak RSS of the run's largest process over the whole command, results written
+    # included (timing.json's peak is taken before they are written).
+    cmd = [sys.executable, "-c", _PEAK_WRAPPER, *cmd]
     t0, r0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
     proc = subprocess.run(cmd, capture_output=True, text=True)
     wall, r1 = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_CHILDREN)
-    cpu_s = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)  # the plot helper included
+    cpu_s = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)  # the helpers included
+    *stderr, peak = proc.stderr.strip().splitlines() or [""]
     if proc.returncode != 0:
-        return {"case": case.name, "error": (proc.stderr or proc.stdout).strip().splitlines()[-1:]}
+        return {"case": case.name, "error": ("\n".join(stderr) or proc.stdout).strip().splitlines()[-1:]}
+    peak_whole_mb = json.loads(peak)["peak_rss_kib"] / 1024
     m = evaluate(data / "gt_lidar.tum", out / "poses.tum")
     report = json.loads((out / "report.json").read_text())
     timing = json.loads((out / "timing.json").read_text())
@@ -137,6 +151,7 @@ def run_case(case: Case, work: Path, laps: int, seed: int, duration_s: float | N
         "loops": report.get("loops_accepted", 0),
         "gps_factors": report.get("gps", {}).get("factors_added", 0),
         "peak_rss_mb": timing.get("peak_rss_mb"),
+        "peak_rss_whole_mb": peak_whole_mb,
         "startup_s": (timing.get("startup") or {}).get("process_start_to_first_scan_mapped_s"),
         "scans_mapped": report["scans"]["mapped"],
         "ms_per_mapped_scan": {
@@ -222,8 +237,12 @@ def format_rows(rows: list[dict]) -> str:
         if r.get("ms_per_mapped_scan"):
             startup = f"{r['startup_s']:.2f} s" if r.get("startup_s") is not None else "-"
             rss = f"{r['peak_rss_mb']:.0f} MB" if r.get("peak_rss_mb") is not None else "-"
+            whole = f"{r['peak_rss_whole_mb']:.0f} MB" if r.get("peak_rss_whole_mb") is not None else "-"
             stages = ", ".join(f"{k} {v:.1f}" for k, v in r["ms_per_mapped_scan"].items() if v >= 0.05)
-            lines.append(f"{'':<18} start-up {startup}, peak RSS {rss}, {r['scans_mapped']} scans mapped")
+            lines.append(
+                f"{'':<18} start-up {startup}, peak RSS {rss} mapping / {whole} with results written, "
+                f"{r['scans_mapped']} scans mapped"
+            )
             lines.append(f"{'':<18} ms per mapped scan: {stages}")
     return "\n".join(lines)
 
