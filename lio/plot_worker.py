@@ -54,7 +54,7 @@ def _serve(conn) -> None:  # pragma: no cover - runs in the helper process
 
         helper_process.serving(conn)
         while True:
-            jobs = conn.recv()  # a message of jobs, so the run never waits on the pipe
+            jobs = conn.recv()  # one message with every job, so the run never waits on the pipe
             if jobs is None:
                 return
             for job in jobs:
@@ -91,13 +91,12 @@ class PlotWorker:
             self.close()
 
     def submit(self, jobs: Sequence[PlotJob]) -> None:
-        """Hand the figures to the helper, which starts drawing; ``collect`` waits for them
-        and for those of earlier calls."""
-        jobs = list(jobs)
-        self._jobs += jobs
+        """Hand the figures to the helper, which starts drawing; ``collect`` waits for them."""
+        self._jobs = list(jobs)
+        self._sent = False
         if self._proc is not None and self._ready():
             try:
-                self._conn.send(jobs)
+                self._conn.send(self._jobs)
                 self._sent = True
             except (OSError, BrokenPipeError, ValueError) as exc:
                 log.debug("plot helper gone (%s): plots are drawn in the run", exc)
@@ -108,7 +107,7 @@ class PlotWorker:
         drawn here. ``skip()`` True stops drawing (the helper is stopped)."""
         done: dict[str, str | None] = {}
         pending = list(self._jobs)
-        if self._sent and self._conn is not None:
+        if self._sent:
             try:
                 while pending and not skip():
                     if self._conn.poll(0.1):
@@ -129,7 +128,6 @@ class PlotWorker:
                 with contextlib.suppress(OSError):
                     os.unlink(job.path)
         self._jobs = []
-        self._sent = False
         return done
 
     def _ready(self) -> bool:

@@ -19,7 +19,8 @@ import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 
-MAP_WIDTH_PX = 1000  # top-view grid across the map's longer side (the figure is ~1100 px wide)
+from lio.top_view import MAP_WIDTH_PX, TopView, top_view  # noqa: E402
+
 LOOP_COLOURS = {"radius": "tab:red", "scancontext": "tab:purple", "scan_context": "tab:purple"}
 _OTHER_LOOP_COLOUR = "tab:orange"
 _DPI = 110
@@ -170,29 +171,18 @@ def plot_trajectory(
     return _save(fig, path, tight=False)
 
 
-def _top_view(xyz: np.ndarray, width_px: int) -> tuple[np.ndarray, tuple[float, float, float, float]]:
-    """Highest elevation per pixel of a top-down grid about ``width_px`` wide (NaN where empty),
-    and its extent (x0, x1, y0, y1) in metres: every point counts, at any map size."""
-    lo, hi = xyz[:, :2].min(axis=0), xyz[:, :2].max(axis=0)
-    cell_m = max(float((hi - lo).max()) / width_px, 1e-3)
-    ij = np.floor((xyz[:, :2] - lo) / cell_m).astype(np.int64)
-    shape = (int(ij[:, 1].max()) + 1, int(ij[:, 0].max()) + 1)  # rows are y
-    top = np.full(shape[0] * shape[1], -np.inf)
-    np.maximum.at(top, ij[:, 1] * shape[1] + ij[:, 0], xyz[:, 2])
-    top[np.isneginf(top)] = np.nan
-    extent = (float(lo[0]), float(lo[0] + shape[1] * cell_m), float(lo[1]), float(lo[1] + shape[0] * cell_m))
-    return top.reshape(shape), extent
-
-
 def plot_map(path: str | os.PathLike, xyz: np.ndarray, title_suffix: str = "", width_px: int = MAP_WIDTH_PX) -> Path:
     """The map from above, each pixel coloured by the highest point in it (elevation z).
 
     Drawn as an image, not as markers: every point counts and a map of millions of points is
     drawn as fast as a small one.
     """
-    xyz = np.asarray(xyz, dtype=float).reshape(-1, 3)
-    xyz = xyz[np.isfinite(xyz).all(axis=1)]
-    top, extent = _top_view(xyz, width_px) if len(xyz) else (None, (0.0, 1.0, 0.0, 1.0))
+    return plot_top_view(path, top_view([np.asarray(xyz, dtype=float)], width_px), title_suffix)
+
+
+def plot_top_view(path: str | os.PathLike, view: TopView | None, title_suffix: str = "") -> Path:
+    """``plot_map`` of a top view computed already (``lio.top_view``; None: an empty map)."""
+    top, extent = (view.top, view.extent) if view is not None else (None, (0.0, 1.0, 0.0, 1.0))
     aspect = (extent[3] - extent[2]) / max(extent[1] - extent[0], 1e-9)
     fig, ax = plt.subplots(figsize=(9, float(np.clip(1.8 + 7.0 * aspect, 4.0, 11.0))))
     if top is not None:
@@ -209,15 +199,9 @@ def plot_map(path: str | os.PathLike, xyz: np.ndarray, title_suffix: str = "", w
         )
         fig.colorbar(image, ax=ax, label="highest point, elevation z (m)", shrink=0.9)
     _plan_axes(ax, adjustable="box")
-    ax.set_title(_title(f"Map from above ({len(xyz):,} points)", title_suffix))
+    n_points = view.n_points if view is not None else 0
+    ax.set_title(_title(f"Map from above ({n_points:,} points)", title_suffix))
     return _save(fig, path, dpi=150)
-
-
-def plot_map_file(path: str | os.PathLike, pcd_path: str | os.PathLike, title_suffix: str = "") -> Path:
-    """``plot_map`` of a PCD map that `lio run` wrote (GlobalMap.pcd)."""
-    from lio.replot import read_map_xyz
-
-    return plot_map(path, read_map_xyz(Path(pcd_path)), title_suffix=title_suffix)
 
 
 def plot_elevation(

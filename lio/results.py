@@ -19,6 +19,7 @@ from lio.errors import LioError
 from lio.factors.gps import GpsFactorizer
 from lio.georef import Georeference, antenna_positions, crs_for, geojson
 from lio.plot_worker import PlotJob, PlotWorker
+from lio.top_view import MAP_WIDTH_PX, top_view
 
 log = logging.getLogger("lio")
 
@@ -89,14 +90,11 @@ def save_run(
     worker = plot_worker if plot_worker is not None else PlotWorker.in_process()
     try:
         result.timing["timing_per_scan_ms"] = timing_per_scan(result.timing.pop("per_scan_ms", {}))
-        plots = write_plots and len(result.keyframe_poses) and not skip_optional()
-        if plots:
+        if write_plots and len(result.keyframe_poses) and not skip_optional():
             worker.submit(_plot_jobs(out, result))
         framed = _Framed.of(result)
         files.update(_save_poses(out, result, framed))
         files.update(_save_maps(out, result, framed))
-        if plots and not skip_optional():
-            worker.submit(_map_plot_jobs(out, result))
         if result.georef is not None:
             files.update(_save_georef(out, result, framed))
         report["output_frame"] = result.frame
@@ -217,18 +215,6 @@ def _save_georef(out: Path, result: RunResult, framed: _Framed) -> dict[str, str
     return files
 
 
-def _map_plot_jobs(out: Path, result: RunResult) -> list[PlotJob]:
-    """map.png, once the maps are written. In the map frame the plot reads GlobalMap.pcd, the
-    same points: handing millions of points to the plot helper doubled the run's memory while it
-    saved. In a georeferenced frame it plots the map-frame points, as the trajectory plot does."""
-    if not len(result.corner_map[0]) + len(result.surf_map[0]):
-        return []
-    title = {"title_suffix": _title(result.report)}
-    if result.frame == "map":
-        return [PlotJob("map.png", str(out / "map.png"), "plot_map_file", (str(out / export.GLOBAL_MAP_FILE),), title)]
-    return [PlotJob("map.png", str(out / "map.png"), "plot_map", (result.global_map[0],), title)]
-
-
 def _plot_jobs(out: Path, result: RunResult) -> list[PlotJob]:
     title = _title(result.report)
     kf_xyz = result.keyframe_poses[:, :3, 3]
@@ -253,6 +239,11 @@ def _plot_jobs(out: Path, result: RunResult) -> list[PlotJob]:
             {"title_suffix": title},
         ),
     ]
+    if len(result.corner_map[0]) + len(result.surf_map[0]):
+        # The image, not the map's millions of points: pickled for the plot helper, those
+        # doubled the run's memory while it saved.
+        view = top_view([result.corner_map[0], result.surf_map[0]], MAP_WIDTH_PX)
+        jobs.append(PlotJob("map.png", str(out / "map.png"), "plot_top_view", (view,), {"title_suffix": title}))
     if result.georef is not None and result.gps is not None and len(result.poses):
         antenna = antenna_positions(result.poses, result.gps.lever_arm_m)
         jobs.append(

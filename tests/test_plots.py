@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from lio import plots
+from lio.top_view import top_view
 
 
 def _ink_fraction(path) -> float:
@@ -62,11 +63,20 @@ def test_map_draws_every_point_as_a_top_view(tmp_path):
 
 def test_top_view_keeps_the_highest_point():
     xyz = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 3.0], [10.0, 5.0, -2.0]])
-    top, extent = plots._top_view(xyz, width_px=10)
+    view = top_view([xyz[:1], xyz[1:]], width_px=10)  # the parts of a map, as the run passes them
+    top, extent = view.top, view.extent
+    assert view.n_points == 3
     assert np.nanmax(top) == 3.0 and np.nanmin(top) == -2.0
     assert top[0, 0] == 3.0 and top[-1, -1] == -2.0
     assert np.isnan(top).sum() == top.size - 2
     assert extent[0] == 0.0 and extent[1] >= 10.0 and extent[2] == 0.0 and extent[3] >= 5.0
+
+
+def test_top_view_leaves_out_non_finite_points_and_is_none_without_any():
+    xyz = np.array([[0.0, 0.0, 1.0], [np.nan, 0.0, 9.0], [4.0, np.inf, 9.0], [2.0, 1.0, 0.5]], dtype=np.float32)
+    view = top_view([xyz], width_px=4)
+    assert view.n_points == 2 and np.nanmax(view.top) == 1.0 and view.extent[0] == 0.0
+    assert top_view([xyz[1:3]], width_px=4) is None and top_view([np.zeros((0, 3))], width_px=4) is None
 
 
 def test_map_empty_cloud_still_writes(tmp_path):

@@ -1,0 +1,63 @@
+"""The map from above as an image: the highest point per pixel (for map.png).
+
+Computed in the run, in one compiled pass over the map's parts, so that the plot helper gets
+an image of at most ``width_px`` squared pixels instead of millions of points (pickling those
+doubled the run's memory while it saved its results).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+MAP_WIDTH_PX = 1000  # top-view grid across the map's longer side (the figure is ~1100 px wide)
+
+
+@dataclass
+class TopView:
+    top: np.ndarray  # (rows = y, columns = x) highest z per pixel (m), NaN where empty
+    extent: tuple[float, float, float, float]  # x0, x1, y0, y1 (m), for imshow
+    n_points: int  # finite points drawn
+
+
+@njit(cache=True, nogil=True)
+def _bounds(xyz, lo, hi):  # pragma: no cover - compiled
+    n = 0
+    for p in range(xyz.shape[0]):
+        x, y, z = np.float64(xyz[p, 0]), np.float64(xyz[p, 1]), np.float64(xyz[p, 2])
+        if np.isfinite(x) and np.isfinite(y) and np.isfinite(z):
+            lo[0], lo[1] = min(lo[0], x), min(lo[1], y)
+            hi[0], hi[1] = max(hi[0], x), max(hi[1], y)
+            n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _fill(xyz, lo, cell_m, top):  # pragma: no cover - compiled
+    for p in range(xyz.shape[0]):
+        x, y, z = np.float64(xyz[p, 0]), np.float64(xyz[p, 1]), np.float64(xyz[p, 2])
+        if np.isfinite(x) and np.isfinite(y) and np.isfinite(z):
+            i = min(np.int64(np.floor((x - lo[0]) / cell_m)), top.shape[1] - 1)
+            j = min(np.int64(np.floor((y - lo[1]) / cell_m)), top.shape[0] - 1)
+            top[j, i] = max(top[j, i], z)
+
+
+def top_view(parts, width_px: int) -> TopView | None:
+    """Highest elevation per pixel of a grid about ``width_px`` wide over the points of all
+    ``parts`` (each (N,3)); non-finite points are left out. None when no point is finite."""
+    parts = [np.ascontiguousarray(np.asarray(p).reshape(-1, 3)) for p in parts]
+    lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
+    n_points = sum(_bounds(p, lo, hi) for p in parts)
+    if n_points == 0:
+        return None
+    cell_m = max(float((hi - lo).max()) / width_px, 1e-3)
+    columns = int(np.floor((hi[0] - lo[0]) / cell_m)) + 1
+    rows = int(np.floor((hi[1] - lo[1]) / cell_m)) + 1
+    top = np.full((rows, columns), -np.inf)
+    for p in parts:
+        _fill(p, lo, cell_m, top)
+    top[np.isneginf(top)] = np.nan
+    extent = (float(lo[0]), float(lo[0] + columns * cell_m), float(lo[1]), float(lo[1] + rows * cell_m))
+    return TopView(top, extent, n_points)
