@@ -20,6 +20,7 @@ import pickle
 
 RING_BYTES = 32 << 20  # VLP-16: ~18 scans ahead of the run; HDL-64E: ~4
 _ALIGN = 64
+IN_BAND_BYTES = 4096  # smaller arrays travel in the pickle's head, not one by one in the ring
 _RING = "ring"  # the socket message of a message in the ring
 ACK = "ack"
 
@@ -63,7 +64,14 @@ class SharedRing:
     def send(self, conn, message) -> None:
         """Send ``message`` on ``conn``: its arrays through the ring when they fit."""
         buffers: list[pickle.PickleBuffer] = []
-        head = pickle.dumps(message, protocol=5, buffer_callback=buffers.append)
+
+        def out_of_band(buffer: pickle.PickleBuffer) -> bool:
+            if buffer.raw().nbytes < IN_BAND_BYTES:  # an IMU sample's vectors: in the head
+                return True
+            buffers.append(buffer)
+            return False
+
+        head = pickle.dumps(message, protocol=5, buffer_callback=out_of_band)
         raws = [b.raw() for b in buffers]
         need = sum(_aligned(r.nbytes) for r in raws)
         if not raws or need > self.size // 2:

@@ -47,17 +47,18 @@ def test_messages_arrive_equal_through_a_ring_that_wraps_and_fills():
         c.close()
 
 
-def test_messages_too_big_for_the_ring_or_without_arrays_take_the_socket():
+def test_messages_too_big_for_the_ring_or_without_big_arrays_take_the_socket():
     run_ring = SharedRing.create(64 << 10)
     helper_ring = SharedRing.attach(run_ring.fd, run_ring.size)
     run_conn, helper_conn = _pair()
     big = np.arange(20_000, dtype=np.float64)  # 160 kB > half the ring
-    for message in (("records", big), ("end", None)):
+    small = np.arange(6, dtype=np.float64)  # an IMU sample's vectors: in the pickle itself
+    for message in (("records", big), ("end", None), ("records", small)):
         helper_ring.send(helper_conn, message)
         raw = run_conn.recv()
         assert raw[0] != "ring"  # the whole message came through the socket
         out = run_ring.receive(run_conn, raw)
         assert out[0] == message[0]
         if message[1] is not None:
-            np.testing.assert_array_equal(out[1], big)
+            np.testing.assert_array_equal(out[1], message[1])
     assert not helper_conn.poll(0)  # nothing to acknowledge
