@@ -56,8 +56,8 @@ def assemble_map(poses: np.ndarray, clouds_lidar, intensities, leaf_m: float = 0
     if len(poses) == 0:
         return np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
     # Into one array, keyframe by keyframe: the whole map in float64 pieces and their
-    # concatenation was the peak memory of the whole run. The points
-    # are moved in float64 either way; voxelising needs them in float64.
+    # concatenation was the peak memory of the whole run. The points are moved in float64
+    # either way; voxelising needs them in float64.
     sizes = [len(c) for c in clouds_lidar]
     ends = np.cumsum(sizes)
     xyz = np.empty((int(ends[-1]), 3), dtype=np.float64 if leaf_m > 0 else np.float32)

@@ -56,12 +56,18 @@ class ConstantVelocityOdometry:
         if self.last_T is None:
             return SweepMotion(np.eye(4), times_rel, np.repeat(np.eye(4)[None], len(times_rel), axis=0))
         T_prev_curr, dt_prev = self._motion(t0, T_now)
-        T_step = constant_velocity_poses(T_prev_curr, dt_prev, np.array([t0 - self.last_t]))[0]
-        return SweepMotion(self.last_T @ T_step, times_rel, constant_velocity_poses(T_prev_curr, dt_prev, times_rel))
+        return SweepMotion(
+            self._continued(T_prev_curr, dt_prev, t0),
+            times_rel,
+            constant_velocity_poses(T_prev_curr, dt_prev, times_rel),
+        )
 
     def guess(self, t0: float) -> np.ndarray:
         """The pose guess at ``t0`` alone (``sweep(t0, ...).T_map_lidar``); needs a mapped pose."""
-        T_prev_curr, dt_prev = self._motion(t0, None)
+        return self._continued(*self._motion(t0, None), t0)
+
+    def _continued(self, T_prev_curr: np.ndarray, dt_prev: float, t0: float) -> np.ndarray:
+        """The last mapped pose moved on by the motion ``T_prev_curr`` (over ``dt_prev`` s) to ``t0``."""
         return self.last_T @ constant_velocity_poses(T_prev_curr, dt_prev, np.array([t0 - self.last_t]))[0]
 
     def _motion(self, t0: float, T_now: np.ndarray | None) -> tuple[np.ndarray, float]:
