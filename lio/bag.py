@@ -22,7 +22,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from lio.bag_recovery import EXPECTED, ROS1_MAGIC, Db3Salvage, Ros1Scan
 from lio.config import LIOSAM_GPS_OFF_TOPIC, Sensor, Topics
-from lio.errors import BagError, TopicError
+from lio.errors import BagError, LaserScanBag, TopicError
 from lio.pointcloud import DecodeStats, decode_pointcloud2
 from lio.records import BagStats, GpsFix, GpsOdom, ImuSample, Scan
 
@@ -35,6 +35,7 @@ NAVSATFIX = "sensor_msgs/msg/NavSatFix"
 LIOSAM_NAVSAT_ODOMETRY_TOPIC = "odometry/gps"
 ODOMETRY = "nav_msgs/msg/Odometry"
 GPS_TYPES = (NAVSATFIX, ODOMETRY)
+LASERSCAN = "sensor_msgs/msg/LaserScan"
 
 # Errors of the storage layer while streaming: the bag is damaged from there on.
 _READ_ERRORS = (AnyReaderError, apsw.Error, OSError, EOFError, struct.error, ValueError, RuntimeError, KeyError)
@@ -54,6 +55,17 @@ def match_topic(name: str, available) -> str | None:
     """The bag's spelling of ``name``, matching with or without the leading '/'."""
     want = name.strip().lstrip("/")
     return next((t for t in available if t.lstrip("/") == want), None)
+
+
+def laser_topic(topics: dict, wanted: str) -> str | None:
+    """The LaserScan topic of a 2D bag, or None for a 3D one: ``wanted`` (the configured LiDAR
+    topic) when it is a LaserScan, else the bag's only LaserScan topic when it has no PointCloud2."""
+    name = match_topic(wanted, topics)
+    if name is not None:
+        return name if topics[name][0] == LASERSCAN else None
+    scans = sorted(t for t, (typ, _) in topics.items() if typ == LASERSCAN)
+    clouds = [t for t, (typ, _) in topics.items() if typ == POINTCLOUD2]
+    return scans[0] if len(scans) == 1 and not clouds else None
 
 
 # --- sources: one per way of reading a bag ------------------------------------------------
@@ -189,6 +201,13 @@ class BagReader:
         return sorted(t for t, (typ, _) in self.topics.items() if typ in types)
 
     def _resolve(self, topics: Topics) -> None:
+        scan = laser_topic(self.topics, topics.pointcloud)
+        if scan is not None:
+            raise LaserScanBag(
+                f"{self.path}: the LiDAR topic '{scan}' is a sensor_msgs/LaserScan; `lio run` maps it with the 2D "
+                "pipeline (slam2d), and this command maps 3D PointCloud2 bags only",
+                scan,
+            )
         pc = match_topic(topics.pointcloud, self.topics)
         if pc is None:
             raise TopicError(

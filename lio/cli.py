@@ -114,9 +114,13 @@ def run(
     gt: Path | None = typer.Option(None, "--gt", help="ground truth TUM file: score the run at the end"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar, errors only"),
     no_plots: bool = typer.Option(False, help="skip the PNG plots"),
+    true_map: Path | None = typer.Option(
+        None, "--true-map", help="2D bags: the true grid's map.yaml; the report scores the map against it"
+    ),
 ) -> None:
-    """Map a bag: poses, maps (PCD), plots and report.json in --out."""
+    """Map a bag: poses, maps (PCD; map.pgm/map.yaml for LaserScan bags), plots and report.json in --out."""
     from lio import bag_worker
+    from lio.errors import LaserScanBag
 
     if bag_worker.worth_prestarting(bag):
         bag_worker.prestart()  # its imports overlap ours
@@ -128,18 +132,31 @@ def run(
         raise BagError(f"{bag}: path does not exist; expected a ROS1 .bag file or a ROS2 bag folder")
     cfg, notes = _load(config)
     _setup_logging(quiet)
-    with _Progress(quiet, start, duration) as progress:
-        result = Pipeline(cfg, progress=progress).run(
-            bag,
-            out,
-            start_s=start,
-            duration_s=duration,
-            overwrite=overwrite,
-            gt_path=gt,
-            write_plots=not no_plots,
-            notes=notes,
-            config_path=config,
-        )
+    if true_map is not None and not true_map.is_file():
+        raise LioError(f"--true-map {true_map}: no such file; pass the true grid's map.yaml")
+    try:
+        with _Progress(quiet, start, duration) as progress:
+            result = Pipeline(cfg, progress=progress).run(
+                bag,
+                out,
+                start_s=start,
+                duration_s=duration,
+                overwrite=overwrite,
+                gt_path=gt,
+                write_plots=not no_plots,
+                notes=notes,
+                config_path=config,
+            )
+    except LaserScanBag:
+        from lio.slam2d import commands
+
+        commands.run(
+            bag, cfg, out, quiet, start_s=start, duration_s=duration, overwrite=overwrite, gt_path=gt,
+            true_map=true_map, write_plots=not no_plots, notes=notes, config_path=config,
+        )  # fmt: skip
+        return
+    if true_map is not None:
+        log.warning("--true-map is for 2D LaserScan bags; not used")
     _print_summary(result, quiet)
 
 
@@ -188,7 +205,7 @@ def info(
     from lio.config import Config
 
     cfg = cfg or Config()
-    typer.echo(format_info(bag_info(bag, cfg.topics if config else None, cfg.sensor)))
+    typer.echo(format_info(bag_info(bag, cfg.topics if config else None, cfg.sensor, cfg.slam2d.method)))
 
 
 SIM_NAMES = ("sim.bag", "sim_ros2", "gt_lidar.tum", "gt_imu.tum", "config.yaml", "metadata.json")
@@ -220,7 +237,7 @@ def _simulate_staged(out: Path, overwrite: bool, **kwargs):
 @app.command()
 def simulate(
     out: Path = typer.Argument(..., help="output folder for the bag, ground truth and config"),
-    profile: str = typer.Option("drive", help="walk | drive"),
+    profile: str = typer.Option("drive", help="walk | drive | corridor | turtlebot-house | turtlebot-world (2D)"),
     seed: int = typer.Option(0, help="random seed (output is deterministic per seed)"),
     duration: float | None = typer.Option(None, help="seconds to simulate"),
     laps: int | None = typer.Option(None, help="laps of the closed route"),
@@ -239,8 +256,16 @@ def simulate(
     overwrite: bool = typer.Option(False, help="replace an earlier simulation in OUT"),
 ) -> None:
     """Write a simulated bag with ground truth and a matching config."""
+    if profile.startswith("turtlebot"):
+        from lio.slam2d import commands
+
+        commands.simulate(out, profile, seed, duration, laps, format, overwrite)
+        return
     if profile not in ("walk", "drive", "corridor"):
-        raise LioError(f"--profile must be walk, drive or corridor, got {validate.shown(profile)}")
+        raise LioError(
+            "--profile must be walk, drive, corridor, turtlebot-house or turtlebot-world, "
+            f"got {validate.shown(profile)}"
+        )
     if spin not in ("cw", "ccw"):
         raise LioError(f"--spin must be cw or ccw, got {validate.shown(spin)}")
     validate.number("--rate-hz", rate_hz, lo=1.0, hi=20.0, unit="Hz")
@@ -321,10 +346,17 @@ def _demo_data(out: Path, duration_s: float):
 @app.command()
 def demo(
     out: Path = typer.Option(Path("demo"), "--out", "-o", help="folder for the demo bag and results"),
-    duration: float = typer.Option(40.0, help="seconds of simulated drive"),
+    duration: float | None = typer.Option(None, help="seconds of simulated drive (default 40; 2D: the whole route)"),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
+    two_d: bool = typer.Option(False, "--2d", help="a TurtleBot3 in a house, mapped by graphslam and gmapping"),
 ) -> None:
     """Simulate a short drive, map it, and show the error against ground truth."""
+    if two_d:
+        from lio.slam2d import commands
+
+        commands.demo(out, duration, quiet)
+        return
+    duration = 40.0 if duration is None else duration
     from lio import export
     from lio.config import load_config
     from lio.pipeline import Pipeline
@@ -349,6 +381,25 @@ def demo(
         f"maps:  {run_dir}/GlobalMap.pcd, CornerMap.pcd, SurfMap.pcd (open with `lio view {run_dir}`)\n"
         f"plots: {run_dir}/trajectory.png, map.png, elevation.png, timing.png"
     )
+
+
+@app.command()
+def compare2d(
+    bag: Path = typer.Argument(..., help="a bag whose LiDAR topic is a sensor_msgs/LaserScan"),
+    config: Path | None = typer.Option(None, "--config", "-c", help="our YAML (slam2d section)"),
+    gt: Path | None = typer.Option(None, "--gt", help="ground truth TUM of the base frame"),
+    true_map: Path | None = typer.Option(None, "--true-map", help="the true grid's map.yaml"),
+    out: Path = typer.Option(Path("lio_compare2d"), "--out", "-o", help="one folder per method, and the comparison"),
+    overwrite: bool = typer.Option(False),
+    methods: str = typer.Option("graphslam,gmapping", help="comma-separated 2D methods"),
+    quiet: bool = typer.Option(False, "--quiet", "-q"),
+) -> None:
+    """Run the 2D methods on one bag: ATE, loops, map agreement and run time, maps side by side."""
+    from lio.slam2d import commands
+
+    cfg, notes = _load(config)
+    _setup_logging(quiet)
+    commands.compare(bag, cfg, out, gt, true_map, methods, overwrite, quiet, notes, config)
 
 
 @app.command()

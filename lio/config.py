@@ -62,6 +62,7 @@ class Topics(_Section):
     imu: str = "imu_correct"
     gps: str = LIOSAM_GPS_OFF_TOPIC
     odom: str = "odometry/imu"  # LIO-SAM's odomTopic; kept for round trips, not read
+    wheel_odom: str = Field("odom", description="nav_msgs/Odometry of the wheels, read by the 2D pipeline")
 
 
 class Sensor(_Section):
@@ -241,6 +242,74 @@ class Output(_Section):
     las: Literal["las", "laz", "none"] = Field("las", description="GlobalMap as LAS 1.4 (or LAZ) in frames enu and utm")
 
 
+class Slam2d(_Section):
+    """The 2D pipeline, chosen when the LiDAR topic is a sensor_msgs/LaserScan.
+
+    GMapping's own parameter names are kept where GMapping has the setting (``particles``,
+    ``linearUpdate``, ``delta``, ``srr`` ...), with GMapping's meaning.
+    """
+
+    method: Literal["graphslam", "gmapping"] = "graphslam"
+    base_T_laser: list[float] = Field(
+        default_factory=lambda: [0.0, 0.0, 0.0], description="laser pose in the base frame: x, y (m), yaw (rad)"
+    )
+    seed: int = Field(0, ge=0, description="random seed of the particle filter (runs are deterministic per seed)")
+    # shared: the grid and the usable range
+    delta: float = Field(0.05, gt=0.0, le=1.0, description="GMapping delta: occupancy grid resolution, m")
+    maxUrange: float = Field(
+        0.0, ge=0.0, description="GMapping maxUrange: beams used up to this range, m; 0 = range_max"
+    )
+    occ_thresh: float = Field(
+        0.25, gt=0.0, lt=1.0, description="GMapping occ_thresh: hit ratio above which a cell is occupied"
+    )
+    # graphslam
+    keyframe_dist_m: float = Field(0.25, gt=0.0, description="new keyframe after this travel")
+    keyframe_angle_rad: float = Field(0.35, gt=0.0, description="new keyframe after this rotation")
+    local_map_keyframes: int = Field(12, gt=0, description="latest keyframes a scan is matched against")
+    match_max_dist_m: float = Field(0.3, gt=0.0, description="largest point-to-line correspondence distance")
+    match_min_overlap: float = Field(0.5, gt=0.0, le=1.0, description="scan points with a correspondence, fraction")
+    odom_sigmas: list[float] = Field(
+        default_factory=lambda: [0.02, 0.02, 0.01], description="scan-match factor sigmas: x, y (m), yaw (rad)"
+    )
+    loop_enable: bool = True
+    loop_search_radius_m: float = Field(2.0, gt=0.0, description="loop candidates this close to the new keyframe")
+    loop_time_diff_s: float = Field(20.0, ge=0.0, description="candidates at least this much older")
+    loop_max_rmse_m: float = Field(0.05, gt=0.0, description="verification: largest point-to-line RMSE")
+    loop_min_overlap: float = Field(0.7, gt=0.0, le=1.0, description="verification: scan points matched, fraction")
+    loop_sigmas: list[float] = Field(
+        default_factory=lambda: [0.05, 0.05, 0.02], description="loop factor sigmas: x, y (m), yaw (rad)"
+    )
+    loop_robust_kernel: Literal["cauchy", "huber", "none"] = "cauchy"
+    # gmapping (GMapping's names and defaults unless noted)
+    particles: int = Field(30, gt=0, le=1000, description="GMapping particles")
+    linearUpdate: float = Field(0.25, ge=0.0, description="GMapping linearUpdate: process a scan after this travel, m")
+    angularUpdate: float = Field(0.25, ge=0.0, description="GMapping angularUpdate: ... or after this rotation, rad")
+    temporalUpdate: float = Field(-1.0, description="GMapping temporalUpdate: ... or after this time, s; < 0 off")
+    resampleThreshold: float = Field(0.5, gt=0.0, le=1.0, description="GMapping: resample when Neff/N is below this")
+    sigma: float = Field(0.05, gt=0.0, description="GMapping sigma: scan matcher's endpoint sigma")
+    kernelSize: int = Field(1, ge=0, le=5, description="GMapping kernelSize: cells searched around an endpoint")
+    lstep: float = Field(0.05, gt=0.0, description="GMapping lstep: initial translation step of the optimiser, m")
+    astep: float = Field(0.05, gt=0.0, description="GMapping astep: initial rotation step, rad")
+    iterations: int = Field(5, gt=0, description="GMapping iterations: step halvings of the optimiser")
+    lsigma: float = Field(0.075, gt=0.0, description="GMapping lsigma: endpoint sigma of the likelihood")
+    ogain: float = Field(3.0, gt=0.0, description="GMapping ogain: smoothing of the weights")
+    lskip: int = Field(0, ge=0, description="GMapping lskip: beams skipped between two used ones")
+    minimumScore: float = Field(0.0, ge=0.0, description="GMapping minimumScore: below it the odometry pose is kept")
+    srr: float = Field(0.1, ge=0.0, description="GMapping srr: translation noise from translation")
+    srt: float = Field(0.2, ge=0.0, description="GMapping srt: translation noise from rotation")
+    str: float = Field(0.1, ge=0.0, description="GMapping str: rotation noise from translation")
+    stt: float = Field(0.2, ge=0.0, description="GMapping stt: rotation noise from rotation")
+
+    @field_validator("base_T_laser", "odom_sigmas", "loop_sigmas")
+    @classmethod
+    def _three(cls, v: list[float], info: ValidationInfo) -> list[float]:
+        if len(v) != 3:
+            raise ValueError(f"{info.field_name} must be 3 numbers (x, y in metres, yaw in radians), got {v}")
+        if info.field_name != "base_T_laser" and not all(float(x) > 0 for x in v):
+            raise ValueError(f"{info.field_name} must be 3 positive sigmas, got {v}")
+        return [float(x) for x in v]
+
+
 class Config(_Section):
     topics: Topics = Field(default_factory=Topics)
     sensor: Sensor = Field(default_factory=Sensor)
@@ -250,6 +319,7 @@ class Config(_Section):
     loop: Loop = Field(default_factory=Loop)
     gps: Gps = Field(default_factory=Gps)
     output: Output = Field(default_factory=Output)
+    slam2d: Slam2d = Field(default_factory=Slam2d)
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False, default_flow_style=None)

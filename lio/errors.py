@@ -22,6 +22,14 @@ class TopicError(LioError):
     """A required topic is not in the bag, or has the wrong message type."""
 
 
+class LaserScanBag(TopicError):
+    """The bag's LiDAR topic is a 2D sensor_msgs/LaserScan: ``lio run`` hands it to the 2D pipeline."""
+
+    def __init__(self, message: str, topic: str) -> None:
+        super().__init__(message)
+        self.topic = topic
+
+
 class LayoutError(LioError):
     """A PointCloud2 layout we cannot decode (big-endian, no x/y/z, sizes inconsistent)."""
 

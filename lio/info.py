@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lio.bag import GPS_TYPES, IMU, NAVSATFIX, POINTCLOUD2, match_topic, open_source
+from lio.bag import GPS_TYPES, IMU, NAVSATFIX, ODOMETRY, POINTCLOUD2, laser_topic, match_topic, open_source
 from lio.config import Sensor, Topics
 from lio.factors.imu_init import acc_units
 from lio.pointcloud import RING_NAMES, TIME_NAMES, describe_fields
@@ -34,20 +34,30 @@ def _choose(src, wanted: str | None, types) -> str | None:
     return next((t for t, (typ, _) in sorted(src.topics.items()) if typ in types), None)
 
 
-def bag_info(path: str | Path, topics: Topics | None = None, sensor: Sensor | None = None) -> dict:
+def bag_info(
+    path: str | Path, topics: Topics | None = None, sensor: Sensor | None = None, method_2d: str = "graphslam"
+) -> dict:
     """Facts about a bag as a dict (see format_info for the printed form)."""
     sensor = sensor or Sensor()
     src = open_source(path)
     try:
-        pc = _choose(src, topics.pointcloud if topics else None, (POINTCLOUD2,))
+        scan2d = laser_topic(src.topics, topics.pointcloud if topics else "")
+        pc = None if scan2d else _choose(src, topics.pointcloud if topics else None, (POINTCLOUD2,))
+        odom2d = _choose(src, topics.wheel_odom if topics else None, (ODOMETRY,)) if scan2d else None
         imu = _choose(src, topics.imu if topics else None, (IMU,))
-        gps = _choose(src, topics.gps if topics else None, GPS_TYPES)
+        gps = None if scan2d else _choose(src, topics.gps if topics else None, GPS_TYPES)
         times: dict[str, list[int]] = {t: [] for t in src.topics}
-        layout, acc_norms, acc_vectors, has_quat = None, [], [], []
+        layout, acc_norms, acc_vectors, has_quat, laser = None, [], [], [], None
         stop_ns = src.start_ns + int(SAMPLE_S * 1e9)
         undecodable = 0
         for topic, msgtype, t_ns, data in src.raw(list(src.topics), src.start_ns, stop_ns):
             times[topic].append(t_ns)
+            if topic == scan2d and laser is None:
+                try:
+                    laser = _laser(src.deserialize(data, msgtype), topic)
+                except Exception:  # noqa: BLE001 - rosbags raises several types for a corrupt message
+                    undecodable += 1
+                continue
             if (
                 topic not in (pc, imu)
                 or (topic == pc and layout is not None)
@@ -94,6 +104,7 @@ def bag_info(path: str | Path, topics: Topics | None = None, sensor: Sensor | No
             "duration_s": max(src.end_ns - src.start_ns, 0) * 1e-9,
             "topics": rows,
             "pointcloud": layout,
+            "laserscan": None,
             "imu": None,
             "gps": None,
             "notes": list(src.notes),
@@ -110,10 +121,32 @@ def bag_info(path: str | Path, topics: Topics | None = None, sensor: Sensor | No
             }
         if gps is not None:
             info["gps"] = _gps_summary(src, gps)
+        if scan2d is not None:
+            info["laserscan"] = laser or {"topic": scan2d}
+            info["laserscan"]["rate_hz"] = next(r["rate_hz"] for r in rows if r["name"] == scan2d)
+            info["laserscan"]["wheel_odom"] = odom2d
+            info["laserscan"]["method"] = method_2d
     finally:
         src.close()
     info["advice"] = _advice(info, sensor)
     return info
+
+
+def _laser(msg, topic: str) -> dict:
+    r = np.asarray(msg.ranges, dtype=np.float64)
+    return {
+        "topic": topic,
+        "frame_id": str(msg.header.frame_id),
+        "beams": int(len(r)),
+        "angle_min_deg": float(np.degrees(msg.angle_min)),
+        "angle_max_deg": float(np.degrees(msg.angle_max)),
+        "angle_increment_deg": float(np.degrees(msg.angle_increment)),
+        "range_min_m": float(msg.range_min),
+        "range_max_m": float(msg.range_max),
+        "nan": int(np.isnan(r).sum()),
+        "inf": int(np.isinf(r).sum()),
+        "zero": int((r == 0).sum()),
+    }
 
 
 def _layout(msg, topic: str) -> dict:
@@ -162,7 +195,27 @@ def _gps_summary(src, topic: str) -> dict:
     }
 
 
+def _advice_2d(info: dict) -> list[str]:
+    las = info["laserscan"]
+    advice = [
+        f"LaserScan bag: `lio run` maps it in 2D with slam2d.method {las['method']} "
+        "(graphslam: scan matching + pose graph with loops; gmapping: particle filter)"
+    ]
+    inc = las.get("angle_increment_deg")
+    if inc is not None and (inc == 0 or not np.isfinite(inc)):
+        advice.append("angle_increment is 0 or not finite: such scans are skipped (fix the driver's angle settings)")
+    if las.get("beams") and las.get("nan", 0) > 0.5 * las["beams"]:
+        advice.append("more than half of the first scan's ranges are NaN")
+    if las["wheel_odom"] is None:
+        advice.append("no wheel odometry (nav_msgs/Odometry): graphslam matches scans alone; gmapping needs odometry")
+    if info["imu"] is None:
+        advice.append("no IMU: rotation between scans from the wheels (or scan matching) alone")
+    return advice
+
+
 def _advice(info: dict, sensor: Sensor) -> list[str]:
+    if info.get("laserscan") is not None:
+        return _advice_2d(info)
     advice = []
     pc = info["pointcloud"]
     if pc is None:
@@ -210,6 +263,15 @@ def format_info(info: dict) -> str:
             f"  {r['name']}  {r['type']}  {r['count']} msgs  {num(r['rate_hz'], '.1f')} Hz  "
             f"span ≈ {num(r['span_s'], '.1f')} s"
         )
+    las = info.get("laserscan")
+    if las is not None and "beams" in las:
+        lines.append(
+            f"laser scan ({las['topic']}, frame {las['frame_id'] or '?'}, {num(las['rate_hz'], '.1f')} Hz): "
+            f"{las['beams']} beams from {las['angle_min_deg']:.1f} to {las['angle_max_deg']:.1f} deg "
+            f"every {las['angle_increment_deg']:.3f} deg, range {las['range_min_m']:g}..{las['range_max_m']:g} m; "
+            f"first scan: {las['nan']} NaN, {las['inf']} inf, {las['zero']} zero ranges"
+        )
+        lines.append(f"  wheel odometry: {las['wheel_odom'] or 'absent'}; 2D method from the config: {las['method']}")
     pc = info["pointcloud"]
     if pc is not None:
         lines.append(
@@ -238,7 +300,7 @@ def format_info(info: dict) -> str:
             f"gps ({gps['topic']}, {gps['type']}): {gps['sampled']} sampled, status counts {status}, "
             f"variance {num(gps['cov_min'], '.3g')}..{num(gps['cov_max'], '.3g')} m²"
         )
-    else:
+    elif las is None:
         lines.append("gps: absent")
     lines += [f"advice: {a}" for a in info["advice"]]
     return "\n".join(lines)

@@ -1,0 +1,243 @@
+"""Read a 2D bag: sensor_msgs/LaserScan, nav_msgs/Odometry (wheels) and the IMU's yaw rate.
+
+LaserScans are small (a few kB), so the whole bag's scans are held as arrays. Ranges keep
+REP 117's meaning: NaN is an invalid beam, +inf "no return within range_max" (a free ray),
+-inf "too close" (invalid); a range at or below range_min is invalid (drivers publish 0 for
+a dropout). A scan whose beam angles cannot be computed (angle_increment 0 or not finite), or
+with no valid beam, is skipped and counted by reason; a bag where no scan is usable is an
+error that says why.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lio.bag import IMU, LASERSCAN, ODOMETRY, laser_topic, match_topic, open_source, ros_stamp_ns
+from lio.config import Topics
+from lio.errors import NothingMapped, TopicError
+
+MAX_BEAMS = 100_000
+
+
+@dataclass
+class Inputs2D:
+    """What the 2D methods read from a bag. Stamps are header stamps (ns)."""
+
+    bag_path: Path
+    scan_topic: str
+    frame_id: str
+    stamps_ns: np.ndarray  # (S,)
+    ranges: np.ndarray  # (S, B) float32, NaN-padded when scans differ in beam count
+    angle_min: np.ndarray  # (S,) rad
+    angle_inc: np.ndarray  # (S,) rad
+    range_min: np.ndarray  # (S,) m
+    range_max: np.ndarray  # (S,) m
+    odom_topic: str | None = None
+    odom_stamps_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    T_odom_base: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (N, 3) x, y, yaw
+    imu_topic: str | None = None
+    imu_stamps_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    gyro_z: np.ndarray = field(default_factory=lambda: np.zeros(0))  # rad/s about the base's up axis
+    scans_read: int = 0
+    skipped: dict = field(default_factory=dict)  # reason -> scans
+    beams: dict = field(default_factory=dict)  # beam counts by kind over the used scans
+    warnings: list = field(default_factory=list)
+    bag_start_ns: int = 0
+    bag_end_ns: int = 0
+
+    @property
+    def has_odometry(self) -> bool:
+        return len(self.odom_stamps_ns) >= 2
+
+    @property
+    def has_imu(self) -> bool:
+        return len(self.imu_stamps_ns) >= 2
+
+    @property
+    def duration_s(self) -> float:
+        return (int(self.stamps_ns[-1]) - int(self.stamps_ns[0])) * 1e-9 if len(self.stamps_ns) else 0.0
+
+
+def is_2d_bag(path: str | Path, topics: Topics) -> bool:
+    """The bag's LiDAR topic (``topics.pointcloud``, or its only LaserScan) is a LaserScan."""
+    src = open_source(path)
+    try:
+        return laser_topic(src.topics, topics.pointcloud) is not None
+    finally:
+        src.close()
+
+
+def _yaw(q) -> float:
+    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+
+
+def _optional_topic(topics: dict, wanted: str, msgtype: str, key: str) -> tuple[str | None, str | None]:
+    """(topic, warning): the configured topic, else the bag's only one of that type."""
+    name = match_topic(wanted, topics)
+    if name is not None:
+        if topics[name][0] != msgtype:
+            raise TopicError(f"topic '{name}' ({key}) has type {topics[name][0]}, expected {msgtype}")
+        return name, None
+    of_type = sorted(t for t, (typ, _) in topics.items() if typ == msgtype)
+    if len(of_type) == 1:
+        return of_type[0], f"{key} '{wanted}' is not in the bag: using its only {msgtype} topic '{of_type[0]}'"
+    return None, f"{key} '{wanted}' is not in the bag ({msgtype} topics: {of_type or 'none'})"
+
+
+def read_inputs(path: str | Path, topics: Topics, start_s: float | None = None, duration_s: float | None = None):
+    """Every LaserScan, wheel odometry pose and IMU yaw rate in the window, checked."""
+    path = Path(path)
+    src = open_source(path)
+    try:
+        scan_topic = laser_topic(src.topics, topics.pointcloud)
+        if scan_topic is None:
+            scans = sorted(t for t, (typ, _) in src.topics.items() if typ == LASERSCAN)
+            raise TopicError(
+                f"LiDAR topic '{topics.pointcloud}' is not a LaserScan topic of {path}; LaserScan topics in the "
+                f"bag: {scans or 'none'} (set topics.pointcloud to one of them)"
+            )
+        warnings: list[str] = []
+        odom_topic, note = _optional_topic(src.topics, topics.wheel_odom, ODOMETRY, "topics.wheel_odom")
+        if note:
+            warnings.append(note + ("" if odom_topic else "; mapping from the scans alone"))
+        imu_topic, note = _optional_topic(src.topics, topics.imu, IMU, "topics.imu")
+        if note and imu_topic:
+            warnings.append(note)
+        start_ns = src.start_ns + int((start_s or 0.0) * 1e9)
+        stop_ns = start_ns + int(duration_s * 1e9) + 1 if duration_s is not None else None
+        names = [t for t in (scan_topic, odom_topic, imu_topic) if t is not None]
+        scans, odom, imu = [], [], []
+        skipped: Counter = Counter()
+        frame_id = ""
+        for topic, msgtype, record_ns, data in src.raw(names, start_ns, stop_ns):
+            try:
+                msg = src.deserialize(data, msgtype)
+            except Exception:  # noqa: BLE001 - rosbags raises several types for a corrupt message
+                if topic == scan_topic:
+                    skipped["undecodable"] += 1
+                continue
+            stamp_ns = ros_stamp_ns(msg.header, record_ns)
+            if topic == scan_topic:
+                frame_id = frame_id or str(msg.header.frame_id)
+                scans.append((stamp_ns, msg))
+            elif topic == odom_topic:
+                p, q = msg.pose.pose.position, msg.pose.pose.orientation
+                pose = (float(p.x), float(p.y), _yaw(q))
+                if all(math.isfinite(v) for v in pose):
+                    odom.append((stamp_ns, *pose))
+            else:
+                w, a = msg.angular_velocity, msg.linear_acceleration
+                if math.isfinite(w.z) and math.isfinite(a.z):
+                    imu.append((stamp_ns, float(w.z), float(a.z)))
+        read_error = src.read_error
+        bag_start_ns, bag_end_ns = src.start_ns, src.end_ns
+    finally:
+        src.close()
+    if read_error:
+        warnings.append(f"the bag is not readable to its end ({read_error}); used what came before")
+    inputs = _scan_arrays(path, scan_topic, frame_id, scans, skipped, warnings, odom_topic, odom)
+    inputs.bag_start_ns, inputs.bag_end_ns = bag_start_ns, bag_end_ns
+    if imu_topic and len(imu) >= 2:
+        arr = np.asarray(imu, dtype=np.float64)
+        order = np.argsort(arr[:, 0], kind="stable")
+        inputs.imu_topic = imu_topic
+        inputs.imu_stamps_ns = np.asarray([imu[i][0] for i in order], dtype=np.int64)
+        # An IMU mounted upside down measures gravity along -z and yaw rate with the opposite sign.
+        inputs.gyro_z = arr[order, 1] * (1.0 if np.median(arr[:, 2]) >= 0 else -1.0)
+    return inputs
+
+
+def _scan_arrays(path, scan_topic, frame_id, scans, skipped: Counter, warnings, odom_topic, odom) -> Inputs2D:
+    n_read = len(scans) + skipped["undecodable"]
+    if not scans and not skipped:
+        raise NothingMapped(
+            f"{path}: no LaserScan message on '{scan_topic}' in the part of the bag read"
+            + (f" (the bag has wheel odometry on '{odom_topic}', but a map needs scans)" if odom else "")
+            + "; check --start/--duration and that the recording includes the laser"
+        )
+    kept, last_ns = [], None
+    for stamp_ns, msg in sorted(scans, key=lambda s: s[0]):
+        inc, a0 = float(msg.angle_increment), float(msg.angle_min)
+        r_min, r_max = float(msg.range_min), float(msg.range_max)
+        ranges = np.asarray(msg.ranges, dtype=np.float32)
+        if not (math.isfinite(inc) and inc != 0.0 and math.isfinite(a0)):
+            skipped["angle_increment_invalid"] += 1
+        elif len(ranges) == 0 or len(ranges) > MAX_BEAMS:
+            skipped["no_beams"] += 1
+        elif not (math.isfinite(r_max) and r_max > 0.0 and math.isfinite(r_min) and r_min < r_max):
+            skipped["range_limits_invalid"] += 1
+        elif not np.any((ranges > max(r_min, 0.0)) & ~np.isnan(ranges)):
+            skipped["no_valid_ranges"] += 1
+        elif last_ns is not None and stamp_ns <= last_ns:
+            skipped["stamp_not_increasing"] += 1
+        else:
+            kept.append((stamp_ns, ranges, a0, inc, max(r_min, 0.0), r_max))
+            last_ns = stamp_ns
+    if not kept:
+        raise NothingMapped(_why_nothing(path, scan_topic, n_read, skipped))
+    width = max(len(k[1]) for k in kept)
+    ranges = np.full((len(kept), width), np.nan, dtype=np.float32)
+    for i, k in enumerate(kept):
+        ranges[i, : len(k[1])] = k[1]
+    r_min = np.asarray([k[4] for k in kept])
+    r_max = np.asarray([k[5] for k in kept])
+    n_beams = int(sum(len(k[1]) for k in kept))
+    nan = int(np.isnan(ranges).sum()) - (ranges.size - n_beams)
+    no_return = int(np.isposinf(ranges).sum() + (np.isfinite(ranges) & (ranges >= r_max[:, None])).sum())
+    too_close = int((np.isneginf(ranges) | (ranges <= r_min[:, None])).sum())
+    beams = {"total": n_beams, "nan": nan, "no_return": no_return, "too_close_or_dropout": too_close}
+    beams["valid"] = n_beams - nan - no_return - too_close
+    if nan > 0.5 * n_beams:
+        warnings.append(f"{nan} of {n_beams} beams on '{scan_topic}' are NaN (invalid): the map rests on few beams")
+    for reason, n in sorted(skipped.items()):
+        warnings.append(f"{n} LaserScan message(s) skipped: {_REASONS[reason]}")
+    inputs = Inputs2D(
+        bag_path=Path(path),
+        scan_topic=scan_topic,
+        frame_id=frame_id,
+        stamps_ns=np.asarray([k[0] for k in kept], dtype=np.int64),
+        ranges=ranges,
+        angle_min=np.asarray([k[2] for k in kept]),
+        angle_inc=np.asarray([k[3] for k in kept]),
+        range_min=r_min,
+        range_max=r_max,
+        scans_read=n_read,
+        skipped=dict(sorted(skipped.items())),
+        beams=beams,
+        warnings=warnings,
+    )
+    if odom_topic and len(odom) >= 2:
+        arr = np.asarray(sorted(odom, key=lambda o: o[0]), dtype=object)
+        stamps = arr[:, 0].astype(np.int64)
+        keep = np.concatenate([[True], np.diff(stamps) > 0])
+        inputs.odom_topic = odom_topic
+        inputs.odom_stamps_ns = stamps[keep]
+        inputs.T_odom_base = arr[keep, 1:].astype(np.float64)
+    elif odom_topic:
+        warnings.append(f"wheel odometry '{odom_topic}' has fewer than 2 usable messages: not used")
+    return inputs
+
+
+_REASONS = {
+    "undecodable": "not decodable (corrupt message)",
+    "angle_increment_invalid": "angle_increment is 0 or not finite, so the beams' angles are unknown",
+    "no_beams": "no ranges, or more than 100000",
+    "range_limits_invalid": "range_min/range_max not finite or range_max <= range_min",
+    "no_valid_ranges": "every range NaN, -inf or below range_min",
+    "stamp_not_increasing": "header stamp not after the previous scan's (duplicate or out of order)",
+}
+
+
+def _why_nothing(path, topic: str, n_read: int, skipped: Counter) -> str:
+    reasons = "; ".join(f"{n} {_REASONS[r]}" for r, n in sorted(skipped.items(), key=lambda kv: -kv[1]))
+    fix = ""
+    if "angle_increment_invalid" in skipped:
+        fix = "; the laser driver's angle settings are broken: fix them (angle_increment = field of view / beams)"
+    elif "no_valid_ranges" in skipped:
+        fix = "; check the driver's range_min/range_max and that the laser was running"
+    return f"{path}: none of the {n_read} LaserScan messages on '{topic}' is usable ({reasons}){fix}"

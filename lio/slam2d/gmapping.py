@@ -1,0 +1,262 @@
+"""GMapping: a Rao-Blackwellised particle filter whose particles each carry a grid map
+(Grisetti, Stachniss and Burgard, 2007), with GMapping's parameters and their meaning.
+
+Every scan moves each particle by the odometry with sampled noise (``srr``, ``srt``, ``str``,
+``stt``). After ``linearUpdate`` of travel or ``angularUpdate`` of rotation (or
+``temporalUpdate``), each particle's pose is improved by scan matching against its own map
+(the hill-climbing optimiser of GMapping's scan matcher: steps ``lstep``/``astep`` halved
+``iterations`` times), its weight grows by the scan's likelihood (``lsigma``), the weights are
+normalised with ``ogain``, and the particles are resampled when the effective sample size
+falls below ``resampleThreshold``. Then every particle adds the scan to its map.
+
+The particles' maps are one (P, rows, cols) array per count, and the scan matcher and the map
+update are compiled loops over particles and beams. The result is the best particle's path
+(through its ancestors) and its map, as GMapping publishes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from lio.config import Slam2d
+from lio.errors import LioError
+from lio.slam2d import grid as grid_mod
+from lio.slam2d import pose2
+from lio.slam2d.bag2d import Inputs2D
+from lio.slam2d.graphslam import Estimate2D
+from lio.slam2d.motion import chain, scan_increments
+
+NULL_LIKELIHOOD = -0.5  # GMapping's likelihood of a beam with no map cell near its endpoint
+SXY_OF_SRR = 0.3  # GMapping's motion model: sideways noise sxy = 0.3 * srr per metre of the other axis
+MAX_MAP_BYTES = 3 << 30
+BYTES_PER_CELL = 24  # hits, visits (int32) and the hit sums (2 x float64), per particle
+
+
+@njit(cache=True, nogil=True)
+def _score(hits, visits, sum_x, sum_y, ox, oy, res, occ, px, py, yaw, angles, ranges, r_min, max_urange, kernel,
+           sigma, lsigma, step):  # fmt: skip
+    """GMapping's score and log-likelihood of a scan from laser pose (px, py, yaw) on one map.
+    For each endpoint the nearest cell mean within ``kernel`` cells counts, if its cell is
+    occupied and the cell before it along the beam is free."""
+    rows, cols = hits.shape
+    score, lik = 0.0, 0.0
+    for b in range(0, ranges.shape[0], step):
+        r = ranges[b]
+        if not (r > r_min) or not (r < max_urange):
+            continue
+        a = yaw + angles[b]
+        ca, sa = math.cos(a), math.sin(a)
+        ex, ey = px + r * ca, py + r * sa
+        fx, fy = ex - res * ca, ey - res * sa  # one cell back towards the laser: must be free
+        ec, er = int(math.floor((ex - ox) / res)), int(math.floor((ey - oy) / res))
+        fc, fr = int(math.floor((fx - ox) / res)), int(math.floor((fy - oy) / res))
+        best = 1e300
+        for dr in range(-kernel, kernel + 1):
+            for dc in range(-kernel, kernel + 1):
+                c, rw = ec + dc, er + dr
+                c2, rw2 = fc + dc, fr + dr
+                if c < 0 or rw < 0 or c >= cols or rw >= rows or c2 < 0 or rw2 < 0 or c2 >= cols or rw2 >= rows:
+                    continue
+                v = visits[rw, c]
+                if v == 0 or hits[rw, c] <= occ * v:
+                    continue
+                v2 = visits[rw2, c2]
+                if v2 == 0 or hits[rw2, c2] > occ * v2:
+                    continue
+                h = hits[rw, c]
+                mx, my = sum_x[rw, c] / h, sum_y[rw, c] / h
+                d2 = (ex - mx) ** 2 + (ey - my) ** 2
+                if d2 < best:
+                    best = d2
+        if best < 1e299:
+            score += math.exp(-best / sigma)
+            lik += -best / lsigma
+        else:
+            lik += -0.5
+    return score, lik
+
+
+@njit(cache=True, nogil=True)
+def _optimise(hits, visits, sum_x, sum_y, ox, oy, res, occ, T_map_base, T_base_laser, angles, ranges, r_min,
+              max_urange, kernel, sigma, lsigma, step, lstep, astep, iterations):  # fmt: skip
+    """GMapping's ScanMatcher::optimize per particle: hill climbing over six moves, steps
+    halved when no move improves, until ``iterations`` halvings. Returns poses, scores and
+    the log-likelihood at the chosen pose."""
+    P = T_map_base.shape[0]
+    out = T_map_base.copy()
+    scores = np.zeros(P)
+    liks = np.zeros(P)
+    for p in range(P):
+        cur = T_map_base[p].copy()
+        cy, sy = math.cos(cur[2]), math.sin(cur[2])
+        lx = cur[0] + cy * T_base_laser[0] - sy * T_base_laser[1]
+        ly = cur[1] + sy * T_base_laser[0] + cy * T_base_laser[1]
+        current, _ = _score(hits[p], visits[p], sum_x[p], sum_y[p], ox, oy, res, occ, lx, ly,
+                            cur[2] + T_base_laser[2], angles, ranges, r_min, max_urange, kernel, sigma, lsigma, step)  # fmt: skip
+        ld, ad = lstep, astep
+        refinement = 0
+        best_score = -1.0
+        while True:
+            if best_score >= current:
+                refinement += 1
+                ld *= 0.5
+                ad *= 0.5
+            best_score = current
+            best_local = cur.copy()
+            for move in range(6):
+                cand = cur.copy()
+                if move == 0:
+                    cand[0] += ld
+                elif move == 1:
+                    cand[0] -= ld
+                elif move == 2:
+                    cand[1] -= ld
+                elif move == 3:
+                    cand[1] += ld
+                elif move == 4:
+                    cand[2] += ad
+                else:
+                    cand[2] -= ad
+                cy, sy = math.cos(cand[2]), math.sin(cand[2])
+                lx = cand[0] + cy * T_base_laser[0] - sy * T_base_laser[1]
+                ly = cand[1] + sy * T_base_laser[0] + cy * T_base_laser[1]
+                s, _ = _score(hits[p], visits[p], sum_x[p], sum_y[p], ox, oy, res, occ, lx, ly,
+                              cand[2] + T_base_laser[2], angles, ranges, r_min, max_urange, kernel, sigma, lsigma,
+                              step)  # fmt: skip
+                if s > current:
+                    current = s
+                    best_local = cand
+            cur = best_local
+            if not (current > best_score or refinement < iterations):
+                break
+        out[p] = cur
+        cy, sy = math.cos(cur[2]), math.sin(cur[2])
+        lx = cur[0] + cy * T_base_laser[0] - sy * T_base_laser[1]
+        ly = cur[1] + sy * T_base_laser[0] + cy * T_base_laser[1]
+        scores[p], liks[p] = _score(hits[p], visits[p], sum_x[p], sum_y[p], ox, oy, res, occ, lx, ly,
+                                    cur[2] + T_base_laser[2], angles, ranges, r_min, max_urange, kernel, sigma,
+                                    lsigma, step)  # fmt: skip
+    return out, scores, liks
+
+
+def _draw_from_motion(rng, poses: np.ndarray, delta: np.ndarray, cfg: Slam2d) -> np.ndarray:
+    """GMapping's MotionModel::drawFromMotion for every particle: the odometry increment
+    ``delta`` (in the previous base frame) with Gaussian noise from srr, srt, str, stt."""
+    n = len(poses)
+    dx, dy, dth = abs(delta[0]), abs(delta[1]), abs(delta[2])
+    sxy = SXY_OF_SRR * cfg.srr
+    noisy = np.empty((n, 3))
+    noisy[:, 0] = delta[0] + rng.normal(0.0, 1.0, n) * (cfg.srr * dx + cfg.str * dth + sxy * dy)
+    noisy[:, 1] = delta[1] + rng.normal(0.0, 1.0, n) * (cfg.srr * dy + cfg.str * dth + sxy * dx)
+    noisy[:, 2] = delta[2] + rng.normal(0.0, 1.0, n) * (cfg.stt * dth + cfg.srt * math.hypot(dx, dy))
+    return pose2.compose(poses, noisy)
+
+
+def _systematic_resample(rng, weights: np.ndarray) -> np.ndarray:
+    n = len(weights)
+    positions = (rng.random() + np.arange(n)) / n
+    return np.minimum(np.searchsorted(np.cumsum(weights), positions), n - 1)
+
+
+def map_spec(inputs: Inputs2D, odom: np.ndarray, cfg: Slam2d, max_range_m: float) -> grid_mod.GridSpec:
+    """A grid around the odometry path, with room for the range and for odometry drift."""
+    path_m = float(np.sum(np.hypot(*np.diff(odom[:, :2], axis=0).T))) if len(odom) > 1 else 0.0
+    margin = max_range_m + max(1.0, 0.15 * path_m) + 2 * cfg.delta
+    spec = grid_mod.GridSpec.around(odom[:, :2], margin, cfg.delta)
+    need = spec.cells * cfg.particles * BYTES_PER_CELL
+    if need > MAX_MAP_BYTES:
+        raise LioError(
+            f"gmapping would need {need / 2**30:.1f} GB for {cfg.particles} particle maps of "
+            f"{spec.shape[1]} x {spec.shape[0]} cells at delta {cfg.delta} m: raise slam2d.delta, lower "
+            "slam2d.particles, or use slam2d.method graphslam"
+        )
+    return spec
+
+
+class GMapping2D:
+    def __init__(self, cfg: Slam2d, max_range_m: float):
+        self.cfg = cfg
+        self.max_range_m = max_range_m
+        self.T_base_laser = np.asarray(cfg.base_T_laser, dtype=np.float64)
+
+    def run(self, inputs: Inputs2D, progress=None) -> Estimate2D:
+        cfg = self.cfg
+        inc = scan_increments(inputs)
+        if inc is None or not inputs.has_odometry:
+            raise LioError(
+                f"slam2d.method gmapping needs wheel odometry (nav_msgs/Odometry), and {inputs.bag_path} has none "
+                f"on topics.wheel_odom: record /odom, or use slam2d.method graphslam (scan matching alone)"
+            )
+        odom = chain(inc)
+        spec = map_spec(inputs, odom, cfg, self.max_range_m)
+        P, (rows, cols) = cfg.particles, spec.shape
+        hits = np.zeros((P, rows, cols), dtype=np.int32)
+        visits = np.zeros((P, rows, cols), dtype=np.int32)
+        sum_x = np.zeros((P, rows, cols))
+        sum_y = np.zeros((P, rows, cols))
+        ox, oy = spec.origin_xy
+        rng = np.random.default_rng(cfg.seed)
+        poses = np.zeros((P, 3))
+        log_w = np.zeros(P)
+        n = len(inputs.stamps_ns)
+        history = np.zeros((n, P, 3))
+        parent = np.tile(np.arange(P), (n, 1))  # particle at scan k-1 each particle at k descends from
+        step = cfg.lskip + 1
+        linear, angular, last_update_ns = 0.0, 0.0, None
+        updates, resamples = [], 0
+        for k in range(n):
+            if progress is not None and progress(k, n):
+                n = k
+                break
+            ranges = inputs.ranges[k]
+            angles = inputs.angle_min[k] + inputs.angle_inc[k] * np.arange(len(ranges))
+            if k > 0:
+                poses = _draw_from_motion(rng, poses, inc[k], cfg)
+                linear += math.hypot(inc[k, 0], inc[k, 1])
+                angular += abs(inc[k, 2])
+            due = (
+                k == 0
+                or linear >= cfg.linearUpdate
+                or angular >= cfg.angularUpdate
+                or (cfg.temporalUpdate >= 0 and (inputs.stamps_ns[k] - last_update_ns) * 1e-9 > cfg.temporalUpdate)
+            )
+            if due:
+                if k > 0:
+                    matched, scores, liks = _optimise(hits, visits, sum_x, sum_y, ox, oy, spec.resolution_m,
+                                                      cfg.occ_thresh, poses, self.T_base_laser, angles, ranges,
+                                                      float(inputs.range_min[k]), self.max_range_m, cfg.kernelSize,
+                                                      cfg.sigma, cfg.lsigma, step, cfg.lstep, cfg.astep,
+                                                      cfg.iterations)  # fmt: skip
+                    good = scores > cfg.minimumScore
+                    poses[good] = matched[good]
+                    log_w += liks
+                    w = np.exp((log_w - log_w.max()) / (cfg.ogain * P))
+                    w /= w.sum()
+                    if 1.0 / np.sum(w * w) < cfg.resampleThreshold * P:
+                        idx = _systematic_resample(rng, w)
+                        poses, log_w = poses[idx], np.zeros(P)
+                        hits, visits, sum_x, sum_y = hits[idx], visits[idx], sum_x[idx], sum_y[idx]
+                        parent[k] = idx
+                        resamples += 1
+                T_map_laser = pose2.compose(poses, self.T_base_laser)
+                grid_mod.integrate_particles(hits, visits, sum_x, sum_y, ox, oy, spec.resolution_m, T_map_laser,
+                                             float(inputs.angle_min[k]), float(inputs.angle_inc[k]),
+                                             np.ascontiguousarray(ranges), float(inputs.range_min[k]),
+                                             self.max_range_m)  # fmt: skip
+                updates.append(k)
+                linear, angular, last_update_ns = 0.0, 0.0, inputs.stamps_ns[k]
+            history[k] = poses
+        best = int(np.argmax(log_w))
+        path = np.zeros((n, 3))
+        p = best
+        for k in range(n - 1, -1, -1):
+            path[k] = history[k, p]
+            p = parent[k, p]
+        count = grid_mod.CountGrid(spec)
+        count.hits, count.visits, count.sum_x, count.sum_y = hits[best], visits[best], sum_x[best], sum_y[best]
+        upd = np.asarray(updates, dtype=np.int64)
+        counts = {"updates": len(updates), "resamples": resamples, "particles": P, "best_particle": best}
+        return Estimate2D(path, upd, path[upd], [], counts, grid=count)

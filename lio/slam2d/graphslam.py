@@ -1,0 +1,184 @@
+"""2D GraphSLAM: scans matched to a local map of keyframes, keyframes in a gtsam Pose2 graph
+(iSAM2), loops found by radius search and verified by matching, the map from the
+optimised poses.
+
+1. Each scan is matched (point-to-line ICP) against the latest keyframes, starting from the
+   odometry (wheels and gyro) or, without odometry, the last motion.
+2. A keyframe is added after ``keyframe_dist_m`` or ``keyframe_angle_rad``; its scan-matched
+   motion from the previous keyframe is a BetweenFactor.
+3. The nearest older keyframe within ``loop_search_radius_m`` (and ``loop_time_diff_s``) is a
+   loop candidate; the new scan is matched against that keyframe's neighbourhood, and a match
+   with enough overlap and a small RMSE becomes a robust BetweenFactor.
+4. Every scan's pose is kept relative to its keyframe, so the final poses follow the
+   optimised graph.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from lio.config import Slam2d
+from lio.slam2d import matching, pose2
+from lio.slam2d.bag2d import Inputs2D
+from lio.slam2d.motion import scan_increments
+
+PRIOR_SIGMAS = np.array([1e-3, 1e-3, 1e-4])
+LOOP_NEIGHBOURS = 3  # keyframes either side of a loop candidate in its reference map
+LOOP_EXTRA_UPDATES = 3  # iSAM2 relinearisation after a loop, as LIO-SAM does
+MIN_SCAN_POINTS = 20
+
+
+@dataclass
+class Estimate2D:
+    """What a 2D method returns: base poses at every scan and its graph or particle summary."""
+
+    T_map_base: np.ndarray  # (S, 3)
+    keyframe_scans: np.ndarray  # scan index of each keyframe (graphslam) or update (gmapping)
+    T_map_keyframe: np.ndarray  # (K, 3)
+    loops: list = field(default_factory=list)  # (keyframe i, keyframe j) of each loop factor
+    counts: dict = field(default_factory=dict)
+    grid: object = None  # a CountGrid when the method built its own map (gmapping)
+
+
+def robust(sigmas, kernel: str):
+    base = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=np.float64))
+    if kernel == "cauchy":
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(1.0), base)
+    if kernel == "huber":
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345), base)
+    return base
+
+
+class GraphSlam2D:
+    def __init__(self, cfg: Slam2d, max_range_m: float):
+        self.cfg = cfg
+        self.max_range_m = max_range_m
+        self.T_base_laser = np.asarray(cfg.base_T_laser, dtype=np.float64)
+        self.thin_m = cfg.delta / 2.0
+        self.odom_noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(cfg.odom_sigmas))
+        self.loop_noise = robust(cfg.loop_sigmas, cfg.loop_robust_kernel)
+        self.isam = gtsam.ISAM2(gtsam.ISAM2Params())
+        self.kf_scan: list[int] = []
+        self.kf_points: list[np.ndarray] = []  # laser frame, thinned
+        self.kf_lines: list[tuple[np.ndarray, np.ndarray]] = []  # points on lines and their normals, laser frame
+        self.kf_T: np.ndarray = np.zeros((0, 3))  # current estimates
+        self.loops: list[tuple[int, int]] = []
+        self.counts = {"match_failed": 0, "degenerate": 0, "loop_candidates": 0, "loops_rejected": 0}
+
+    # --- keyframes and the graph ---------------------------------------------------------
+
+    def _laser(self, T_map_base) -> np.ndarray:
+        return pose2.compose(T_map_base, self.T_base_laser)
+
+    def _line_map(self, keyframes) -> matching.LineMap:
+        points, normals = [], []
+        for i in keyframes:
+            T = self._laser(self.kf_T[i])
+            c, s = np.cos(T[2]), np.sin(T[2])
+            p, n = self.kf_lines[i]
+            points.append(pose2.transform(T, p))
+            normals.append(n @ np.array([[c, s], [-s, c]]))
+        points, normals = np.concatenate(points), np.concatenate(normals)
+        keep = matching.thin_index(points, self.thin_m)
+        return matching.LineMap(points[keep], normals[keep])
+
+    def _add_keyframe(self, k: int, points: np.ndarray, T: np.ndarray, stamps_ns) -> None:
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        j = len(self.kf_scan)
+        values.insert(j, gtsam.Pose2(*T))
+        if j == 0:
+            graph.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(*T), gtsam.noiseModel.Diagonal.Sigmas(PRIOR_SIGMAS)))
+        else:
+            rel = pose2.between(self.kf_T[j - 1], T)
+            graph.add(gtsam.BetweenFactorPose2(j - 1, j, gtsam.Pose2(*rel), self.odom_noise))
+        self.kf_scan.append(k)
+        thinned = points[matching.thin_index(points, self.thin_m)]
+        normals, on_line = matching.line_normals(thinned, np.zeros(2))
+        self.kf_points.append(thinned)
+        self.kf_lines.append((thinned[on_line], normals[on_line]))
+        self.kf_T = np.vstack([self.kf_T, T])
+        loop = self._loop_factor(j, stamps_ns) if self.cfg.loop_enable and j > 0 else None
+        if loop is not None:
+            graph.add(loop)
+        self.isam.update(graph, values)
+        if loop is not None:
+            for _ in range(LOOP_EXTRA_UPDATES):
+                self.isam.update()
+        est = self.isam.calculateEstimate()
+        self.kf_T = np.array([[p.x(), p.y(), p.theta()] for p in (est.atPose2(i) for i in range(j + 1))])
+
+    def _loop_factor(self, j: int, stamps_ns):
+        cfg = self.cfg
+        t_j = stamps_ns[self.kf_scan[j]]
+        older = np.flatnonzero(stamps_ns[np.asarray(self.kf_scan[:j])] <= t_j - cfg.loop_time_diff_s * 1e9)
+        if len(older) == 0:
+            return None
+        d = np.hypot(*(self.kf_T[older, :2] - self.kf_T[j, :2]).T)
+        if d.min() > cfg.loop_search_radius_m:
+            return None
+        i = int(older[np.argmin(d)])
+        self.counts["loop_candidates"] += 1
+        nbrs = range(max(i - LOOP_NEIGHBOURS, 0), min(i + LOOP_NEIGHBOURS + 1, j))
+        nbrs = [n for n in nbrs if stamps_ns[self.kf_scan[n]] <= t_j - cfg.loop_time_diff_s * 1e9]
+        ref = self._line_map(nbrs)
+        guess = self._laser(self.kf_T[j])
+        res = matching.match(self.kf_points[j], ref, guess, 2.0 * cfg.match_max_dist_m)
+        res = matching.match(self.kf_points[j], ref, res.T_map_laser, cfg.match_max_dist_m)
+        if res.degenerate or res.overlap < cfg.loop_min_overlap or res.rmse_m > cfg.loop_max_rmse_m:
+            self.counts["loops_rejected"] += 1
+            return None
+        T_j = pose2.compose(res.T_map_laser, pose2.inverse(self.T_base_laser))
+        self.loops.append((i, j))
+        rel = pose2.between(self.kf_T[i], T_j)
+        return gtsam.BetweenFactorPose2(i, j, gtsam.Pose2(*rel), self.loop_noise)
+
+    # --- the run ---------------------------------------------------------------------------
+
+    def run(self, inputs: Inputs2D, progress=None) -> Estimate2D:
+        cfg = self.cfg
+        inc = scan_increments(inputs)
+        n = len(inputs.stamps_ns)
+        anchor = np.zeros(n, dtype=np.int64)
+        rel = np.zeros((n, 3))
+        T_prev, velocity = np.zeros(3), np.zeros(3)
+        local = None
+        for k in range(n):
+            if progress is not None and progress(k, n):
+                n = k
+                break
+            points = matching.scan_points(
+                inputs.ranges[k], inputs.angle_min[k], inputs.angle_inc[k], inputs.range_min[k], self.max_range_m
+            )
+            guess = pose2.compose(T_prev, inc[k] if inc is not None else velocity)
+            if k == 0:
+                T = np.zeros(3)
+            elif len(points) < MIN_SCAN_POINTS or local is None:
+                T = guess
+                self.counts["match_failed"] += 1
+            else:
+                res = matching.match(points, local, self._laser(guess), cfg.match_max_dist_m)
+                if res.overlap >= cfg.match_min_overlap and np.isfinite(res.rmse_m):
+                    T = pose2.compose(res.T_map_laser, pose2.inverse(self.T_base_laser))
+                    self.counts["degenerate"] += int(res.degenerate)
+                else:
+                    T = guess
+                    self.counts["match_failed"] += 1
+            moved = pose2.between(self.kf_T[-1], T) if len(self.kf_scan) else None
+            if moved is None or (
+                len(points) >= MIN_SCAN_POINTS
+                and (np.hypot(moved[0], moved[1]) >= cfg.keyframe_dist_m or abs(moved[2]) >= cfg.keyframe_angle_rad)
+            ):
+                self._add_keyframe(k, points, T, inputs.stamps_ns)
+                T = self.kf_T[-1]
+                recent = range(max(len(self.kf_scan) - cfg.local_map_keyframes, 0), len(self.kf_scan))
+                local = self._line_map(recent)
+            anchor[k] = len(self.kf_scan) - 1
+            rel[k] = pose2.between(self.kf_T[anchor[k]], T)
+            velocity = pose2.between(T_prev, T) if k > 0 else velocity
+            T_prev = T
+        T_map_base = pose2.compose(self.kf_T[anchor[:n]], rel[:n])
+        counts = {**self.counts, "keyframes": len(self.kf_scan), "loops": len(self.loops)}
+        return Estimate2D(T_map_base, np.asarray(self.kf_scan), self.kf_T.copy(), list(self.loops), counts)
