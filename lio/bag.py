@@ -210,9 +210,12 @@ class BagReader:
             )
         pc = match_topic(topics.pointcloud, self.topics)
         if pc is None:
+            clouds, scans = self._of_type((POINTCLOUD2,)), self._of_type((LASERSCAN,))
+            held = "" if clouds or scans else f"; the bag holds only {self._listing()}"
             raise TopicError(
                 f"LiDAR topic '{topics.pointcloud}' is not in {self.path}; PointCloud2 topics in the bag: "
-                f"{self._of_type((POINTCLOUD2,)) or 'none'} (set topics.pointcloud / pointCloudTopic)"
+                f"{clouds or 'none'}, LaserScan topics: {scans or 'none'}{held} "
+                "(set topics.pointcloud / pointCloudTopic)"
             )
         self._check_type(pc, (POINTCLOUD2,), "topics.pointcloud")
         imu = match_topic(topics.imu, self.topics)
@@ -251,6 +254,10 @@ class BagReader:
             self._kind[imu] = "imu"
         if gps is not None:
             self._kind[gps] = "gps"
+
+    def _listing(self, most: int = 6) -> str:
+        items = [f"{t} ({typ.split('/')[-1]}, {n} msgs)" for t, (typ, n) in sorted(self.topics.items())]
+        return ", ".join(items[:most]) + (", ..." if len(items) > most else "") if items else "no topics"
 
     def _check_type(self, topic: str, types, key: str) -> None:
         have = self.topics[topic][0]

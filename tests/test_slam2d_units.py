@@ -58,15 +58,15 @@ def test_interpolate_unwraps_yaw():
 
 def test_icp_recovers_an_offset_and_flags_a_corridor():
     T_true = np.array([2.0, 2.0, 0.3])
-    scan = matching.scan_points(cast(T_true, ANGLES), 0.0, ANGLES[1], 0.12, 3.5)
+    scan = matching.scan_points(cast(T_true, ANGLES), ANGLES, 0.12, 3.5)
     T_ref = np.array([2.2, 1.9, 0.25])
-    ref = _line_map(T_ref, matching.scan_points(cast(T_ref, ANGLES), 0.0, ANGLES[1], 0.12, 3.5))
+    ref = _line_map(T_ref, matching.scan_points(cast(T_ref, ANGLES), ANGLES, 0.12, 3.5))
     res = matching.match(scan, ref, T_true + [0.12, -0.08, 0.05], 0.3)
     np.testing.assert_allclose(res.T_map_laser, T_true, atol=5e-3)
     assert res.overlap > 0.8 and res.rmse_m < 0.01 and not res.degenerate
     # Two parallel walls: the axis along them is unconstrained and keeps its guess.
     corridor = np.array([[-20, -1, 20, -1], [-20, 1, 20, 1]], float)
-    scan = matching.scan_points(cast(np.zeros(3), ANGLES, corridor), 0.0, ANGLES[1], 0.12, 3.5)
+    scan = matching.scan_points(cast(np.zeros(3), ANGLES, corridor), ANGLES, 0.12, 3.5)
     ref = _line_map(np.zeros(3), scan)
     res = matching.match(scan, ref, np.array([0.3, 0.05, 0.0]), 0.3)
     assert res.degenerate
@@ -85,12 +85,12 @@ def test_thin_wall_faces_do_not_mix():
     """A laser on one side of a 5 cm thick wall is never matched against its far face."""
     wall = np.array([[-5, 0.0, 5, 0.0], [5, 0.05, -5, 0.05]], float)
     below, above = np.array([0.0, -1.0, 0.0]), np.array([0.3, 1.0, 0.0])
-    ref_below = matching.scan_points(cast(below, ANGLES, wall[:1]), 0.0, ANGLES[1], 0.12, 3.5)
-    ref_above = matching.scan_points(cast(above, ANGLES, wall[1:]), 0.0, ANGLES[1], 0.12, 3.5)
+    ref_below = matching.scan_points(cast(below, ANGLES, wall[:1]), ANGLES, 0.12, 3.5)
+    ref_above = matching.scan_points(cast(above, ANGLES, wall[1:]), ANGLES, 0.12, 3.5)
     both = [_line_map(below, ref_below), _line_map(above, ref_above)]
     ref = matching.LineMap(np.vstack([m.points for m in both]), np.vstack([m.normals for m in both]))
     T_true = np.array([0.1, -0.96, 0.0])
-    scan = matching.scan_points(cast(T_true, ANGLES, wall[:1]), 0.0, ANGLES[1], 0.12, 3.5)
+    scan = matching.scan_points(cast(T_true, ANGLES, wall[:1]), ANGLES, 0.12, 3.5)
     res = matching.match(scan, ref, T_true + [0.0, 0.04, 0.0], 0.3)
     assert res.T_map_laser[1] == pytest.approx(T_true[1], abs=3e-3)  # the near face, not between the two
 
@@ -102,7 +102,7 @@ def test_grid_counts_and_map_server_round_trip(tmp_path):
     ranges = np.stack([cast(p, ANGLES) for p in poses]).astype(np.float32)
     ranges[0, :10] = np.nan  # invalid beams are skipped
     ranges[0, 10:20] = 0.0  # dropouts too
-    count.add_scans(poses, np.zeros(2), np.full(2, ANGLES[1]), ranges, np.full(2, 0.12), 3.5)
+    count.add_scans(poses, np.tile(ANGLES, (2, 1)), ranges, np.full(2, 0.12), 3.5)
     occ = count.occupancy(0.25)
     occupied = grid_mod.occupied_xy(occ, spec)
     # every occupied cell is on a wall
@@ -187,3 +187,51 @@ def test_systematic_resampling_follows_the_weights():
     w = np.array([0.0, 0.5, 0.0, 0.5])
     idx = _systematic_resample(rng, w)
     assert sorted(idx.tolist()) == [1, 1, 3, 3]
+
+
+def test_deskew_moves_a_rotating_lasers_beams_to_the_first_beams_time():
+    """A laser sweeping its 360 beams over 0.2 s on a robot turning at 1 rad/s and driving at
+    0.2 m/s: each beam is cast from the pose at its own time; deskewed, the points fit the
+    walls from the pose at the header stamp."""
+    from pathlib import Path
+
+    from lio.slam2d.bag2d import Inputs2D
+    from lio.slam2d.motion import deskew
+
+    T_base_laser = np.array([-0.064, 0.0, 0.0])
+    v_mps, w_rps, sweep_s, n = 0.2, 1.0, 0.2, 360
+    t_inc = sweep_s / n
+
+    def base_at(t_s):  # exact unicycle arc from (2, 2, 0)
+        th = w_rps * t_s
+        return np.array([2.0 + v_mps / w_rps * np.sin(th), 2.0 + v_mps / w_rps * (1 - np.cos(th)), th])
+
+    stamps_s = np.array([0.0, sweep_s, 2 * sweep_s])
+    ranges = np.zeros((3, n), np.float32)
+    for k, t0 in enumerate(stamps_s):
+        for i in range(n):
+            T_laser = pose2.compose(base_at(t0 + i * t_inc), T_base_laser)
+            ranges[k, i] = cast(T_laser, ANGLES[i : i + 1])[0]
+    odom_t = np.arange(0, 0.61, 0.02)
+    odom = np.array([base_at(t) for t in odom_t])
+    stamps_ns = (stamps_s * 1e9).astype(np.int64)
+    inputs = Inputs2D(
+        Path("x"), "/scan", "laser", stamps_ns, ranges.copy(), np.zeros(3), np.full(3, ANGLES[1]), np.full(3, 0.12),
+        np.full(3, 3.5), np.full(3, t_inc), np.tile(ANGLES, (3, 1)), odom_topic="/odom",
+        odom_stamps_ns=(odom_t * 1e9).astype(np.int64), T_odom_base=odom,
+    )  # fmt: skip
+
+    def wall_error(rng, angles):
+        pts = matching.scan_points(rng, angles, 0.12, 3.5)
+        world = pose2.transform(pose2.compose(base_at(stamps_s[1]), T_base_laser), pts)
+        return np.min([_segment_distance(world, s) for s in ROOM], axis=0)
+
+    before = wall_error(inputs.ranges[1], inputs.angles[1])
+    assert deskew(inputs, T_base_laser) == 3
+    after = wall_error(inputs.ranges[1], inputs.angles[1])
+    assert np.percentile(before, 90) > 0.02
+    assert np.percentile(after, 90) < 0.003
+    # a laser that measures all beams at once is left alone
+    inputs.time_increment[:] = 0.0
+    kept = inputs.ranges.copy()
+    assert deskew(inputs, T_base_laser) == 0 and np.array_equal(inputs.ranges, kept)

@@ -11,6 +11,7 @@ error that says why.
 from __future__ import annotations
 
 import math
+import struct
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +38,9 @@ class Inputs2D:
     angle_inc: np.ndarray  # (S,) rad
     range_min: np.ndarray  # (S,) m
     range_max: np.ndarray  # (S,) m
+    time_increment: np.ndarray  # (S,) s between beams; 0 for a laser that measures all beams at once
+    angles: np.ndarray  # (S, B) rad, beam angles in the laser frame (after deskew: of the deskewed points)
+    deskewed: int = 0  # scans whose beams were moved to the first beam's time
     odom_topic: str | None = None
     odom_stamps_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     T_odom_base: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (N, 3) x, y, yaw
@@ -114,7 +118,13 @@ def read_inputs(path: str | Path, topics: Topics, start_s: float | None = None, 
         scans, odom, imu = [], [], []
         skipped: Counter = Counter()
         frame_id = ""
+        ros1 = src.storage == "ros1"
         for topic, msgtype, record_ns, data in src.raw(names, start_ns, stop_ns):
+            fast = _ros1_fields(data, topic == odom_topic) if ros1 and topic != scan_topic else None
+            if fast is not None:
+                stamp_ns = fast[0] or int(record_ns)
+                (odom if topic == odom_topic else imu).append((stamp_ns, *fast[1:]))
+                continue
             try:
                 msg = src.deserialize(data, msgtype)
             except Exception:  # noqa: BLE001 - rosbags raises several types for a corrupt message
@@ -152,6 +162,38 @@ def read_inputs(path: str | Path, topics: Topics, start_s: float | None = None, 
     return inputs
 
 
+_U32 = struct.Struct("<I")
+_STAMP = struct.Struct("<II")
+_IMU_GYR_Z_ACC_Z = struct.Struct("<120xd88xd")  # from orientation: angular_velocity.z, linear_acceleration.z
+_ODOM_POSE = struct.Struct("<7d")  # position x, y, z, orientation x, y, z, w
+IMU_TAIL_BYTES = 296  # orientation, angular velocity, linear acceleration and their covariances
+ODOM_TAIL_BYTES = 680  # pose with covariance, twist with covariance
+
+
+def _ros1_fields(data: bytes, odometry: bool):
+    """(stamp_ns, ...) of a ROS1 Imu (gyro z, acc z) or Odometry (x, y, yaw) read from its
+    bytes at their fixed offsets, or None when the sizes do not add up (then it is decoded)."""
+    try:
+        sec, nsec = _STAMP.unpack_from(data, 4)
+        h = 16 + _U32.unpack_from(data, 12)[0]
+        if odometry:
+            h += 4 + _U32.unpack_from(data, h)[0]
+            if len(data) != h + ODOM_TAIL_BYTES:
+                return None
+            x, y, _, qx, qy, qz, qw = _ODOM_POSE.unpack_from(data, h)
+            yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+            values = (x, y, yaw)
+        else:
+            if len(data) != h + IMU_TAIL_BYTES:
+                return None
+            values = _IMU_GYR_Z_ACC_Z.unpack_from(data, h)
+    except struct.error:
+        return None
+    if not all(math.isfinite(v) for v in values):
+        return None
+    return (sec * 1_000_000_000 + nsec, *values)
+
+
 def _scan_arrays(path, scan_topic, frame_id, scans, skipped: Counter, warnings, odom_topic, odom) -> Inputs2D:
     n_read = len(scans) + skipped["undecodable"]
     if not scans and not skipped:
@@ -176,7 +218,8 @@ def _scan_arrays(path, scan_topic, frame_id, scans, skipped: Counter, warnings, 
         elif last_ns is not None and stamp_ns <= last_ns:
             skipped["stamp_not_increasing"] += 1
         else:
-            kept.append((stamp_ns, ranges, a0, inc, max(r_min, 0.0), r_max))
+            t_inc = float(msg.time_increment) if math.isfinite(msg.time_increment) and msg.time_increment > 0 else 0.0
+            kept.append((stamp_ns, ranges, a0, inc, max(r_min, 0.0), r_max, t_inc))
             last_ns = stamp_ns
     if not kept:
         raise NothingMapped(_why_nothing(path, scan_topic, n_read, skipped))
@@ -206,6 +249,8 @@ def _scan_arrays(path, scan_topic, frame_id, scans, skipped: Counter, warnings, 
         angle_inc=np.asarray([k[3] for k in kept]),
         range_min=r_min,
         range_max=r_max,
+        time_increment=np.asarray([k[6] for k in kept]),
+        angles=np.asarray([k[2] for k in kept])[:, None] + np.asarray([k[3] for k in kept])[:, None] * np.arange(width),
         scans_read=n_read,
         skipped=dict(sorted(skipped.items())),
         beams=beams,

@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from lio.config import Slam2d
 from lio.errors import LioError
@@ -79,7 +79,7 @@ def _score(hits, visits, sum_x, sum_y, ox, oy, res, occ, px, py, yaw, angles, ra
     return score, lik
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _optimise(hits, visits, sum_x, sum_y, ox, oy, res, occ, T_map_base, T_base_laser, angles, ranges, r_min,
               max_urange, kernel, sigma, lsigma, step, lstep, astep, iterations):  # fmt: skip
     """GMapping's ScanMatcher::optimize per particle: hill climbing over six moves, steps
@@ -89,7 +89,7 @@ def _optimise(hits, visits, sum_x, sum_y, ox, oy, res, occ, T_map_base, T_base_l
     out = T_map_base.copy()
     scores = np.zeros(P)
     liks = np.zeros(P)
-    for p in range(P):
+    for p in prange(P):  # particles are independent: the same result on any number of threads
         cur = T_map_base[p].copy()
         cy, sy = math.cos(cur[2]), math.sin(cur[2])
         lx = cur[0] + cy * T_base_laser[0] - sy * T_base_laser[1]
@@ -212,7 +212,7 @@ class GMapping2D:
                 n = k
                 break
             ranges = inputs.ranges[k]
-            angles = inputs.angle_min[k] + inputs.angle_inc[k] * np.arange(len(ranges))
+            angles = inputs.angles[k]
             if k > 0:
                 poses = _draw_from_motion(rng, poses, inc[k], cfg)
                 linear += math.hypot(inc[k, 0], inc[k, 1])
@@ -243,7 +243,7 @@ class GMapping2D:
                         resamples += 1
                 T_map_laser = pose2.compose(poses, self.T_base_laser)
                 grid_mod.integrate_particles(hits, visits, sum_x, sum_y, ox, oy, spec.resolution_m, T_map_laser,
-                                             float(inputs.angle_min[k]), float(inputs.angle_inc[k]),
+                                             angles,
                                              np.ascontiguousarray(ranges), float(inputs.range_min[k]),
                                              self.max_range_m)  # fmt: skip
                 updates.append(k)

@@ -149,9 +149,7 @@ class GraphSlam2D:
             if progress is not None and progress(k, n):
                 n = k
                 break
-            points = matching.scan_points(
-                inputs.ranges[k], inputs.angle_min[k], inputs.angle_inc[k], inputs.range_min[k], self.max_range_m
-            )
+            points = matching.scan_points(inputs.ranges[k], inputs.angles[k], inputs.range_min[k], self.max_range_m)
             guess = pose2.compose(T_prev, inc[k] if inc is not None else velocity)
             if k == 0:
                 T = np.zeros(3)

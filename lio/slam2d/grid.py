@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-from numba import njit
+from numba import njit, prange
 
 OCCUPIED, FREE, UNKNOWN = 100, 0, -1
 PGM_OCCUPIED, PGM_FREE, PGM_UNKNOWN = 0, 254, 205  # what map_saver writes
@@ -47,7 +47,7 @@ class GridSpec:
 
 
 @njit(cache=True, nogil=True)
-def _cast(hits, visits, sum_x, sum_y, ox, oy, res, px, py, yaw, angle_min, angle_inc, ranges, range_min, max_urange):
+def _cast(hits, visits, sum_x, sum_y, ox, oy, res, px, py, yaw, angles, ranges, range_min, max_urange):
     """One scan from the laser pose (px, py, yaw) into one grid's counts."""
     rows, cols = hits.shape
     fx0, fy0 = (px - ox) / res, (py - oy) / res
@@ -57,7 +57,7 @@ def _cast(hits, visits, sum_x, sum_y, ox, oy, res, px, py, yaw, angle_min, angle
             continue
         hit = r < max_urange  # +inf: no return within range, the whole ray is free
         rr = r if hit else max_urange
-        a = yaw + angle_min + b * angle_inc
+        a = yaw + angles[b]
         ex, ey = px + rr * math.cos(a), py + rr * math.sin(a)
         fx1, fy1 = (ex - ox) / res, (ey - oy) / res
         end_c, end_r = int(math.floor(fx1)), int(math.floor(fy1))
@@ -85,9 +85,7 @@ def _cast(hits, visits, sum_x, sum_y, ox, oy, res, px, py, yaw, angle_min, angle
 
 
 @njit(cache=True, nogil=True)
-def integrate_scans(
-    hits, visits, sum_x, sum_y, ox, oy, res, T_map_laser, angle_min, angle_inc, ranges, range_min, max_urange
-):
+def integrate_scans(hits, visits, sum_x, sum_y, ox, oy, res, T_map_laser, angles, ranges, range_min, max_urange):
     """Scans (S, B) taken at laser poses (S, 3) into one grid."""
     for s in range(ranges.shape[0]):
         _cast(
@@ -101,20 +99,17 @@ def integrate_scans(
             T_map_laser[s, 0],
             T_map_laser[s, 1],
             T_map_laser[s, 2],
-            angle_min[s],
-            angle_inc[s],
+            angles[s],
             ranges[s],
             range_min[s],
             max_urange,
         )
 
 
-@njit(cache=True, nogil=True)
-def integrate_particles(
-    hits, visits, sum_x, sum_y, ox, oy, res, T_map_laser, angle_min, angle_inc, ranges, range_min, max_urange
-):
+@njit(cache=True, nogil=True, parallel=True)
+def integrate_particles(hits, visits, sum_x, sum_y, ox, oy, res, T_map_laser, angles, ranges, range_min, max_urange):
     """One scan (B,) into each particle's grid (P, rows, cols), from each particle's laser pose (P, 3)."""
-    for p in range(hits.shape[0]):
+    for p in prange(hits.shape[0]):  # one grid per particle: no two threads write one cell
         _cast(
             hits[p],
             visits[p],
@@ -126,8 +121,7 @@ def integrate_particles(
             T_map_laser[p, 0],
             T_map_laser[p, 1],
             T_map_laser[p, 2],
-            angle_min,
-            angle_inc,
+            angles,
             ranges,
             range_min,
             max_urange,
@@ -144,7 +138,7 @@ class CountGrid:
         self.sum_x = np.zeros(spec.shape, dtype=np.float64)
         self.sum_y = np.zeros(spec.shape, dtype=np.float64)
 
-    def add_scans(self, T_map_laser, angle_min, angle_inc, ranges, range_min, max_urange: float) -> None:
+    def add_scans(self, T_map_laser, angles, ranges, range_min, max_urange: float) -> None:
         ox, oy = self.spec.origin_xy
         integrate_scans(
             self.hits,
@@ -155,8 +149,7 @@ class CountGrid:
             oy,
             self.spec.resolution_m,
             np.ascontiguousarray(T_map_laser, dtype=np.float64),
-            np.asarray(angle_min, dtype=np.float64),
-            np.asarray(angle_inc, dtype=np.float64),
+            np.ascontiguousarray(angles, dtype=np.float64),
             np.ascontiguousarray(ranges, dtype=np.float32),
             np.asarray(range_min, dtype=np.float64),
             float(max_urange),

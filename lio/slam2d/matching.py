@@ -114,10 +114,10 @@ def _associate(ref: LineMap, world: np.ndarray, T_map_laser: np.ndarray, max_dis
     return ok & facing, idx
 
 
-def scan_points(ranges: np.ndarray, angle_min: float, angle_inc: float, range_min: float, max_range: float):
+def scan_points(ranges: np.ndarray, angles: np.ndarray, range_min: float, max_range: float):
     """Valid beams (range_min < r < max_range) as (N, 2) points in the laser frame."""
     r = np.asarray(ranges, dtype=np.float64)
-    a = angle_min + angle_inc * np.arange(len(r))
+    a = np.asarray(angles, dtype=np.float64)
     ok = (r > range_min) & (r < max_range)  # NaN and +-inf fail both
     return np.column_stack([r[ok] * np.cos(a[ok]), r[ok] * np.sin(a[ok])])
 

@@ -51,3 +51,42 @@ def chain(inc: np.ndarray) -> np.ndarray:
     for k in range(1, len(inc)):
         out[k] = pose2.compose(out[k - 1], inc[k])
     return out
+
+
+def deskew(inputs: Inputs2D, T_base_laser) -> int:
+    """Move every beam of a rotating laser's scan (time_increment > 0) to the time of its first
+    beam, the header stamp (sensor_msgs/LaserScan), with the base's velocity over that scan
+    from the odometry and gyro; ranges and beam angles are rewritten. Returns the scans moved.
+
+    A laser that measures all beams at once (time_increment 0, as Gazebo's) is left alone, and
+    so is every scan when there is neither odometry nor an IMU."""
+    moving = inputs.time_increment > 0
+    inc = scan_increments(inputs)
+    if not moving.any() or inc is None or len(inputs.stamps_ns) < 2:
+        return 0
+    dt_s = np.diff(inputs.stamps_ns) * 1e-9
+    velocity = np.empty((len(dt_s) + 1, 3))  # base frame, per second, over the scan that starts at k
+    velocity[:-1] = inc[1:] / dt_s[:, None]
+    velocity[-1] = velocity[-2]
+    T_base_laser = np.asarray(T_base_laser, dtype=np.float64)
+    T_laser_base = pose2.inverse(T_base_laser)
+    n_beams = inputs.ranges.shape[1]
+    for k in np.flatnonzero(moving):
+        # beams later than the next scan's stamp would be a wrong time_increment: clamp to it
+        sweep_s = dt_s[min(k, len(dt_s) - 1)]
+        tau_s = np.minimum(np.arange(n_beams) * inputs.time_increment[k], sweep_s)
+        T_b0_bi = velocity[k] * tau_s[:, None]  # constant velocity over one sweep
+        T_l0_li = pose2.compose(pose2.compose(T_laser_base, T_b0_bi), T_base_laser)
+        r = inputs.ranges[k].astype(np.float64)
+        a = inputs.angles[k]
+        finite = np.isfinite(r) & (r > 0)
+        r_used = np.where(finite, r, 0.0)
+        x_i, y_i = r_used * np.cos(a), r_used * np.sin(a)
+        c, s = np.cos(T_l0_li[:, 2]), np.sin(T_l0_li[:, 2])
+        x0 = T_l0_li[:, 0] + c * x_i - s * y_i
+        y0 = T_l0_li[:, 1] + s * x_i + c * y_i
+        inputs.ranges[k] = np.where(finite, np.hypot(x0, y0), r).astype(np.float32)
+        # a beam without a return keeps its range (inf, NaN, 0) and turns with the laser
+        inputs.angles[k] = np.where(finite, np.arctan2(y0, x0), a + T_l0_li[:, 2])
+    inputs.deskewed = int(moving.sum())
+    return inputs.deskewed

@@ -26,7 +26,7 @@ from lio.slam2d import grid as grid_mod
 from lio.slam2d import pose2
 from lio.slam2d.bag2d import Inputs2D, read_inputs
 from lio.slam2d.graphslam import Estimate2D, GraphSlam2D
-from lio.slam2d.motion import odometry_at_scans
+from lio.slam2d.motion import deskew, odometry_at_scans
 from lio.trajfile import read_tum
 
 log = logging.getLogger("lio")
@@ -83,14 +83,7 @@ def estimate_map(inputs: Inputs2D, est: Estimate2D, cfg: Config, max_range_m: fl
         spec = grid_mod.GridSpec.around(T_map_laser[:, :2], max_range_m + 2 * cfg.slam2d.delta, cfg.slam2d.delta)
         count = grid_mod.CountGrid(spec)
         n = len(est.T_map_base)
-        count.add_scans(
-            T_map_laser,
-            inputs.angle_min[:n],
-            inputs.angle_inc[:n],
-            inputs.ranges[:n],
-            inputs.range_min[:n],
-            max_range_m,
-        )
+        count.add_scans(T_map_laser, inputs.angles[:n], inputs.ranges[:n], inputs.range_min[:n], max_range_m)
     return grid_mod.crop(count.occupancy(cfg.slam2d.occ_thresh), count.spec)
 
 
@@ -135,6 +128,7 @@ def run_2d(
         _read_true_map(true_map)
     with StopFlag() as stop:
         inputs = read_inputs(bag_path, cfg.topics, start_s, duration_s)
+        deskew(inputs, cfg.slam2d.base_T_laser)
         for w in list(notes or []) + inputs.warnings:
             log.warning(w)
         max_range_m = usable_range_m(inputs, cfg)
@@ -209,6 +203,7 @@ def _result(inputs, est, grid, spec, cfg, method, gt_path, true_map, notes, conf
             "skipped": inputs.skipped,
         },
         "beams": inputs.beams,
+        "deskewed_scans": inputs.deskewed,
         "usable_range_m": usable_range_m(inputs, cfg),
         "keyframes" if method == "graphslam" else "filter_updates": int(len(est.keyframe_scans)),
         "loops_accepted": len(est.loops),

@@ -1,0 +1,237 @@
+"""`lio run` / `lio compare2d` / `lio info` on simulated TurtleBot3 LaserScan bags, and the
+2D pipeline's answers to broken input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.highlevel import AnyReader
+from rosbags.rosbag1 import Writer
+from rosbags.typesys import Stores, get_typestore
+from test_slam2d_units import _map_server_load
+
+from lio.cli import main
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="session")
+def house_bag(tmp_path_factory):
+    """25 s of the house route: short, no loop yet."""
+    from lio.sim.turtlebot import simulate_2d
+
+    return simulate_2d(tmp_path_factory.mktemp("house") / "sim", "turtlebot-house", seed=3, duration_s=25.0)
+
+
+@pytest.fixture(scope="session")
+def world_lap(tmp_path_factory):
+    """One lap of the TurtleBot3 world and back to the start: the loop closes."""
+    from lio.sim.turtlebot import simulate_2d
+
+    return simulate_2d(tmp_path_factory.mktemp("world") / "sim", "turtlebot-world", seed=5, laps=1)
+
+
+def _lio(capsys, *args) -> tuple[int, str, str]:
+    capsys.readouterr()
+    rc = main([str(a) for a in args])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def _run(capsys, sim, out: Path, *extra):
+    return _lio(
+        capsys, "run", sim.bag_path, "--config", sim.config_yaml, "--out", out, "--gt", sim.gt_tum,
+        "--true-map", sim.true_map_yaml, "--quiet", *extra,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("method, ate_max", [("graphslam", 0.05), ("gmapping", 0.10)])
+def test_a_lap_is_mapped_and_scored(capsys, tmp_path, world_lap, method, ate_max):
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text(world_lap.config_yaml.read_text() + f"  method: {method}\n")
+    rc, _, err = _lio(
+        capsys, "run", world_lap.bag_path, "--config", cfg, "--out", tmp_path / "out", "--gt", world_lap.gt_tum,
+        "--true-map", world_lap.true_map_yaml, "--quiet",
+    )  # fmt: skip
+    assert rc == 0, err
+    out = tmp_path / "out"
+    for name in ("map.pgm", "map.yaml", "poses.tum", "keyframes.tum", "odometry.tum", "trajectory.png", "map.png"):
+        assert (out / name).is_file(), name
+    report = json.loads((out / "report.json").read_text())
+    assert report["mode"] == "2d" and report["method"] == method
+    assert report["evaluation"]["ate_rmse_m"] < ate_max
+    assert report["evaluation"]["ate_rmse_m"] < report["odometry_evaluation"]["ate_rmse_m"]
+    assert report["map_agreement"]["f1"] >= 0.8
+    if method == "graphslam":
+        assert report["loops_accepted"] >= 1
+    grid, (x0, y0, res) = _map_server_load(out / "map.yaml")
+    assert res == 0.05
+    assert (grid == 100).sum() == report["map"]["occupied_cells"]
+    assert (grid == 0).sum() == report["map"]["free_cells"]
+    poses = np.loadtxt(out / "poses.tum")
+    assert len(poses) == report["scans"]["estimated"] and np.allclose(poses[:, 3], 0.0)  # planar
+
+
+def test_rerun_is_byte_identical(capsys, tmp_path, house_bag):
+    for method in ("graphslam", "gmapping"):
+        cfg = tmp_path / f"{method}.yaml"
+        cfg.write_text(house_bag.config_yaml.read_text() + f"  method: {method}\n")
+        outs = []
+        for k in range(2):
+            out = tmp_path / f"{method}_{k}"
+            rc, _, err = _lio(capsys, "run", house_bag.bag_path, "--config", cfg, "--out", out, "--quiet", "--no-plots")
+            assert rc == 0, err
+            outs.append(out)
+        for name in ("poses.tum", "keyframes.tum", "map.pgm", "map.yaml"):
+            assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes(), (method, name)
+
+
+def test_compare2d_prints_the_table_and_draws_both_maps(capsys, tmp_path, house_bag):
+    out = tmp_path / "cmp"
+    rc, stdout, err = _lio(
+        capsys, "compare2d", house_bag.bag_path, "--config", house_bag.config_yaml, "--gt", house_bag.gt_tum,
+        "--true-map", house_bag.true_map_yaml, "--out", out,
+    )  # fmt: skip
+    assert rc == 0, err
+    assert "wheel odometry" in stdout and "graphslam" in stdout and "gmapping" in stdout and "map F1" in stdout
+    rows = json.loads((out / "comparison.json").read_text())["rows"]
+    assert [r["method"] for r in rows] == ["wheel odometry", "graphslam", "gmapping"]
+    assert all(r["ate_rmse_m"] is not None for r in rows)
+    assert (out / "comparison.png").stat().st_size > 10_000
+    assert (out / "graphslam" / "map.pgm").is_file() and (out / "gmapping" / "map.pgm").is_file()
+    # a second call refuses to replace the results
+    rc, _, err = _lio(capsys, "compare2d", house_bag.bag_path, "--config", house_bag.config_yaml, "--out", out)
+    assert rc == 2 and "already holds results" in err
+
+
+def test_info_describes_a_laserscan_bag(capsys, house_bag):
+    rc, stdout, err = _lio(capsys, "info", house_bag.bag_path, "--config", house_bag.config_yaml)
+    assert rc == 0, err
+    assert "laser scan (/scan" in stdout and "360 beams" in stdout
+    assert "wheel odometry: /odom" in stdout and "2D method from the config: graphslam" in stdout
+    assert "LaserScan bag" in stdout
+
+
+# --- broken input ---------------------------------------------------------------------------
+
+
+def _rewrite(src: Path, dst: Path, scan_edit=None, drop_scans: bool = False, keep_scan_topic: bool = False) -> Path:
+    """A copy of a ROS1 bag with its LaserScans edited (``scan_edit(msg, k)``) or dropped."""
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    with AnyReader([src], default_typestore=ts) as reader, Writer(dst) as writer:
+        conns = {}
+        for c in reader.connections:
+            if drop_scans and c.topic == "/scan" and not keep_scan_topic:
+                continue
+            conns[c.id] = writer.add_connection(c.topic, c.msgtype, typestore=ts)
+        k = 0
+        for c, t, data in reader.messages():
+            if c.topic == "/scan":
+                if drop_scans:
+                    continue
+                if scan_edit is not None:
+                    msg = reader.deserialize(data, c.msgtype)
+                    msg.ranges = msg.ranges.copy()  # deserialised arrays are read-only views
+                    scan_edit(msg, k)
+                    data = ts.serialize_ros1(msg, c.msgtype)
+                k += 1
+            writer.write(conns[c.id], t, data)
+    return dst
+
+
+def _expect_error(capsys, sim, bag: Path, out: Path, *words, config=None):
+    rc, _, err = _lio(capsys, "run", bag, "--config", config or sim.config_yaml, "--out", out, "--quiet")
+    assert rc == 2, err
+    assert "Traceback" not in err and "internal error" not in err
+    for w in words:
+        assert w in err, (w, err)
+    assert not out.exists()  # nothing written, not even the folder
+
+
+def test_nan_and_inf_ranges(capsys, tmp_path, house_bag):
+    def all_nan(msg, k):
+        msg.ranges[:] = np.nan
+
+    bag = _rewrite(house_bag.bag_path, tmp_path / "nan.bag", all_nan)
+    _expect_error(capsys, house_bag, bag, tmp_path / "out_nan", "none of the", "NaN", "LaserScan")
+
+    def some_bad(msg, k):  # every other beam NaN, some -inf, and every 10th scan sees nothing (all +inf)
+        msg.ranges[::2] = np.nan
+        msg.ranges[1::50] = -np.inf
+        if k % 10 == 0:
+            msg.ranges[:] = np.inf
+
+    bag = _rewrite(house_bag.bag_path, tmp_path / "some.bag", some_bad)
+    rc, _, err = _run(capsys, house_bag, tmp_path / "out_some")
+    assert rc == 0, err
+    rc, _, err = _lio(capsys, "run", bag, "--config", house_bag.config_yaml, "--out", tmp_path / "o2", "--quiet")
+    assert rc == 0, err
+    report = json.loads((tmp_path / "o2" / "report.json").read_text())
+    assert 0.4 * report["beams"]["total"] < report["beams"]["nan"] < 0.5 * report["beams"]["total"]
+    assert report["beams"]["too_close_or_dropout"] > 0
+
+
+def test_angle_increment_zero(capsys, tmp_path, house_bag):
+    def zero(msg, k):
+        msg.angle_increment = 0.0
+
+    bag = _rewrite(house_bag.bag_path, tmp_path / "zero.bag", zero)
+    _expect_error(capsys, house_bag, bag, tmp_path / "out", "angle_increment is 0", "fix them")
+
+    def some_zero(msg, k):
+        if k % 4 == 0:
+            msg.angle_increment = 0.0
+
+    bag = _rewrite(house_bag.bag_path, tmp_path / "some_zero.bag", some_zero)
+    out = tmp_path / "out_some"
+    rc, stdout, err = _lio(capsys, "run", bag, "--config", house_bag.config_yaml, "--out", out)
+    assert rc == 0, err
+    report = json.loads((out / "report.json").read_text())
+    assert report["scans"]["skipped"]["angle_increment_invalid"] == (report["scans"]["read"] + 3) // 4
+    assert any("angle_increment" in w for w in report["warnings"])
+
+
+def test_odometry_but_no_scans(capsys, tmp_path, house_bag):
+    bag = _rewrite(house_bag.bag_path, tmp_path / "no_scan_topic.bag", drop_scans=True)
+    _expect_error(capsys, house_bag, bag, tmp_path / "out1", "/scan", "LaserScan", "/odom")
+    bag = _rewrite(house_bag.bag_path, tmp_path / "empty_scan.bag", drop_scans=True, keep_scan_topic=True)
+    _expect_error(capsys, house_bag, bag, tmp_path / "out2", "no LaserScan message on '/scan'", "wheel odometry")
+
+
+def test_gmapping_without_odometry_says_so(capsys, tmp_path, house_bag):
+    src = house_bag.bag_path
+    dst = tmp_path / "no_odom.bag"
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    with AnyReader([src], default_typestore=ts) as reader, Writer(dst) as writer:
+        conns = {
+            c.id: writer.add_connection(c.topic, c.msgtype, typestore=ts)
+            for c in reader.connections
+            if c.topic != "/odom"
+        }
+        for c, t, data in reader.messages():
+            if c.id in conns:
+                writer.write(conns[c.id], t, data)
+    cfg = tmp_path / "gm.yaml"
+    cfg.write_text(house_bag.config_yaml.read_text() + "  method: gmapping\n")
+    _expect_error(capsys, house_bag, dst, tmp_path / "out", "gmapping needs wheel odometry", "graphslam", config=cfg)
+    # graphslam maps it from the scans (and the gyro) alone
+    rc, _, err = _lio(capsys, "run", dst, "--config", house_bag.config_yaml, "--out", tmp_path / "gs", "--quiet")
+    assert rc == 0, err
+
+
+def test_simulate_cli_and_existing_results_are_kept(capsys, tmp_path):
+    out = tmp_path / "sim"
+    rc, stdout, err = _lio(capsys, "simulate", out, "--profile", "turtlebot-world", "--duration", "6")
+    assert rc == 0, err
+    assert (out / "sim.bag").is_file() and (out / "true_map.yaml").is_file() and "lio compare2d" in stdout
+    before = (out / "sim.bag").read_bytes()
+    rc, _, err = _lio(capsys, "simulate", out, "--profile", "turtlebot-world", "--duration", "7")
+    assert rc == 2 and "--overwrite" in err
+    assert (out / "sim.bag").read_bytes() == before
+    rc, _, err = _lio(capsys, "simulate", out, "--profile", "turtlebot-mars")
+    assert rc == 2 and "turtlebot-house" in err
+    shutil.rmtree(out)
