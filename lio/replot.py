@@ -43,6 +43,12 @@ def replot(out_dir: Path) -> list[str]:
 
     out_dir = Path(out_dir)
     kf_path, report_path = out_dir / export.KEYFRAMES_TUM_FILE, out_dir / export.REPORT_FILE
+    if report_path.is_file() and (out_dir / "map.yaml").is_file() and _read_json(report_path).get("mode") == "2d":
+        from lio.slam2d.plots2d import replot as replot_2d
+
+        if not os.access(out_dir, os.W_OK | os.X_OK):
+            raise LioError(f"{out_dir} is not writable: the plots cannot be redrawn there")
+        return replot_2d(out_dir, _read_json(report_path))
     if not kf_path.is_file() or not report_path.is_file():
         raise LioError(f"{out_dir} is not a folder written by `lio run` (no keyframes.tum / report.json)")
     if not os.access(out_dir, os.W_OK | os.X_OK):

@@ -50,6 +50,10 @@ def render_image(pcd, image: Path, width: int = 1280, height: int = 960) -> None
 
 def view_map(out_dir: Path, map_name: str = "GlobalMap.pcd", image: Path | None = None) -> str:
     path = Path(out_dir) / map_name
+    if not path.is_file() and (Path(out_dir) / "map.yaml").is_file():
+        raise LioError(
+            f"{out_dir} holds a 2D run: its map is map.pgm with map.yaml (ROS map_server format), drawn in map.png"
+        )
     if not path.is_file():
         raise LioError(
             f"{path} does not exist; give a folder written by `lio run` (maps: GlobalMap.pcd, "

@@ -235,3 +235,60 @@ def test_simulate_cli_and_existing_results_are_kept(capsys, tmp_path):
     rc, _, err = _lio(capsys, "simulate", out, "--profile", "turtlebot-mars")
     assert rc == 2 and "turtlebot-house" in err
     shutil.rmtree(out)
+
+
+def test_ctrl_c_saves_what_was_estimated(tmp_path, house_bag):
+    import os
+    import signal
+
+    from lio.config import load_config
+    from lio.errors import Interrupted
+    from lio.slam2d.run2d import run_2d
+
+    cfg, _ = load_config(house_bag.config_yaml)
+
+    def progress(k, n):
+        if k == 40:
+            os.kill(os.getpid(), signal.SIGINT)  # the run's handler only sets its stop flag
+
+    with pytest.raises(Interrupted) as err:
+        run_2d(house_bag.bag_path, tmp_path / "out", cfg, progress=progress, write_plots=False)
+    assert err.value.exit_code == 130
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["interrupted"]["signal"] == "SIGINT"
+    assert 40 <= report["scans"]["estimated"] < report["scans"]["used"]
+    assert len(np.loadtxt(tmp_path / "out" / "poses.tum")) == report["scans"]["estimated"]
+    assert (tmp_path / "out" / "map.pgm").is_file()
+
+
+def test_ros2_bags_give_the_same_result(capsys, tmp_path, house_bag):
+    from rosbags.convert import convert
+
+    outs = []
+    for storage in ("ros1", "mcap"):
+        bag = house_bag.bag_path
+        if storage != "ros1":
+            bag = tmp_path / f"ros2_{storage}"
+            ts1, ts2 = get_typestore(Stores.ROS1_NOETIC), get_typestore(Stores.ROS2_HUMBLE)
+            convert([house_bag.bag_path], bag, storage, 9, None, "file", ts1, ts2, [], [], [], [])
+        out = tmp_path / f"out_{storage}"
+        rc, _, err = _lio(capsys, "run", bag, "--config", house_bag.config_yaml, "--out", out, "--quiet", "--no-plots")
+        assert rc == 0, err
+        outs.append(out)
+    for name in ("poses.tum", "map.pgm"):
+        assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes(), name
+
+
+def test_lio_plot_redraws_a_2d_run(capsys, tmp_path, house_bag):
+    out = tmp_path / "out"
+    rc, _, err = _lio(capsys, "run", house_bag.bag_path, "--config", house_bag.config_yaml, "--out", out, "--quiet")
+    assert rc == 0, err
+    first = {n: (out / n).read_bytes() for n in ("trajectory.png", "map.png")}
+    (out / "map.png").unlink()
+    rc, _, err = _lio(capsys, "plot", out)
+    assert rc == 0, err
+    assert (out / "map.png").read_bytes() == first["map.png"]
+    assert (out / "trajectory.png").read_bytes() == first["trajectory.png"]
+    assert not (out / "elevation.png").exists()
+    rc, _, err = _lio(capsys, "view", out)
+    assert rc == 2 and "2D run" in err

@@ -106,3 +106,29 @@ def plot_comparison(path: Path, results: dict, gt=None) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return Path(path)
+
+
+def replot(out_dir: Path, report: dict) -> list[str]:
+    """`lio plot` on a 2D run's folder: trajectory.png and map.png again from its files."""
+    from types import SimpleNamespace
+
+    from lio.errors import LioError
+    from lio.trajfile import read_tum
+
+    def planar(path: Path) -> np.ndarray:
+        _, T = read_tum(path)
+        return np.column_stack([T[:, 0, 3], T[:, 1, 3], np.arctan2(T[:, 1, 0], T[:, 0, 0])])
+
+    out_dir = Path(out_dir)
+    try:
+        grid, spec = grid_mod.read_map(out_dir / "map.yaml")
+    except (OSError, KeyError, TypeError, ValueError, IndexError) as err:
+        raise LioError(f"{out_dir / 'map.yaml'}: not readable with its image ({err}); rerun `lio run`") from None
+    estimate = SimpleNamespace(
+        T_map_base=planar(out_dir / "poses.tum"),
+        T_map_keyframe=planar(out_dir / "keyframes.tum"),
+        loops=[tuple(pair) for pair in report.get("loops", [])],
+    )
+    odometry = planar(out_dir / "odometry.tum") if (out_dir / "odometry.tum").is_file() else None
+    result = SimpleNamespace(report=report, grid=grid, spec=spec, estimate=estimate, odometry=odometry)
+    return [str(plot_trajectory(out_dir / "trajectory.png", result)), str(plot_map(out_dir / "map.png", result))]
