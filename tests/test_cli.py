@@ -135,7 +135,10 @@ def test_subcommand_help(capsys, command, options):
 @pytest.mark.parametrize(
     "args, expected",
     [
-        (["simulate", "{tmp}/s", "--profile", "bogus"], "--profile must be walk, drive or corridor"),
+        (
+            ["simulate", "{tmp}/s", "--profile", "bogus"],
+            "--profile must be walk, drive, corridor, turtlebot-house or turtlebot-world",
+        ),
         (["simulate", "{tmp}/s", "--format", "zip"], "--format must be"),
         (["run", "{tmp}/missing.bag", "--out", "{tmp}/o"], "does not exist"),
         (["run", "{bag}", "--out", "{tmp}/o", "--gt", "{tmp}/missing.tum"], "--gt"),
