@@ -14,10 +14,14 @@ from lio.geometry import to_pose3
 
 
 def loop_noise_model(sigmas: np.ndarray, robust: str = "cauchy", kernel_param: float = 1.0) -> gtsam.noiseModel.Base:
-    """Diagonal noise (sigmas: rot rad x3, trans m x3) wrapped in the named M-estimator."""
+    """Diagonal noise wrapped in the named M-estimator. Sigmas: Pose3 (rot rad x3, trans m x3),
+    or Pose2 (x, y in m, yaw in rad) for the 2D graph."""
     sigmas = np.asarray(sigmas, dtype=np.float64).reshape(-1)
-    if sigmas.shape != (6,) or not np.all(np.isfinite(sigmas)) or np.any(sigmas <= 0.0):
-        raise ValueError(f"loop sigmas must be 6 positive finite numbers [rot rad x3, trans m x3], got {sigmas}")
+    if sigmas.shape not in ((6,), (3,)) or not np.all(np.isfinite(sigmas)) or np.any(sigmas <= 0.0):
+        raise ValueError(
+            f"loop sigmas must be 6 (Pose3: rot rad x3, trans m x3) or 3 (Pose2: x, y m, yaw rad) positive "
+            f"finite numbers, got {sigmas}"
+        )
     base = gtsam.noiseModel.Diagonal.Sigmas(sigmas)
     if robust == "none":
         return base

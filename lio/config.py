@@ -257,7 +257,7 @@ class Slam2d(_Section):
     # shared: the grid and the usable range
     delta: float = Field(0.05, gt=0.0, le=1.0, description="GMapping delta: occupancy grid resolution, m")
     maxUrange: float = Field(
-        0.0, ge=0.0, description="GMapping maxUrange: beams used up to this range, m; 0 = range_max"
+        0.0, ge=0.0, description="GMapping maxUrange: beams used up to this range, m; 0 = range_max, at most 80"
     )
     occ_thresh: float = Field(
         0.25, gt=0.0, lt=1.0, description="GMapping occ_thresh: hit ratio above which a cell is occupied"

@@ -21,6 +21,7 @@ import gtsam
 import numpy as np
 
 from lio.config import Slam2d
+from lio.factors.loop import loop_noise_model
 from lio.slam2d import matching, pose2
 from lio.slam2d.bag2d import Inputs2D
 from lio.slam2d.motion import scan_increments
@@ -43,15 +44,6 @@ class Estimate2D:
     grid: object = None  # a CountGrid when the method built its own map (gmapping)
 
 
-def robust(sigmas, kernel: str):
-    base = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=np.float64))
-    if kernel == "cauchy":
-        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(1.0), base)
-    if kernel == "huber":
-        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345), base)
-    return base
-
-
 class GraphSlam2D:
     def __init__(self, cfg: Slam2d, max_range_m: float):
         self.cfg = cfg
@@ -59,7 +51,7 @@ class GraphSlam2D:
         self.T_base_laser = np.asarray(cfg.base_T_laser, dtype=np.float64)
         self.thin_m = cfg.delta / 2.0
         self.odom_noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(cfg.odom_sigmas))
-        self.loop_noise = robust(cfg.loop_sigmas, cfg.loop_robust_kernel)
+        self.loop_noise = loop_noise_model(np.asarray(cfg.loop_sigmas), cfg.loop_robust_kernel)
         self.isam = gtsam.ISAM2(gtsam.ISAM2Params())
         self.kf_scan: list[int] = []
         self.kf_points: list[np.ndarray] = []  # laser frame, thinned

@@ -59,10 +59,13 @@ class Run2DResult:
     timing: dict = field(default_factory=dict)
 
 
+DEFAULT_MAX_URANGE_M = 80.0  # GMapping's maxUrange default: beyond it a laser's range_max is not used
+
+
 def usable_range_m(inputs: Inputs2D, cfg: Config) -> float:
-    """GMapping's maxUrange when set (never beyond the laser's range_max), else range_max."""
+    """slam2d.maxUrange when set, else GMapping's 80 m; never beyond the laser's range_max."""
     r_max = float(np.median(inputs.range_max))
-    return min(cfg.slam2d.maxUrange, r_max) if cfg.slam2d.maxUrange > 0 else r_max
+    return min(cfg.slam2d.maxUrange if cfg.slam2d.maxUrange > 0 else DEFAULT_MAX_URANGE_M, r_max)
 
 
 def make_method(cfg: Config, max_range_m: float, method: str | None = None):
@@ -115,6 +118,10 @@ def run_2d(
     """Map a LaserScan bag; every input is checked before ``out_dir`` is touched."""
     wall0 = time.perf_counter()
     method = method or cfg.slam2d.method
+    bag_path = Path(bag_path)
+    out_dir = Path(out_dir) if out_dir is not None else None
+    gt_path = Path(gt_path) if gt_path is not None else None
+    true_map = Path(true_map) if true_map is not None else None
     if out_dir is not None:
         outputs.check_folder(out_dir, RESULT_FILES_2D, overwrite)
         validate.not_an_output(
