@@ -328,7 +328,7 @@ def test_loop_factor_robust_error():
     assert factors["huber"].error(values) < factors["none"].error(values)
     with pytest.raises(ValueError, match="robust kernel"):
         loop_factor(0, 1, np.eye(4), sigmas, robust="tukey")
-    with pytest.raises(ValueError, match="6 \(Pose3"):
+    with pytest.raises(ValueError, match=r"6 \(Pose3"):
         loop_factor(0, 1, np.eye(4), np.zeros(6))
 
 
