@@ -4,7 +4,8 @@ The kernels are compiled with ``cache=True`` on first use, for the argument type
 and the machine code is kept beside the modules. ``./setup.sh`` runs this module: it maps two
 short simulated bags without writing any results. One is a VLP-16 with IMU and GPS, giving
 ring and time fields. The other is a 32-beam LiDAR-only sensor with x, y, z and intensity only,
-so rings and times are derived. A failure here only means the first run compiles instead.
+so rings and times are derived. A few seconds of a simulated TurtleBot3 bag compile the 2D
+kernels. A failure here only means the first run compiles instead.
 
     python -m lio.warmup
 """
@@ -45,7 +46,20 @@ def warm_up() -> float:
             sim = simulate(Path(tmp) / name, seed=0, **kwargs)
             cfg, _ = load_config(sim.config_yaml)
             Pipeline(cfg).run(sim.bag_path)
+        _warm_up_2d(Path(tmp) / "turtlebot")
     return time.perf_counter() - t0
+
+
+def _warm_up_2d(folder: Path) -> None:
+    """The 2D kernels (grid rays, GMapping's scan matcher): a few seconds of the TurtleBot3 world."""
+    from lio.config import load_config
+    from lio.sim.turtlebot import simulate_2d
+    from lio.slam2d.run2d import run_2d
+
+    sim = simulate_2d(folder, "turtlebot-world", seed=0, duration_s=4.0)
+    cfg, _ = load_config(sim.config_yaml)
+    for method in ("graphslam", "gmapping"):
+        run_2d(sim.bag_path, None, cfg, method=method)
 
 
 def main() -> int:
