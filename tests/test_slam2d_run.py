@@ -292,3 +292,16 @@ def test_lio_plot_redraws_a_2d_run(capsys, tmp_path, house_bag):
     assert not (out / "elevation.png").exists()
     rc, _, err = _lio(capsys, "view", out)
     assert rc == 2 and "2D run" in err
+
+
+def test_a_ground_truth_that_does_not_fit_keeps_the_results(capsys, tmp_path, house_bag):
+    rows = np.loadtxt(house_bag.gt_tum)
+    rows[:, 0] += 5000.0  # no stamp in common with the bag
+    gt = tmp_path / "other.tum"
+    np.savetxt(gt, rows, fmt="%.9f")
+    out = tmp_path / "out"
+    rc, stdout, err = _lio(capsys, "run", house_bag.bag_path, "-c", house_bag.config_yaml, "-o", out, "--gt", gt)
+    assert rc == 0, err
+    report = json.loads((out / "report.json").read_text())
+    assert "evaluation" not in report and any("evaluation against" in w for w in report["warnings"])
+    assert (out / "map.pgm").is_file()

@@ -230,7 +230,11 @@ def _result(inputs, est, grid, spec, cfg, method, gt_path, true_map, notes, conf
     }
     result = Run2DResult(None, [], report, est, grid, spec, odom_map, stamps)
     if gt_path is not None:
-        _evaluate(result, gt_path, true_map)
+        try:
+            _evaluate(result, gt_path, true_map)
+        except LioError as exc:  # a ground truth that does not fit the run must not lose its results
+            report["warnings"].append(f"evaluation against {gt_path} failed: {exc}")
+            log.warning(report["warnings"][-1])
     elif true_map is not None:
         report["map_agreement"] = _agreement(grid, spec, true_map, np.zeros(3))
         report["map_agreement"]["note"] = "no --gt: the map frame is taken as the true map's frame"
