@@ -258,5 +258,9 @@ class GMapping2D:
         count = grid_mod.CountGrid(spec)
         count.hits, count.visits, count.sum_x, count.sum_y = hits[best], visits[best], sum_x[best], sum_y[best]
         upd = np.asarray(updates, dtype=np.int64)
+        # GMapping's path has a node per update; between updates the base moves by the odometry
+        # from the last node (map -> odom is corrected only at updates), not by sampled noise.
+        last = upd[np.searchsorted(upd, np.arange(n), side="right") - 1]
+        path = pose2.compose(path[last], pose2.between(odom[last], odom[:n]))
         counts = {"updates": len(updates), "resamples": resamples, "particles": P, "best_particle": best}
         return Estimate2D(path, upd, path[upd], [], counts, grid=count)
