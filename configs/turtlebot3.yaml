@@ -15,6 +15,7 @@ slam2d:
   keyframe_angle_rad: 0.35
   loop_search_radius_m: 2.0
   loop_time_diff_s: 20.0
+  loop_gap_keyframes: 4      # after a loop closes, the next search waits this many keyframes
   # gmapping: GMapping's parameter names; the motion noise is GMapping's default
   particles: 30
   linearUpdate: 0.25

@@ -280,6 +280,9 @@ class Slam2d(_Section):
         default_factory=lambda: [0.05, 0.05, 0.02], description="loop factor sigmas: x, y (m), yaw (rad)"
     )
     loop_robust_kernel: Literal["cauchy", "huber", "none"] = "cauchy"
+    loop_gap_keyframes: int = Field(
+        4, ge=1, description="after a loop closes, the next search waits this many keyframes"
+    )
     # gmapping (GMapping's names and defaults unless noted)
     particles: int = Field(30, gt=0, le=1000, description="GMapping particles")
     linearUpdate: float = Field(0.25, ge=0.0, description="GMapping linearUpdate: process a scan after this travel, m")

@@ -92,7 +92,10 @@ class GraphSlam2D:
         self.kf_points.append(thinned)
         self.kf_lines.append((thinned[on_line], normals[on_line]))
         self.kf_T = np.vstack([self.kf_T, T])
-        loop = self._loop_factor(j, stamps_ns) if self.cfg.loop_enable and j > 0 else None
+        searching = (
+            self.cfg.loop_enable and j > 0 and (not self.loops or j - self.loops[-1][1] >= self.cfg.loop_gap_keyframes)
+        )
+        loop = self._loop_factor(j, stamps_ns) if searching else None
         if loop is not None:
             graph.add(loop)
         self.isam.update(graph, values)
