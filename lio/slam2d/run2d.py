@@ -268,7 +268,7 @@ def _ate(evaluate, gt_path: Path, stamps_ns, poses_world) -> dict:
 
     T = pose2.to_matrix4(poses_world)
     traj = PoseTrajectory3D(poses_se3=list(T), timestamps=np.asarray(stamps_ns, dtype=np.float64) * 1e-9)
-    m = evaluate(gt_path, traj, align="se3", segment_lengths_m=(5.0,))
+    m = evaluate(gt_path, traj, align="se3", segment_lengths_m=())  # ATE only: RPE costs seconds in evo
     return {k: m[k] for k in ("align", "matched_poses", "ate_rmse_m", "ate_mean_m", "ate_max_m", "gt_path_length_m")}
 
 
