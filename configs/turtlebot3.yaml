@@ -8,6 +8,7 @@ topics:
 slam2d:
   method: graphslam          # graphslam | gmapping
   base_T_laser: [-0.064, 0.0, 0.0]   # base_scan in base_footprint: x, y (m), yaw (rad)
+  laser_upside_down: false   # true for a laser mounted with its z axis down
   delta: 0.05                # grid resolution, m (GMapping delta)
   maxUrange: 3.5             # beams used up to this range, m (the LDS-01's range_max)
   # graphslam

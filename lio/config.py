@@ -253,6 +253,7 @@ class Slam2d(_Section):
     base_T_laser: list[float] = Field(
         default_factory=lambda: [0.0, 0.0, 0.0], description="laser pose in the base frame: x, y (m), yaw (rad)"
     )
+    laser_upside_down: bool = Field(False, description="the laser is mounted upside down: its beam angles are mirrored")
     seed: int = Field(0, ge=0, description="random seed of the particle filter (runs are deterministic per seed)")
     # shared: the grid and the usable range
     delta: float = Field(0.05, gt=0.0, le=1.0, description="GMapping delta: occupancy grid resolution, m")

@@ -305,3 +305,20 @@ def test_a_ground_truth_that_does_not_fit_keeps_the_results(capsys, tmp_path, ho
     report = json.loads((out / "report.json").read_text())
     assert "evaluation" not in report and any("evaluation against" in w for w in report["warnings"])
     assert (out / "map.pgm").is_file()
+
+
+def test_a_laser_mounted_upside_down(capsys, tmp_path, house_bag):
+    def mirror(msg, k):  # the same scan seen by a laser with its z axis down: angles mirrored
+        msg.angle_min, msg.angle_max, msg.angle_increment = -msg.angle_min, -msg.angle_max, -msg.angle_increment
+
+    bag = _rewrite(house_bag.bag_path, tmp_path / "mirrored.bag", mirror)
+    flipped = tmp_path / "flipped.yaml"
+    flipped.write_text(house_bag.config_yaml.read_text() + "  laser_upside_down: true\n")
+    runs = {}
+    for name, b, cfg in (("upright", house_bag.bag_path, house_bag.config_yaml), ("flipped", bag, flipped)):
+        out = tmp_path / name
+        rc, _, err = _lio(capsys, "run", b, "-c", cfg, "-o", out, "--gt", house_bag.gt_tum, "-q", "--no-plots")
+        assert rc == 0, err
+        runs[name] = out
+    assert (runs["upright"] / "poses.tum").read_bytes() == (runs["flipped"] / "poses.tum").read_bytes()
+    assert (runs["upright"] / "map.pgm").read_bytes() == (runs["flipped"] / "map.pgm").read_bytes()

@@ -135,6 +135,8 @@ def run_2d(
         _read_true_map(true_map)
     with StopFlag() as stop:
         inputs = read_inputs(bag_path, cfg.topics, start_s, duration_s)
+        if cfg.slam2d.laser_upside_down:  # z down: a beam counter-clockwise in the laser is clockwise above
+            inputs.angles = -inputs.angles
         deskew(inputs, cfg.slam2d.base_T_laser)
         for w in list(notes or []) + inputs.warnings:
             log.warning(w)
