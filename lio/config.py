@@ -300,8 +300,12 @@ class Slam2d(_Section):
     lskip: int = Field(0, ge=0, description="GMapping lskip: beams skipped between two used ones")
     minimumScore: float = Field(0.0, ge=0.0, description="GMapping minimumScore: below it the odometry pose is kept")
     srr: float = Field(0.1, ge=0.0, description="GMapping srr: translation noise from translation")
-    srt: float = Field(0.2, ge=0.0, description="GMapping srt: translation noise from rotation")
-    str: float = Field(0.1, ge=0.0, description="GMapping str: rotation noise from translation")
+    srt: float = Field(
+        0.2, ge=0.0, description="GMapping srt: rotation noise per metre of travel (as GMapping's code uses it)"
+    )
+    str: float = Field(
+        0.1, ge=0.0, description="GMapping str: translation noise per radian of rotation (as GMapping's code uses it)"
+    )
     stt: float = Field(0.2, ge=0.0, description="GMapping stt: rotation noise from rotation")
 
     @field_validator("base_T_laser", "odom_sigmas", "loop_sigmas")

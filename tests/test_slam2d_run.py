@@ -322,3 +322,83 @@ def test_a_laser_mounted_upside_down(capsys, tmp_path, house_bag):
         runs[name] = out
     assert (runs["upright"] / "poses.tum").read_bytes() == (runs["flipped"] / "poses.tum").read_bytes()
     assert (runs["upright"] / "map.pgm").read_bytes() == (runs["flipped"] / "map.pgm").read_bytes()
+
+
+def test_compare2d_checks_gmappings_needs_before_writing(capsys, tmp_path, house_bag):
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    bag = tmp_path / "no_odom.bag"
+    with AnyReader([house_bag.bag_path], default_typestore=ts) as reader, Writer(bag) as writer:
+        conns = {
+            c.id: writer.add_connection(c.topic, c.msgtype, typestore=ts)
+            for c in reader.connections
+            if c.topic != "/odom"
+        }
+        for c, t, data in reader.messages():
+            if c.id in conns:
+                writer.write(conns[c.id], t, data)
+    out = tmp_path / "cmp"
+    rc, _, err = _lio(capsys, "compare2d", bag, "--config", house_bag.config_yaml, "--out", out)
+    assert rc == 2 and "gmapping needs wheel odometry" in err
+    assert not out.exists()  # graphslam did not run ahead and leave its folder
+
+
+def _rewrite_imu(src: Path, dst: Path, imu_edit) -> Path:
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    with AnyReader([src], default_typestore=ts) as reader, Writer(dst) as writer:
+        conns = {c.id: writer.add_connection(c.topic, c.msgtype, typestore=ts) for c in reader.connections}
+        for c, t, data in reader.messages():
+            if c.topic == "/imu":
+                msg = reader.deserialize(data, c.msgtype)
+                msg.angular_velocity_covariance = msg.angular_velocity_covariance.copy()
+                imu_edit(msg)
+                data = ts.serialize_ros1(msg, c.msgtype)
+            writer.write(conns[c.id], t, data)
+    return dst
+
+
+def test_imu_without_a_gyro_or_without_gravity(tmp_path, house_bag):
+    from lio.config import load_config
+    from lio.slam2d.bag2d import read_inputs
+
+    cfg, _ = load_config(house_bag.config_yaml)
+    upright = read_inputs(house_bag.bag_path, cfg.topics)
+    assert upright.has_imu and not upright.warnings
+
+    def no_gyro(msg):  # REP 145: covariance[0] = -1 means "no angular velocity"
+        msg.angular_velocity.z = 0.0
+        msg.angular_velocity_covariance[0] = -1.0
+
+    inputs = read_inputs(_rewrite_imu(house_bag.bag_path, tmp_path / "no_gyro.bag", no_gyro), cfg.topics)
+    assert not inputs.has_imu and any("no angular velocity" in w for w in inputs.warnings)
+
+    def gravity_removed(msg):
+        msg.linear_acceleration.z -= 9.80665
+
+    inputs = read_inputs(_rewrite_imu(house_bag.bag_path, tmp_path / "free_acc.bag", gravity_removed), cfg.topics)
+    np.testing.assert_array_equal(inputs.gyro_z, upright.gyro_z)  # not taken for an IMU upside down
+
+    def upside_down(msg):
+        msg.linear_acceleration.z = -msg.linear_acceleration.z
+        msg.angular_velocity.z = -msg.angular_velocity.z
+
+    inputs = read_inputs(_rewrite_imu(house_bag.bag_path, tmp_path / "flipped.bag", upside_down), cfg.topics)
+    np.testing.assert_array_equal(inputs.gyro_z, upright.gyro_z)
+
+
+def test_the_gyro_is_used_only_where_it_covers(tmp_path, house_bag):
+    from lio.config import load_config
+    from lio.slam2d import pose2
+    from lio.slam2d.bag2d import read_inputs
+    from lio.slam2d.motion import coverage_warnings, odometry_at_scans, scan_increments
+
+    cfg, _ = load_config(house_bag.config_yaml)
+    inputs = read_inputs(house_bag.bag_path, cfg.topics)
+    late = inputs.imu_stamps_ns >= inputs.stamps_ns[0] + 10 * 10**9  # the IMU starts 10 s late
+    inputs.imu_stamps_ns, inputs.gyro_z = inputs.imu_stamps_ns[late], inputs.gyro_z[late]
+    inc = scan_increments(inputs)
+    odom = odometry_at_scans(inputs)
+    wheel_yaw = pose2.between(odom[:-1], odom[1:])[:, 2]
+    before = inputs.stamps_ns[1:] <= inputs.imu_stamps_ns[0]
+    np.testing.assert_array_equal(inc[1:, 2][before], wheel_yaw[before])
+    assert not np.array_equal(inc[1:, 2][~before], wheel_yaw[~before])
+    assert any("IMU does not cover" in w for w in coverage_warnings(inputs))

@@ -143,7 +143,7 @@ def read_inputs(path: str | Path, topics: Topics, start_s: float | None = None, 
             else:
                 w, a = msg.angular_velocity, msg.linear_acceleration
                 if math.isfinite(w.z) and math.isfinite(a.z):
-                    imu.append((stamp_ns, float(w.z), float(a.z)))
+                    imu.append((stamp_ns, float(w.z), float(msg.angular_velocity_covariance[0]), float(a.z)))
         read_error = src.read_error
         bag_start_ns, bag_end_ns = src.start_ns, src.end_ns
     finally:
@@ -153,18 +153,34 @@ def read_inputs(path: str | Path, topics: Topics, start_s: float | None = None, 
     inputs = _scan_arrays(path, scan_topic, frame_id, scans, skipped, warnings, odom_topic, odom)
     inputs.bag_start_ns, inputs.bag_end_ns = bag_start_ns, bag_end_ns
     if imu_topic and len(imu) >= 2:
-        arr = np.asarray(imu, dtype=np.float64)
-        order = np.argsort(arr[:, 0], kind="stable")
-        inputs.imu_topic = imu_topic
-        inputs.imu_stamps_ns = np.asarray([imu[i][0] for i in order], dtype=np.int64)
-        # An IMU mounted upside down measures gravity along -z and yaw rate with the opposite sign.
-        inputs.gyro_z = arr[order, 1] * (1.0 if np.median(arr[:, 2]) >= 0 else -1.0)
+        _use_gyro(inputs, imu_topic, imu)
     return inputs
+
+
+UPSIDE_DOWN_ACC_Z = -5.0  # m/s^2: gravity's reaction along -z, an IMU mounted upside down
+
+
+def _use_gyro(inputs: Inputs2D, topic: str, imu: list) -> None:
+    """The IMU's yaw rate, unless it has none: REP 145's covariance[0] = -1 ("no data"), or a
+    rate that never changes (a driver that fills in zeros)."""
+    arr = np.asarray(imu, dtype=np.float64)
+    arr = arr[np.argsort(arr[:, 0], kind="stable")]
+    if np.mean(arr[:, 2] < 0) > 0.5 or np.ptp(arr[:, 1]) == 0.0:
+        inputs.warnings.append(
+            f"IMU '{topic}' has no angular velocity (covariance -1, or a constant rate): rotation from the wheels"
+        )
+        return
+    inputs.imu_topic = topic
+    inputs.imu_stamps_ns = np.asarray([row[0] for row in sorted(imu, key=lambda r: r[0])], dtype=np.int64)
+    # Upside down, gravity's reaction is along -z and the yaw rate changes sign. An IMU that
+    # removes gravity (median near 0) is taken as upright.
+    inputs.gyro_z = arr[:, 1] * (-1.0 if np.median(arr[:, 3]) < UPSIDE_DOWN_ACC_Z else 1.0)
 
 
 _U32 = struct.Struct("<I")
 _STAMP = struct.Struct("<II")
-_IMU_GYR_Z_ACC_Z = struct.Struct("<120xd88xd")  # from orientation: angular_velocity.z, linear_acceleration.z
+# from orientation: angular_velocity.z, angular_velocity_covariance[0], linear_acceleration.z
+_IMU_GYR_Z_ACC_Z = struct.Struct("<120xdd80xd")
 _ODOM_POSE = struct.Struct("<7d")  # position x, y, z, orientation x, y, z, w
 IMU_TAIL_BYTES = 296  # orientation, angular velocity, linear acceleration and their covariances
 ODOM_TAIL_BYTES = 680  # pose with covariance, twist with covariance

@@ -124,6 +124,8 @@ def compare(bag, cfg: Config, out: Path, gt, true_map, methods: str, overwrite: 
     outputs.check_folder(out, COMPARE_FILES + tuple(chosen), overwrite)
     for m in chosen:
         outputs.check_folder(out / m, RESULT_FILES_2D, overwrite)
+    if "gmapping" in chosen:  # what gmapping needs is checked before any method writes its folder
+        _check_gmapping(bag, cfg)
     results = {}
     for m in chosen:
         progress = ScanProgress(quiet, m)
@@ -156,6 +158,19 @@ def compare(bag, cfg: Config, out: Path, gt, true_map, methods: str, overwrite: 
             f"maps side by side: {out / 'comparison.png'}; per method: " + ", ".join(f"{out / m}/" for m in chosen)
         )
     return rows
+
+
+def _check_gmapping(bag, cfg: Config) -> None:
+    from lio.slam2d.bag2d import read_inputs
+    from lio.slam2d.gmapping import map_spec, needs_odometry
+    from lio.slam2d.motion import chain, scan_increments
+    from lio.slam2d.run2d import usable_range_m
+
+    inputs = read_inputs(bag, cfg.topics)
+    inc = scan_increments(inputs)
+    if inc is None or not inputs.has_odometry:
+        raise needs_odometry(inputs.bag_path)
+    map_spec(inputs, chain(inc), cfg.slam2d, usable_range_m(inputs, cfg))
 
 
 def comparison_rows(results: dict) -> list[dict]:

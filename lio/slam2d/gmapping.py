@@ -29,7 +29,8 @@ from lio.slam2d.bag2d import Inputs2D
 from lio.slam2d.graphslam import Estimate2D
 from lio.slam2d.motion import chain, scan_increments
 
-NULL_LIKELIHOOD = -0.5  # GMapping's likelihood of a beam with no map cell near its endpoint
+NULL_LIKELIHOOD = -0.5  # GMapping's nullLikelihood: a beam with no map cell near its endpoint adds it / lsigma
+FREE_CELL_RATIO = math.sqrt(2.0)  # GMapping's freeCellRatio: the free cell is this many cells back along the beam
 SXY_OF_SRR = 0.3  # GMapping's motion model: sideways noise sxy = 0.3 * srr per metre of the other axis
 MAX_MAP_BYTES = 3 << 30
 BYTES_PER_CELL = 24  # hits, visits (int32) and the hit sums (2 x float64), per particle
@@ -50,7 +51,7 @@ def _score(hits, visits, sum_x, sum_y, ox, oy, res, occ, px, py, yaw, angles, ra
         a = yaw + angles[b]
         ca, sa = math.cos(a), math.sin(a)
         ex, ey = px + r * ca, py + r * sa
-        fx, fy = ex - res * ca, ey - res * sa  # one cell back towards the laser: must be free
+        fx, fy = ex - FREE_CELL_RATIO * res * ca, ey - FREE_CELL_RATIO * res * sa  # towards the laser: must be free
         ec, er = int(math.floor((ex - ox) / res)), int(math.floor((ey - oy) / res))
         fc, fr = int(math.floor((fx - ox) / res)), int(math.floor((fy - oy) / res))
         best = 1e300
@@ -75,7 +76,7 @@ def _score(hits, visits, sum_x, sum_y, ox, oy, res, occ, px, py, yaw, angles, ra
             score += math.exp(-best / sigma)
             lik += -best / lsigma
         else:
-            lik += -0.5
+            lik += NULL_LIKELIHOOD / lsigma
     return score, lik
 
 
@@ -161,6 +162,13 @@ def _systematic_resample(rng, weights: np.ndarray) -> np.ndarray:
     return np.minimum(np.searchsorted(np.cumsum(weights), positions), n - 1)
 
 
+def needs_odometry(bag_path) -> LioError:
+    return LioError(
+        f"slam2d.method gmapping needs wheel odometry (nav_msgs/Odometry), and {bag_path} has none on "
+        "topics.wheel_odom: record /odom, or use slam2d.method graphslam (scan matching alone)"
+    )
+
+
 def map_spec(inputs: Inputs2D, odom: np.ndarray, cfg: Slam2d, max_range_m: float) -> grid_mod.GridSpec:
     """A grid around the odometry path, with room for the range and for odometry drift."""
     path_m = float(np.sum(np.hypot(*np.diff(odom[:, :2], axis=0).T))) if len(odom) > 1 else 0.0
@@ -186,10 +194,7 @@ class GMapping2D:
         cfg = self.cfg
         inc = scan_increments(inputs)
         if inc is None or not inputs.has_odometry:
-            raise LioError(
-                f"slam2d.method gmapping needs wheel odometry (nav_msgs/Odometry), and {inputs.bag_path} has none "
-                f"on topics.wheel_odom: record /odom, or use slam2d.method graphslam (scan matching alone)"
-            )
+            raise needs_odometry(inputs.bag_path)
         odom = chain(inc)
         spec = map_spec(inputs, odom, cfg, self.max_range_m)
         P, (rows, cols) = cfg.particles, spec.shape
@@ -200,7 +205,8 @@ class GMapping2D:
         ox, oy = spec.origin_xy
         rng = np.random.default_rng(cfg.seed)
         poses = np.zeros((P, 3))
-        log_w = np.zeros(P)
+        log_w = np.zeros(P)  # since the last resampling, as GMapping's weight
+        weight_sum = np.zeros(P)  # over the whole run, carried through resampling: picks the best particle
         n = len(inputs.stamps_ns)
         history = np.zeros((n, P, 3))
         parent = np.tile(np.arange(P), (n, 1))  # particle at scan k-1 each particle at k descends from
@@ -233,11 +239,12 @@ class GMapping2D:
                     good = scores > cfg.minimumScore
                     poses[good] = matched[good]
                     log_w += liks
+                    weight_sum += liks
                     w = np.exp((log_w - log_w.max()) / (cfg.ogain * P))
                     w /= w.sum()
                     if 1.0 / np.sum(w * w) < cfg.resampleThreshold * P:
                         idx = _systematic_resample(rng, w)
-                        poses, log_w = poses[idx], np.zeros(P)
+                        poses, log_w, weight_sum = poses[idx], np.zeros(P), weight_sum[idx]
                         hits, visits, sum_x, sum_y = hits[idx], visits[idx], sum_x[idx], sum_y[idx]
                         parent[k] = idx
                         resamples += 1
@@ -249,7 +256,7 @@ class GMapping2D:
                 updates.append(k)
                 linear, angular, last_update_ns = 0.0, 0.0, inputs.stamps_ns[k]
             history[k] = poses
-        best = int(np.argmax(log_w))
+        best = int(np.argmax(weight_sum))
         path = np.zeros((n, 3))
         p = best
         for k in range(n - 1, -1, -1):

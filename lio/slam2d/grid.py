@@ -76,12 +76,12 @@ def _cast(hits, visits, sum_x, sum_y, ox, oy, res, px, py, yaw, angles, ranges, 
                 continue
             last = idx
             visits[rw, c] += 1
-        if 0 <= end_c < cols and 0 <= end_r < rows and end_r * cols + end_c != last:
+        # A ray cut at max_urange leaves its end cell alone, as GMapping's registerScan does.
+        if hit and 0 <= end_c < cols and 0 <= end_r < rows and end_r * cols + end_c != last:
             visits[end_r, end_c] += 1
-            if hit:
-                hits[end_r, end_c] += 1
-                sum_x[end_r, end_c] += ex
-                sum_y[end_r, end_c] += ey
+            hits[end_r, end_c] += 1
+            sum_x[end_r, end_c] += ex
+            sum_y[end_r, end_c] += ey
 
 
 @njit(cache=True, nogil=True)

@@ -30,8 +30,24 @@ def gyro_yaw_at_scans(inputs: Inputs2D) -> np.ndarray | None:
     return np.interp((inputs.stamps_ns - inputs.imu_stamps_ns[0]) * 1e-9, t_s, yaw)
 
 
+MAX_IMU_GAP_S = 0.1  # IMU samples further apart than this: the gyro does not cover that time
+MAX_ODOM_GAP_S = 0.5
+
+
+def covered(stamps_ns: np.ndarray, source_ns: np.ndarray, max_gap_s: float) -> np.ndarray:
+    """For each interval between consecutive scans (S - 1,): inside the source's span, and
+    crossing no gap between its samples longer than ``max_gap_s``."""
+    a, b = stamps_ns[:-1], stamps_ns[1:]
+    inside = (a >= source_ns[0]) & (b <= source_ns[-1])
+    gap = np.diff(source_ns) > max_gap_s * 1e9
+    starts, ends = source_ns[:-1][gap], source_ns[1:][gap]
+    crossing = np.searchsorted(starts, b, side="left") - np.searchsorted(ends, a, side="right") > 0
+    return inside & ~crossing
+
+
 def scan_increments(inputs: Inputs2D) -> np.ndarray | None:
-    """T_{k-1}_k (S, 3) of the base between consecutive scans (row 0 is identity), or None."""
+    """T_{k-1}_k (S, 3) of the base between consecutive scans (row 0 is identity), or None.
+    The gyro's rotation replaces the wheels' only where the IMU covers the interval."""
     odom = odometry_at_scans(inputs)
     yaw = gyro_yaw_at_scans(inputs)
     if odom is None and yaw is None:
@@ -41,8 +57,30 @@ def scan_increments(inputs: Inputs2D) -> np.ndarray | None:
     if odom is not None:
         inc[1:] = pose2.between(odom[:-1], odom[1:])
     if yaw is not None:
-        inc[1:, 2] = pose2.wrap(np.diff(yaw))
+        gyro = covered(inputs.stamps_ns, inputs.imu_stamps_ns, MAX_IMU_GAP_S)
+        inc[1:, 2] = np.where(gyro, pose2.wrap(np.diff(yaw)), inc[1:, 2])
     return inc
+
+
+def coverage_warnings(inputs: Inputs2D) -> list[str]:
+    """What the motion guess lacks: scan intervals the odometry or the IMU does not cover."""
+    notes = []
+    n = len(inputs.stamps_ns) - 1
+    if n <= 0:
+        return notes
+    for name, stamps, gap_s, what in (
+        ("wheel odometry", inputs.odom_stamps_ns, MAX_ODOM_GAP_S, "no translation guess there"),
+        ("IMU", inputs.imu_stamps_ns, MAX_IMU_GAP_S, "rotation from the wheels there"),
+    ):
+        if len(stamps) < 2:
+            continue
+        missing = int(n - covered(inputs.stamps_ns, stamps, gap_s).sum())
+        if missing:
+            notes.append(
+                f"{name} does not cover {missing} of {n} intervals between scans (outside its span, or gaps "
+                f"over {gap_s:g} s): {what}"
+            )
+    return notes
 
 
 def chain(inc: np.ndarray) -> np.ndarray:
@@ -90,3 +128,19 @@ def deskew(inputs: Inputs2D, T_base_laser) -> int:
         inputs.angles[k] = np.where(finite, np.arctan2(y0, x0), a + T_l0_li[:, 2])
     inputs.deskewed = int(moving.sum())
     return inputs.deskewed
+
+
+def trim_to_odometry(inputs: Inputs2D) -> int:
+    """Drop the scans before the first and after the last odometry message (the particle
+    filter moves particles by the odometry alone); returns how many, with a warning."""
+    if not inputs.has_odometry:
+        return 0
+    keep = (inputs.stamps_ns >= inputs.odom_stamps_ns[0]) & (inputs.stamps_ns <= inputs.odom_stamps_ns[-1])
+    dropped = int((~keep).sum())
+    if dropped == 0 or not keep.any():
+        return 0
+    for name in ("stamps_ns", "ranges", "angle_min", "angle_inc", "range_min", "range_max", "time_increment", "angles"):
+        setattr(inputs, name, getattr(inputs, name)[keep])
+    inputs.skipped["outside_odometry"] = dropped
+    inputs.warnings.append(f"{dropped} scans before the first or after the last wheel odometry message not used")
+    return dropped

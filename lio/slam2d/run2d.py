@@ -26,7 +26,7 @@ from lio.slam2d import grid as grid_mod
 from lio.slam2d import pose2
 from lio.slam2d.bag2d import Inputs2D, read_inputs
 from lio.slam2d.graphslam import Estimate2D, GraphSlam2D
-from lio.slam2d.motion import deskew, odometry_at_scans
+from lio.slam2d.motion import coverage_warnings, deskew, odometry_at_scans, trim_to_odometry
 from lio.trajfile import read_tum
 
 log = logging.getLogger("lio")
@@ -137,6 +137,9 @@ def run_2d(
         inputs = read_inputs(bag_path, cfg.topics, start_s, duration_s)
         if cfg.slam2d.laser_upside_down:  # z down: a beam counter-clockwise in the laser is clockwise above
             inputs.angles = -inputs.angles
+        if method == "gmapping":
+            trim_to_odometry(inputs)
+        inputs.warnings.extend(coverage_warnings(inputs))
         deskew(inputs, cfg.slam2d.base_T_laser)
         for w in list(notes or []) + inputs.warnings:
             log.warning(w)
