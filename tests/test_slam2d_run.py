@@ -119,27 +119,35 @@ def test_info_describes_a_laserscan_bag(capsys, house_bag):
 # --- broken input ---------------------------------------------------------------------------
 
 
-def _rewrite(src: Path, dst: Path, scan_edit=None, drop_scans: bool = False, keep_scan_topic: bool = False) -> Path:
-    """A copy of a ROS1 bag with its LaserScans edited (``scan_edit(msg, k)``) or dropped."""
+def _rewrite(src: Path, dst: Path, scan_edit) -> Path:
+    """A copy of a ROS1 bag with its LaserScans edited by ``scan_edit(msg, k)``."""
     ts = get_typestore(Stores.ROS1_NOETIC)
     with AnyReader([src], default_typestore=ts) as reader, Writer(dst) as writer:
-        conns = {}
-        for c in reader.connections:
-            if drop_scans and c.topic == "/scan" and not keep_scan_topic:
-                continue
-            conns[c.id] = writer.add_connection(c.topic, c.msgtype, typestore=ts)
+        conns = {c.id: writer.add_connection(c.topic, c.msgtype, typestore=ts) for c in reader.connections}
         k = 0
         for c, t, data in reader.messages():
             if c.topic == "/scan":
-                if drop_scans:
-                    continue
-                if scan_edit is not None:
-                    msg = reader.deserialize(data, c.msgtype)
-                    msg.ranges = msg.ranges.copy()  # deserialised arrays are read-only views
-                    scan_edit(msg, k)
-                    data = ts.serialize_ros1(msg, c.msgtype)
+                msg = reader.deserialize(data, c.msgtype)
+                msg.ranges = msg.ranges.copy()  # deserialised arrays are read-only views
+                scan_edit(msg, k)
+                data = ts.serialize_ros1(msg, c.msgtype)
                 k += 1
             writer.write(conns[c.id], t, data)
+    return dst
+
+
+def _without_topic(src: Path, dst: Path, topic: str, keep_connection: bool = False) -> Path:
+    """A copy of a ROS1 bag without ``topic``'s messages (and, unless kept, its connection)."""
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    with AnyReader([src], default_typestore=ts) as reader, Writer(dst) as writer:
+        conns = {
+            c.id: writer.add_connection(c.topic, c.msgtype, typestore=ts)
+            for c in reader.connections
+            if keep_connection or c.topic != topic
+        }
+        for c, t, data in reader.messages():
+            if c.topic != topic:
+                writer.write(conns[c.id], t, data)
     return dst
 
 
@@ -196,25 +204,14 @@ def test_angle_increment_zero(capsys, tmp_path, house_bag):
 
 
 def test_odometry_but_no_scans(capsys, tmp_path, house_bag):
-    bag = _rewrite(house_bag.bag_path, tmp_path / "no_scan_topic.bag", drop_scans=True)
+    bag = _without_topic(house_bag.bag_path, tmp_path / "no_scan_topic.bag", "/scan")
     _expect_error(capsys, house_bag, bag, tmp_path / "out1", "/scan", "LaserScan", "/odom")
-    bag = _rewrite(house_bag.bag_path, tmp_path / "empty_scan.bag", drop_scans=True, keep_scan_topic=True)
+    bag = _without_topic(house_bag.bag_path, tmp_path / "empty_scan.bag", "/scan", keep_connection=True)
     _expect_error(capsys, house_bag, bag, tmp_path / "out2", "no LaserScan message on '/scan'", "wheel odometry")
 
 
 def test_gmapping_without_odometry_says_so(capsys, tmp_path, house_bag):
-    src = house_bag.bag_path
-    dst = tmp_path / "no_odom.bag"
-    ts = get_typestore(Stores.ROS1_NOETIC)
-    with AnyReader([src], default_typestore=ts) as reader, Writer(dst) as writer:
-        conns = {
-            c.id: writer.add_connection(c.topic, c.msgtype, typestore=ts)
-            for c in reader.connections
-            if c.topic != "/odom"
-        }
-        for c, t, data in reader.messages():
-            if c.id in conns:
-                writer.write(conns[c.id], t, data)
+    dst = _without_topic(house_bag.bag_path, tmp_path / "no_odom.bag", "/odom")
     cfg = tmp_path / "gm.yaml"
     cfg.write_text(house_bag.config_yaml.read_text() + "  method: gmapping\n")
     _expect_error(capsys, house_bag, dst, tmp_path / "out", "gmapping needs wheel odometry", "graphslam", config=cfg)
@@ -325,17 +322,7 @@ def test_a_laser_mounted_upside_down(capsys, tmp_path, house_bag):
 
 
 def test_compare2d_checks_gmappings_needs_before_writing(capsys, tmp_path, house_bag):
-    ts = get_typestore(Stores.ROS1_NOETIC)
-    bag = tmp_path / "no_odom.bag"
-    with AnyReader([house_bag.bag_path], default_typestore=ts) as reader, Writer(bag) as writer:
-        conns = {
-            c.id: writer.add_connection(c.topic, c.msgtype, typestore=ts)
-            for c in reader.connections
-            if c.topic != "/odom"
-        }
-        for c, t, data in reader.messages():
-            if c.id in conns:
-                writer.write(conns[c.id], t, data)
+    bag = _without_topic(house_bag.bag_path, tmp_path / "no_odom.bag", "/odom")
     out = tmp_path / "cmp"
     rc, _, err = _lio(capsys, "compare2d", bag, "--config", house_bag.config_yaml, "--out", out)
     assert rc == 2 and "gmapping needs wheel odometry" in err

@@ -67,15 +67,6 @@ class Inputs2D:
         return (int(self.stamps_ns[-1]) - int(self.stamps_ns[0])) * 1e-9 if len(self.stamps_ns) else 0.0
 
 
-def is_2d_bag(path: str | Path, topics: Topics) -> bool:
-    """The bag's LiDAR topic (``topics.pointcloud``, or its only LaserScan) is a LaserScan."""
-    src = open_source(path)
-    try:
-        return laser_topic(src.topics, topics.pointcloud) is not None
-    finally:
-        src.close()
-
-
 def _yaw(q) -> float:
     return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
 
@@ -163,15 +154,15 @@ UPSIDE_DOWN_ACC_Z = -5.0  # m/s^2: gravity's reaction along -z, an IMU mounted u
 def _use_gyro(inputs: Inputs2D, topic: str, imu: list) -> None:
     """The IMU's yaw rate, unless it has none: REP 145's covariance[0] = -1 ("no data"), or a
     rate that never changes (a driver that fills in zeros)."""
+    imu = sorted(imu, key=lambda row: row[0])  # stamps stay int: float64 ns lose digits
     arr = np.asarray(imu, dtype=np.float64)
-    arr = arr[np.argsort(arr[:, 0], kind="stable")]
     if np.mean(arr[:, 2] < 0) > 0.5 or np.ptp(arr[:, 1]) == 0.0:
         inputs.warnings.append(
             f"IMU '{topic}' has no angular velocity (covariance -1, or a constant rate): rotation from the wheels"
         )
         return
     inputs.imu_topic = topic
-    inputs.imu_stamps_ns = np.asarray([row[0] for row in sorted(imu, key=lambda r: r[0])], dtype=np.int64)
+    inputs.imu_stamps_ns = np.asarray([row[0] for row in imu], dtype=np.int64)
     # Upside down, gravity's reaction is along -z and the yaw rate changes sign. An IMU that
     # removes gravity (median near 0) is taken as upright.
     inputs.gyro_z = arr[:, 1] * (-1.0 if np.median(arr[:, 3]) < UPSIDE_DOWN_ACC_Z else 1.0)
