@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lio import bag_worker, export, georef, outputs, results, validate
+from lio import bag_worker, export, georef, outputs, parallel, results, validate
 from lio.bag import BagReader
 from lio.config import Config
 from lio.errors import ConfigError, Interrupted, NothingMapped, OutputError, SensorError
@@ -91,6 +91,7 @@ class Pipeline:
         raises ``Interrupted``.
         """
         validate.window(start_s, duration_s)
+        parallel.use_threads(self.config.mapping.threads)
         out = Path(out_dir) if out_dir is not None else None
         if out is not None:
             outputs.check_folder(out, export.RESULT_FILES, overwrite)

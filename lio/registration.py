@@ -26,7 +26,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from lio import geometry
 from lio.voxel_map import VoxelHashMap
@@ -136,33 +136,32 @@ def _match(points_map: np.ndarray, voxels: VoxelHashMap, line: bool) -> _Matches
     return _Matches(sel[ok], centre[ok], axis[ok])
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _fit_neighbourhoods(map_xyz, idx, line, limit):  # pragma: no cover - compiled
     """Per scan point, the mean and covariance of its 5 map neighbours, fitted as a line
     (largest eigenvalue > ``limit`` x the middle one; axis = its eigenvector) or as a plane
     (every neighbour within ``limit`` m of it; axis = smallest eigenvector, the normal).
     Eigen solution in closed form (trigonometric roots of the characteristic polynomial,
     eigenvector from the longest cross product of two rows of A - lambda I): ~10x faster than
-    np.linalg.eigh, in one pass over the points without (M,5,3) temporaries."""
+    np.linalg.eigh, in one pass over the points without (M,5,3) temporaries. The scan points
+    are independent: they run on all threads, with the same result on any number."""
     m_count, k_count = idx.shape
     ok = np.zeros(m_count, dtype=np.bool_)
     centre = np.zeros((m_count, 3))
     axis = np.zeros((m_count, 3))
-    nb = np.empty((k_count, 3))
-    for m in range(m_count):
+    for m in prange(m_count):
         c0 = c1 = c2 = 0.0
         for k in range(k_count):
-            for d in range(3):
-                nb[k, d] = map_xyz[idx[m, k], d]
-            c0 += nb[k, 0]
-            c1 += nb[k, 1]
-            c2 += nb[k, 2]
+            c0 += map_xyz[idx[m, k], 0]
+            c1 += map_xyz[idx[m, k], 1]
+            c2 += map_xyz[idx[m, k], 2]
         c0 /= k_count
         c1 /= k_count
         c2 /= k_count
         a00 = a11 = a22 = a01 = a02 = a12 = 0.0
         for k in range(k_count):
-            x, y, z = nb[k, 0] - c0, nb[k, 1] - c1, nb[k, 2] - c2
+            j = idx[m, k]
+            x, y, z = map_xyz[j, 0] - c0, map_xyz[j, 1] - c1, map_xyz[j, 2] - c2
             a00 += x * x
             a11 += y * y
             a22 += z * z
@@ -209,7 +208,8 @@ def _fit_neighbourhoods(map_xyz, idx, line, limit):  # pragma: no cover - compil
         else:
             good = True
             for k in range(k_count):
-                dev = (nb[k, 0] - c0) * v0 + (nb[k, 1] - c1) * v1 + (nb[k, 2] - c2) * v2
+                j = idx[m, k]
+                dev = (map_xyz[j, 0] - c0) * v0 + (map_xyz[j, 1] - c1) * v1 + (map_xyz[j, 2] - c2) * v2
                 if abs(dev) > limit:
                     good = False
                     break

@@ -14,7 +14,9 @@ did. Everything is deterministic: the result depends on the points and their ord
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
+
+from lio import parallel  # noqa: F401 - threads for the queries
 
 KEY_BITS = 21  # per axis: cells -2^20 .. 2^20 - 1 (+-1048 km at 1 m, +-209 km at a 0.2 m leaf)
 _HALF = 1 << (KEY_BITS - 1)
@@ -79,40 +81,34 @@ def _insert(
     return p
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _knn(queries, k, radius, cell_m, cells, heads, shift, xyz, nxt, missing):  # pragma: no cover
     """Per query, its ``k`` nearest map points closer than ``radius`` (at most half a cell),
     nearest first (distances, indices); slots without a neighbour hold inf and ``missing``.
     The ball lies in the query's cell and its neighbours on the near side along each axis:
-    8 cells, nearest first; cells wholly farther than the k-th neighbour found are skipped."""
+    8 cells, nearest first; cells wholly farther than the k-th neighbour found are skipped.
+    Queries are independent: they run on all threads, and the answer is the same on any number."""
     m = queries.shape[0]
     dist = np.full((m, k), np.inf)
     idx = np.full((m, k), missing, dtype=np.int64)
     r2 = radius * radius
     inv_cell = 1.0 / cell_m
-    c = np.empty(3, dtype=np.int64)
-    side = np.empty(3, dtype=np.int64)
-    gap2 = np.empty(3)
-    for q in range(m):
-        for a in range(3):
-            v = queries[q, a]
-            c[a] = np.int64(np.floor(v * inv_cell))
-            lo = v - c[a] * cell_m  # from the cell's lower face
-            if lo < 0.5 * cell_m:
-                side[a], gap2[a] = -1, lo * lo
-            else:
-                side[a], gap2[a] = 1, (cell_m - lo) * (cell_m - lo)
+    for q in prange(m):
         x, y, z = queries[q, 0], queries[q, 1], queries[q, 2]
+        cx = np.int64(np.floor(x * inv_cell))
+        cy = np.int64(np.floor(y * inv_cell))
+        cz = np.int64(np.floor(z * inv_cell))
+        lx, ly, lz = x - cx * cell_m, y - cy * cell_m, z - cz * cell_m  # from the cell's lower faces
+        sx, gx = (-1, lx * lx) if lx < 0.5 * cell_m else (1, (cell_m - lx) * (cell_m - lx))
+        sy, gy = (-1, ly * ly) if ly < 0.5 * cell_m else (1, (cell_m - ly) * (cell_m - ly))
+        sz, gz = (-1, lz * lz) if lz < 0.5 * cell_m else (1, (cell_m - lz) * (cell_m - lz))
         worst = r2
         for o in range(8):  # bit a set: the neighbour along axis a; own cell first
-            g = 0.0
-            for a in range(3):
-                if (o >> a) & 1:
-                    g += gap2[a]
+            bx, by, bz = o & 1, (o >> 1) & 1, (o >> 2) & 1
+            g = bx * gx + by * gy + bz * gz
             if g >= worst:
                 continue
-            key = _key(c[0] + side[0] * (o & 1), c[1] + side[1] * ((o >> 1) & 1), c[2] + side[2] * ((o >> 2) & 1))
-            h = _slot(cells, shift, key)
+            h = _slot(cells, shift, _key(cx + sx * bx, cy + sy * by, cz + sz * bz))
             if cells[h] == _EMPTY:
                 continue
             p = heads[h]

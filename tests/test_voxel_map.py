@@ -68,3 +68,28 @@ def test_bad_points_are_refused():
         vm.add(np.array([[1e6, 0.0, 0.0]]))
     with pytest.raises(ValueError):
         VoxelHashMap(0.0, 0.2)
+
+
+def test_queries_and_fits_are_the_same_on_one_thread_and_on_all():
+    numba = pytest.importorskip("numba")
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("one core: the kernels run on one thread only")
+    from lio.registration import _fit_neighbourhoods
+
+    rng = np.random.default_rng(5)
+    pts = _cloud(rng, 20000, spread_m=30.0)
+    vm = VoxelHashMap(1.0, 0.2)
+    vm.add(pts)
+    queries = _cloud(rng, 8000, spread_m=30.0) + rng.normal(0, 0.1, (16000 + 2000, 3))
+    answers = []
+    try:
+        for threads in (1, numba.config.NUMBA_NUM_THREADS):
+            numba.set_num_threads(threads)
+            dist, idx = vm.query(queries, 5)
+            found = np.flatnonzero(np.isfinite(dist[:, -1]))
+            answers.append((dist, idx, *_fit_neighbourhoods(vm.xyz, idx[found], False, 0.2)))
+    finally:
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    assert len(answers[0][2]) > 1000
+    for one, many in zip(*answers):
+        np.testing.assert_array_equal(one, many)

@@ -6,11 +6,4 @@ particle filter) estimates the poses; ``grid`` builds the occupancy grid and wri
 map_server format; ``run2d`` checks the inputs, runs a method and writes the results.
 """
 
-import os as _os
-
-import numba as _numba
-
-if "NUMBA_THREADING_LAYER" not in _os.environ:
-    # The particle filter's parallel loops: OpenMP or numba's own queue; the TBB these wheels
-    # find is too old and would print a warning on every run.
-    _numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
+from lio import parallel as _parallel  # noqa: F401 - the particle filter's threads

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lio import export, outputs, validate
+from lio import export, outputs, parallel, validate
 from lio.config import Config
 from lio.errors import Interrupted, LioError
 from lio.run_control import RunLog, StopFlag
@@ -118,6 +118,7 @@ def run_2d(
     """Map a LaserScan bag; every input is checked before ``out_dir`` is touched."""
     wall0 = time.perf_counter()
     method = method or cfg.slam2d.method
+    parallel.use_threads(cfg.mapping.threads)
     bag_path = Path(bag_path)
     out_dir = Path(out_dir) if out_dir is not None else None
     gt_path = Path(gt_path) if gt_path is not None else None
