@@ -26,7 +26,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 from lio import geometry
 from lio.voxel_map import VoxelHashMap
@@ -114,109 +114,12 @@ class _Matches:
     axis: np.ndarray  # (M, 3) unit line direction or plane normal
 
 
-def _query(points_map: np.ndarray, voxels: VoxelHashMap) -> tuple[np.ndarray, np.ndarray] | None:
-    """Scan points whose 5th map neighbour lies within 1 m, and those 5 neighbours' indices."""
-    if len(voxels) < NUM_NEIGHBOURS or len(points_map) == 0:
-        return None
-    dist, idx = voxels.query(points_map, NUM_NEIGHBOURS)
-    sel = np.flatnonzero(dist[:, -1] < MAX_NEIGHBOUR_DIST_M)
-    if len(sel) == 0:
-        return None
-    return sel, np.ascontiguousarray(idx[sel], dtype=np.int64)
-
-
 def _match(points_map: np.ndarray, voxels: VoxelHashMap, line: bool) -> _Matches | None:
-    """Lines through the corner map (``line``) or planes through the surface map, per scan point."""
-    found = _query(points_map, voxels)
-    if found is None:
-        return None
-    sel, idx = found
+    """Lines through the corner map (``line``) or planes through the surface map, per scan
+    point: through its 5 nearest map points, the 5th within 1 m (``lio.voxel_map``)."""
     limit = EDGE_EIGEN_RATIO if line else PLANE_MAX_DEVIATION_M
-    ok, centre, axis = _fit_neighbourhoods(voxels.xyz, idx, line, limit)
-    return _Matches(sel[ok], centre[ok], axis[ok])
-
-
-@njit(cache=True, nogil=True, parallel=True)
-def _fit_neighbourhoods(map_xyz, idx, line, limit):  # pragma: no cover - compiled
-    """Per scan point, the mean and covariance of its 5 map neighbours, fitted as a line
-    (largest eigenvalue > ``limit`` x the middle one; axis = its eigenvector) or as a plane
-    (every neighbour within ``limit`` m of it; axis = smallest eigenvector, the normal).
-    Eigen solution in closed form (trigonometric roots of the characteristic polynomial,
-    eigenvector from the longest cross product of two rows of A - lambda I): ~10x faster than
-    np.linalg.eigh, in one pass over the points without (M,5,3) temporaries. The scan points
-    are independent: they run on all threads, with the same result on any number."""
-    m_count, k_count = idx.shape
-    ok = np.zeros(m_count, dtype=np.bool_)
-    centre = np.zeros((m_count, 3))
-    axis = np.zeros((m_count, 3))
-    for m in prange(m_count):
-        c0 = c1 = c2 = 0.0
-        for k in range(k_count):
-            c0 += map_xyz[idx[m, k], 0]
-            c1 += map_xyz[idx[m, k], 1]
-            c2 += map_xyz[idx[m, k], 2]
-        c0 /= k_count
-        c1 /= k_count
-        c2 /= k_count
-        a00 = a11 = a22 = a01 = a02 = a12 = 0.0
-        for k in range(k_count):
-            j = idx[m, k]
-            x, y, z = map_xyz[j, 0] - c0, map_xyz[j, 1] - c1, map_xyz[j, 2] - c2
-            a00 += x * x
-            a11 += y * y
-            a22 += z * z
-            a01 += x * y
-            a02 += x * z
-            a12 += y * z
-        a00 /= k_count
-        a11 /= k_count
-        a22 /= k_count
-        a01 /= k_count
-        a02 /= k_count
-        a12 /= k_count
-        q = (a00 + a11 + a22) / 3.0
-        b00, b11, b22 = a00 - q, a11 - q, a22 - q
-        p = np.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6.0)
-        safe_p = p if p > 0.0 else 1.0
-        det_b = b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02)
-        r = det_b / (2.0 * safe_p**3)
-        r = min(max(r, -1.0), 1.0)
-        phi = np.arccos(r) / 3.0
-        lam_max = q + 2.0 * p * np.cos(phi)
-        lam_min = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
-        lam_mid = 3.0 * q - lam_max - lam_min
-        lam = lam_max if line else lam_min
-        # Eigenvector: the longest cross product of two rows of A - lam I.
-        r00, r11, r22 = a00 - lam, a11 - lam, a22 - lam
-        best = -1.0
-        v0 = v1 = v2 = 0.0
-        for pair in range(3):
-            if pair == 0:
-                ux, uy, uz, wx, wy, wz = r00, a01, a02, a01, r11, a12
-            elif pair == 1:
-                ux, uy, uz, wx, wy, wz = r00, a01, a02, a02, a12, r22
-            else:
-                ux, uy, uz, wx, wy, wz = a01, r11, a12, a02, a12, r22
-            cx, cy, cz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
-            n2 = cx * cx + cy * cy + cz * cz
-            if n2 > best:
-                best, v0, v1, v2 = n2, cx, cy, cz
-        norm = np.sqrt(best) if best > 0.0 else 1e-300
-        v0, v1, v2 = v0 / norm, v1 / norm, v2 / norm
-        if line:
-            good = lam_max > limit * lam_mid
-        else:
-            good = True
-            for k in range(k_count):
-                j = idx[m, k]
-                dev = (map_xyz[j, 0] - c0) * v0 + (map_xyz[j, 1] - c1) * v1 + (map_xyz[j, 2] - c2) * v2
-                if abs(dev) > limit:
-                    good = False
-                    break
-        ok[m] = good
-        centre[m, 0], centre[m, 1], centre[m, 2] = c0, c1, c2
-        axis[m, 0], axis[m, 1], axis[m, 2] = v0, v1, v2
-    return ok, centre, axis
+    index, centre, axis = voxels.fit_neighbourhoods(points_map, NUM_NEIGHBOURS, line, limit)
+    return _Matches(index, centre, axis) if len(index) else None
 
 
 # --- residuals and Jacobians --------------------------------------------------------------

@@ -81,54 +81,182 @@ def _insert(
     return p
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _nearest(x, y, z, q, dist, idx, r2, cell_m, cells, heads, shift, xyz, nxt):  # pragma: no cover
+    """Row ``q`` of ``dist`` (squared, inf-filled) and ``idx``: the nearest map points to
+    (x, y, z) closer than sqrt(``r2``) (at most half a cell), nearest first. The ball lies in
+    the query's cell and its neighbours on the near side along each axis: 8 cells, own first;
+    cells wholly farther than the k-th neighbour found are skipped."""
+    k = dist.shape[1]
+    inv_cell = 1.0 / cell_m
+    cx = np.int64(np.floor(x * inv_cell))
+    cy = np.int64(np.floor(y * inv_cell))
+    cz = np.int64(np.floor(z * inv_cell))
+    lx, ly, lz = x - cx * cell_m, y - cy * cell_m, z - cz * cell_m  # from the cell's lower faces
+    sx, gx = (-1, lx * lx) if lx < 0.5 * cell_m else (1, (cell_m - lx) * (cell_m - lx))
+    sy, gy = (-1, ly * ly) if ly < 0.5 * cell_m else (1, (cell_m - ly) * (cell_m - ly))
+    sz, gz = (-1, lz * lz) if lz < 0.5 * cell_m else (1, (cell_m - lz) * (cell_m - lz))
+    worst = r2
+    for o in range(8):  # bit a set: the neighbour along axis a
+        bx, by, bz = o & 1, (o >> 1) & 1, (o >> 2) & 1
+        g = bx * gx + by * gy + bz * gz
+        if g >= worst:
+            continue
+        h = _slot(cells, shift, _key(cx + sx * bx, cy + sy * by, cz + sz * bz))
+        if cells[h] == _EMPTY:
+            continue
+        p = heads[h]
+        while p >= 0:
+            dx, dy, dz = xyz[p, 0] - x, xyz[p, 1] - y, xyz[p, 2] - z
+            d2 = dx * dx + dy * dy + dz * dz
+            if d2 < worst:
+                s = k - 1
+                while s > 0 and dist[q, s - 1] > d2:
+                    dist[q, s] = dist[q, s - 1]
+                    idx[q, s] = idx[q, s - 1]
+                    s -= 1
+                dist[q, s] = d2
+                idx[q, s] = p
+                if dist[q, k - 1] < r2:
+                    worst = dist[q, k - 1]
+            p = nxt[p]
+
+
 @njit(cache=True, nogil=True, parallel=True)
 def _knn(queries, k, radius, cell_m, cells, heads, shift, xyz, nxt, missing):  # pragma: no cover
-    """Per query, its ``k`` nearest map points closer than ``radius`` (at most half a cell),
-    nearest first (distances, indices); slots without a neighbour hold inf and ``missing``.
-    The ball lies in the query's cell and its neighbours on the near side along each axis:
-    8 cells, nearest first; cells wholly farther than the k-th neighbour found are skipped.
-    Queries are independent: they run on all threads, and the answer is the same on any number."""
+    """Per query, its ``k`` nearest map points closer than ``radius``, nearest first
+    (distances, indices); slots without a neighbour hold inf and ``missing``. Queries are
+    independent: they run on all threads, and the answer is the same on any number."""
     m = queries.shape[0]
     dist = np.full((m, k), np.inf)
     idx = np.full((m, k), missing, dtype=np.int64)
     r2 = radius * radius
-    inv_cell = 1.0 / cell_m
     for q in prange(m):
-        x, y, z = queries[q, 0], queries[q, 1], queries[q, 2]
-        cx = np.int64(np.floor(x * inv_cell))
-        cy = np.int64(np.floor(y * inv_cell))
-        cz = np.int64(np.floor(z * inv_cell))
-        lx, ly, lz = x - cx * cell_m, y - cy * cell_m, z - cz * cell_m  # from the cell's lower faces
-        sx, gx = (-1, lx * lx) if lx < 0.5 * cell_m else (1, (cell_m - lx) * (cell_m - lx))
-        sy, gy = (-1, ly * ly) if ly < 0.5 * cell_m else (1, (cell_m - ly) * (cell_m - ly))
-        sz, gz = (-1, lz * lz) if lz < 0.5 * cell_m else (1, (cell_m - lz) * (cell_m - lz))
-        worst = r2
-        for o in range(8):  # bit a set: the neighbour along axis a; own cell first
-            bx, by, bz = o & 1, (o >> 1) & 1, (o >> 2) & 1
-            g = bx * gx + by * gy + bz * gz
-            if g >= worst:
-                continue
-            h = _slot(cells, shift, _key(cx + sx * bx, cy + sy * by, cz + sz * bz))
-            if cells[h] == _EMPTY:
-                continue
-            p = heads[h]
-            while p >= 0:
-                dx, dy, dz = xyz[p, 0] - x, xyz[p, 1] - y, xyz[p, 2] - z
-                d2 = dx * dx + dy * dy + dz * dz
-                if d2 < worst:
-                    s = k - 1
-                    while s > 0 and dist[q, s - 1] > d2:
-                        dist[q, s] = dist[q, s - 1]
-                        idx[q, s] = idx[q, s - 1]
-                        s -= 1
-                    dist[q, s] = d2
-                    idx[q, s] = p
-                    if dist[q, k - 1] < r2:
-                        worst = dist[q, k - 1]
-                p = nxt[p]
+        _nearest(queries[q, 0], queries[q, 1], queries[q, 2], q, dist, idx, r2, cell_m, cells, heads, shift, xyz, nxt)
         for s in range(k):
             dist[q, s] = np.sqrt(dist[q, s])
     return dist, idx
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _fit(xyz, idx, m, line, limit):  # pragma: no cover - compiled
+    """The mean and covariance of the points ``idx[m]``, fitted as a line (largest eigenvalue
+    > ``limit`` x the middle one; axis = its eigenvector) or as a plane (every point within
+    ``limit`` m of it; axis = smallest eigenvector, the normal): (good, centre, axis) as 7
+    scalars. Eigen solution in closed form (trigonometric roots of the characteristic
+    polynomial, eigenvector from the longest cross product of two rows of A - lambda I): ~10x
+    faster than np.linalg.eigh, without (M,5,3) temporaries."""
+    k_count = idx.shape[1]
+    c0 = c1 = c2 = 0.0
+    for k in range(k_count):
+        c0 += xyz[idx[m, k], 0]
+        c1 += xyz[idx[m, k], 1]
+        c2 += xyz[idx[m, k], 2]
+    c0 /= k_count
+    c1 /= k_count
+    c2 /= k_count
+    a00 = a11 = a22 = a01 = a02 = a12 = 0.0
+    for k in range(k_count):
+        j = idx[m, k]
+        x, y, z = xyz[j, 0] - c0, xyz[j, 1] - c1, xyz[j, 2] - c2
+        a00 += x * x
+        a11 += y * y
+        a22 += z * z
+        a01 += x * y
+        a02 += x * z
+        a12 += y * z
+    a00 /= k_count
+    a11 /= k_count
+    a22 /= k_count
+    a01 /= k_count
+    a02 /= k_count
+    a12 /= k_count
+    q = (a00 + a11 + a22) / 3.0
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    p = np.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6.0)
+    safe_p = p if p > 0.0 else 1.0
+    det_b = b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02)
+    r = det_b / (2.0 * safe_p**3)
+    r = min(max(r, -1.0), 1.0)
+    phi = np.arccos(r) / 3.0
+    lam_max = q + 2.0 * p * np.cos(phi)
+    lam_min = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    lam_mid = 3.0 * q - lam_max - lam_min
+    lam = lam_max if line else lam_min
+    # Eigenvector: the longest cross product of two rows of A - lam I.
+    r00, r11, r22 = a00 - lam, a11 - lam, a22 - lam
+    best = -1.0
+    v0 = v1 = v2 = 0.0
+    for pair in range(3):
+        if pair == 0:
+            ux, uy, uz, wx, wy, wz = r00, a01, a02, a01, r11, a12
+        elif pair == 1:
+            ux, uy, uz, wx, wy, wz = r00, a01, a02, a02, a12, r22
+        else:
+            ux, uy, uz, wx, wy, wz = a01, r11, a12, a02, a12, r22
+        cx, cy, cz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
+        n2 = cx * cx + cy * cy + cz * cz
+        if n2 > best:
+            best, v0, v1, v2 = n2, cx, cy, cz
+    norm = np.sqrt(best) if best > 0.0 else 1e-300
+    v0, v1, v2 = v0 / norm, v1 / norm, v2 / norm
+    if line:
+        good = lam_max > limit * lam_mid
+    else:
+        good = True
+        for k in range(k_count):
+            j = idx[m, k]
+            dev = (xyz[j, 0] - c0) * v0 + (xyz[j, 1] - c1) * v1 + (xyz[j, 2] - c2) * v2
+            if abs(dev) > limit:
+                good = False
+                break
+    return good, c0, c1, c2, v0, v1, v2
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def fit_neighbourhoods(xyz, idx, line, limit):  # pragma: no cover - compiled
+    """(ok (M,), centre (M,3), axis (M,3)): ``_fit`` of each row of ``idx`` (M,k) into ``xyz``."""
+    m_count = idx.shape[0]
+    ok = np.zeros(m_count, dtype=np.bool_)
+    centre = np.zeros((m_count, 3))
+    axis = np.zeros((m_count, 3))
+    for m in prange(m_count):
+        good, c0, c1, c2, v0, v1, v2 = _fit(xyz, idx, m, line, limit)
+        ok[m] = good
+        centre[m, 0], centre[m, 1], centre[m, 2] = c0, c1, c2
+        axis[m, 0], axis[m, 1], axis[m, 2] = v0, v1, v2
+    return ok, centre, axis
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _match(queries, k, radius, line, limit, cell_m, cells, heads, shift, xyz, nxt):  # pragma: no cover
+    """The queries whose k-th neighbour is closer than ``radius`` and whose k neighbours fit a
+    line (``line``) or a plane (``_fit``): (indices, centres, axes), in query order. Queries
+    run on all threads; the answer is the same on any number."""
+    m = queries.shape[0]
+    dist = np.full((m, k), np.inf)
+    idx = np.zeros((m, k), dtype=np.int64)
+    good = np.zeros(m, dtype=np.bool_)
+    centre = np.empty((m, 3))
+    axis = np.empty((m, 3))
+    r2 = radius * radius
+    for q in prange(m):
+        _nearest(queries[q, 0], queries[q, 1], queries[q, 2], q, dist, idx, r2, cell_m, cells, heads, shift, xyz, nxt)
+        if np.sqrt(dist[q, k - 1]) < radius:
+            ok, c0, c1, c2, v0, v1, v2 = _fit(xyz, idx, q, line, limit)
+            good[q] = ok
+            centre[q, 0], centre[q, 1], centre[q, 2] = c0, c1, c2
+            axis[q, 0], axis[q, 1], axis[q, 2] = v0, v1, v2
+    n = 0
+    for q in range(m):
+        n += good[q]
+    index = np.empty(n, dtype=np.int64)
+    n = 0
+    for q in range(m):
+        if good[q]:
+            index[n] = q
+            n += 1
+    return index, centre[index], axis[index]
 
 
 class VoxelHashMap:
@@ -197,6 +325,22 @@ class VoxelHashMap:
             self._next,
             len(self),
         )
+
+    def fit_neighbourhoods(
+        self, points: np.ndarray, k: int, line: bool, limit: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The points whose ``k`` nearest map points all lie within ``radius_m`` and fit a line
+        (``line``: largest covariance eigenvalue > ``limit`` x the middle one) or a plane (each
+        within ``limit`` m of it): (indices into ``points`` (M,), centres (M,3), unit axes (M,3):
+        line directions or plane normals). What ``query`` and ``fit_neighbourhoods`` of the
+        neighbours give, in one pass without the (N, k) answers."""
+        pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+        if len(self) < k or len(pts) == 0:
+            return np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3))
+        return _match(
+            pts, int(k), self.radius_m, bool(line), float(limit), self.cell_m, self._cells, self._heads,
+            self._shifts[0], self._xyz, self._next,
+        )  # fmt: skip
 
     def _insert(self, new: np.ndarray, start: int, skip_known: bool) -> int:
         return _insert(

@@ -344,7 +344,7 @@ def test_local_map_of_50_keyframes_is_cached_and_updated():
 
 def test_neighbourhood_fits_agree_with_eigh():
     """The compiled line/plane fits against numpy's eigh on the same 5-point neighbourhoods."""
-    from lio.registration import _fit_neighbourhoods
+    from lio.voxel_map import fit_neighbourhoods
 
     rng = np.random.default_rng(3)
     n = 400
@@ -363,8 +363,8 @@ def test_neighbourhood_fits_agree_with_eigh():
     nb = map_xyz[idx]
     cov = np.einsum("mki,mkj->mij", nb - nb.mean(1, keepdims=True), nb - nb.mean(1, keepdims=True)) / 5
     lam, vec = np.linalg.eigh(cov)
-    ok_p, centre, normal = _fit_neighbourhoods(map_xyz, idx, False, 0.2)
-    ok_l, _, direction = _fit_neighbourhoods(map_xyz, idx, True, 3.0)
+    ok_p, centre, normal = fit_neighbourhoods(map_xyz, idx, False, 0.2)
+    ok_l, _, direction = fit_neighbourhoods(map_xyz, idx, True, 3.0)
     np.testing.assert_allclose(centre, nb.mean(1), atol=1e-12)
     np.testing.assert_allclose(np.abs(np.einsum("mi,mi->m", normal, vec[:, :, 0])), 1.0, atol=1e-6)
     np.testing.assert_allclose(np.abs(np.einsum("mi,mi->m", direction, vec[:, :, 2])), 1.0, atol=1e-6)

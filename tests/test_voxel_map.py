@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from lio.voxel_map import VoxelHashMap
+from lio.voxel_map import VoxelHashMap, fit_neighbourhoods
 
 
 def _cloud(rng, n, spread_m=6.0):
@@ -70,12 +70,29 @@ def test_bad_points_are_refused():
         VoxelHashMap(0.0, 0.2)
 
 
+def test_fitted_neighbourhoods_are_those_of_the_query():
+    """VoxelHashMap.fit_neighbourhoods (query and fit in one pass) against query + fit_neighbourhoods."""
+    rng = np.random.default_rng(11)
+    pts = _cloud(rng, 5000, spread_m=20.0)
+    vm = VoxelHashMap(1.0, 0.2)
+    vm.add(pts)
+    queries = _cloud(rng, 2000, spread_m=20.0) + rng.normal(0, 0.3, (4000 + 500, 3))
+    dist, idx = vm.query(queries, 5)
+    found = np.flatnonzero(dist[:, -1] < 1.0)
+    for line, limit in ((False, 0.05), (True, 3.0)):
+        ok, centre, axis = fit_neighbourhoods(vm.xyz, idx[found], line, limit)
+        index, centre_1, axis_1 = vm.fit_neighbourhoods(queries, 5, line, limit)
+        assert 100 < len(index) < len(found)  # some neighbourhoods found and rejected
+        np.testing.assert_array_equal(index, found[ok])
+        np.testing.assert_array_equal(centre_1, centre[ok])
+        np.testing.assert_array_equal(axis_1, axis[ok])
+    assert all(len(a) == 0 for a in VoxelHashMap(1.0, 0.2).fit_neighbourhoods(queries, 5, False, 0.2))
+
+
 def test_queries_and_fits_are_the_same_on_one_thread_and_on_all():
     numba = pytest.importorskip("numba")
     if numba.config.NUMBA_NUM_THREADS < 2:
         pytest.skip("one core: the kernels run on one thread only")
-    from lio.registration import _fit_neighbourhoods
-
     rng = np.random.default_rng(5)
     pts = _cloud(rng, 20000, spread_m=30.0)
     vm = VoxelHashMap(1.0, 0.2)
@@ -87,7 +104,8 @@ def test_queries_and_fits_are_the_same_on_one_thread_and_on_all():
             numba.set_num_threads(threads)
             dist, idx = vm.query(queries, 5)
             found = np.flatnonzero(np.isfinite(dist[:, -1]))
-            answers.append((dist, idx, *_fit_neighbourhoods(vm.xyz, idx[found], False, 0.2)))
+            answers.append((dist, idx, *fit_neighbourhoods(vm.xyz, idx[found], False, 0.2)))
+            answers[-1] += vm.fit_neighbourhoods(queries, 5, True, 3.0)
     finally:
         numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
     assert len(answers[0][2]) > 1000
