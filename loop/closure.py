@@ -21,17 +21,13 @@ from lio import geometry
 from lio.config import Loop
 from lio.features.voxel import voxel_downsample
 from lio.loop.detector import LoopCandidate, LoopDetector, LoopRecord
-from lio.loop.icp import build_submap, loop_noise_sigmas, relative_loop_pose, verify_loop
+from lio.loop.icp import LOOP_ICP_COARSE_GATE_M, loop_noise_sigmas, relative_loop_pose, verify_loop
 from lio.loop.worker import LoopWorker, verify_in_order
 from lio.records import LoopConstraint
 
 log = logging.getLogger("lio")
 
 SCAN_CONTEXT_LEAF_M = 0.5  # voxel of the deskewed scan a Scan Context is made from
-# LIO-SAM gates loop ICP at 2 x historyKeyframeSearchRadius (30 m); point-to-plane ICP needs a
-# tighter start, then lio.alignment refines at 1 m and 0.5 m.
-LOOP_ICP_COARSE_GATE_M = 5.0
-LOOP_ICP_RANGE_M = 40.0  # points kept around the query and candidate keyframes for loop ICP
 LOOP_ICP_ITERATIONS = 30  # per stage of the coarse-to-fine schedule
 
 
@@ -131,31 +127,29 @@ class LoopClosure:
         return self._join() if force else None
 
     def _icp_inputs(self, cand: LoopCandidate, keyframes) -> dict:
-        """The verifier's arguments for one candidate: the query keyframe's points and the
-        candidate's submap, map frame, and the initial correction."""
+        """The verifier's arguments for one candidate: the query keyframe and the candidate's
+        neighbours as features and poses (``lio.loop.icp.loop_clouds`` makes the clouds where
+        the ICP runs), and the initial correction."""
         cfg = self.cfg
         q, m = cand.query, cand.match
-        T_q, T_m = keyframes[q].T_map_lidar, keyframes[m].T_map_lidar
+        T_q, T_m = keyframes[q].T_map_lidar.copy(), keyframes[m].T_map_lidar.copy()
         lo, hi = max(0, m - cfg.search_num), min(len(keyframes) - 1, m + cfg.search_num)
         # The submap never includes the query's own recent keyframes, or the loop would close on itself.
-        target = build_submap(
-            [_cloud_map(keyframes[k]) for k in range(lo, hi + 1) if q - k > cfg.search_num], leaf_m=self.surf_leaf_m
-        )
-        T_init = self.detector.initial_correction(cand, T_q, T_m)
-        # Far points are sparse and rarely overlap between two visits; they cost normal
-        # estimation and ICP time without adding constraint.
-        source = _cloud_map(keyframes[q])
-        source = source[np.linalg.norm(source - T_q[:3, 3], axis=1) < LOOP_ICP_RANGE_M]
-        target = target[np.linalg.norm(target - T_m[:3, 3], axis=1) < LOOP_ICP_RANGE_M + LOOP_ICP_COARSE_GATE_M]
+        targets = [_features(keyframes[k]) for k in range(lo, hi + 1) if q - k > cfg.search_num]
         return {
-            "source_xyz_map": source,
-            "target_xyz_map": target,
-            "T_init_correction": T_init,
+            "clouds": {
+                "source": _features(keyframes[q]),
+                "targets": targets,
+                "leaf_m": self.surf_leaf_m,
+                "source_centre": T_q[:3, 3],
+                "target_centre": T_m[:3, 3],
+            },
+            "T_init_correction": self.detector.initial_correction(cand, T_q, T_m),
             "max_correspondence_m": LOOP_ICP_COARSE_GATE_M,
             "fitness_threshold": cfg.fitness_score,
             "max_rmse_m": cfg.max_inlier_rmse_m,
             "leaf_m": self.surf_leaf_m,
-            "T_map_source_est": T_q.copy(),
+            "T_map_source_est": T_q,
             "iterations": LOOP_ICP_ITERATIONS,
         }
 
@@ -196,7 +190,6 @@ class LoopClosure:
         }
 
 
-def _cloud_map(kf) -> np.ndarray:
-    """A keyframe's corner and surface features in the map frame."""
-    xyz = np.concatenate([kf.corner_lidar, kf.surf_lidar]).astype(np.float64)
-    return geometry.transform(kf.T_map_lidar, xyz)
+def _features(kf) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A keyframe's pose and features (LiDAR frame), as ``lio.loop.icp.loop_clouds`` takes them."""
+    return kf.T_map_lidar.copy(), kf.corner_lidar, kf.surf_lidar

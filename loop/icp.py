@@ -45,6 +45,34 @@ class LoopVerification:
     time_s: float = 0.0
 
 
+# LIO-SAM gates loop ICP at 2 x historyKeyframeSearchRadius (30 m); point-to-plane ICP needs a
+# tighter start, then lio.alignment refines at 1 m and 0.5 m.
+LOOP_ICP_COARSE_GATE_M = 5.0
+LOOP_ICP_RANGE_M = 40.0  # points kept around the query and candidate keyframes for loop ICP
+
+
+def keyframe_cloud_map(T_map_lidar: np.ndarray, corner_lidar: np.ndarray, surf_lidar: np.ndarray) -> np.ndarray:
+    """A keyframe's corner and surface features (LiDAR frame) moved into the map frame."""
+    return geometry.transform(T_map_lidar, np.concatenate([corner_lidar, surf_lidar]).astype(np.float64))
+
+
+def loop_clouds(
+    source: tuple, targets: list[tuple], leaf_m: float, source_centre: np.ndarray, target_centre: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(source, target) map-frame clouds of a loop candidate, from keyframe features:
+    ``source`` is the query keyframe's (T_map_lidar, corner_lidar, surf_lidar), ``targets``
+    the same for the candidate's neighbours, voxelised into the submap. Far points are sparse
+    and rarely overlap between two visits; they cost normal estimation and ICP time without
+    adding constraint, so only points within LOOP_ICP_RANGE_M of the query keyframe (and that
+    plus the coarse gate of the candidate) are kept. Built where the ICP runs: in the loop
+    helper beside the odometry, or in the run."""
+    target = build_submap([keyframe_cloud_map(*t) for t in targets], leaf_m=leaf_m)
+    src = keyframe_cloud_map(*source)
+    src = src[np.linalg.norm(src - source_centre, axis=1) < LOOP_ICP_RANGE_M]
+    target = target[np.linalg.norm(target - target_centre, axis=1) < LOOP_ICP_RANGE_M + LOOP_ICP_COARSE_GATE_M]
+    return src, target
+
+
 def build_submap(keyframe_clouds_map: list[np.ndarray], leaf_m: float = 0.4) -> np.ndarray:
     """(M,3) map-frame submap: the candidate ± historyKeyframeSearchNum keyframes, voxelised."""
     clouds = [np.asarray(c, dtype=np.float64).reshape(-1, 3) for c in keyframe_clouds_map]

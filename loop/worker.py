@@ -18,11 +18,17 @@ log = logging.getLogger("lio")
 
 def verify_in_order(jobs: list[dict], verifier) -> list:
     """``verifier(source, target, T_init, **options)`` for each job (a dict of ``verify_loop``'s
+    arguments; or, instead of the two clouds, ``clouds``: ``lio.loop.icp.loop_clouds``'s
     arguments) until one is accepted; the verifications made."""
+    from lio.loop.icp import loop_clouds
+
     done = []
     for job in jobs:
         options = dict(job)
-        source, target = options.pop("source_xyz_map"), options.pop("target_xyz_map")
+        if "clouds" in options:
+            source, target = loop_clouds(**options.pop("clouds"))
+        else:
+            source, target = options.pop("source_xyz_map"), options.pop("target_xyz_map")
         done.append(verifier(source, target, options.pop("T_init_correction"), **options))
         if done[-1].accepted:
             break
