@@ -271,3 +271,4 @@ if __name__ == "__main__":  # pragma: no cover - the helper, started by BagWorke
         helper_process.connection_from_argv(),
         SharedRing.attach(int(sys.argv[2]), int(sys.argv[3])) if len(sys.argv) > 3 else None,
     )
+    helper_process.leave()

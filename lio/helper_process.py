@@ -11,6 +11,7 @@ user's Ctrl-C reaches the run alone. It exits when the run closes the connection
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import socket
 import subprocess
@@ -54,6 +55,13 @@ def serving(conn: Connection) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     conn.send(READY)
+
+
+def leave() -> None:
+    """In the helper, when its work is done and sent: exit now. The interpreter's clean-up of
+    numba, gtsam and matplotlib takes 0.3-0.4 s, which the run would wait for; the helper has
+    nothing left to flush (its output goes nowhere, its answers are sent)."""
+    os._exit(0)
 
 
 def ready(conn: Connection, timeout_s: float = START_TIMEOUT_S) -> bool:

@@ -153,3 +153,4 @@ class PlotWorker:
 
 if __name__ == "__main__":  # pragma: no cover - the helper, started by PlotWorker
     _serve(helper_process.connection_from_argv())
+    helper_process.leave()

@@ -120,3 +120,4 @@ class LoopWorker:
 
 if __name__ == "__main__":  # pragma: no cover - the helper, started by LoopWorker
     _serve(helper_process.connection_from_argv())
+    helper_process.leave()
