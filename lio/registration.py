@@ -17,8 +17,9 @@ Two departures from LIO-SAM, both deliberate:
 Lines and planes are kept while the pose moves points less than ``REASSOCIATE_DISPLACEMENT_M``
 since they were found; only the residuals are recomputed each iteration (the neighbour
 queries and the neighbourhood fits are most of the cost). The neighbours come from a
-voxel-hashed map that grows with the keyframes (``lio.voxel_map``): the same 5 a KD-tree
-would find, without building a tree for every new keyframe.
+voxel-hashed map that grows with the keyframes (``lio.voxel_map``, which also fits the line
+or plane through them): the same 5 a KD-tree would find, without building a tree for every
+new keyframe.
 """
 
 from __future__ import annotations

@@ -9,6 +9,11 @@ the radius lies in the query's cell or in one of its 7 neighbours on the near si
 Points are kept one per leaf voxel (the grid of ``features.voxel``: cells floor(p / leaf)):
 a point whose leaf voxel the map already holds is dropped, as the voxelised local map's merge
 did. Everything is deterministic: the result depends on the points and their order only.
+
+``VoxelHashMap.fit_neighbourhoods`` answers the registration's whole question in one compiled
+pass per scan point: its k nearest map points, and the line or plane through them (closed-form
+3x3 eigen solution). The points run on all threads (``lio.parallel``); each is answered alone,
+so the answer is the same on any number.
 """
 
 from __future__ import annotations
