@@ -15,6 +15,7 @@ from __future__ import annotations
 import logging
 from collections import deque
 
+import gtsam
 import numpy as np
 
 from lio import alignment, geometry
@@ -63,8 +64,15 @@ class ConstantVelocityOdometry:
         )
 
     def guess(self, t0: float) -> np.ndarray:
-        """The pose guess at ``t0`` alone (``sweep(t0, ...).T_map_lidar``); needs a mapped pose."""
-        return self._continued(*self._motion(t0, None), t0)
+        """The pose guess at ``t0`` alone (``sweep(t0, ...).T_map_lidar`` to rounding); needs a
+        mapped pose. For the IMU guess's plausibility check, once per scan: gtsam's SE(3)
+        exponential of the scaled twist, the same motion model as ``constant_velocity_poses``
+        at a fiftieth of its cost (scipy's rotation conversions)."""
+        T_prev_curr, dt_prev = self._motion(t0, None)
+        if dt_prev <= 0:
+            raise SensorError(f"constant-velocity guess needs a positive previous interval, got {dt_prev} s")
+        twist = gtsam.Pose3.Logmap(gtsam.Pose3(T_prev_curr)) * ((t0 - self.last_t) / dt_prev)
+        return self.last_T @ gtsam.Pose3.Expmap(twist).matrix()
 
     def _continued(self, T_prev_curr: np.ndarray, dt_prev: float, t0: float) -> np.ndarray:
         """The last mapped pose moved on by the motion ``T_prev_curr`` (over ``dt_prev`` s) to ``t0``."""

@@ -362,6 +362,24 @@ def test_constant_velocity_poses_reproduce_twist():
     np.testing.assert_allclose(poses, expected, atol=1e-9)
 
 
+def test_constant_velocity_guess_is_the_sweeps_pose():
+    """ConstantVelocityOdometry.guess (gtsam's SE(3) exponential) continues the last motion as
+    the sweep does (scipy and constant_velocity_poses), for turns small and large."""
+    from lio.odometry import ConstantVelocityOdometry
+
+    rng = np.random.default_rng(4)
+    for k in range(200):
+        cv = ConstantVelocityOdometry()
+        T0 = geometry.make_pose(Rotation.from_rotvec(rng.normal(0, 1, 3)).as_matrix(), rng.normal(0, 50, 3))
+        turn = rng.normal(0, 0.02 if k % 2 else 0.9, 3)
+        step = geometry.make_pose(Rotation.from_rotvec(turn).as_matrix(), rng.normal(0, 2, 3))
+        cv.correct(10.0, T0)
+        cv.correct(10.1, T0 @ step)
+        t0 = 10.1 + rng.uniform(0.02, 0.4)
+        sweep = cv.sweep(t0, np.array([0.0, 0.05]))
+        np.testing.assert_allclose(cv.guess(t0), sweep.T_map_lidar, atol=1e-9)
+
+
 def test_constant_velocity_pure_translation():
     T = np.eye(4)
     T[:3, 3] = [1.0, 0.0, 0.0]
