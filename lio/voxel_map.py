@@ -252,15 +252,7 @@ def _match(queries, k, radius, line, limit, cell_m, cells, heads, shift, xyz, nx
             good[q] = ok
             centre[q, 0], centre[q, 1], centre[q, 2] = c0, c1, c2
             axis[q, 0], axis[q, 1], axis[q, 2] = v0, v1, v2
-    n = 0
-    for q in range(m):
-        n += good[q]
-    index = np.empty(n, dtype=np.int64)
-    n = 0
-    for q in range(m):
-        if good[q]:
-            index[n] = q
-            n += 1
+    index = np.flatnonzero(good)
     return index, centre[index], axis[index]
 
 
