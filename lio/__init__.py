@@ -4,7 +4,7 @@ from lio import Pipeline, load_config
 cfg, _ = load_config("configs/sim.yaml")
 result = Pipeline(cfg).run("sim.bag", "out")
 result.poses          # (N, 4, 4) T_map_lidar at each mapped scan's header stamp
-result.global_map     # (xyz, intensity) of the optimised map; also corner_map, surf_map
+result.global_map     # (xyz, intensity) of the optimised map, built on access; also corner_map, surf_map
 """
 
 from __future__ import annotations

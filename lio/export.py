@@ -14,7 +14,7 @@ import json
 import math
 import os
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -132,6 +132,52 @@ def _save_cloud(path: str | os.PathLike, cloud) -> Path:
 # ---------------------------------------------------------------------------------------------
 # PCD
 # ---------------------------------------------------------------------------------------------
+class MapParts:
+    """A map as parts, each (xyz (n,3), intensity (n,) float32), made again on every pass.
+
+    The run's CornerMap and SurfMap are one part per keyframe, moved to its optimised pose as
+    the part is asked for. The result files are written part by part (``write_map_files``), so a run never holds
+    its whole map while it saves (that doubled its peak memory). ``whole()`` builds the
+    arrays, for the Python API.
+    """
+
+    def __init__(self, n_points: int, make: Callable[[], Iterator[tuple[np.ndarray, np.ndarray]]]):
+        self.n_points = int(n_points)
+        self._make = make
+
+    def __iter__(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        return self._make()
+
+    def __len__(self) -> int:
+        return self.n_points
+
+    @classmethod
+    def of_arrays(cls, xyz: np.ndarray, intensity: np.ndarray) -> MapParts:
+        return cls(len(xyz), lambda: iter([(xyz, intensity)]))
+
+    @classmethod
+    def chain(cls, *maps: MapParts) -> MapParts:
+        """The parts of ``maps`` one map after the other (GlobalMap: corners, then surfaces)."""
+        return cls(sum(len(m) for m in maps), lambda: (part for m in maps for part in m))
+
+    def moved(self, fn: Callable[[np.ndarray], np.ndarray]) -> MapParts:
+        """The same parts with ``fn`` applied to each part's xyz (into an output frame)."""
+        return MapParts(self.n_points, lambda: ((fn(xyz), i) for xyz, i in self))
+
+    def whole(self) -> tuple[np.ndarray, np.ndarray]:
+        """(xyz (N,3), intensity (N,) float32): the parts in one pair of arrays."""
+        xyz, inten, end = None, np.empty(self.n_points, dtype=np.float32), 0
+        for part_xyz, part_i in self:
+            if xyz is None:
+                xyz = np.empty((self.n_points, 3), dtype=part_xyz.dtype)
+            xyz[end : end + len(part_xyz)] = part_xyz
+            inten[end : end + len(part_xyz)] = part_i
+            end += len(part_xyz)
+        if end != self.n_points:
+            raise ValueError(f"the map's parts hold {end} points, {self.n_points} expected")
+        return (xyz if xyz is not None else np.zeros((0, 3), np.float32)), inten
+
+
 def write_pcd_xyzi(
     path: str | os.PathLike, xyz: np.ndarray, intensity: np.ndarray, xyz_type: type = np.float32
 ) -> Path:
@@ -150,6 +196,37 @@ def _xyzi_cloud(xyz: np.ndarray, intensity: np.ndarray, xyz_type: type):
         ("x", "y", "z", "intensity"),
         (xyz_type, xyz_type, xyz_type, np.float32),
     )
+
+
+def _save_xyzi_parts(path: Path, parts: MapParts, xyz_type: type) -> Path:
+    """The binary PCD ``write_pcd_xyzi`` writes for the parts' points in order, written part
+    by part so the whole cloud is never held. pypcd4 composes the header for
+    the whole count; a binary PCD's body is the points' packed records, which are made here
+    with the dtype pypcd4 builds from that header."""
+    from pypcd4 import Encoding
+
+    n_points = len(parts)
+    metadata = _xyzi_cloud(np.zeros((0, 3)), np.zeros(0), xyz_type).metadata.derive(points=n_points, width=n_points)
+    dtype = metadata.build_dtype()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _temp_path(path)
+    try:
+        written = 0
+        with open(tmp, "wb") as f:
+            f.write(metadata.compose_header(data=Encoding.BINARY).encode())
+            for xyz, intensity in parts:
+                xyz = np.asarray(xyz).reshape(-1, 3)
+                records = np.empty(len(xyz), dtype=dtype)
+                records["x"], records["y"], records["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+                records["intensity"] = np.asarray(intensity).reshape(-1)
+                records.tofile(f)
+                written += len(records)
+        if written != n_points:
+            raise ValueError(f"{path.name}: the parts held {written} points, {n_points} expected")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
 
 
 def write_transformations_pcd(
@@ -186,24 +263,25 @@ def write_map_files(
     out_dir: str | os.PathLike,
     keyframe_poses: np.ndarray,
     stamps_s: np.ndarray,
-    corner_map: tuple[np.ndarray, np.ndarray],
-    surf_map: tuple[np.ndarray, np.ndarray],
+    corner_map,
+    surf_map,
     xyz_type: type = np.float32,
 ) -> dict[str, Path]:
-    """LIO-SAM's save_map: the corner and surface maps (as the run built them:
-    ``RunResult.corner_map``/``surf_map``, or moved into the output frame), their union as
-    GlobalMap, and the keyframe poses (``keyframe_poses`` (N,4,4) in the same frame,
-    ``stamps_s`` their ROS times). Returns {name: path}.
+    """LIO-SAM's save_map: the corner and surface maps, their union as GlobalMap (corners
+    first), and the keyframe poses (``keyframe_poses`` (N,4,4) in the same frame, ``stamps_s``
+    their ROS times). Returns {name: path}.
+
+    A map is (xyz (N,3), intensity (N,)) arrays, or ``MapParts`` (as ``RunResult.corner_parts``,
+    or moved into the output frame), written part by part.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     poses = np.asarray(keyframe_poses, dtype=np.float64).reshape(-1, 4, 4)
-    corner, surf = (_xyzi_cloud(xyz, i, xyz_type) for xyz, i in (corner_map, surf_map))
+    corner, surf = (MapParts.of_arrays(*m) if isinstance(m, tuple) else m for m in (corner_map, surf_map))
     paths = {
-        CORNER_MAP_FILE: _save_cloud(out_dir / CORNER_MAP_FILE, corner),
-        SURF_MAP_FILE: _save_cloud(out_dir / SURF_MAP_FILE, surf),
-        # The union of the two PCDs' points, without building it again from the columns.
-        GLOBAL_MAP_FILE: _save_cloud(out_dir / GLOBAL_MAP_FILE, corner + surf),
+        CORNER_MAP_FILE: _save_xyzi_parts(out_dir / CORNER_MAP_FILE, corner, xyz_type),
+        SURF_MAP_FILE: _save_xyzi_parts(out_dir / SURF_MAP_FILE, surf, xyz_type),
+        GLOBAL_MAP_FILE: _save_xyzi_parts(out_dir / GLOBAL_MAP_FILE, MapParts.chain(corner, surf), xyz_type),
         TRAJECTORY_PCD_FILE: write_trajectory_pcd(out_dir / TRAJECTORY_PCD_FILE, poses[:, :3, 3], xyz_type),
         TRANSFORMATIONS_PCD_FILE: write_transformations_pcd(
             out_dir / TRANSFORMATIONS_PCD_FILE,

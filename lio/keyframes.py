@@ -10,15 +10,22 @@ are built again from every selected keyframe only when poses moved or many keyfr
 
 from __future__ import annotations
 
+import logging
+import os
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from lio import geometry
 from lio.config import Mapping
+from lio.export import MapParts
 from lio.features.voxel import voxel_downsample
 from lio.registration import LocalMap, new_map
+
+log = logging.getLogger("lio")
 
 
 @dataclass
@@ -34,6 +41,84 @@ class Keyframe:
     @property
     def stamp_s(self) -> float:
         return self.stamp_ns * 1e-9
+
+
+_FEATURES = ("corner_lidar", "corner_intensity", "surf_lidar", "surf_intensity")
+
+
+class FeatureArchive:
+    """Keyframe features in a temporary file instead of in memory.
+
+    Each keyframe's four arrays are written once, when it is made, and read back (a fresh
+    copy, from the page cache) whenever the local map, a loop candidate or the saved map
+    needs them. The run's memory then grows with its local map rather than with every
+    keyframe it made: LIO-SAM keeps them all, about 65 MB per km on a VLP-16 drive. The file
+    has no name (the system removes it when the run ends, however it ends). Should writing
+    fail (a full disk), the features stay in memory instead.
+    """
+
+    def __init__(self, directory: str | os.PathLike | None = None):
+        # Open as long as the store (and a RunResult's map parts) use it; closed when collected.
+        self._file = tempfile.TemporaryFile(dir=directory)  # noqa: SIM115
+        self._writing = True  # until a write fails
+        self._end = 0
+        self._in_memory: dict[int, tuple[np.ndarray, ...]] = {}  # slot -> arrays, when writing failed
+        self._slots: list[tuple[tuple[int, np.dtype, tuple[int, ...]], ...]] = []
+
+    def append(self, arrays: tuple[np.ndarray, ...]) -> int:
+        """Keep ``arrays``; returns their slot for ``read``."""
+        slot = len(self._slots)
+        if self._writing:
+            try:
+                self._slots.append(tuple(self._write(a) for a in arrays))
+                return slot
+            except OSError as exc:
+                log.warning("keyframe features kept in memory from keyframe %d on: writing them failed (%s)", slot, exc)
+                self._writing = False
+        self._slots.append(())
+        self._in_memory[slot] = tuple(np.array(a) for a in arrays)
+        return slot
+
+    def read(self, slot: int, part: int) -> np.ndarray:
+        """Array ``part`` of ``slot``, a copy the caller may keep or change."""
+        if slot in self._in_memory:
+            return self._in_memory[slot][part].copy()
+        offset, dtype, shape = self._slots[slot][part]
+        buf = bytearray(int(np.prod(shape)) * dtype.itemsize)
+        if buf and os.preadv(self._file.fileno(), [buf], offset) != len(buf):
+            raise OSError(f"keyframe archive: short read of slot {slot}")
+        return np.frombuffer(buf, dtype=dtype).reshape(shape)
+
+    def _write(self, a: np.ndarray) -> tuple[int, np.dtype, tuple[int, ...]]:
+        a = np.ascontiguousarray(a)
+        offset, view = self._end, memoryview(a.reshape(-1).view(np.uint8))
+        done = 0
+        while done < len(view):
+            done += os.pwrite(self._file.fileno(), view[done:], offset + done)
+        self._end += len(view)
+        return offset, a.dtype, a.shape
+
+
+class StoredKeyframe:
+    """A keyframe in the store: index, stamp and pose in memory; its features (the fields of
+    ``Keyframe``) read from the store's archive on each access."""
+
+    __slots__ = ("index", "stamp_ns", "T_map_lidar", "sizes", "_archive", "_slot")
+
+    def __init__(self, kf: Keyframe, archive: FeatureArchive):
+        self.index, self.stamp_ns, self.T_map_lidar = kf.index, kf.stamp_ns, kf.T_map_lidar
+        arrays = tuple(np.asarray(getattr(kf, name)) for name in _FEATURES)
+        self.sizes = {"corner": len(arrays[0]), "surf": len(arrays[2])}
+        self._archive, self._slot = archive, archive.append(arrays)
+
+    @property
+    def stamp_s(self) -> float:
+        return self.stamp_ns * 1e-9
+
+    corner_lidar = property(lambda self: self._archive.read(self._slot, 0))
+    corner_intensity = property(lambda self: self._archive.read(self._slot, 1))
+    surf_lidar = property(lambda self: self._archive.read(self._slot, 2))
+    surf_intensity = property(lambda self: self._archive.read(self._slot, 3))
 
 
 # Keyframes that left the selection but stay in the incrementally grown local map, at most.
@@ -74,9 +159,13 @@ def _voxelise(xyz: np.ndarray, leaf_m: float) -> np.ndarray:
 
 
 class KeyframeStore:
-    def __init__(self, mapping_cfg: Mapping):
+    """The run's keyframes: poses in memory, features in a ``FeatureArchive`` (a temporary
+    file in ``spill_dir``, the system's temporary folder when None)."""
+
+    def __init__(self, mapping_cfg: Mapping, spill_dir: str | os.PathLike | None = None):
         self._cfg = mapping_cfg
-        self._keyframes: list[Keyframe] = []
+        self._archive = FeatureArchive(Path(spill_dir) if spill_dir is not None else None)
+        self._keyframes: list[StoredKeyframe] = []
         self._poses = np.empty((0, 4, 4))
         self._stamps_s = np.empty(0)
         self._pose_rev = np.empty(0, dtype=np.int64)  # bumped when a keyframe's pose moves
@@ -97,7 +186,7 @@ class KeyframeStore:
     def __len__(self) -> int:
         return len(self._keyframes)
 
-    def __getitem__(self, i: int) -> Keyframe:
+    def __getitem__(self, i: int) -> StoredKeyframe:
         return self._keyframes[i]
 
     def poses(self) -> np.ndarray:
@@ -121,7 +210,7 @@ class KeyframeStore:
             )
         T = np.asarray(kf.T_map_lidar, dtype=np.float64)
         kf.T_map_lidar = T
-        self._keyframes.append(kf)
+        self._keyframes.append(StoredKeyframe(kf, self._archive))
         self._poses = np.concatenate([self._poses, T[None]])
         self._stamps_s = np.append(self._stamps_s, kf.stamp_s)
         self._pose_rev = np.append(self._pose_rev, 0)
@@ -243,6 +332,22 @@ class KeyframeStore:
             return True
         moved_m, moved_rad = geometry.pose_change(T0, self._poses[i])
         return bool(moved_m > MOVED_TRANSLATION_M or moved_rad > MOVED_ROTATION_RAD)
+
+    def map_parts(self, kind: str, poses: np.ndarray) -> MapParts:
+        """Every keyframe's ``kind`` ("corner" or "surf") features at ``poses`` (K,4,4), one
+        float32 part per keyframe: ``assemble_map``'s points (leaf 0), made part by part."""
+        poses = np.array(poses, dtype=np.float64).reshape(-1, 4, 4)
+        if len(poses) != len(self._keyframes):
+            raise ValueError(f"{len(poses)} poses for {len(self._keyframes)} keyframes")
+        keyframes = list(self._keyframes)
+        n_points = sum(kf.sizes[kind] for kf in keyframes)
+
+        def make():
+            for T, kf in zip(poses, keyframes):
+                xyz = geometry.transform(T, getattr(kf, f"{kind}_lidar")).astype(np.float32)
+                yield xyz, np.asarray(getattr(kf, f"{kind}_intensity"), dtype=np.float32).reshape(-1)
+
+        return MapParts(n_points, make)
 
     def _map_frame_clouds(self, indices: list[int]) -> tuple[list[np.ndarray], list[np.ndarray]]:
         corners, surfs = [], []

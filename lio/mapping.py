@@ -13,6 +13,7 @@ import numpy as np
 
 from lio import geometry
 from lio.config import Config
+from lio.export import MapParts
 from lio.factors.gps import GpsFactorizer
 from lio.factors.loop import loop_factor
 from lio.factors.odometry import ODOMETRY_SIGMAS, PRIOR_SIGMAS, between_factor, prior_factor
@@ -76,9 +77,9 @@ class Degeneracy:
 
 
 class MapOptimizer:
-    def __init__(self, cfg: Config, gps_enabled: bool) -> None:
+    def __init__(self, cfg: Config, gps_enabled: bool, spill_dir=None) -> None:
         self.cfg = cfg
-        self.store = KeyframeStore(cfg.mapping)
+        self.store = KeyframeStore(cfg.mapping, spill_dir)  # features in a temporary file there
         self.graph = PoseGraph()
         self.gps = GpsFactorizer(cfg.gps, lever_arm_m=np.add(cfg.imu.extrinsic_trans, cfg.gps.antenna_offset_m))
         self.gps_enabled = gps_enabled
@@ -207,14 +208,20 @@ class MapOptimizer:
         poses = np.array([kf_poses[p.keyframe] @ p.T_kf_scan for p in self.scan_poses]).reshape(-1, 4, 4)
         return stamps, poses
 
-    def feature_map(self, kind: str, kf_poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Every keyframe's ``kind`` ("corner" or "surf") features in its optimised pose, voxelised
-        at output.map_resolution_m when set: CornerMap/SurfMap, built once for export, plots and API."""
-        return assemble_map(
-            kf_poses,
-            [getattr(kf, f"{kind}_lidar") for kf in self.store],
-            [getattr(kf, f"{kind}_intensity") for kf in self.store],
-            self.cfg.output.map_resolution_m,
+    def feature_map(self, kind: str, kf_poses: np.ndarray) -> MapParts:
+        """Every keyframe's ``kind`` ("corner" or "surf") features in its optimised pose:
+        CornerMap/SurfMap. Made keyframe by keyframe as it is read; voxelised at once when
+        output.map_resolution_m is set (the voxel grid needs the whole map)."""
+        leaf_m = self.cfg.output.map_resolution_m
+        if leaf_m <= 0:
+            return self.store.map_parts(kind, kf_poses)
+        return MapParts.of_arrays(
+            *assemble_map(
+                kf_poses,
+                [getattr(kf, f"{kind}_lidar") for kf in self.store],
+                [getattr(kf, f"{kind}_intensity") for kf in self.store],
+                leaf_m,
+            )
         )
 
     def gps_report(self) -> dict:

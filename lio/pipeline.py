@@ -129,7 +129,9 @@ class Pipeline:
                 RunLog(stage.path / export.RUN_LOG_FILE if stage is not None else None),
             ):
                 log.info("lio run %s --config %s --out %s", bag_path, config_path, out)
-                run = _Run(self.config, reader, self.loop_detector, self.loop_verifier, looper)
+                # Keyframe features wait on disk in the staging folder (lio.keyframes.FeatureArchive).
+                spill_dir = stage.path if stage is not None else None
+                run = _Run(self.config, reader, self.loop_detector, self.loop_verifier, looper, spill_dir)
                 run.warnings.extend(notes or [])
                 interrupted, error = self._read(run, reader, stop, stage, start_s, duration_s, wall0, bag_helper)
                 result = build_result(
@@ -247,13 +249,13 @@ class _Run:
     """One run's stages and the scan chain between them, fed message by message."""
 
     def __init__(
-        self, cfg: Config, reader: BagReader, loop_detector=None, loop_verifier=None, loop_worker=None
+        self, cfg: Config, reader: BagReader, loop_detector=None, loop_verifier=None, loop_worker=None, spill_dir=None
     ) -> None:
         self.cfg = cfg
         self.timers = Timers()
         self.sync = SensorSync(cfg.mapping.process_interval_s)
         self.odometry, self.warnings = make_odometry(cfg, reader.has_imu, reader.topic_count("imu"))
-        self.mapper = MapOptimizer(cfg, gps_enabled=reader.has_gps)
+        self.mapper = MapOptimizer(cfg, gps_enabled=reader.has_gps, spill_dir=spill_dir)
         verifier = {} if loop_verifier is None else {"verifier": loop_verifier}
         self.loops = LoopClosure(
             cfg.loop, cfg.mapping.surf_leaf_m, reader.start_s, loop_detector, worker=loop_worker, **verifier

@@ -16,6 +16,7 @@ import numpy as np
 from lio import export
 from lio.config import Config
 from lio.errors import LioError
+from lio.export import MapParts
 from lio.factors.gps import GpsFactorizer
 from lio.georef import Georeference, antenna_positions, crs_for, geojson
 from lio.plot_worker import PlotJob, PlotWorker
@@ -37,8 +38,8 @@ class RunResult:
     keyframe_stamps_ns: np.ndarray  # (K,)
     keyframe_poses: np.ndarray  # (K,4,4)
     odometry_keyframe_poses: np.ndarray  # (K,4,4) before loop and GPS corrections
-    corner_map: tuple[np.ndarray, np.ndarray]  # (xyz (N,3) float32 map frame, intensity (N,))
-    surf_map: tuple[np.ndarray, np.ndarray]
+    corner_parts: MapParts  # CornerMap, keyframe by keyframe (xyz float32 map frame, intensity)
+    surf_parts: MapParts  # SurfMap
     report: dict
     timing: dict = field(default_factory=dict)  # wall-clock measurements (timing.json)
     config: Config | None = None  # the effective config (what was measured filled in)
@@ -58,12 +59,20 @@ class RunResult:
         return wanted if self.georef is not None else "map"
 
     @property
+    def corner_map(self) -> tuple[np.ndarray, np.ndarray]:
+        """CornerMap.pcd's points: (xyz (N,3) float32 map frame, intensity (N,) float32),
+        built on each access."""
+        return self.corner_parts.whole()
+
+    @property
+    def surf_map(self) -> tuple[np.ndarray, np.ndarray]:
+        """SurfMap.pcd's points, as ``corner_map``."""
+        return self.surf_parts.whole()
+
+    @property
     def global_map(self) -> tuple[np.ndarray, np.ndarray]:
         """Corner and surface maps together, as GlobalMap.pcd."""
-        return (
-            np.concatenate([self.corner_map[0], self.surf_map[0]]),
-            np.concatenate([self.corner_map[1], self.surf_map[1]]),
-        )
+        return MapParts.chain(self.corner_parts, self.surf_parts).whole()
 
 
 def _title(report: dict) -> str:
@@ -136,8 +145,8 @@ class _Framed:
     poses: np.ndarray
     keyframe_poses: np.ndarray
     odometry_keyframe_poses: np.ndarray
-    corner_map: tuple[np.ndarray, np.ndarray]
-    surf_map: tuple[np.ndarray, np.ndarray]
+    corner_map: MapParts
+    surf_map: MapParts
     xyz_type: type  # of the PCDs' x/y/z
 
     @classmethod
@@ -148,16 +157,17 @@ class _Framed:
                 result.poses,
                 result.keyframe_poses,
                 result.odometry_keyframe_poses,
-                result.corner_map,
-                result.surf_map,
+                result.corner_parts,
+                result.surf_parts,
                 np.float32,
             )
+        to_frame = lambda xyz: geo.points(xyz, frame)  # noqa: E731
         return cls(
             geo.poses(result.poses, frame),
             geo.poses(result.keyframe_poses, frame),
             geo.poses(result.odometry_keyframe_poses, frame),
-            (geo.points(result.corner_map[0], frame), result.corner_map[1]),
-            (geo.points(result.surf_map[0], frame), result.surf_map[1]),
+            result.corner_parts.moved(to_frame),
+            result.surf_parts.moved(to_frame),
             # UTM coordinates are about 10^6 m: float32 would keep only decimetres.
             np.float64 if frame == "utm" else np.float32,
         )
@@ -208,8 +218,7 @@ def _save_georef(out: Path, result: RunResult, framed: _Framed) -> dict[str, str
     las = result.config.output.las if result.config is not None else "none"
     if frame != "map" and las != "none":
         name = export.LAZ_FILE if las == "laz" else export.LAS_FILE
-        xyz = np.concatenate([framed.corner_map[0], framed.surf_map[0]])
-        intensity = np.concatenate([framed.corner_map[1], framed.surf_map[1]])
+        xyz, intensity = MapParts.chain(framed.corner_map, framed.surf_map).whole()
         export.write_las(out / name, xyz, intensity, crs_for(geo, frame), compress=las == "laz")
         files[name] = str(out / name)
     return files
@@ -239,10 +248,10 @@ def _plot_jobs(out: Path, result: RunResult) -> list[PlotJob]:
             {"title_suffix": title},
         ),
     ]
-    if len(result.corner_map[0]) + len(result.surf_map[0]):
+    if len(result.corner_parts) + len(result.surf_parts):
         # The image, not the map's millions of points: pickled for the plot helper, those
         # doubled the run's memory while it saved.
-        view = top_view([result.corner_map[0], result.surf_map[0]], MAP_WIDTH_PX)
+        view = top_view(_Points(MapParts.chain(result.corner_parts, result.surf_parts)), MAP_WIDTH_PX)
         jobs.append(PlotJob("map.png", str(out / "map.png"), "plot_top_view", (view,), {"title_suffix": title}))
     if result.georef is not None and result.gps is not None and len(result.poses):
         antenna = antenna_positions(result.poses, result.gps.lever_arm_m)
@@ -282,3 +291,13 @@ def timing_per_scan(per_scan_ms: dict[str, list[float]]) -> dict[str, list[float
     worked = table["deskew"] > 0 if "deskew" in table else np.ones(n, bool)
     ordered = sorted(table, key=lambda k: STAGE_ORDER.index(k) if k in STAGE_ORDER else len(STAGE_ORDER))
     return {k: np.round(table[k][worked], 3).tolist() for k in ordered}
+
+
+class _Points:
+    """The xyz of a map's parts, made again on each pass (``top_view`` passes twice)."""
+
+    def __init__(self, parts: MapParts):
+        self._parts = parts
+
+    def __iter__(self):
+        return (xyz for xyz, _ in self._parts)

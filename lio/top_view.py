@@ -44,12 +44,17 @@ def _fill(xyz, lo, cell_m, top):  # pragma: no cover - compiled
             top[j, i] = max(top[j, i], z)
 
 
+def _contiguous(part) -> np.ndarray:
+    return np.ascontiguousarray(np.asarray(part).reshape(-1, 3))
+
+
 def top_view(parts, width_px: int) -> TopView | None:
     """Highest elevation per pixel of a grid about ``width_px`` wide over the points of all
-    ``parts`` (each (N,3)); non-finite points are left out. None when no point is finite."""
-    parts = [np.ascontiguousarray(np.asarray(p).reshape(-1, 3)) for p in parts]
+    ``parts`` (each (N,3)); non-finite points are left out. None when no point is finite.
+    ``parts`` is passed over twice (the bounds, then the pixels): a list, or an object that
+    makes the parts again on each pass, so that a map is never held whole."""
     lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
-    n_points = sum(_bounds(p, lo, hi) for p in parts)
+    n_points = sum(_bounds(_contiguous(p), lo, hi) for p in parts)
     if n_points == 0:
         return None
     cell_m = max(float((hi - lo).max()) / width_px, 1e-3)
@@ -57,7 +62,7 @@ def top_view(parts, width_px: int) -> TopView | None:
     rows = int(np.floor((hi[1] - lo[1]) / cell_m)) + 1
     top = np.full((rows, columns), -np.inf)
     for p in parts:
-        _fill(p, lo, cell_m, top)
+        _fill(_contiguous(p), lo, cell_m, top)
     top[np.isneginf(top)] = np.nan
     extent = (float(lo[0]), float(lo[0] + columns * cell_m), float(lo[1]), float(lo[1] + rows * cell_m))
     return TopView(top, extent, n_points)

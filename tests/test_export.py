@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +13,7 @@ from evo.core import transformations as tf
 from pypcd4 import PointCloud
 
 from lio import export, geometry
+from lio.export import MapParts
 from lio.keyframes import assemble_map
 
 
@@ -276,3 +278,56 @@ def test_map_files_of_a_run_without_keyframes(tmp_path):
     for path in paths.values():
         assert _header(path)["POINTS"] == "0"
     assert _header(paths["transformations.pcd"])["TYPE"] == "F F F F F F F F"
+
+
+def _parts_map(n_keyframes: int, n_points: int, seed: int) -> tuple[MapParts, tuple[np.ndarray, np.ndarray]]:
+    """A map as one part per keyframe (as a run's), and the same points as whole arrays."""
+    rng = np.random.default_rng(seed)
+    poses = _random_poses(n_keyframes, seed)
+    clouds = [rng.normal(0, 20, (n_points, 3)).astype(np.float32) for _ in range(n_keyframes)]
+    inten = [rng.uniform(0, 255, n_points).astype(np.float32) for _ in range(n_keyframes)]
+
+    def make():
+        for T, c, i in zip(poses, clouds, inten):
+            yield geometry.transform(T, c).astype(np.float32), i
+
+    return MapParts(n_keyframes * n_points, make), assemble_map(poses, clouds, inten)
+
+
+@pytest.mark.parametrize("xyz_type", [np.float32, np.float64])
+def test_map_files_written_part_by_part_are_the_whole_maps_files(tmp_path, xyz_type):
+    corner_parts, corner = _parts_map(4, 30, 1)
+    surf_parts, surf = _parts_map(4, 70, 2)
+    poses, stamps = _random_poses(4, 3), np.arange(4.0)
+    by_parts = export.write_map_files(tmp_path / "parts", poses, stamps, corner_parts, surf_parts, xyz_type)
+    whole = export.write_map_files(tmp_path / "whole", poses, stamps, corner, surf, xyz_type)
+    for name in (export.CORNER_MAP_FILE, export.SURF_MAP_FILE, export.GLOBAL_MAP_FILE):
+        assert by_parts[name].read_bytes() == whole[name].read_bytes()
+    # and pypcd4's own file of the same points, to the byte
+    xyz, inten = np.concatenate([corner[0], surf[0]]), np.concatenate([corner[1], surf[1]])
+    export.write_pcd_xyzi(tmp_path / "pypcd4.pcd", xyz, inten, xyz_type)
+    assert (tmp_path / "pypcd4.pcd").read_bytes() == by_parts[export.GLOBAL_MAP_FILE].read_bytes()
+    glob = PointCloud.from_path(by_parts[export.GLOBAL_MAP_FILE]).numpy()
+    np.testing.assert_array_equal(glob[:, :3], xyz.astype(xyz_type))
+
+
+def test_map_files_are_written_without_holding_the_whole_map(tmp_path):
+    """40 keyframes of 20,000 points: 12.8 MB of map, never all in memory at once."""
+    parts, _ = _parts_map(40, 20_000, 4)
+    map_bytes = len(parts) * 16
+    tracemalloc.start()
+    try:
+        export.write_map_files(tmp_path, np.tile(np.eye(4), (40, 1, 1)), np.arange(40.0), parts, parts)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < map_bytes / 4, f"peak {peak / 1e6:.1f} MB while writing a {map_bytes / 1e6:.1f} MB map"
+    assert PointCloud.from_path(tmp_path / export.GLOBAL_MAP_FILE).points == 2 * len(parts)
+
+
+def test_map_parts_that_do_not_hold_their_count_fail_and_leave_no_file(tmp_path):
+    parts, _ = _parts_map(3, 10, 5)
+    short = MapParts(len(parts) + 1, parts.__iter__)
+    with pytest.raises(ValueError, match="31 expected"):
+        export.write_map_files(tmp_path, np.zeros((0, 4, 4)), np.zeros(0), short, parts)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []

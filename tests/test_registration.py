@@ -6,6 +6,8 @@ the map and the scan are independent samples of the same geometry, as two real s
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -372,3 +374,69 @@ def test_neighbourhood_fits_agree_with_eigh():
     np.testing.assert_array_equal(ok_p, dev <= 0.2)
     np.testing.assert_array_equal(ok_l, lam[:, 2] > 3.0 * lam[:, 1])
     assert ok_l[1::2].all() and not ok_l[0::2].all()
+
+
+def test_keyframe_features_live_in_the_archive_file_and_read_back_exactly(tmp_path):
+    store = KeyframeStore(Mapping(), spill_dir=tmp_path)
+    rng = np.random.default_rng(7)
+    given = [_keyframe(i, make_pose(float(i)), float(i), rng, 30 * i, 100 + i) for i in range(4)]  # 0 corners first
+    for kf in given:
+        store.add(kf)
+    names = ("corner_lidar", "corner_intensity", "surf_lidar", "surf_intensity")
+    for kf in given:
+        for name in names:
+            back = getattr(store[kf.index], name)
+            assert back.dtype == np.float32 and back.shape == getattr(kf, name).shape
+            assert back.tobytes() == getattr(kf, name).tobytes()
+    # The bytes are in the (unnamed) file, not in the store: 16 bytes per point.
+    archive = store._archive._file
+    assert os.fstat(archive.fileno()).st_size == sum(16 * (len(kf.corner_lidar) + len(kf.surf_lidar)) for kf in given)
+    assert list(tmp_path.iterdir()) == []  # nothing left behind in the folder
+    held = [name for name in type(store[1]).__slots__ if isinstance(getattr(store[1], name), np.ndarray)]
+    assert held == ["T_map_lidar"]
+    copy = store[2].surf_lidar
+    copy[:] = 0.0  # a read is the caller's own copy
+    assert store[2].surf_lidar.tobytes() == given[2].surf_lidar.tobytes()
+
+
+def test_keyframe_features_stay_in_memory_when_the_archive_cannot_be_written(monkeypatch, caplog):
+    store = KeyframeStore(Mapping())
+    rng = np.random.default_rng(8)
+    first = _keyframe(0, make_pose(), 0.0, rng, 20, 40)
+    store.add(first)
+
+    def full_disk(*args):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr("lio.keyframes.os.pwrite", full_disk)
+    second = _keyframe(1, make_pose(1.0), 1.0, rng, 20, 40)
+    with caplog.at_level("WARNING", logger="lio"):
+        store.add(second)
+        store.add(_keyframe(2, make_pose(2.0), 2.0, rng, 20, 40))
+    assert "kept in memory" in caplog.text and "No space left" in caplog.text
+    assert store[0].surf_lidar.tobytes() == first.surf_lidar.tobytes()  # written before the failure
+    assert store[1].corner_lidar.tobytes() == second.corner_lidar.tobytes()
+    assert len(store[2].surf_intensity) == 40
+
+
+def test_map_parts_are_the_assembled_map():
+    from lio.keyframes import assemble_map
+
+    store = KeyframeStore(Mapping())
+    rng = np.random.default_rng(9)
+    given = [_keyframe(i, make_pose(float(i), 2.0, yaw=0.3 * i), float(i), rng, 5 * i, 50) for i in range(5)]
+    for kf in given:
+        store.add(kf)
+    poses = store.poses()
+    poses[:, 1, 3] += 3.0  # the optimised poses, not the stored ones
+    for kind in ("corner", "surf"):
+        parts = store.map_parts(kind, poses)
+        xyz, inten = assemble_map(
+            poses, [getattr(k, f"{kind}_lidar") for k in given], [getattr(k, f"{kind}_intensity") for k in given]
+        )
+        whole = parts.whole()
+        assert len(parts) == len(xyz) and whole[0].dtype == np.float32
+        assert whole[0].tobytes() == xyz.tobytes() and whole[1].tobytes() == inten.tobytes()
+        assert parts.whole()[0].tobytes() == xyz.tobytes()  # made again on a second pass
+    with pytest.raises(ValueError, match="5 keyframes"):
+        store.map_parts("surf", poses[:3])
