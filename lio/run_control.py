@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 import os
+import resource
 import signal
 import time
 from pathlib import Path
@@ -25,7 +26,7 @@ def process_age_s() -> float | None:
 
 class Timers:
     """Wall-clock seconds per stage: in total, and per scan (for timing.json and timing.png),
-    and when the first scan was mapped (start-up)."""
+    and when the first scan was mapped (start-up, and the peak memory by then)."""
 
     def __init__(self) -> None:
         self.total_s: dict[str, float] = {}
@@ -40,6 +41,9 @@ class Timers:
             self.first_mapped = {
                 "process_start_to_first_scan_mapped_s": process_age_s(),
                 "run_start_to_first_scan_mapped_s": time.perf_counter() - self.created,
+                # The high-water mark so far (KiB on Linux): the run's fixed cost, libraries and
+                # kernels loaded, that the memory a map adds per km is counted above.
+                "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             }
 
     def add(self, stage: str, dt_s: float) -> None:

@@ -13,8 +13,10 @@ command's CPU time (user + system, its plot helper included), steadier than wall
 shared machine. Below each row:
 start-up (process start to the first scan mapped), peak RSS (while mapping, from
 ``timing.json``, and over the whole command, results written included: the run's largest
-process), and milliseconds per mapped scan for each stage, from ``timing.json``. When kiss-icp is installed, it runs on the same bag and
-its row is printed beside ours.
+process), the memory the map adds per km of route (that whole-command peak above the peak
+held when the first scan was mapped), and milliseconds per mapped scan for each stage, from
+``timing.json``. When kiss-icp is installed, it runs on the same bag and its row is printed
+beside ours.
 """
 
 from __future__ import annotations
@@ -153,6 +155,7 @@ def run_case(case: Case, work: Path, laps: int, seed: int, duration_s: float | N
         "peak_rss_mb": timing.get("peak_rss_mb"),
         "peak_rss_whole_mb": peak_whole_mb,
         "startup_s": (timing.get("startup") or {}).get("process_start_to_first_scan_mapped_s"),
+        "rss_at_first_scan_mb": (timing.get("startup") or {}).get("peak_rss_mb"),
         "scans_mapped": report["scans"]["mapped"],
         "ms_per_mapped_scan": {
             k: 1e3 * v / max(report["scans"]["mapped"], 1) for k, v in timing.get("time_per_stage_s", {}).items()
@@ -243,6 +246,12 @@ def format_rows(rows: list[dict]) -> str:
                 f"{'':<18} start-up {startup}, peak RSS {rss} mapping / {whole} with results written, "
                 f"{r['scans_mapped']} scans mapped"
             )
+            if r.get("rss_at_first_scan_mb") is not None and r.get("peak_rss_whole_mb") and r.get("length_m"):
+                growth = (r["peak_rss_whole_mb"] - r["rss_at_first_scan_mb"]) / (r["length_m"] / 1000.0)
+                lines.append(
+                    f"{'':<18} memory: {growth:.0f} MB per km of route above the "
+                    f"{r['rss_at_first_scan_mb']:.0f} MB held at the first scan"
+                )
             lines.append(f"{'':<18} ms per mapped scan: {stages}")
     return "\n".join(lines)
 

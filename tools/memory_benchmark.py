@@ -78,10 +78,12 @@ def _standstill_bag(drive: Path, seconds: float) -> Path:
 
 
 def _bag_offset(proc: psutil.Process, bag: Path) -> int | None:
+    """How far into the bag the run has read: its own file offset, or its bag helper's."""
     try:
-        for f in proc.open_files():
-            if Path(f.path) == bag.resolve():
-                return f.position
+        for p in (proc, *proc.children()):
+            for f in p.open_files():
+                if Path(f.path) == bag.resolve():
+                    return f.position
     except (psutil.Error, AttributeError):
         return None
     return None
@@ -119,22 +121,23 @@ def measure(bag: Path, config: Path, out: Path, interval_s: float) -> dict:
     if child.wait() != 0:
         raise SystemExit(f"lio run failed with exit code {child.returncode}")
     report = json.loads((out / "report.json").read_text())
+    timing = json.loads((out / "timing.json").read_text())
     kf_t = np.loadtxt(out / "keyframes.tum", ndmin=2)[:, 0] if (out / "keyframes.tum").stat().st_size else np.zeros(0)
-    duration = report["bag_time_processed_s"]
+    duration = timing["bag_time_processed_s"]
     t0 = kf_t[0] if len(kf_t) else 0.0
     rows = []
     for wall, rss_mb, frac in samples:
         bag_t = None if frac is None else frac * duration
         kfs = None if bag_t is None else int(np.searchsorted(kf_t - t0, bag_t, side="right"))
         rows.append((wall, rss_mb, bag_t, kfs))
-    return {"report": report, "rows": rows, "peak_sampled_mb": peak / 2**20}
+    return {"report": report, "timing": timing, "rows": rows, "peak_sampled_mb": peak / 2**20}
 
 
 def _print(name: str, res: dict, length_m: float | None, every: int) -> None:
-    rep = res["report"]
+    rep, timing = res["report"], res["timing"]
     print(
-        f"\n== {name}: {rep['bag_time_processed_s']:.0f} s of bag, {rep['scans']['read']} scans, "
-        f"{rep['keyframes']} keyframes, wall {rep['wall_time_s']:.0f} s"
+        f"\n== {name}: {timing['bag_time_processed_s']:.0f} s of bag, {rep['scans']['read']} scans, "
+        f"{rep['keyframes']} keyframes, wall {timing['wall_time_s']:.0f} s"
     )
     print(f"{'wall s':>8} {'RSS MB':>8} {'bag s':>8} {'keyframes':>10}")
     for k, (wall, rss, bag_t, kfs) in enumerate(res["rows"]):
@@ -142,13 +145,15 @@ def _print(name: str, res: dict, length_m: float | None, every: int) -> None:
             print(
                 f"{wall:8.1f} {rss:8.0f} {'?' if bag_t is None else f'{bag_t:8.1f}':>8} {'?' if kfs is None else kfs:>10}"
             )
-    peak = rep.get("peak_rss_mb", res["peak_sampled_mb"])
-    print(f"peak RSS {peak:.0f} MB (report.json), {res['peak_sampled_mb']:.0f} MB (sampled)")
+    peak = max(timing.get("peak_rss_mb") or 0.0, res["peak_sampled_mb"])
+    first = (timing.get("startup") or {}).get("peak_rss_mb")
+    print(f"peak RSS {timing.get('peak_rss_mb', 0):.0f} MB (timing.json), {res['peak_sampled_mb']:.0f} MB (sampled)")
+    if first is not None:
+        print(f"{first:.0f} MB held when the first scan was mapped; the run added {peak - first:.0f} MB after that")
     if length_m:
-        print(
-            f"{peak / (length_m / 1000.0):.0f} MB per km over {length_m:.0f} m; "
-            f"{peak / max(rep['keyframes'], 1):.2f} MB per keyframe"
-        )
+        print(f"{peak / (length_m / 1000.0):.0f} MB per km over {length_m:.0f} m in all", end="")
+        print(f", {(peak - first) / (length_m / 1000.0):.0f} MB per km above the first scan's" if first else "", end="")
+        print(f"; {peak / max(rep['keyframes'], 1):.2f} MB per keyframe")
 
 
 def main(argv: list[str] | None = None) -> None:
