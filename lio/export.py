@@ -14,7 +14,7 @@ import json
 import math
 import os
 import tempfile
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -332,24 +332,24 @@ def write_json(path: str | os.PathLike, content: dict) -> Path:
 def write_scans(
     scans_dir: str | os.PathLike,
     keyframe_poses: np.ndarray,
-    scan_clouds: Sequence[np.ndarray],
-    intensities: Sequence[np.ndarray],
+    scans: Iterable[tuple[np.ndarray, np.ndarray]],
     *,
     transform=None,
     xyz_type: type = np.float32,
 ) -> list[Path]:
-    """SC-LIO-SAM's Scans/: each keyframe's deskewed scan in the map frame (``keyframe_poses``
+    """SC-LIO-SAM's Scans/: each keyframe's deskewed scan (``scans``: (xyz LiDAR frame,
+    intensity) per keyframe, taken one at a time) in the map frame (``keyframe_poses``
     T_map_lidar), then through ``transform`` (map-frame points -> output frame) when given."""
     scans_dir = Path(scans_dir)
     scans_dir.mkdir(parents=True, exist_ok=True)
     poses = np.asarray(keyframe_poses, dtype=np.float64).reshape(-1, 4, 4)
-    if len(scan_clouds) != len(poses) or len(intensities) != len(poses):
-        raise ValueError(f"{len(poses)} poses but {len(scan_clouds)} scans")
     move = transform if transform is not None else (lambda xyz: xyz)
-    return [
-        write_pcd_xyzi(scans_dir / f"{k:06d}.pcd", move(geometry.transform(T, xyz)), inten, xyz_type)
-        for k, (T, xyz, inten) in enumerate(zip(poses, scan_clouds, intensities))
-    ]
+    paths = []
+    for k, (T, (xyz, inten)) in enumerate(zip(poses, scans)):
+        paths.append(write_pcd_xyzi(scans_dir / f"{k:06d}.pcd", move(geometry.transform(T, xyz)), inten, xyz_type))
+    if len(paths) != len(poses):
+        raise ValueError(f"{len(poses)} poses but {len(paths)} scans")
+    return paths
 
 
 # ---------------------------------------------------------------------------------------------

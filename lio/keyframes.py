@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import os
 import tempfile
+from collections import abc
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -97,6 +98,28 @@ class FeatureArchive:
             done += os.pwrite(self._file.fileno(), view[done:], offset + done)
         self._end += len(view)
         return offset, a.dtype, a.shape
+
+
+class SavedScans(abc.Mapping):
+    """output.save_scans: keyframe -> (xyz (n,3) LiDAR frame, intensity (n,)), its voxelised
+    deskewed scan, kept in a ``FeatureArchive`` and read back on each access."""
+
+    def __init__(self, archive: FeatureArchive):
+        self._archive = archive
+        self._slots: dict[int, int] = {}
+
+    def add(self, keyframe: int, xyz: np.ndarray, intensity: np.ndarray) -> None:
+        self._slots[keyframe] = self._archive.append((xyz, intensity))
+
+    def __getitem__(self, keyframe: int) -> tuple[np.ndarray, np.ndarray]:
+        slot = self._slots[keyframe]
+        return self._archive.read(slot, 0), self._archive.read(slot, 1)
+
+    def __iter__(self):
+        return iter(self._slots)
+
+    def __len__(self) -> int:
+        return len(self._slots)
 
 
 class StoredKeyframe:
@@ -188,6 +211,11 @@ class KeyframeStore:
 
     def __getitem__(self, i: int) -> StoredKeyframe:
         return self._keyframes[i]
+
+    @property
+    def archive(self) -> FeatureArchive:
+        """Where the keyframes' features are kept (output.save_scans keeps the scans there too)."""
+        return self._archive
 
     def poses(self) -> np.ndarray:
         return self._poses.copy()

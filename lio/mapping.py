@@ -19,7 +19,7 @@ from lio.factors.loop import loop_factor
 from lio.factors.odometry import ODOMETRY_SIGMAS, PRIOR_SIGMAS, between_factor, prior_factor
 from lio.features.voxel import voxel_downsample
 from lio.graph import PoseGraph
-from lio.keyframes import Keyframe, KeyframeStore, assemble_map
+from lio.keyframes import Keyframe, KeyframeStore, SavedScans, assemble_map
 from lio.records import CloudInfo, LoopConstraint
 from lio.registration import LocalMap, RegistrationResult, blend_with_imu, register_scan
 
@@ -85,7 +85,7 @@ class MapOptimizer:
         self.gps_enabled = gps_enabled
         self.degeneracy = Degeneracy()
         self.scan_poses: list[ScanPose] = []
-        self.saved_scans: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.saved_scans = SavedScans(self.store.archive)  # output.save_scans, on disk beside the features
         self._odometry_steps: list[np.ndarray] = []  # first pose, then keyframe-to-keyframe motion
 
     # -- scan-to-map -------------------------------------------------------------------------
@@ -154,7 +154,7 @@ class MapOptimizer:
         )
         if self.cfg.output.save_scans:
             cloud = info.cloud
-            self.saved_scans[i] = voxel_downsample(cloud.xyz.astype(np.float64), cloud.intensity, SAVED_SCAN_LEAF_M)
+            self.saved_scans.add(i, *voxel_downsample(cloud.xyz.astype(np.float64), cloud.intensity, SAVED_SCAN_LEAF_M))
         if self.gps_enabled and i > 0:
             cov = self.graph.position_covariance(i - 1) if self.graph.num_keys > 1 else np.eye(3) * 1e3
             factor = self.gps.factor_for_keyframe(i, info.stamp_s, T[:3, 3], cov, T[:3, :3])

@@ -8,6 +8,7 @@ interrupted, so what was computed is never lost; the caller stages the folder (l
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -44,7 +45,7 @@ class RunResult:
     timing: dict = field(default_factory=dict)  # wall-clock measurements (timing.json)
     config: Config | None = None  # the effective config (what was measured filled in)
     graph_edges: list = field(default_factory=list)  # (i, j, T_i_j, information) for pose_graph.g2o
-    saved_scans: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # keyframe -> scan
+    saved_scans: Mapping[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # keyframe -> scan
     gps_fixes_map: np.ndarray | None = None  # (M,3) accepted GPS fixes in the map frame, for the plot
     loops: list = field(default_factory=list)  # LoopRecord of every verified candidate
     georef: Georeference | None = None  # map -> ENU from the GPS (lio.georef); None without
@@ -194,8 +195,7 @@ def _save_maps(out: Path, result: RunResult, framed: _Framed) -> dict[str, str]:
         export.write_scans(
             out / export.SCANS_DIR,
             result.keyframe_poses[idx],
-            [result.saved_scans[k][0] for k in idx],
-            [result.saved_scans[k][1] for k in idx],
+            (result.saved_scans[k] for k in idx),  # read from the run's archive one at a time
             transform=(lambda xyz: result.georef.points(xyz, result.frame)) if result.frame != "map" else None,
             xyz_type=framed.xyz_type,
         )

@@ -160,10 +160,12 @@ def test_map_without_resolution_keeps_every_point(tmp_path):
 def test_scans_are_written_in_map_frame(tmp_path):
     poses = np.stack([np.eye(4), np.eye(4)])
     poses[1, :3, 3] = [0.0, 5.0, 0.0]
-    scans = [np.array([[1.0, 2.0, 3.0]]), np.array([[1.0, 2.0, 3.0]])]
-    paths = export.write_scans(tmp_path / "Scans", poses, scans, [np.array([1.0]), np.array([2.0])])
+    scans = [(np.array([[1.0, 2.0, 3.0]]), np.array([1.0])), (np.array([[1.0, 2.0, 3.0]]), np.array([2.0]))]
+    paths = export.write_scans(tmp_path / "Scans", poses, iter(scans))
     assert [p.name for p in paths] == ["000000.pcd", "000001.pcd"]
     np.testing.assert_allclose(PointCloud.from_path(paths[1]).numpy(), [[1, 7, 3, 2]])
+    with pytest.raises(ValueError, match="2 poses but 1 scans"):
+        export.write_scans(tmp_path / "Scans2", poses, iter(scans[:1]))
 
 
 # ---- trajectories ---------------------------------------------------------------------------

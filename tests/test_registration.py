@@ -440,3 +440,22 @@ def test_map_parts_are_the_assembled_map():
         assert parts.whole()[0].tobytes() == xyz.tobytes()  # made again on a second pass
     with pytest.raises(ValueError, match="5 keyframes"):
         store.map_parts("surf", poses[:3])
+
+
+def test_saved_scans_are_kept_in_the_archive_and_read_back_exactly():
+    from lio.keyframes import SavedScans
+
+    store = KeyframeStore(Mapping())
+    scans = SavedScans(store.archive)
+    rng = np.random.default_rng(10)
+    given = {k: (rng.normal(size=(50 + k, 3)), rng.random(50 + k).astype(np.float32)) for k in (0, 3, 7)}
+    for k, (xyz, inten) in given.items():
+        scans.add(k, xyz, inten)
+    assert sorted(scans) == [0, 3, 7] and len(scans) == 3 and bool(scans)
+    for k, (xyz, inten) in given.items():
+        back = scans[k]
+        assert back[0].dtype == np.float64 and back[0].tobytes() == xyz.tobytes()
+        assert back[1].tobytes() == inten.tobytes()
+    assert os.fstat(store.archive._file.fileno()).st_size == sum(28 * len(xyz) for xyz, _ in given.values())
+    with pytest.raises(KeyError):
+        scans[1]
