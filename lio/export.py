@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import tempfile
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
@@ -198,22 +199,28 @@ def _xyzi_cloud(xyz: np.ndarray, intensity: np.ndarray, xyz_type: type):
     )
 
 
-def _save_xyzi_parts(path: Path, parts: MapParts, xyz_type: type) -> Path:
-    """The binary PCD ``write_pcd_xyzi`` writes for the parts' points in order, written part
-    by part so the whole cloud is never held. pypcd4 composes the header for
-    the whole count; a binary PCD's body is the points' packed records, which are made here
-    with the dtype pypcd4 builds from that header."""
+def _xyzi_header(n_points: int, xyz_type: type) -> tuple[bytes, np.dtype]:
+    """The binary PCD header pypcd4 writes for ``n_points`` x y z intensity points, and the
+    dtype of its records (a binary PCD's body is the points' packed records)."""
     from pypcd4 import Encoding
 
+    empty = _xyzi_cloud(np.zeros((0, 3)), np.zeros(0), xyz_type)
+    metadata = empty.metadata.derive(points=n_points, width=n_points)
+    return metadata.compose_header(data=Encoding.BINARY).encode(), metadata.build_dtype()
+
+
+def _save_xyzi_parts(path: Path, parts: MapParts, xyz_type: type) -> Path:
+    """The binary PCD ``write_pcd_xyzi`` writes for the parts' points in order, written part
+    by part so the whole cloud is never held: pypcd4's header for the whole count, then each
+    part's records, made with the dtype pypcd4 builds from that header."""
     n_points = len(parts)
-    metadata = _xyzi_cloud(np.zeros((0, 3)), np.zeros(0), xyz_type).metadata.derive(points=n_points, width=n_points)
-    dtype = metadata.build_dtype()
+    header, dtype = _xyzi_header(n_points, xyz_type)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = _temp_path(path)
     try:
         written = 0
         with open(tmp, "wb") as f:
-            f.write(metadata.compose_header(data=Encoding.BINARY).encode())
+            f.write(header)
             for xyz, intensity in parts:
                 xyz = np.asarray(xyz).reshape(-1, 3)
                 records = np.empty(len(xyz), dtype=dtype)
@@ -223,6 +230,25 @@ def _save_xyzi_parts(path: Path, parts: MapParts, xyz_type: type) -> Path:
                 written += len(records)
         if written != n_points:
             raise ValueError(f"{path.name}: the parts held {written} points, {n_points} expected")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def _save_joined_pcds(path: Path, sources: Sequence[tuple[Path, int]], xyz_type: type) -> Path:
+    """One binary x y z intensity PCD of the points of ``sources`` ((path, points) written by
+    ``_save_xyzi_parts`` with this ``xyz_type``), in order: their records copied after
+    pypcd4's header for the sum, without moving the points again."""
+    header, _ = _xyzi_header(sum(n for _, n in sources), xyz_type)
+    tmp = _temp_path(path)
+    try:
+        with open(tmp, "wb") as out:
+            out.write(header)
+            for source, n in sources:
+                with open(source, "rb") as f:
+                    f.seek(len(_xyzi_header(n, xyz_type)[0]))
+                    shutil.copyfileobj(f, out, 1 << 20)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
@@ -281,7 +307,11 @@ def write_map_files(
     paths = {
         CORNER_MAP_FILE: _save_xyzi_parts(out_dir / CORNER_MAP_FILE, corner, xyz_type),
         SURF_MAP_FILE: _save_xyzi_parts(out_dir / SURF_MAP_FILE, surf, xyz_type),
-        GLOBAL_MAP_FILE: _save_xyzi_parts(out_dir / GLOBAL_MAP_FILE, MapParts.chain(corner, surf), xyz_type),
+    }
+    paths[GLOBAL_MAP_FILE] = _save_joined_pcds(
+        out_dir / GLOBAL_MAP_FILE, [(paths[CORNER_MAP_FILE], len(corner)), (paths[SURF_MAP_FILE], len(surf))], xyz_type
+    )
+    paths |= {
         TRAJECTORY_PCD_FILE: write_trajectory_pcd(out_dir / TRAJECTORY_PCD_FILE, poses[:, :3, 3], xyz_type),
         TRANSFORMATIONS_PCD_FILE: write_transformations_pcd(
             out_dir / TRANSFORMATIONS_PCD_FILE,

@@ -85,10 +85,10 @@ class FeatureArchive:
         if slot in self._in_memory:
             return self._in_memory[slot][part].copy()
         offset, dtype, shape = self._slots[slot][part]
-        buf = bytearray(int(np.prod(shape)) * dtype.itemsize)
-        if buf and os.preadv(self._file.fileno(), [buf], offset) != len(buf):
+        out = np.empty(shape, dtype=dtype)
+        if out.nbytes and os.preadv(self._file.fileno(), [out], offset) != out.nbytes:
             raise OSError(f"keyframe archive: short read of slot {slot}")
-        return np.frombuffer(buf, dtype=dtype).reshape(shape)
+        return out
 
     def _write(self, a: np.ndarray) -> tuple[int, np.dtype, tuple[int, ...]]:
         a = np.ascontiguousarray(a)
