@@ -78,15 +78,15 @@ def _standstill_bag(drive: Path, seconds: float) -> Path:
 
 
 def _bag_offset(proc: psutil.Process, bag: Path) -> int | None:
-    """How far into the bag the run has read: its own file offset, or its bag helper's."""
+    """How far into the bag the run has read: the furthest file offset of the run and its bag
+    helper (the run itself stops reading after its first checks when the helper reads)."""
+    offsets = []
     try:
         for p in (proc, *proc.children()):
-            for f in p.open_files():
-                if Path(f.path) == bag.resolve():
-                    return f.position
+            offsets += [f.position for f in p.open_files() if Path(f.path) == bag.resolve()]
     except (psutil.Error, AttributeError):
         return None
-    return None
+    return max(offsets) if offsets else None
 
 
 def measure(bag: Path, config: Path, out: Path, interval_s: float) -> dict:
