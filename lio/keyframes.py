@@ -61,7 +61,9 @@ class FeatureArchive:
     def __init__(self, directory: str | os.PathLike | None = None):
         # Open as long as the store (and a RunResult's map parts) use it; closed when collected.
         self._file = tempfile.TemporaryFile(dir=directory)  # noqa: SIM115
+        self._directory = Path(directory) if directory is not None else Path(tempfile.gettempdir())
         self._writing = True  # until a write fails
+        self.warnings: list[str] = []  # for report.json
         self._end = 0
         self._in_memory: dict[int, tuple[np.ndarray, ...]] = {}  # slot -> arrays, when writing failed
         self._slots: list[tuple[tuple[int, np.dtype, tuple[int, ...]], ...]] = []
@@ -74,7 +76,12 @@ class FeatureArchive:
                 self._slots.append(tuple(self._write(a) for a in arrays))
                 return slot
             except OSError as exc:
-                log.warning("keyframe features kept in memory from keyframe %d on: writing them failed (%s)", slot, exc)
+                message = (
+                    f"keyframe features kept in memory from keyframe {slot} on: writing them to a temporary "
+                    f"file in {self._directory} failed ({exc}); free disk space there for long bags"
+                )
+                log.warning(message)
+                self.warnings.append(message)
                 self._writing = False
         self._slots.append(())
         self._in_memory[slot] = tuple(np.array(a) for a in arrays)

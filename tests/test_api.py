@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -83,6 +85,23 @@ def test_run_with_out_dir_matches_cli_files(drive_bag, cli_poses, tmp_path):
         pcd = o3d.t.io.read_point_cloud(str(tmp_path / "api" / f"{name}.pcd"))
         assert len(xyz) == len(intensity) == len(pcd.point.positions) > 100, name
         np.testing.assert_allclose(np.sort(xyz[:, 2]), np.sort(pcd.point.positions.numpy()[:, 2]), atol=1e-4)
+
+
+def test_a_full_disk_for_the_feature_archive_keeps_features_in_memory(drive_bag, cli_poses, tmp_path, monkeypatch):
+    """The keyframe features' temporary file (lio.keyframes.FeatureArchive) cannot be written:
+    the run goes on with them in memory, maps the same, and says so in report.json."""
+    from lio import Pipeline, load_config
+
+    def full_disk(*args):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr("lio.keyframes.os.pwrite", full_disk)
+    cfg, _ = load_config(drive_bag.config_yaml)
+    result = Pipeline(cfg).run(drive_bag.bag_path, tmp_path / "full", duration_s=DURATION_S, write_plots=False)
+    _assert_same_poses(result.stamps_ns, result.poses, *cli_poses)
+    report = json.loads((tmp_path / "full" / "report.json").read_text())
+    assert any("kept in memory from keyframe 0 on" in w and "No space left" in w for w in report["warnings"])
+    assert len(result.global_map[0]) > 100
 
 
 def test_pipeline_errors_are_lio_errors(tmp_path):

@@ -414,6 +414,7 @@ def test_keyframe_features_stay_in_memory_when_the_archive_cannot_be_written(mon
         store.add(second)
         store.add(_keyframe(2, make_pose(2.0), 2.0, rng, 20, 40))
     assert "kept in memory" in caplog.text and "No space left" in caplog.text
+    assert len(store.archive.warnings) == 1 and "keyframe 1 on" in store.archive.warnings[0]  # for report.json
     assert store[0].surf_lidar.tobytes() == first.surf_lidar.tobytes()  # written before the failure
     assert store[1].corner_lidar.tobytes() == second.corner_lidar.tobytes()
     assert len(store[2].surf_intensity) == 40
