@@ -93,7 +93,15 @@ class FeatureArchive:
             return self._in_memory[slot][part].copy()
         offset, dtype, shape = self._slots[slot][part]
         out = np.empty(shape, dtype=dtype)
-        if out.nbytes and os.preadv(self._file.fileno(), [out], offset) != out.nbytes:
+        if out.nbytes == 0:
+            return out
+        if hasattr(os, "preadv"):  # straight into the array
+            done = os.preadv(self._file.fileno(), [out], offset)
+        else:  # macOS has pread only
+            data = os.pread(self._file.fileno(), out.nbytes, offset)
+            out.reshape(-1).view(np.uint8)[: len(data)] = np.frombuffer(data, dtype=np.uint8)
+            done = len(data)
+        if done != out.nbytes:
             raise OSError(f"keyframe archive: short read of slot {slot}")
         return out
 

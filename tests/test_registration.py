@@ -460,3 +460,15 @@ def test_saved_scans_are_kept_in_the_archive_and_read_back_exactly():
     assert os.fstat(store.archive._file.fileno()).st_size == sum(28 * len(xyz) for xyz, _ in given.values())
     with pytest.raises(KeyError):
         scans[1]
+
+
+def test_archive_reads_the_same_without_preadv(monkeypatch):
+    """macOS has os.pread but not os.preadv."""
+    from lio.keyframes import FeatureArchive
+
+    archive = FeatureArchive()
+    xyz = np.random.default_rng(11).normal(size=(300, 3)).astype(np.float32)
+    slot = archive.append((xyz, np.zeros(0, np.float32)))
+    monkeypatch.delattr(os, "preadv")
+    back = archive.read(slot, 0)
+    assert back.tobytes() == xyz.tobytes() and back.flags.writeable and archive.read(slot, 1).shape == (0,)
