@@ -68,8 +68,8 @@ class FeatureArchive:
         self._in_memory: dict[int, tuple[np.ndarray, ...]] = {}  # slot -> arrays, when writing failed
         self._slots: list[tuple[tuple[int, np.dtype, tuple[int, ...]], ...]] = []
 
-    def append(self, arrays: tuple[np.ndarray, ...]) -> int:
-        """Keep ``arrays``; returns their slot for ``read``."""
+    def append(self, arrays: tuple[np.ndarray, ...], what: str) -> int:
+        """Keep ``arrays`` (``what`` they are, for a warning); returns their slot for ``read``."""
         slot = len(self._slots)
         if self._writing:
             try:
@@ -77,7 +77,7 @@ class FeatureArchive:
                 return slot
             except OSError as exc:
                 message = (
-                    f"keyframe features kept in memory from keyframe {slot} on: writing them to a temporary "
+                    f"keyframe features kept in memory from {what} on: writing them to a temporary "
                     f"file in {self._directory} failed ({exc}); free disk space there for long bags"
                 )
                 log.warning(message)
@@ -124,7 +124,7 @@ class SavedScans(abc.Mapping):
         self._slots: dict[int, int] = {}
 
     def add(self, keyframe: int, xyz: np.ndarray, intensity: np.ndarray) -> None:
-        self._slots[keyframe] = self._archive.append((xyz, intensity))
+        self._slots[keyframe] = self._archive.append((xyz, intensity), f"the saved scan of keyframe {keyframe}")
 
     def __getitem__(self, keyframe: int) -> tuple[np.ndarray, np.ndarray]:
         slot = self._slots[keyframe]
@@ -147,7 +147,7 @@ class StoredKeyframe:
         self.index, self.stamp_ns, self.T_map_lidar = kf.index, kf.stamp_ns, kf.T_map_lidar
         arrays = tuple(np.asarray(getattr(kf, name)) for name in _FEATURES)
         self.sizes = {"corner": len(arrays[0]), "surf": len(arrays[2])}
-        self._archive, self._slot = archive, archive.append(arrays)
+        self._archive, self._slot = archive, archive.append(arrays, f"keyframe {kf.index}")
 
     @property
     def stamp_s(self) -> float:

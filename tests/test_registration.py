@@ -468,7 +468,7 @@ def test_archive_reads_the_same_without_preadv(monkeypatch):
 
     archive = FeatureArchive()
     xyz = np.random.default_rng(11).normal(size=(300, 3)).astype(np.float32)
-    slot = archive.append((xyz, np.zeros(0, np.float32)))
+    slot = archive.append((xyz, np.zeros(0, np.float32)), "a test array")
     monkeypatch.delattr(os, "preadv")
     back = archive.read(slot, 0)
     assert back.tobytes() == xyz.tobytes() and back.flags.writeable and archive.read(slot, 1).shape == (0,)
