@@ -35,6 +35,12 @@ SUMMARY_COLUMNS = (
     "error",
 )
 TASK_RETRIES = 1  # a task whose worker died runs once more elsewhere
+# Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536, and setting any of glibc's
+# malloc thresholds turns off its adaptive mmap threshold: every array above 128 KiB was then
+# mapped and unmapped afresh (75,000 times for one VLP-16 drive), which made a mapping run in a
+# worker 45 % slower (34.9 against 24.2 s; 16.7 against 2.0 s of system time). Fixed at the
+# ceiling glibc's adaptation reaches on 64-bit (32 MiB, trim at twice that), as in a plain run.
+WORKER_MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": 32 << 20, "MALLOC_TRIM_THRESHOLD_": 64 << 20}
 
 
 class BatchError(LioError):
@@ -125,13 +131,17 @@ def plan(bags, out_dir: Path, gts=None) -> list[BagTask]:
 
 def dask_client(jobs: int, scheduler: str | None):
     """A Dask client: of the cluster at ``scheduler``, or of a new LocalCluster with ``jobs``
-    single-threaded worker processes; (client, that cluster or None)."""
+    single-threaded worker processes (started with ``WORKER_MALLOC_ENV``); (client, that
+    cluster or None)."""
+    import dask
     from dask.distributed import Client, LocalCluster
 
     if scheduler:
         return Client(scheduler), None
-    # Dashboard on any free port: two studies on one machine must not fight over 8787.
-    cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=":0")
+    # The nannies read the environment their workers start with when they are made.
+    with dask.config.set({"distributed.nanny.pre-spawn-environ": WORKER_MALLOC_ENV}):
+        # Dashboard on any free port: two studies on one machine must not fight over 8787.
+        cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=":0")
     return Client(cluster), cluster
 
 

@@ -57,3 +57,19 @@ def test_batch_plan_checks_inputs_before_running(drive_bag, tmp_path):
     with pytest.raises(ConfigError, match="1 --gt files for 2 bags"):
         plan([drive_bag.bag_path, tmp_path / "x"], tmp_path / "out", [drive_bag.gt_lidar_tum])
     assert not (tmp_path / "out").exists()
+
+
+def test_local_workers_keep_glibc_malloc_thresholds_that_do_not_unmap_every_array():
+    """Dask's nanny sets MALLOC_TRIM_THRESHOLD_=65536, which alone made every array above
+    128 KiB an mmap and munmap; the workers lio starts get fixed thresholds at glibc's ceiling."""
+    import os
+
+    from lio.batching import WORKER_MALLOC_ENV, dask_client
+
+    client, cluster = dask_client(1, None)
+    try:
+        env = client.submit(lambda: {k: os.environ.get(k) for k in WORKER_MALLOC_ENV}, pure=False).result(timeout=60)
+    finally:
+        client.close()
+        cluster.close()
+    assert env == {k: str(v) for k, v in WORKER_MALLOC_ENV.items()}
