@@ -288,17 +288,23 @@ def test_second_ctrl_c_while_saving_keeps_the_essentials_and_exits_130(tmp_path,
 
 
 @pytest.mark.parametrize("command", ["simulate", "loops"])
-def test_other_commands_exit_130_when_interrupted(tmp_path, cut_bag, config, command):
+def test_other_commands_exit_130_when_interrupted(tmp_path, drive_bag, config, command):
     out = tmp_path / "out"
     args = (
         ["simulate", str(out), "--duration", "30"]
         if command == "simulate"
-        else ["loops", str(cut_bag), "-c", str(config), "-o", str(out), "-q"]
+        else ["loops", str(drive_bag.bag_path), "-c", str(config), "-o", str(out), "-q"]
     )
     proc = subprocess.Popen(
         [sys.executable, "-m", "lio", *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
-    time.sleep(4.0)
+    # Interrupted once it is at work (its output folder made), not after a fixed delay that a
+    # fast machine finishes the job in: three runs of the 12 s drive take far longer than this.
+    deadline = time.monotonic() + 60.0
+    while not out.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    assert proc.poll() is None, "the command ended before it could be interrupted"
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
