@@ -30,7 +30,7 @@ import numpy as np
 from numba import njit
 
 from lio import geometry
-from lio.voxel_map import VoxelHashMap
+from lio.voxel_map import VoxelHashMap, fit_lines_and_planes
 
 NUM_NEIGHBOURS = 5
 MAX_NEIGHBOUR_DIST_M = 1.0  # LIO-SAM: 5th neighbour's squared distance < 1.0
@@ -115,12 +115,15 @@ class _Matches:
     axis: np.ndarray  # (M, 3) unit line direction or plane normal
 
 
-def _match(points_map: np.ndarray, voxels: VoxelHashMap, line: bool) -> _Matches | None:
-    """Lines through the corner map (``line``) or planes through the surface map, per scan
-    point: through its 5 nearest map points, the 5th within 1 m (``lio.voxel_map``)."""
-    limit = EDGE_EIGEN_RATIO if line else PLANE_MAX_DEVIATION_M
-    index, centre, axis = voxels.fit_neighbourhoods(points_map, NUM_NEIGHBOURS, line, limit)
-    return _Matches(index, centre, axis) if len(index) else None
+def _match(
+    corner_map: np.ndarray, corners: VoxelHashMap, surf_map: np.ndarray, surfs: VoxelHashMap
+) -> tuple[_Matches | None, _Matches | None]:
+    """Lines through the corner map and planes through the surface map, per scan point (map
+    frame): through its 5 nearest map points, the 5th within 1 m (``lio.voxel_map``)."""
+    found = fit_lines_and_planes(
+        corners, corner_map, surfs, surf_map, NUM_NEIGHBOURS, EDGE_EIGEN_RATIO, PLANE_MAX_DEVIATION_M
+    )
+    return tuple(_Matches(*f) if len(f[0]) else None for f in found)
 
 
 # --- residuals and Jacobians --------------------------------------------------------------
@@ -233,8 +236,7 @@ def register_scan(
     for iteration in range(1, max_iterations + 1):
         moved_m = np.linalg.norm(t - t_assoc) + geometry.rotation_angle(R @ R_assoc.T) * far_range
         if iteration == 1 or moved_m > REASSOCIATE_DISPLACEMENT_M:
-            lines = _match(corner @ R.T + t, local_map.corner, True)
-            planes = _match(surf @ R.T + t, local_map.surf, False)
+            lines, planes = _match(corner @ R.T + t, local_map.corner, surf @ R.T + t, local_map.surf)
             R_assoc, t_assoc = R, t
         H, g, num_corner, num_surf = _normal_equations(corner, surf, sqrt_range, R, t, lines, planes)
         if num_corner + num_surf < MIN_CORRESPONDENCES:

@@ -256,6 +256,67 @@ def _match(queries, k, radius, line, limit, cell_m, cells, heads, shift, xyz, nx
     return index, centre[index], axis[index]
 
 
+@njit(cache=True, nogil=True, parallel=True)
+def _match_pair(
+    line_queries, line_tables, plane_queries, plane_tables, k, line_limit, plane_limit
+):  # pragma: no cover - compiled
+    """``_match`` of corner queries against lines and of surface queries against planes, in
+    one parallel loop over both (one thread launch per Gauss-Newton step instead of two).
+    Each ``*_tables`` is (radius, cell_m, cells, heads, shift, xyz, nxt) of its map."""
+    r_l, cell_l, cells_l, heads_l, shift_l, xyz_l, nxt_l = line_tables
+    r_p, cell_p, cells_p, heads_p, shift_p, xyz_p, nxt_p = plane_tables
+    m_line = line_queries.shape[0]
+    m = m_line + plane_queries.shape[0]
+    dist = np.full((m, k), np.inf)
+    idx = np.zeros((m, k), dtype=np.int64)
+    good = np.zeros(m, dtype=np.bool_)
+    centre = np.empty((m, 3))
+    axis = np.empty((m, 3))
+    for q in prange(m):
+        if q < m_line:
+            x, y, z = line_queries[q, 0], line_queries[q, 1], line_queries[q, 2]
+            _nearest(x, y, z, q, dist, idx, r_l * r_l, cell_l, cells_l, heads_l, shift_l, xyz_l, nxt_l)
+            found = np.sqrt(dist[q, k - 1]) < r_l
+            if found:
+                ok, c0, c1, c2, v0, v1, v2 = _fit(xyz_l, idx, q, True, line_limit)
+        else:
+            j = q - m_line
+            x, y, z = plane_queries[j, 0], plane_queries[j, 1], plane_queries[j, 2]
+            _nearest(x, y, z, q, dist, idx, r_p * r_p, cell_p, cells_p, heads_p, shift_p, xyz_p, nxt_p)
+            found = np.sqrt(dist[q, k - 1]) < r_p
+            if found:
+                ok, c0, c1, c2, v0, v1, v2 = _fit(xyz_p, idx, q, False, plane_limit)
+        if found:
+            good[q] = ok
+            centre[q, 0], centre[q, 1], centre[q, 2] = c0, c1, c2
+            axis[q, 0], axis[q, 1], axis[q, 2] = v0, v1, v2
+    index_l = np.flatnonzero(good[:m_line])
+    index_p = np.flatnonzero(good[m_line:])
+    return (
+        index_l, centre[index_l], axis[index_l],
+        index_p, centre[m_line:][index_p], axis[m_line:][index_p],
+    )  # fmt: skip
+
+
+def fit_lines_and_planes(
+    line_map: VoxelHashMap, line_points: np.ndarray, plane_map: VoxelHashMap, plane_points: np.ndarray,
+    k: int, line_limit: float, plane_limit: float,
+) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]:  # fmt: skip
+    """``line_map.fit_neighbourhoods(line_points, k, True, line_limit)`` and
+    ``plane_map.fit_neighbourhoods(plane_points, k, False, plane_limit)``: the same answers,
+    from one pass on all threads."""
+    lines = np.ascontiguousarray(np.asarray(line_points, dtype=np.float64).reshape(-1, 3))
+    planes = np.ascontiguousarray(np.asarray(plane_points, dtype=np.float64).reshape(-1, 3))
+    if len(line_map) < k:  # as fit_neighbourhoods: no neighbourhood can be complete
+        lines = lines[:0]
+    if len(plane_map) < k:
+        planes = planes[:0]
+    out = _match_pair(
+        lines, line_map.tables(), planes, plane_map.tables(), int(k), float(line_limit), float(plane_limit)
+    )
+    return out[:3], out[3:]
+
+
 class VoxelHashMap:
     """Points in the map frame, kept one per ``leaf_m`` voxel, for neighbour queries within
     ``radius_m`` (hashed by cells of twice the radius)."""
@@ -338,6 +399,10 @@ class VoxelHashMap:
             pts, int(k), self.radius_m, bool(line), float(limit), self.cell_m, self._cells, self._heads,
             self._shifts[0], self._xyz, self._next,
         )  # fmt: skip
+
+    def tables(self) -> tuple:
+        """(radius, cell_m, cells, heads, shift, xyz, nxt): what the compiled queries read."""
+        return (self.radius_m, self.cell_m, self._cells, self._heads, self._shifts[0], self._xyz, self._next)
 
     def _insert(self, new: np.ndarray, start: int, skip_known: bool) -> int:
         return _insert(

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from lio.voxel_map import VoxelHashMap, fit_neighbourhoods
+from lio.voxel_map import VoxelHashMap, fit_lines_and_planes, fit_neighbourhoods
 
 
 def _cloud(rng, n, spread_m=6.0):
@@ -89,6 +89,30 @@ def test_fitted_neighbourhoods_are_those_of_the_query():
     assert all(len(a) == 0 for a in VoxelHashMap(1.0, 0.2).fit_neighbourhoods(queries, 5, False, 0.2))
 
 
+def test_lines_and_planes_in_one_pass_are_each_maps_own_answers():
+    """fit_lines_and_planes (both maps, one parallel loop) = fit_neighbourhoods on each map."""
+    rng = np.random.default_rng(12)
+    corners, surfs = VoxelHashMap(1.0, 0.2), VoxelHashMap(1.0, 0.4)
+    corners.add(_cloud(rng, 800, spread_m=10.0))
+    surfs.add(_cloud(rng, 6000, spread_m=20.0))
+    corner_q = _cloud(rng, 300, spread_m=10.0) + rng.normal(0, 0.2, (600 + 75, 3))
+    surf_q = _cloud(rng, 2000, spread_m=20.0) + rng.normal(0, 0.2, (4000 + 500, 3))
+    lines, planes = fit_lines_and_planes(corners, corner_q, surfs, surf_q, 5, 3.0, 0.2)
+    for got, want in ((lines, corners.fit_neighbourhoods(corner_q, 5, True, 3.0)),
+                      (planes, surfs.fit_neighbourhoods(surf_q, 5, False, 0.2))):  # fmt: skip
+        assert len(want[0]) > 50
+        for a, b in zip(got, want):
+            np.testing.assert_array_equal(a, b)
+    # A map with fewer than 5 points matches nothing; the other map still answers.
+    few = VoxelHashMap(1.0, 0.2)
+    few.add(corner_q[:4])
+    lines, planes = fit_lines_and_planes(few, corner_q, surfs, surf_q, 5, 3.0, 0.2)
+    assert len(lines[0]) == 0 and lines[1].shape == (0, 3)
+    np.testing.assert_array_equal(planes[0], surfs.fit_neighbourhoods(surf_q, 5, False, 0.2)[0])
+    lines, planes = fit_lines_and_planes(corners, np.zeros((0, 3)), surfs, surf_q[:0], 5, 3.0, 0.2)
+    assert len(lines[0]) == len(planes[0]) == 0
+
+
 def test_queries_and_fits_are_the_same_on_one_thread_and_on_all():
     numba = pytest.importorskip("numba")
     if numba.config.NUMBA_NUM_THREADS < 2:
@@ -106,6 +130,9 @@ def test_queries_and_fits_are_the_same_on_one_thread_and_on_all():
             found = np.flatnonzero(np.isfinite(dist[:, -1]))
             answers.append((dist, idx, *fit_neighbourhoods(vm.xyz, idx[found], False, 0.2)))
             answers[-1] += vm.fit_neighbourhoods(queries, 5, True, 3.0)
+            answers[-1] += tuple(
+                a for pair in fit_lines_and_planes(vm, queries, vm, queries, 5, 3.0, 0.2) for a in pair
+            )
     finally:
         numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
     assert len(answers[0][2]) > 1000
