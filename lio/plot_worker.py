@@ -1,8 +1,9 @@
 """PNG plots drawn by a helper process, beside the run.
 
-matplotlib takes about a second to load and each figure about half a second to draw. A run
-starts the helper when mapping starts, so the import happens on the core the front end leaves
-free; at the end the helper draws the figures while the run writes its maps and poses. The
+matplotlib takes about a second to load and each figure about a third of a second to draw. A
+run starts the helper when mapping starts, so the import happens on the core the front end
+leaves free; at the end the helper draws the figures while the run writes its maps and poses,
+half of them in a forked copy of itself on the other core (Linux, two cores or more). The
 figures are the same bytes as when drawn in the run's own process (``draw_here``), which is
 also the fallback when the helper cannot start or dies.
 """
@@ -11,7 +12,10 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import multiprocessing.connection
 import os
+import signal
+import sys
 import traceback
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -47,6 +51,68 @@ def draw_here(job: PlotJob) -> str | None:
         return str(exc) or type(exc).__name__
 
 
+# Relative drawing cost of the figures (measured: about 0.35 s each, elevation.png half that),
+# to share them between the helper and its forked copy.
+_COST = {"elevation.png": 0.5}
+
+
+def _draw_and_report(jobs: Sequence[PlotJob], conn) -> None:
+    for job in jobs:
+        try:
+            _draw(job)
+            conn.send((job.name, None))
+        except Exception as exc:  # noqa: BLE001 - reported to the run, which records it
+            conn.send((job.name, f"{exc or type(exc).__name__}\n{traceback.format_exc(limit=3)}"))
+
+
+def _share(jobs: Sequence[PlotJob]) -> tuple[list[PlotJob], list[PlotJob]]:
+    """The jobs in two lists of about equal drawing cost, each in the order given."""
+    load, halves = [0.0, 0.0], ([], [])
+    for job in jobs:
+        side = 0 if load[0] <= load[1] else 1
+        halves[side].append(job)
+        load[side] += _COST.get(job.name, 1.0)
+    return halves
+
+
+def _can_fork() -> bool:
+    return sys.platform.startswith("linux") and len(os.sched_getaffinity(0)) >= 2
+
+
+def _draw_shared(jobs: Sequence[PlotJob], conn) -> None:  # pragma: no cover - runs in the helper process
+    """Draw ``jobs``, half of them in a forked copy of this process (matplotlib already
+    loaded: the fork costs milliseconds) on the other core; every answer goes to ``conn``.
+    What the copy did not answer (it died) is drawn here."""
+    mine, theirs = _share(jobs) if len(jobs) > 1 and _can_fork() else (list(jobs), [])
+    if not theirs:
+        _draw_and_report(mine, conn)
+        return
+    reader, writer = multiprocessing.connection.Pipe(duplex=False)
+    pid = os.fork()
+    if pid == 0:  # the copy: draw, answer, leave without the interpreter's clean-up
+        try:
+            reader.close()
+            _draw_and_report(theirs, writer)
+        finally:
+            os._exit(0)
+    writer.close()
+    # Stopped by the run (terminate), take the copy along: no figure is written after that.
+    signal.signal(signal.SIGTERM, lambda *_: (os.kill(pid, signal.SIGKILL), os._exit(1)))
+    try:
+        _draw_and_report(mine, conn)
+        answered = set()
+        with contextlib.suppress(EOFError, OSError):
+            while len(answered) < len(theirs):
+                name, error = reader.recv()
+                answered.add(name)
+                conn.send((name, error))
+        _draw_and_report([job for job in theirs if job.name not in answered], conn)
+    finally:
+        reader.close()
+        os.waitpid(pid, 0)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def _serve(conn) -> None:  # pragma: no cover - runs in the helper process
     # Ctrl-C reaches the whole process group: the run decides what happens, the helper waits.
     try:
@@ -57,12 +123,7 @@ def _serve(conn) -> None:  # pragma: no cover - runs in the helper process
             jobs = conn.recv()  # one message with every job, so the run never waits on the pipe
             if jobs is None:
                 return
-            for job in jobs:
-                try:
-                    _draw(job)
-                    conn.send((job.name, None))
-                except Exception as exc:  # noqa: BLE001 - reported to the run, which records it
-                    conn.send((job.name, f"{exc or type(exc).__name__}\n{traceback.format_exc(limit=3)}"))
+            _draw_shared(jobs, conn)
     except (EOFError, OSError, KeyboardInterrupt):  # the run went away
         return
 

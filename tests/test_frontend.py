@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from lio import plot_worker
 from lio.frontend import timed
 from lio.plot_worker import PlotJob, PlotWorker, draw_here
 from lio.records import Scan
@@ -52,6 +53,33 @@ def test_the_helper_draws_the_same_bytes_as_the_run(tmp_path):
     assert helper["broken.png"] is not None and here["broken.png"] is not None  # an error, not a crash
     for name in ("map.png", "trajectory.png"):
         assert (tmp_path / "here" / name).read_bytes() == (tmp_path / "helper" / name).read_bytes()
+
+
+def test_the_helper_shares_the_figures_with_its_copy(tmp_path):
+    """The helper draws half the figures in a forked copy of itself: here the broken one goes
+    to the copy, whose error comes back like any other answer."""
+    jobs = _jobs(tmp_path, "shared")
+    jobs = [jobs[0], jobs[2], jobs[1]]  # map.png, broken.png, trajectory.png
+    mine, theirs = plot_worker._share(jobs)
+    assert [j.name for j in mine] == ["map.png", "trajectory.png"] and [j.name for j in theirs] == ["broken.png"]
+    with PlotWorker() as worker:
+        worker.submit(jobs)
+        done = worker.collect()
+    assert done["map.png"] is None and done["trajectory.png"] is None
+    assert done["broken.png"] is not None and not (tmp_path / "shared" / "broken.png").exists()
+    here = {job.name: draw_here(job) for job in _jobs(tmp_path, "here")}
+    assert here["map.png"] is None
+    for name in ("map.png", "trajectory.png"):
+        assert (tmp_path / "here" / name).read_bytes() == (tmp_path / "shared" / name).read_bytes()
+
+
+def test_figures_are_shared_by_cost():
+    jobs = [
+        PlotJob(name, name, "plot_trajectory") for name in ("trajectory.png", "elevation.png", "map.png", "timing.png")
+    ]
+    mine, theirs = plot_worker._share(jobs)
+    assert [j.name for j in mine] == ["trajectory.png", "timing.png"]  # cost 2
+    assert [j.name for j in theirs] == ["elevation.png", "map.png"]  # 1.5
 
 
 def test_without_a_helper_every_figure_is_drawn_in_the_run(tmp_path):
