@@ -47,6 +47,30 @@ class Keyframe:
 _FEATURES = ("corner_lidar", "corner_intensity", "surf_lidar", "surf_intensity")
 
 
+@dataclass(frozen=True)
+class ArchiveRef:
+    """An array in a ``FeatureArchive`` file: its byte offset, dtype (``np.dtype.str``) and shape."""
+
+    offset: int
+    dtype: str
+    shape: tuple[int, ...]
+
+    def read(self, fd: int) -> np.ndarray:
+        """The array, read from the archive file open as ``fd`` (in this process)."""
+        out = np.empty(self.shape, dtype=np.dtype(self.dtype))
+        if out.nbytes == 0:
+            return out
+        if hasattr(os, "preadv"):  # straight into the array
+            done = os.preadv(fd, [out.reshape(-1).view(np.uint8)], self.offset)
+        else:  # macOS has pread only
+            data = os.pread(fd, out.nbytes, self.offset)
+            out.reshape(-1).view(np.uint8)[: len(data)] = np.frombuffer(data, dtype=np.uint8)
+            done = len(data)
+        if done != out.nbytes:
+            raise OSError(f"keyframe archive: short read at offset {self.offset}")
+        return out
+
+
 class FeatureArchive:
     """Keyframe features in a temporary file instead of in memory.
 
@@ -92,18 +116,19 @@ class FeatureArchive:
         if slot in self._in_memory:
             return self._in_memory[slot][part].copy()
         offset, dtype, shape = self._slots[slot][part]
-        out = np.empty(shape, dtype=dtype)
-        if out.nbytes == 0:
-            return out
-        if hasattr(os, "preadv"):  # straight into the array
-            done = os.preadv(self._file.fileno(), [out], offset)
-        else:  # macOS has pread only
-            data = os.pread(self._file.fileno(), out.nbytes, offset)
-            out.reshape(-1).view(np.uint8)[: len(data)] = np.frombuffer(data, dtype=np.uint8)
-            done = len(data)
-        if done != out.nbytes:
-            raise OSError(f"keyframe archive: short read of slot {slot}")
-        return out
+        return ArchiveRef(offset, dtype.str, shape).read(self._file.fileno())
+
+    def ref(self, slot: int, part: int) -> ArchiveRef | np.ndarray:
+        """Where array ``part`` of ``slot`` is in the file, for a process that has the file
+        (``fileno``): the loop helper reads a candidate's submap itself instead of being sent
+        it. The array itself (a copy) when it is kept in memory."""
+        if slot in self._in_memory:
+            return self._in_memory[slot][part].copy()
+        offset, dtype, shape = self._slots[slot][part]
+        return ArchiveRef(offset, dtype.str, shape)
+
+    def fileno(self) -> int:
+        return self._file.fileno()
 
     def _write(self, a: np.ndarray) -> tuple[int, np.dtype, tuple[int, ...]]:
         a = np.ascontiguousarray(a)
@@ -157,6 +182,10 @@ class StoredKeyframe:
     corner_intensity = property(lambda self: self._archive.read(self._slot, 1))
     surf_lidar = property(lambda self: self._archive.read(self._slot, 2))
     surf_intensity = property(lambda self: self._archive.read(self._slot, 3))
+
+    def feature_refs(self) -> tuple[ArchiveRef | np.ndarray, ArchiveRef | np.ndarray]:
+        """(corner_lidar, surf_lidar) as ``FeatureArchive.ref`` gives them."""
+        return self._archive.ref(self._slot, 0), self._archive.ref(self._slot, 2)
 
 
 # Keyframes that left the selection but stay in the incrementally grown local map, at most.

@@ -40,6 +40,7 @@ class _Pending:
     poses: list[tuple[np.ndarray, np.ndarray]]  # (T_query, T_match) as the query saw them
     query_time_s: float
     handed: bool  # the worker has the jobs
+    archive_fd: int | None  # the keyframe archive the jobs' ArchiveRefs point into, in this process
 
 
 class LoopClosure:
@@ -122,8 +123,15 @@ class LoopClosure:
         cands = list(best.values())
         jobs = [self._icp_inputs(cand, keyframes) for cand in cands]
         poses = [(keyframes[c.query].T_map_lidar.copy(), keyframes[c.match].T_map_lidar.copy()) for c in cands]
-        handed = not force and self.worker is not None and self.verifier is verify_loop and self.worker.submit(jobs)
-        self._pending = _Pending(cands, jobs, poses, self.detector.last_query_time_s, handed)
+        archive = getattr(keyframes, "archive", None)
+        archive_fd = archive.fileno() if archive is not None else None
+        handed = (
+            not force
+            and self.worker is not None
+            and self.verifier is verify_loop
+            and self.worker.submit(jobs, archive_fd)
+        )
+        self._pending = _Pending(cands, jobs, poses, self.detector.last_query_time_s, handed, archive_fd)
         return self._join() if force else None
 
     def _icp_inputs(self, cand: LoopCandidate, keyframes) -> dict:
@@ -159,7 +167,7 @@ class LoopClosure:
         pending, self._pending = self._pending, None
         done = self.worker.result() if pending.handed else None
         if done is None:  # no helper, or it failed: the same verifications, here
-            done = verify_in_order(pending.jobs, self.verifier)
+            done = verify_in_order(pending.jobs, self.verifier, pending.archive_fd)
         cfg = self.cfg
         for cand, (T_q, T_m), v in zip(pending.candidates, pending.poses, done):
             record = LoopRecord.from_verification(cand, v, pending.query_time_s)
@@ -190,6 +198,11 @@ class LoopClosure:
         }
 
 
-def _features(kf) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A keyframe's pose and features (LiDAR frame), as ``lio.loop.icp.loop_clouds`` takes them."""
-    return kf.T_map_lidar.copy(), kf.corner_lidar, kf.surf_lidar
+def _features(kf) -> tuple:
+    """A keyframe's pose and features (LiDAR frame), as ``lio.loop.icp.loop_clouds`` takes them.
+    From a keyframe store with a feature archive, the features are where they are in its file
+    (``lio.keyframes.ArchiveRef``): the loop helper reads them itself, so the run neither
+    reads the candidate's ~50 keyframes nor sends them through the pipe."""
+    refs = getattr(kf, "feature_refs", None)
+    corner, surf = refs() if refs is not None else (kf.corner_lidar, kf.surf_lidar)
+    return kf.T_map_lidar.copy(), corner, surf

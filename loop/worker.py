@@ -5,28 +5,35 @@ A thread would not overlap: small_gicp holds the GIL while it aligns (a pure-Pyt
 run hands it, in order, and stops at the first accepted candidate, as the run would. The run
 applies the answer at a fixed point in bag time (``lio.loop.closure``), so when the helper is
 missing or dies the run computes the same answer itself and nothing else changes.
+
+A job names its keyframes' features by where they are in the run's keyframe archive
+(``lio.keyframes.ArchiveRef``); the helper gets a copy of the archive's file descriptor once
+(SCM_RIGHTS over the socket pair) and reads them itself. Sending the arrays cost the run
+about 12 ms per query on a VLP-16 drive (a candidate's submap is ~50 keyframes).
 """
 
 from __future__ import annotations
 
 import logging
+from multiprocessing import reduction
 
 from lio import helper_process
 
 log = logging.getLogger("lio")
 
 
-def verify_in_order(jobs: list[dict], verifier) -> list:
+def verify_in_order(jobs: list[dict], verifier, archive_fd: int | None = None) -> list:
     """``verifier(source, target, T_init, **options)`` for each job (a dict of ``verify_loop``'s
     arguments; or, instead of the two clouds, ``clouds``: ``lio.loop.icp.loop_clouds``'s
-    arguments) until one is accepted; the verifications made."""
+    arguments, whose feature arrays may be ``lio.keyframes.ArchiveRef``s into the keyframe
+    archive open as ``archive_fd``) until one is accepted; the verifications made."""
     from lio.loop.icp import loop_clouds
 
     done = []
     for job in jobs:
         options = dict(job)
         if "clouds" in options:
-            source, target = loop_clouds(**options.pop("clouds"))
+            source, target = loop_clouds(**_read_features(options.pop("clouds"), archive_fd))
         else:
             source, target = options.pop("source_xyz_map"), options.pop("target_xyz_map")
         done.append(verifier(source, target, options.pop("T_init_correction"), **options))
@@ -35,17 +42,38 @@ def verify_in_order(jobs: list[dict], verifier) -> list:
     return done
 
 
+def _read_features(clouds: dict, archive_fd: int | None) -> dict:
+    """``clouds`` with every keyframe's (T, corner, surf) read from the archive where they
+    are ``ArchiveRef``s."""
+    from lio.keyframes import ArchiveRef
+
+    def read(kf: tuple) -> tuple:
+        T, *arrays = kf
+        if any(isinstance(a, ArchiveRef) for a in arrays) and archive_fd is None:
+            raise ValueError("loop job refers to the keyframe archive, but no archive was given")
+        return (T, *(a.read(archive_fd) if isinstance(a, ArchiveRef) else a for a in arrays))
+
+    return {**clouds, "source": read(clouds["source"]), "targets": [read(t) for t in clouds["targets"]]}
+
+
+_ARCHIVE = "archive"  # the run's next message is the keyframe archive's file descriptor
+
+
 def _serve(conn) -> None:  # pragma: no cover - runs in the helper process
     try:
         from lio.loop.icp import verify_loop
 
         helper_process.serving(conn)
+        archive_fd = None
         while True:
             jobs = conn.recv()
             if jobs is None:
                 return
+            if jobs == _ARCHIVE:
+                archive_fd = reduction.recv_handle(conn)
+                continue
             try:
-                conn.send(("ok", verify_in_order(jobs, verify_loop)))
+                conn.send(("ok", verify_in_order(jobs, verify_loop, archive_fd)))
             except Exception as exc:  # noqa: BLE001 - the run verifies these itself
                 conn.send(("error", f"{type(exc).__name__}: {exc}"))
     except (EOFError, OSError, KeyboardInterrupt):
@@ -61,6 +89,7 @@ class LoopWorker:
         self._conn = None
         self._ready = False
         self._busy = False
+        self._archive_fd = None  # the run's archive descriptor the helper has a copy of
         try:
             self._proc, self._conn = helper_process.start("lio.loop.worker")
         except (OSError, RuntimeError, ValueError) as exc:
@@ -71,8 +100,9 @@ class LoopWorker:
     def alive(self) -> bool:
         return self._proc is not None
 
-    def submit(self, jobs: list[dict]) -> bool:
-        """True when the helper took the jobs."""
+    def submit(self, jobs: list[dict], archive_fd: int | None = None) -> bool:
+        """True when the helper took the jobs. ``archive_fd``: the keyframe archive their
+        ``ArchiveRef``s point into (its descriptor is passed to the helper once)."""
         if self._proc is None or self._busy:
             return False
         try:
@@ -80,6 +110,10 @@ class LoopWorker:
                 if not helper_process.ready(self._conn):
                     raise EOFError("the helper did not start")
                 self._ready = True
+            if archive_fd is not None and archive_fd != self._archive_fd:
+                self._conn.send(_ARCHIVE)
+                reduction.send_handle(self._conn, archive_fd, self._proc.pid)
+                self._archive_fd = archive_fd
             self._conn.send(jobs)
             self._busy = True
             return True

@@ -400,6 +400,39 @@ def test_the_helper_verifies_as_the_run_would(town, loop_scene):
         assert np.array_equal(a.T_correction, b.T_correction) and np.array_equal(a.information, b.information)
 
 
+def test_the_helper_reads_the_keyframes_from_the_runs_archive(town, loop_scene, tmp_path):
+    """Jobs that name their features by place in the keyframe archive (ArchiveRef): the helper,
+    handed the archive's descriptor, verifies them as the run does with the arrays."""
+    from lio.keyframes import ArchiveRef, FeatureArchive
+
+    archive = FeatureArchive(tmp_path)
+    T_true, T_est = loop_scene["T_same"], pose(0.6, -0.8, 5.0, z=0.0) @ loop_scene["T_same"]
+    keyframes = [(T_est, town.scan(T_true))] + [(pose(x, 0.0, 0.0), town.scan(pose(x, 0.0, 0.0))) for x in (27, 30, 33)]
+    slots = [
+        archive.append((xyz[::7].astype(np.float32), xyz.astype(np.float32)), "a keyframe") for _, xyz in keyframes
+    ]
+    refs = [(T, archive.ref(slot, 0), archive.ref(slot, 1)) for (T, _), slot in zip(keyframes, slots)]
+    arrays = [(T, archive.read(slot, 0), archive.read(slot, 1)) for (T, _), slot in zip(keyframes, slots)]
+    assert all(isinstance(r, ArchiveRef) for r in refs[0][1:])
+
+    def job(kfs):
+        clouds = {"source": kfs[0], "targets": kfs[1:], "leaf_m": 0.4}
+        clouds |= {"source_centre": T_est[:3, 3], "target_centre": loop_scene["T_cand"][:3, 3]}
+        return [{"clouds": clouds, "T_init_correction": np.eye(4), "T_map_source_est": T_est}]
+
+    here = verify_in_order(job(arrays), verify_loop)
+    assert here[0].accepted, here[0].reason
+    with LoopWorker() as worker:
+        assert worker.submit(job(refs), archive.fileno())
+        there = worker.result()
+    assert there is not None and len(there) == 1
+    assert np.array_equal(there[0].T_correction, here[0].T_correction)
+    assert np.array_equal(there[0].information, here[0].information)
+    assert verify_in_order(job(refs), verify_loop, archive.fileno())[0].fitness_score == here[0].fitness_score
+    with pytest.raises(ValueError, match="no archive"):
+        verify_in_order(job(refs), verify_loop)
+
+
 def test_a_dead_helper_hands_the_query_back(town, loop_scene):
     worker = LoopWorker()
     worker._proc.kill()
