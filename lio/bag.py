@@ -78,7 +78,10 @@ class _AnySource:
         self.storage = storage
         self.notes: list[str] = []
         self.read_error: str | None = None
-        self._reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+        # A ROS1 bag carries every message definition; a ROS2 bag from before Iron may not, and
+        # is then read with Humble's (loading that typestore takes ~0.1 s of start-up).
+        default = None if storage == "ros1" else get_typestore(Stores.ROS2_HUMBLE)
+        self._reader = AnyReader([path], default_typestore=default)
         self._reader.open()
         self.topics = {name: (info.msgtype, int(info.msgcount)) for name, info in self._reader.topics.items()}
         self.start_ns = int(self._reader.start_time) if self.topics else 0
