@@ -52,4 +52,19 @@ def entry() -> None:
     rc = main(install_handlers=False)
     if rc in (128 + signal.SIGINT, 128 + signal.SIGTERM):
         exit_now(rc)
-    sys.exit(rc)
+    finish(rc)
+
+
+def finish(rc: int) -> None:
+    """Leave with ``rc`` once the command is done. Tearing down the interpreter (numba, gtsam,
+    matplotlib, scipy modules) took ~0.4 s of every command after its last output. When no
+    other thread runs, the exit handlers (helpers stopped, temporary folders removed, logs
+    flushed) run and the process leaves without the teardown; else Python exits as usual."""
+    import atexit
+    import threading
+
+    run_exit_handlers = getattr(atexit, "_run_exitfuncs", None)
+    if run_exit_handlers is None or threading.active_count() > 1:
+        sys.exit(rc)
+    run_exit_handlers()
+    exit_now(rc)

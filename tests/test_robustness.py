@@ -440,6 +440,36 @@ def test_sigterm_in_subprocess_saves_results_and_exits_143(tmp_path, drive_bag):
     assert not [p for p in out.iterdir() if p.name.startswith(".lio-")]  # staging moved into place
 
 
+FINISH = """
+import atexit, sys, tempfile, threading, time
+from pathlib import Path
+import lio.signals
+keep = tempfile.TemporaryDirectory()  # removed by its exit handler
+print(keep.name, flush=True)
+atexit.register(lambda: Path(sys.argv[1]).write_text("exit handlers ran"))
+sys.stdout.write("unflushed output")
+if sys.argv[2] == "thread":
+    threading.Thread(target=lambda: (time.sleep(0.5), Path(sys.argv[1] + ".thread").write_text("done"))).start()
+lio.signals.finish(int(sys.argv[3]))
+"""
+
+
+@pytest.mark.parametrize("threads", ["none", "thread"])
+def test_commands_leave_without_teardown_but_with_exit_handlers(tmp_path, threads):
+    """signals.finish: the exit code, the exit handlers and the buffered output survive leaving
+    without the interpreter's teardown; a thread still running is waited for."""
+    flag = tmp_path / "flag"
+    proc = subprocess.run(
+        [sys.executable, "-c", FINISH, str(flag), threads, "3"], cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
+    assert proc.returncode == 3, proc.stderr
+    assert proc.stdout.endswith("unflushed output")
+    assert flag.read_text() == "exit handlers ran"
+    assert not Path(proc.stdout.splitlines()[0]).exists()
+    if threads == "thread":
+        assert (tmp_path / "flag.thread").read_text() == "done"
+
+
 # --- output folder ------------------------------------------------------------------------------
 
 
