@@ -58,13 +58,17 @@ def entry() -> None:
 def finish(rc: int) -> None:
     """Leave with ``rc`` once the command is done. Tearing down the interpreter (numba, gtsam,
     matplotlib, scipy modules) took ~0.4 s of every command after its last output. When no
-    other thread runs, the exit handlers (helpers stopped, temporary folders removed, logs
-    flushed) run and the process leaves without the teardown; else Python exits as usual."""
+    other thread runs and no profiler watches, the exit handlers (helpers stopped, temporary
+    folders removed, logs flushed) run and the process leaves without the teardown; else
+    Python exits as usual."""
     import atexit
     import threading
 
     run_exit_handlers = getattr(atexit, "_run_exitfuncs", None)
-    if run_exit_handlers is None or threading.active_count() > 1:
+    # Under a profiler or a tracer (cProfile, pyinstrument, coverage), which write their
+    # results after the program returns, Python exits as usual.
+    watched = sys.getprofile() is not None or sys.gettrace() is not None
+    if run_exit_handlers is None or watched or threading.active_count() > 1:
         sys.exit(rc)
     run_exit_handlers()
     exit_now(rc)

@@ -470,6 +470,15 @@ def test_commands_leave_without_teardown_but_with_exit_handlers(tmp_path, thread
         assert (tmp_path / "flag.thread").read_text() == "done"
 
 
+def test_a_profiled_command_still_writes_its_profile(tmp_path):
+    """python -m cProfile -o ... -m lio: the profile is written after lio returns."""
+    prof = tmp_path / "lio.prof"
+    cmd = [sys.executable, "-m", "cProfile", "-o", str(prof), "-m", "lio", "--help"]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert prof.is_file() and prof.stat().st_size > 1000
+
+
 # --- output folder ------------------------------------------------------------------------------
 
 
