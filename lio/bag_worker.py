@@ -60,6 +60,66 @@ def _portable(exc: BaseException) -> BaseException:
         return BagError(f"{type(exc).__name__}: {exc}")
 
 
+def _columnar(sample) -> bool:
+    import numpy as np
+
+    arrays = (sample.acc_imu, sample.gyr_imu) + (() if sample.quat_xyzw is None else (sample.quat_xyzw,))
+    return all(isinstance(a, np.ndarray) and a.dtype == np.float64 and a.ndim == 1 for a in arrays) and (
+        sample.acc_imu.shape == sample.gyr_imu.shape == (3,)
+        and (sample.quat_xyzw is None or sample.quat_xyzw.shape == (4,))
+    )
+
+
+def _pack_imu(records: list) -> list:
+    """``records`` with each run of ImuSamples (all 9-axis or all 6-axis) as one ImuRun: one
+    message part instead of three small arrays per sample, whose unpickling cost the run
+    ~8 us per sample (a 200 Hz IMU). numpy is imported where it is used here: the run imports
+    this module first, to start the helper early."""
+    import numpy as np
+
+    from lio.records import ImuRun, ImuSample
+
+    out: list = []
+    run: list = []
+
+    def close_run() -> None:
+        if run:
+            quats = None if run[0].quat_xyzw is None else np.stack([r.quat_xyzw for r in run])
+            out.append(
+                ImuRun(
+                    [r.stamp_ns for r in run],
+                    np.stack([r.acc_imu for r in run]),
+                    np.stack([r.gyr_imu for r in run]),
+                    quats,
+                )
+            )
+            run.clear()
+
+    for record in records:
+        if type(record) is ImuSample and _columnar(record):
+            if run and (run[0].quat_xyzw is None) != (record.quat_xyzw is None):
+                close_run()
+            run.append(record)
+        else:
+            close_run()
+            out.append(record)
+    close_run()
+    return out
+
+
+def _unpack_imu(records: list) -> Iterator:
+    """The records ``_pack_imu`` was given, in order; the samples' arrays are rows of the run's."""
+    from lio.records import ImuRun, ImuSample
+
+    for record in records:
+        if isinstance(record, ImuRun):
+            acc, gyr, quat = record.acc_imu, record.gyr_imu, record.quat_xyzw
+            for i, stamp_ns in enumerate(record.stamps_ns):
+                yield ImuSample(stamp_ns, acc[i], gyr[i], None if quat is None else quat[i])
+        else:
+            yield record
+
+
 def _stream(conn, job: dict, ring: SharedRing | None) -> None:  # pragma: no cover - runs in the helper process
     from lio.bag import BagReader
     from lio.frontend import prepare_scan
@@ -77,7 +137,7 @@ def _stream(conn, job: dict, ring: SharedRing | None) -> None:  # pragma: no cov
 
         def send(kind: str, payload=None) -> None:
             snapshot = (reader.stats, reader.decode, sync.read, dict(sync.skipped))
-            message = (kind, batch, collect.records, snapshot, payload)
+            message = (kind, _pack_imu(batch), collect.records, snapshot, payload)
             if ring is None:
                 conn.send(message)
             else:
@@ -202,7 +262,7 @@ class BagWorker:
             gate_read, gate_skipped = read, Counter(skipped)
             for level, message in logs:
                 log.log(level, message)
-            yield from records
+            yield from _unpack_imu(records)
             if kind == "error":
                 raise payload
             if kind == "end":

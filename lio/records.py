@@ -8,7 +8,7 @@ Times are float64 seconds (ROS time) next to the exact integer nanoseconds.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -56,6 +56,15 @@ class ImuSample:
     @property
     def stamp_s(self) -> float:
         return self.stamp_ns * 1e-9
+
+
+class ImuRun(NamedTuple):
+    """Consecutive ImuSamples as columns, as the bag helper sends them (lio.bag_worker)."""
+
+    stamps_ns: list[int]
+    acc_imu: np.ndarray  # (n, 3) float64
+    gyr_imu: np.ndarray  # (n, 3) float64
+    quat_xyzw: np.ndarray | None  # (n, 4) float64, None for 6-axis samples
 
 
 @dataclass

@@ -4,6 +4,8 @@ figures to the run when it is gone."""
 
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 
 from lio import plot_worker
@@ -126,3 +128,37 @@ def test_a_script_without_a_main_guard_runs_once(tmp_path, drive_bag):
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.count("script ran") == 1
     assert (out / "map.png").is_file() and (out / "trajectory.png").is_file()
+
+
+def test_imu_samples_cross_to_the_run_as_columns_and_come_back_the_same():
+    """lio.bag_worker packs runs of ImuSamples into columns for the message and unpacks them
+    into the same samples, in the same order, around the records that are not samples."""
+    from lio.bag_worker import _pack_imu, _unpack_imu
+    from lio.records import GpsFix, ImuRun, ImuSample
+
+    rng = np.random.default_rng(2)
+
+    def imu(stamp_ns, nine_axis=True, dtype=np.float64):
+        quat = rng.normal(size=4) if nine_axis else None
+        return ImuSample(stamp_ns, rng.normal(size=3).astype(dtype), rng.normal(size=3), quat)
+
+    fix = GpsFix(5, 1.0, 2.0, 3.0, 0, np.eye(3))
+    records = [imu(1), imu(2), imu(3, nine_axis=False), imu(4, nine_axis=False), fix, imu(6)]
+    records += [imu(7, dtype=np.float32), imu(8), imu(1_700_000_000_123_456_789)]
+    packed = _pack_imu(list(records))
+    assert [type(r).__name__ for r in packed] == ["ImuRun", "ImuRun", "GpsFix", "ImuRun", "ImuSample", "ImuRun"]
+    assert isinstance(packed[0], ImuRun) and packed[0].acc_imu.shape == (2, 3)
+    assert pickle.loads(pickle.dumps(packed[0])).stamps_ns == [1, 2]  # importable where the run unpickles it
+    back = list(_unpack_imu(packed))
+    assert len(back) == len(records)
+    for a, b in zip(records, back):
+        assert type(a) is type(b)
+        if isinstance(a, ImuSample):
+            assert type(b.stamp_ns) is int and b.stamp_ns == a.stamp_ns
+            assert b.acc_imu.dtype == a.acc_imu.dtype and np.array_equal(a.acc_imu, b.acc_imu)
+            assert np.array_equal(a.gyr_imu, b.gyr_imu)
+            assert (a.quat_xyzw is None) == (b.quat_xyzw is None)
+            if a.quat_xyzw is not None:
+                assert np.array_equal(a.quat_xyzw, b.quat_xyzw)
+        else:
+            assert b is a
