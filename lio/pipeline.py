@@ -167,6 +167,14 @@ class Pipeline:
                 f"{run.bag_t_s - run.bag_start_s:.1f} s{where}",
                 interrupted,
             )
+        if stop.signal is not None:  # after the whole bag was mapped, while the results were saved
+            left_out = "; the evaluation and plots not yet drawn were left out" if stop.again else ""
+            where = f"; the results are in {out}" if out is not None else ""
+            raise Interrupted(
+                f"interrupted by {signal.Signals(stop.signal).name} while saving, after the whole bag was "
+                f"mapped{left_out}{where}",
+                stop.signal,
+            )
         return result
 
     def _bag_helper(self, reader: BagReader, start_s, duration_s) -> bag_worker.BagWorker | None:

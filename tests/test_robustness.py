@@ -395,6 +395,33 @@ def test_sigint_saves_results_and_exits_130(tmp_path, capsys, base_bag, drive_ba
     assert (out / "GlobalMap.pcd").stat().st_size > 1000 and (out / "keyframes.tum").exists()
 
 
+@pytest.mark.parametrize("signals", [1, 2])
+def test_ctrl_c_while_saving_keeps_the_results_and_exits_130(
+    tmp_path, capsys, base_bag, drive_bag, monkeypatch, signals
+):
+    """A Ctrl-C that comes after the whole bag was mapped, while the files are written: the
+    results are kept (a second one leaves the plots out), and the exit is 130, not 0."""
+    import lio.results
+
+    save_run = lio.results.save_run
+
+    def ctrl_c_then_save(*args, **kwargs):
+        for _ in range(signals):
+            os.kill(os.getpid(), signal.SIGINT)
+        return save_run(*args, **kwargs)
+
+    monkeypatch.setattr(lio.results, "save_run", ctrl_c_then_save)
+    out = tmp_path / "out"
+    rc = main(["run", str(base_bag), "--config", str(write_config(tmp_path, drive_bag)), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 130, err
+    assert "interrupted by SIGINT while saving" in err and str(out) in err and "Traceback" not in err
+    assert ("plots not yet drawn were left out" in err) == (signals == 2)
+    assert (out / "poses.tum").exists() and (out / "GlobalMap.pcd").stat().st_size > 1000
+    assert (out / "map.png").exists() == (signals == 1)
+    assert report(out).get("interrupted") is None  # every scan was mapped
+
+
 def base_bag_start_s(bag: Path) -> float:
     with AnyReader([bag]) as reader:
         return reader.start_time * 1e-9
