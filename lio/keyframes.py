@@ -113,10 +113,8 @@ class FeatureArchive:
 
     def read(self, slot: int, part: int) -> np.ndarray:
         """Array ``part`` of ``slot``, a copy the caller may keep or change."""
-        if slot in self._in_memory:
-            return self._in_memory[slot][part].copy()
-        offset, dtype, shape = self._slots[slot][part]
-        return ArchiveRef(offset, dtype.str, shape).read(self._file.fileno())
+        found = self.ref(slot, part)
+        return found.read(self._file.fileno()) if isinstance(found, ArchiveRef) else found
 
     def ref(self, slot: int, part: int) -> ArchiveRef | np.ndarray:
         """Where array ``part`` of ``slot`` is in the file, for a process that has the file
