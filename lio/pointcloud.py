@@ -176,34 +176,106 @@ def rings_from_elevation(xyz: np.ndarray, sensor: Sensor, stats: DecodeStats | N
     lie outside it (LIO-SAM's params.yaml has no field of view, and an HDL-64E spans -24.8..+2
     deg), the field of view is measured from the first such scan and kept in ``stats`` for the
     rest of the run (the report and the run's config.yaml show it). The config is not changed.
+
+    The answer is that of ``elevation_deg`` put through the rule (nearest beam, or rounding to
+    a step), point for point; ``_by_elevation`` finds it without an arctangent per point.
     """
-    xyz = np.asarray(xyz, dtype=np.float64)
-    elev_deg = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
+    xyz = np.asarray(xyz)
     if sensor.beam_angles_deg is not None:
         angles = np.asarray(sensor.beam_angles_deg, dtype=np.float64)
         order = np.argsort(angles)
         sorted_angles = angles[order]
         mids = 0.5 * (sorted_angles[1:] + sorted_angles[:-1])
-        return order[np.searchsorted(mids, elev_deg)].astype(np.uint16)
+        nearest = _by_elevation(xyz, mids, lambda elev: np.searchsorted(mids, elev))
+        return order[nearest].astype(np.uint16)
     lo, hi = sensor.vertical_fov_deg
     if stats is not None and stats.vertical_fov_deg is not None:
         lo, hi = stats.vertical_fov_deg
-    outside = np.mean((elev_deg < lo - FOV_MARGIN_DEG) | (elev_deg > hi + FOV_MARGIN_DEG)) if len(elev_deg) else 0.0
-    if outside > FOV_OUTSIDE_MAX and len(elev_deg) >= 100 and (stats is None or stats.vertical_fov_deg is None):
-        measured = tuple(float(v) for v in np.percentile(elev_deg, [0.05, 99.95]))
-        if measured[1] > measured[0]:
-            lo, hi = measured
-            if stats is not None:
-                stats.vertical_fov_deg = (lo, hi)
-                stats.warn_once(
-                    "fov",
-                    f"{100 * outside:.0f} % of points lie outside vertical_fov_deg "
-                    f"{list(sensor.vertical_fov_deg)}: using [{lo:.1f}, {hi:.1f}] measured from the "
-                    "first scan (set sensor.vertical_fov_deg or beam_angles_deg to fix it)",
-                )
-    step = (hi - lo) / max(sensor.n_scan - 1, 1)
-    ring = np.rint((elev_deg - lo) / step)
-    return np.clip(ring, 0, sensor.n_scan - 1).astype(np.uint16)
+    elif len(xyz) >= 100:
+        band = np.array([lo - FOV_MARGIN_DEG, hi + FOV_MARGIN_DEG])
+        side = _by_elevation(xyz, band, lambda elev: np.where(elev < band[0], 0, np.where(elev > band[1], 2, 1)))
+        outside = np.mean(side != 1)
+        if outside > FOV_OUTSIDE_MAX:
+            measured = tuple(float(v) for v in np.percentile(elevation_deg(xyz), [0.05, 99.95]))
+            if measured[1] > measured[0]:
+                lo, hi = measured
+                if stats is not None:
+                    stats.vertical_fov_deg = (lo, hi)
+                    stats.warn_once(
+                        "fov",
+                        f"{100 * outside:.0f} % of points lie outside vertical_fov_deg "
+                        f"{list(sensor.vertical_fov_deg)}: using [{lo:.1f}, {hi:.1f}] measured from the "
+                        "first scan (set sensor.vertical_fov_deg or beam_angles_deg to fix it)",
+                    )
+    n_scan = sensor.n_scan
+    step = (hi - lo) / max(n_scan - 1, 1)
+
+    def ring_of(elev: np.ndarray) -> np.ndarray:
+        return np.clip(np.rint((elev - lo) / step), 0, n_scan - 1)
+
+    # Ring k+1 starts half a step above ring k's angle.
+    steps_up = lo + (np.arange(max(n_scan - 1, 0)) + 0.5) * step
+    return _by_elevation(xyz, steps_up, ring_of).astype(np.uint16)
+
+
+def elevation_deg(xyz: np.ndarray) -> np.ndarray:
+    """Each point's elevation above the sensor's xy plane, degrees."""
+    xyz = np.asarray(xyz, dtype=np.float64)
+    return np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
+
+
+# A point whose elevation lies this close to a bound (in tan(elevation), scaled by its slope
+# 1 + tan^2) gets the exact elevation: about 6e-9 degrees, far above the rounding of either.
+_ELEVATION_TAN_MARGIN = 1e-10
+
+
+def _by_elevation(xyz: np.ndarray, bounds_deg: np.ndarray, exact) -> np.ndarray:
+    """For each point, how many of the ascending ``bounds_deg`` lie below its elevation, as
+    ``exact(elevation_deg(xyz))`` says it (which must count the bounds below, up to what it
+    does at a bound itself).
+
+    Elevation and tan(elevation) rise together, so comparing z / hypot(x, y) with the bounds'
+    tangents counts the same bounds. The few points that lie within a hair of a bound, where
+    rounding could decide, are given to ``exact`` instead: the result is ``exact``'s, point for
+    point, at the cost of a division instead of an arctangent.
+    """
+    bounds_deg = np.asarray(bounds_deg, dtype=np.float64)
+    with np.errstate(over="ignore"):
+        tan_bounds = np.tan(np.radians(np.clip(bounds_deg, -90.0, 90.0)))
+    tan_bounds[bounds_deg >= 90.0] = np.inf
+    tan_bounds[bounds_deg <= -90.0] = -np.inf
+    count, unsure = _count_below(np.ascontiguousarray(xyz), tan_bounds, _ELEVATION_TAN_MARGIN)
+    if unsure.any():
+        where = np.flatnonzero(unsure)
+        count[where] = exact(elevation_deg(np.asarray(xyz)[where]))
+    return count
+
+
+@njit(cache=True, nogil=True)
+def _count_below(xyz, tan_bounds, margin):  # pragma: no cover - compiled
+    n = xyz.shape[0]
+    m = tan_bounds.shape[0]
+    count = np.zeros(n, dtype=np.int64)
+    unsure = np.zeros(n, dtype=np.bool_)
+    for i in range(n):
+        x, y, z = np.float64(xyz[i, 0]), np.float64(xyz[i, 1]), np.float64(xyz[i, 2])
+        h = np.sqrt(x * x + y * y)
+        if h == 0.0:
+            unsure[i] = True
+            continue
+        t = z / h
+        tol = margin * (1.0 + t * t)
+        lo, hi = 0, m
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if tan_bounds[mid] < t:
+                lo = mid + 1
+            else:
+                hi = mid
+        count[i] = lo
+        if (lo > 0 and not (t - tan_bounds[lo - 1] > tol)) or (lo < m and not (tan_bounds[lo] - t > tol)):
+            unsure[i] = True
+    return count, unsure
 
 
 def _swept(xyz: np.ndarray, ring: np.ndarray) -> tuple[np.ndarray, int, int]:

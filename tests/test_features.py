@@ -230,6 +230,30 @@ def test_projection_columns_follow_lio_sam():
     np.testing.assert_array_equal(cloud.xyz[cloud.column == 1350], [[0.0, 10.0, 0.0]])
 
 
+@pytest.mark.parametrize("horizon_scan", [1800, 2083, 1024])
+def test_projection_columns_are_the_exact_azimuths_columns(horizon_scan):
+    """Each kept point's column is LIO-SAM's rounding of its azimuth, also for points half a
+    column from a bound and on the axes."""
+    from lio.features.projection import azimuth_columns
+
+    rng = np.random.default_rng(11)
+    res = 2 * np.pi / horizon_scan
+    bounds = (np.arange(horizon_scan) + 0.5) * res
+    az = np.concatenate(
+        [rng.uniform(-np.pi, np.pi, 30000), np.repeat(bounds, 3), [0.0, 0.5 * np.pi, np.pi, -0.5 * np.pi]]
+    )
+    r = np.concatenate([rng.uniform(1.5, 90.0, len(az) - 4), [5.0, 5.0, 5.0, 5.0]])
+    xyz = np.column_stack([r * np.sin(az), r * np.cos(az), rng.uniform(-2, 2, len(az))]).astype(np.float32)
+    xyz[-4:, :2] = [[0, 5], [5, 0], [0, -5], [-5, 0]]  # exactly on the axes
+    ring = np.arange(len(xyz)) % 256  # (almost) every point its own cell
+    cloud = project(
+        xyz, np.zeros(len(xyz)), ring, n_scan=256, horizon_scan=horizon_scan, min_range_m=1.0, max_range_m=100.0
+    )
+    expected = azimuth_columns(xyz[cloud.index].astype(np.float64), horizon_scan)
+    np.testing.assert_array_equal(cloud.column, expected)
+    assert len(cloud) > 0.8 * len(xyz)
+
+
 def test_projection_keeps_first_point_per_cell_and_filters():
     xyz = np.array(
         [

@@ -231,3 +231,87 @@ def test_fuzz_decode_ends_in_scan_or_layout_error(fields, point_step, width, hei
         return
     assert scan.xyz.shape == (len(scan), 3) and len(scan.ring) == len(scan.t_rel_s) == len(scan.intensity)
     assert np.isfinite(scan.xyz).all()
+
+
+def _rings_by_arctangent(xyz, sensor, fov_deg=None):
+    """The rule of ``rings_from_elevation`` written out with an arctangent per point."""
+    xyz = np.asarray(xyz, dtype=np.float64)
+    elev = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
+    if sensor.beam_angles_deg is not None:
+        angles = np.asarray(sensor.beam_angles_deg, dtype=np.float64)
+        order = np.argsort(angles)
+        sorted_angles = angles[order]
+        return order[np.searchsorted(0.5 * (sorted_angles[1:] + sorted_angles[:-1]), elev)]
+    lo, hi = fov_deg if fov_deg is not None else sensor.vertical_fov_deg
+    step = (hi - lo) / max(sensor.n_scan - 1, 1)
+    return np.clip(np.rint((elev - lo) / step), 0, sensor.n_scan - 1)
+
+
+def _points_at_elevations(elev_deg, rng, dtype):
+    az = rng.uniform(-np.pi, np.pi, len(elev_deg))
+    h = rng.uniform(0.5, 80.0, len(elev_deg))
+    xyz = np.column_stack([h * np.cos(az), h * np.sin(az), h * np.tan(np.radians(elev_deg))])
+    return xyz.astype(dtype)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize(
+    "sensor",
+    [
+        Sensor(n_scan=16, vertical_fov_deg=(-15.0, 15.0)),
+        Sensor(n_scan=64, vertical_fov_deg=(-24.9, 2.0)),
+        Sensor(n_scan=1, vertical_fov_deg=(-15.0, 15.0)),
+        Sensor(n_scan=8, beam_angles_deg=[4.0, -30.0, -10.0, -5.0, 0.0, 2.0, 8.0, 15.0]),
+    ],
+)
+def test_rings_without_an_arctangent_are_the_arctangents_rings(sensor, dtype):
+    """The division and the count of bounds give each point the ring that its elevation in
+    degrees gives, also for points on a ring's bound, straight up or down, or at the origin."""
+    from lio.pointcloud import DecodeStats, rings_from_elevation
+
+    rng = np.random.default_rng(7)
+    stats = DecodeStats()
+    stats.vertical_fov_deg = sensor.vertical_fov_deg  # as if measured: points far outside stay
+    if sensor.beam_angles_deg is not None:
+        a = np.sort(sensor.beam_angles_deg)
+        bounds = 0.5 * (a[1:] + a[:-1])
+    else:
+        lo, hi = sensor.vertical_fov_deg
+        step = (hi - lo) / max(sensor.n_scan - 1, 1)
+        bounds = lo + (np.arange(max(sensor.n_scan - 1, 0)) + 0.5) * step
+    elev = np.concatenate(
+        [
+            rng.uniform(-40.0, 40.0, 20000),
+            np.repeat(bounds, 50),  # on the bounds, as near as the dtype can put them
+            np.repeat(bounds, 50) + rng.normal(0.0, 1e-6, 50 * len(bounds)),
+        ]
+    )
+    xyz = np.concatenate(
+        [_points_at_elevations(elev, rng, dtype), np.array([[0, 0, 5.0], [0, 0, -5.0], [0, 0, 0]], dtype=dtype)]
+    )
+    rings = rings_from_elevation(xyz, sensor, stats)
+    assert rings.dtype == np.uint16
+    np.testing.assert_array_equal(rings, _rings_by_arctangent(xyz, sensor))
+
+
+def test_rings_from_a_measured_field_of_view_are_the_arctangents_rings():
+    """An HDL-64E-like spread (-24.8..+2 deg) under LIO-SAM's default +-15 deg: the first scan
+    measures the field of view, and the later ones use it."""
+    from lio.pointcloud import DecodeStats, rings_from_elevation
+
+    rng = np.random.default_rng(3)
+    sensor = Sensor(n_scan=64, vertical_fov_deg=(-15.0, 15.0))
+    stats = DecodeStats()
+    first = _points_at_elevations(rng.uniform(-24.8, 2.0, 30000), rng, np.float32)
+    rings = rings_from_elevation(first, sensor, stats)
+    assert stats.vertical_fov_deg is not None and stats.vertical_fov_deg[0] < -24.0
+    np.testing.assert_array_equal(rings, _rings_by_arctangent(first, sensor, stats.vertical_fov_deg))
+    later = _points_at_elevations(rng.uniform(-26.0, 3.0, 30000), rng, np.float32)
+    np.testing.assert_array_equal(
+        rings_from_elevation(later, sensor, stats), _rings_by_arctangent(later, sensor, stats.vertical_fov_deg)
+    )
+    # Inside the configured field of view nothing is measured.
+    inside = DecodeStats()
+    cloud = _points_at_elevations(rng.uniform(-14.0, 14.0, 5000), rng, np.float32)
+    np.testing.assert_array_equal(rings_from_elevation(cloud, sensor, inside), _rings_by_arctangent(cloud, sensor))
+    assert inside.vertical_fov_deg is None
