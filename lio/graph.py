@@ -38,7 +38,7 @@ class PoseGraph:
     isam: gtsam.ISAM2 = field(init=False)
     _pending: gtsam.NonlinearFactorGraph = field(init=False)
     _values: gtsam.Values = field(init=False)
-    _estimate: gtsam.Values = field(init=False)
+    _estimate: gtsam.Values | None = field(init=False)  # every key's estimate, made when asked for
     edges: list[GraphEdge] = field(default_factory=list)
     num_keys: int = 0
     corrected: bool = False  # a loop or GPS factor joined since the last update
@@ -84,7 +84,7 @@ class PoseGraph:
                 self.isam.update()
         self._pending = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
-        self._estimate = self.isam.calculateEstimate()
+        self._estimate = None
         self.corrected = False
         return corrected
 
@@ -93,11 +93,17 @@ class PoseGraph:
         return [(e.i, e.j, e.T_i_j, e.information) for e in self.edges if e.T_i_j is not None]
 
     def pose(self, i: int) -> np.ndarray:
-        return geometry.from_pose3(self._estimate.atPose3(X(i)))
+        """Keyframe i's estimate: from the whole estimate when it was made, else for this key
+        alone (the same retraction of iSAM2's delta, without the other keys')."""
+        if self._estimate is not None:
+            return geometry.from_pose3(self._estimate.atPose3(X(i)))
+        return geometry.from_pose3(self.isam.calculateEstimatePose3(X(i)))
 
     def poses(self) -> np.ndarray:
         if self.num_keys == 0:
             return np.zeros((0, 4, 4))
+        if self._estimate is None:
+            self._estimate = self.isam.calculateEstimate()
         return np.stack([geometry.from_pose3(self._estimate.atPose3(X(i))) for i in range(self.num_keys)])
 
     def position_covariance(self, i: int) -> np.ndarray:

@@ -231,9 +231,11 @@ class KeyframeStore:
         self._cfg = mapping_cfg
         self._archive = FeatureArchive(Path(spill_dir) if spill_dir is not None else None)
         self._keyframes: list[StoredKeyframe] = []
-        self._poses = np.empty((0, 4, 4))
-        self._stamps_s = np.empty(0)
-        self._pose_rev = np.empty(0, dtype=np.int64)  # bumped when a keyframe's pose moves
+        self._poses_buf, self._stamps_buf = np.empty((0, 4, 4)), np.empty(0)
+        self._pose_rev_buf = np.empty(0, dtype=np.int64)
+        self._poses = self._poses_buf  # the first len(self) rows of the buffers
+        self._stamps_s = self._stamps_buf
+        self._pose_rev = self._pose_rev_buf  # bumped when a keyframe's pose moves
         self._position_tree: cKDTree | None = None
         self._map_frame_features: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._local_map: LocalMap | None = None
@@ -281,9 +283,15 @@ class KeyframeStore:
         T = np.asarray(kf.T_map_lidar, dtype=np.float64)
         kf.T_map_lidar = T
         self._keyframes.append(StoredKeyframe(kf, self._archive))
-        self._poses = np.concatenate([self._poses, T[None]])
-        self._stamps_s = np.append(self._stamps_s, kf.stamp_s)
-        self._pose_rev = np.append(self._pose_rev, 0)
+        n = len(self._keyframes)
+        if n > len(self._pose_rev_buf):  # twice the room: adding stays O(1) on long bags
+            grow = max(n, 64)
+            self._poses_buf = np.concatenate([self._poses_buf, np.empty((grow, 4, 4))])
+            self._stamps_buf = np.concatenate([self._stamps_buf, np.empty(grow)])
+            self._pose_rev_buf = np.concatenate([self._pose_rev_buf, np.empty(grow, dtype=np.int64)])
+        self._poses_buf[n - 1], self._stamps_buf[n - 1], self._pose_rev_buf[n - 1] = T, kf.stamp_s, 0
+        # Views of the first n rows: writes through them land in the buffers.
+        self._poses, self._stamps_s, self._pose_rev = self._poses_buf[:n], self._stamps_buf[:n], self._pose_rev_buf[:n]
         self._position_tree = None
 
     def update_poses(self, poses: np.ndarray) -> None:
@@ -292,9 +300,22 @@ class KeyframeStore:
         if poses.shape != self._poses.shape:
             raise ValueError(f"update_poses got shape {poses.shape}, the store holds {self._poses.shape}")
         moved = np.flatnonzero(np.any(poses != self._poses, axis=(1, 2)))
+        self._move(moved, poses[moved])
+
+    def update_pose(self, i: int, T_map_lidar: np.ndarray) -> None:
+        """``update_poses`` with only keyframe i's pose changed (the usual step: the newest
+        keyframe's estimate after its odometry factor), without copying the others."""
+        T = np.asarray(T_map_lidar, dtype=np.float64)
+        if T.shape != (4, 4) or not 0 <= i < len(self._keyframes):
+            raise ValueError(f"update_pose got keyframe {i} of {len(self._keyframes)}, pose shape {T.shape}")
+        if np.any(self._poses[i] != T):
+            self._move(np.array([i]), T[None])
+
+    def _move(self, moved: np.ndarray, poses: np.ndarray) -> None:
+        """Keyframes ``moved`` take ``poses`` (len(moved),4,4)."""
         if len(moved) == 0:
             return
-        self._poses[moved] = poses[moved]
+        self._poses[moved] = poses
         self._pose_rev[moved] += 1
         for i in moved:
             self._keyframes[i].T_map_lidar = self._poses[i].copy()

@@ -164,9 +164,7 @@ class MapOptimizer:
         if self.graph.update():
             correction = self._refresh_poses()
         else:
-            poses = self.store.poses()
-            poses[i] = self.graph.pose(i)
-            self.store.update_poses(poses)
+            self.store.update_pose(i, self.graph.pose(i))
         return self.store[i].T_map_lidar.copy(), correction
 
     def add_loop(self, loop: LoopConstraint) -> tuple[np.ndarray, np.ndarray]:

@@ -404,3 +404,25 @@ def test_gps_factors_remove_odometry_drift_in_isam2():
     assert np.sqrt(np.mean(err_gps**2)) < 0.25 * np.sqrt(np.mean(err_odom**2))
     assert err_gps[-1] < 0.25 * err_odom[-1]
     assert abs(np.rad2deg(fz.alignment.yaw_rad - TRUE_YAW_RAD)) < 1.0
+
+
+def test_graph_pose_of_one_key_is_that_keys_whole_estimate():
+    """PoseGraph.pose(i) without the whole estimate made is the same pose, to the bit, as
+    poses()[i] from it (both retract iSAM2's delta for that key)."""
+    rng = np.random.default_rng(8)
+    graph = PoseGraph()
+    T_rel = np.eye(4)
+    T_rel[:3, 3] = (1.0, 0.1, 0.0)
+    for i in range(30):
+        T = np.eye(4) if i == 0 else graph.pose(i - 1) @ T_rel
+        graph.add_keyframe(i, T)
+        if i == 0:
+            graph.add_factor(odometry.prior_factor(0, T, np.full(6, 1e-3)), "prior", 0, 0)
+        else:
+            noisy = T_rel.copy()
+            noisy[:3, 3] += rng.normal(0, 0.01, 3)
+            graph.add_factor(odometry.between_factor(i - 1, i, noisy, np.full(6, 1e-2)), "odometry", i - 1, i)
+        graph.update()
+        one = graph.pose(i)
+        assert one.tobytes() == graph.poses()[i].tobytes()
+        assert graph.pose(i).tobytes() == one.tobytes()

@@ -322,6 +322,32 @@ def test_local_map_contents_cache_and_invalidation():
         store.update_poses(poses)  # wrong count
 
 
+def test_one_pose_updated_is_all_poses_updated_with_one_changed():
+    """update_pose(i, T) leaves the store as update_poses would; the pose buffers grow past
+    their first capacity without losing a row."""
+    stores = [KeyframeStore(Mapping()), KeyframeStore(Mapping())]
+    for store in stores:
+        for i in range(70):
+            store.add(_keyframe(i, make_pose(0.3 * i, 0, 0), float(i), np.random.default_rng(i), 5, 10))
+    a, b = stores
+    np.testing.assert_array_equal(a.poses()[:, 0, 3], [0.3 * i for i in range(70)])
+    np.testing.assert_allclose(a.stamps_s, np.arange(70.0), atol=1e-9)
+    a.local_map(69.5), b.local_map(69.5)
+    T = make_pose(20.0, 1.0, 0.0, yaw=0.1)
+    poses = b.poses()
+    poses[68] = T
+    a.update_pose(68, T)
+    b.update_poses(poses)
+    np.testing.assert_array_equal(a.poses(), b.poses())
+    np.testing.assert_array_equal(a[68].T_map_lidar, T)
+    assert a._pose_rev.tolist() == b._pose_rev.tolist() and a._pose_rev[68] == 1
+    a.update_pose(68, T)  # the same pose again: nothing moved
+    assert a._pose_rev[68] == 1
+    assert a.local_map(69.5).surf_xyz.tobytes() == b.local_map(69.5).surf_xyz.tobytes()
+    with pytest.raises(ValueError):
+        a.update_pose(70, T)
+
+
 def test_local_map_of_50_keyframes_is_cached_and_updated():
     """50 VLP-16-sized keyframes (tools/kernel_benchmark.py times it)."""
     store = KeyframeStore(Mapping())
