@@ -46,7 +46,11 @@ def start(
 
 
 def connection_from_argv() -> Connection:
-    """In the helper: its end of the connection (the file descriptor in argv[1])."""
+    """In the helper: its end of the connection (the file descriptor in argv[1]); the
+    allocator tuned as in the run (``lio.malloc``)."""
+    from lio import malloc
+
+    malloc.tune()
     return Connection(int(sys.argv[1]))
 
 

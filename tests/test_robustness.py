@@ -656,3 +656,38 @@ def test_a_bag_helper_that_dies_stops_the_run_with_an_error_and_saves_the_part_m
     stamps_s = tum_stamps_s(tmp_path / "out")
     assert len(stamps_s) > 20 and stamps_s[-1] - stamps_s[0] < 11.0  # the part before the helper died
     assert report(tmp_path / "out")["error"]
+
+
+_FAULTS_SCRIPT = """
+import resource, sys
+import numpy as np
+if sys.argv[1] == "tuned":
+    from lio import malloc
+    assert malloc.tune()
+def touch():
+    a = np.empty(40 << 17)  # 40 MiB: above the 32 MiB to which glibc's own threshold rises
+    a[:] = 1.0
+    return float(a[-1])
+touch()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(5):
+    touch()
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_tuned_allocator_reuses_freed_arrays_instead_of_new_pages():
+    """Without lio.malloc.tune, each 40 MiB array comes back as fresh pages, faulted in and
+    zeroed by the kernel; tuned, the freed heap is reused."""
+    faults = {
+        mode: int(
+            subprocess.run(
+                [sys.executable, "-c", _FAULTS_SCRIPT, mode], capture_output=True, text=True, check=True
+            ).stdout
+        )
+        for mode in ("plain", "tuned")
+    }
+    # 5 x 40 MiB is 51200 pages of 4 KiB, or 100 huge pages where the kernel gives those.
+    assert faults["plain"] >= 100
+    assert faults["tuned"] < 0.1 * faults["plain"]
