@@ -28,7 +28,7 @@ from collections.abc import Iterator
 
 from lio import helper_process
 from lio.errors import BagError
-from lio.shared_ring import SharedRing
+from lio.shared_ring import SharedRing, ring_bytes
 
 log = logging.getLogger("lio")
 
@@ -127,6 +127,8 @@ def _stream(conn, job: dict, ring: SharedRing | None) -> None:  # pragma: no cov
     from lio.sync import SensorSync
 
     cfg = job["config"]
+    if ring is not None:
+        ring.use(job["ring_bytes"])
     sync = SensorSync(cfg.mapping.process_interval_s, job["first_scan_s"])
     with BagReader(job["bag"], cfg.topics, cfg.sensor) as reader:
         reader.imu_clock_offset_ns = job["imu_clock_offset_ns"]
@@ -228,6 +230,7 @@ class BagWorker:
             "first_scan_s": sync.first_scan_s,
             "start_s": start_s,
             "duration_s": duration_s,
+            "ring_bytes": ring_bytes(cfg.sensor.n_scan, cfg.sensor.horizon_scan),
         }
         try:
             if not helper_process.ready(self._conn):

@@ -18,7 +18,10 @@ import mmap
 import os
 import pickle
 
-RING_BYTES = 32 << 20  # VLP-16: ~18 scans ahead of the run; HDL-64E: ~4
+RING_BYTES = 32 << 20  # the memfd's size; a run uses as much of it as its sensor needs
+MIN_RING_BYTES = 8 << 20
+LOOKAHEAD_SCANS = 8  # messages the helper may run ahead of the run, by the sensor's size
+MESSAGE_BYTES_PER_CELL = 72  # a scan and its range image and features, per range-image cell
 _ALIGN = 64
 IN_BAND_BYTES = 4096  # smaller arrays travel in the pickle's head, not one by one in the ring
 _RING = "ring"  # the socket message of a message in the ring
@@ -54,6 +57,14 @@ class SharedRing:
     @classmethod
     def attach(cls, fd: int, size: int) -> SharedRing:
         return cls(fd, size)
+
+    def use(self, size: int) -> None:
+        """Hand out only the first ``size`` bytes (at most the mapped size, and only before
+        the first message). The pages past them are never touched, so they take no memory:
+        a VLP-16 run needs about half of the 32 MiB an HDL-64E run does."""
+        if self._written:
+            raise RuntimeError("the ring's size is set before its first message")
+        self.size = max(_ALIGN, min(len(self._mm), size // _ALIGN * _ALIGN))
 
     def close(self) -> None:
         self._view.release()
@@ -114,3 +125,12 @@ class SharedRing:
             buffers.append(buf)
         conn.send((ACK, end))
         return pickle.loads(head, buffers=buffers)
+
+
+def ring_bytes(n_scan: int, horizon_scan: int) -> int:
+    """The part of the ring a run uses: LOOKAHEAD_SCANS messages of this sensor's size, within
+    [MIN_RING_BYTES, RING_BYTES]. A message above half of it goes through the socket, so a
+    scan of up to 4 times the range image's cells still takes the ring (VLP-16: 15.8 MiB,
+    about 9 scans of 1.8 MB; HDL-64E: all 32 MiB, 4 scans)."""
+    wanted = LOOKAHEAD_SCANS * MESSAGE_BYTES_PER_CELL * max(int(n_scan), 1) * max(int(horizon_scan), 1)
+    return int(min(RING_BYTES, max(MIN_RING_BYTES, wanted)))

@@ -62,3 +62,36 @@ def test_messages_too_big_for_the_ring_or_without_big_arrays_take_the_socket():
         if message[1] is not None:
             np.testing.assert_array_equal(out[1], message[1])
     assert not helper_conn.poll(0)  # nothing to acknowledge
+
+
+def test_a_ring_sized_for_the_sensor_stays_within_its_part():
+    """``use(size)``: messages wrap within the first ``size`` bytes (the rest of the memfd is
+    never touched), and one above half of it takes the socket."""
+    from lio.shared_ring import MIN_RING_BYTES, RING_BYTES, ring_bytes
+
+    assert MIN_RING_BYTES <= ring_bytes(16, 1800) < RING_BYTES // 2 + (1 << 20)  # VLP-16: about half
+    assert ring_bytes(64, 2083) == RING_BYTES and ring_bytes(1, 1) == MIN_RING_BYTES
+    run_ring = SharedRing.create(1 << 20)
+    helper_ring = SharedRing.attach(run_ring.fd, run_ring.size)
+    helper_ring.use(256 << 10)
+    run_conn, helper_conn = _pair()
+    rng = np.random.default_rng(1)
+    sent = [("records", rng.normal(size=(rng.integers(2000, 8000), 3)).astype(np.float32)) for _ in range(30)]
+    sent.append(("records", np.zeros(20_000)))  # 160 kB: above half of 256 kB
+    sender = threading.Thread(target=lambda: [helper_ring.send(helper_conn, m) for m in sent])
+    sender.start()
+    ends = []
+    for message in sent:
+        raw = run_conn.recv()
+        if raw[0] == "ring":
+            ends.append(max(offset + n for offset, n in raw[2]))
+        out = run_ring.receive(run_conn, raw)
+        np.testing.assert_array_equal(out[1], message[1])
+    sender.join(timeout=30)
+    assert not sender.is_alive()
+    assert len(ends) == 30 and max(ends) <= 256 << 10  # the last one came through the socket
+    assert helper_ring._written > 256 << 10  # it wrapped
+    with pytest.raises(RuntimeError):
+        helper_ring.use(512 << 10)  # not once messages went out
+    for c in (run_conn, helper_conn):
+        c.close()
