@@ -10,7 +10,7 @@ Points are kept one per leaf voxel (the grid of ``features.voxel``: cells floor(
 a point whose leaf voxel the map already holds is dropped, as the voxelised local map's merge
 did. Everything is deterministic: the result depends on the points and their order only.
 
-``VoxelHashMap.fit_neighbourhoods`` answers the registration's whole question in one compiled
+``fit_lines_and_planes`` answers the registration's whole question in one compiled
 pass per scan point: its k nearest map points, and the line or plane through them (closed-form
 3x3 eigen solution). The points run on all threads (``lio.parallel``); each is answered alone,
 so the answer is the same on any number.
@@ -234,35 +234,15 @@ def fit_neighbourhoods(xyz, idx, line, limit):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _match(queries, k, radius, line, limit, cell_m, cells, heads, shift, xyz, nxt):  # pragma: no cover
-    """The queries whose k-th neighbour is closer than ``radius`` and whose k neighbours fit a
-    line (``line``) or a plane (``_fit``): (indices, centres, axes), in query order. Queries
-    run on all threads; the answer is the same on any number."""
-    m = queries.shape[0]
-    dist = np.full((m, k), np.inf)
-    idx = np.zeros((m, k), dtype=np.int64)
-    good = np.zeros(m, dtype=np.bool_)
-    centre = np.empty((m, 3))
-    axis = np.empty((m, 3))
-    r2 = radius * radius
-    for q in prange(m):
-        _nearest(queries[q, 0], queries[q, 1], queries[q, 2], q, dist, idx, r2, cell_m, cells, heads, shift, xyz, nxt)
-        if np.sqrt(dist[q, k - 1]) < radius:
-            ok, c0, c1, c2, v0, v1, v2 = _fit(xyz, idx, q, line, limit)
-            good[q] = ok
-            centre[q, 0], centre[q, 1], centre[q, 2] = c0, c1, c2
-            axis[q, 0], axis[q, 1], axis[q, 2] = v0, v1, v2
-    index = np.flatnonzero(good)
-    return index, centre[index], axis[index]
-
-
-@njit(cache=True, nogil=True, parallel=True)
 def _match_pair(
     line_queries, line_tables, plane_queries, plane_tables, k, line_limit, plane_limit
 ):  # pragma: no cover - compiled
-    """``_match`` of corner queries against lines and of surface queries against planes, in
-    one parallel loop over both (one thread launch per Gauss-Newton step instead of two).
-    Each ``*_tables`` is (radius, cell_m, cells, heads, shift, xyz, nxt) of its map."""
+    """Corner queries fitted as lines in one map and surface queries as planes in another,
+    in one parallel loop over both (one thread launch per Gauss-Newton step instead of two):
+    per side, the queries whose k-th neighbour is closer than the radius and whose k
+    neighbours fit (``_fit``), as (indices, centres, axes) in query order. Each ``*_tables``
+    is (radius, cell_m, cells, heads, shift, xyz, nxt) of its map. Each query is answered
+    alone: the answer is the same on any number of threads."""
     r_l, cell_l, cells_l, heads_l, shift_l, xyz_l, nxt_l = line_tables
     r_p, cell_p, cells_p, heads_p, shift_p, xyz_p, nxt_p = plane_tables
     m_line = line_queries.shape[0]
@@ -302,12 +282,12 @@ def fit_lines_and_planes(
     line_map: VoxelHashMap, line_points: np.ndarray, plane_map: VoxelHashMap, plane_points: np.ndarray,
     k: int, line_limit: float, plane_limit: float,
 ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]:  # fmt: skip
-    """``line_map.fit_neighbourhoods(line_points, k, True, line_limit)`` and
-    ``plane_map.fit_neighbourhoods(plane_points, k, False, plane_limit)``: the same answers,
-    from one pass on all threads."""
+    """Lines through ``line_map`` for ``line_points`` and planes through ``plane_map`` for
+    ``plane_points`` (``VoxelHashMap.fit_neighbourhoods`` of each), from one pass on all
+    threads."""
     lines = np.ascontiguousarray(np.asarray(line_points, dtype=np.float64).reshape(-1, 3))
     planes = np.ascontiguousarray(np.asarray(plane_points, dtype=np.float64).reshape(-1, 3))
-    if len(line_map) < k:  # as fit_neighbourhoods: no neighbourhood can be complete
+    if len(line_map) < k:  # no neighbourhood can be complete
         lines = lines[:0]
     if len(plane_map) < k:
         planes = planes[:0]
@@ -392,13 +372,10 @@ class VoxelHashMap:
         within ``limit`` m of it): (indices into ``points`` (M,), centres (M,3), unit axes (M,3):
         line directions or plane normals). What ``query`` and ``fit_neighbourhoods`` of the
         neighbours give, in one pass without the (N, k) answers."""
-        pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
-        if len(self) < k or len(pts) == 0:
-            return np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3))
-        return _match(
-            pts, int(k), self.radius_m, bool(line), float(limit), self.cell_m, self._cells, self._heads,
-            self._shifts[0], self._xyz, self._next,
-        )  # fmt: skip
+        none = np.zeros((0, 3))
+        if line:
+            return fit_lines_and_planes(self, points, self, none, k, limit, 0.0)[0]
+        return fit_lines_and_planes(self, none, self, points, k, 0.0, limit)[1]
 
     def tables(self) -> tuple:
         """(radius, cell_m, cells, heads, shift, xyz, nxt): what the compiled queries read."""
