@@ -42,10 +42,10 @@ def exit_now(rc: int) -> None:
 def entry() -> None:
     """The console script and ``python -m lio``."""
     install()
-    from lio import malloc
-
-    malloc.tune()
     try:
+        from lio import malloc
+
+        malloc.tune()
         from lio.cli import main
     except BaseException:  # noqa: BLE001 - a signal while the program loads
         if received:
