@@ -9,7 +9,9 @@ stage starting where the last ended: a wide gate pairs points with unrelated sur
 narrow one cannot reach a far guess. The ICP is small_gicp's point-to-plane on one thread:
 Open3D's gave a different result on every call for the same input (8 calls, 8 results), and
 a rerun must reproduce a run byte for byte; small_gicp's parallel reductions are not ordered
-either, so it runs on one thread.
+either, so it runs on one thread. The target's normals may use ``threads``: each point's
+normal comes from its own neighbours alone, the same on any number of threads (two thirds of
+a loop verification's time was this step, 70 ms for a 40k-point submap).
 """
 
 from __future__ import annotations
@@ -68,16 +70,18 @@ def align(
     fine_gates_m: tuple[float, ...] = FINE_GATES_M,
     iterations: int = 30,
     leaf_m: float = 0.4,
+    threads: int = 1,
 ) -> Alignment | None:
     """Point-to-plane ICP of ``source_xyz`` (voxelised at ``leaf_m``) onto ``target_xyz`` from
-    ``T_init``, coarse to fine; None when either cloud has fewer than MIN_POINTS points."""
+    ``T_init``, coarse to fine; None when either cloud has fewer than MIN_POINTS points.
+    ``threads`` estimate the target's normals (the answer does not depend on it)."""
     source = voxelise(source_xyz, leaf_m)
     target_xyz = np.ascontiguousarray(np.asarray(target_xyz, dtype=np.float64).reshape(-1, 3))
     if len(source) < MIN_POINTS or len(target_xyz) < MIN_POINTS:
         return None
     target = small_gicp.PointCloud(target_xyz)
     tree = small_gicp.KdTree(target, num_threads=1)
-    small_gicp.estimate_normals(target, tree, num_neighbors=NORMAL_NEIGHBOURS, num_threads=1)
+    small_gicp.estimate_normals(target, tree, num_neighbors=NORMAL_NEIGHBOURS, num_threads=max(int(threads), 1))
     source_cloud = small_gicp.PointCloud(source)
     gates = [coarse_gate_m] + [g for g in fine_gates_m if g < coarse_gate_m]
     T = np.asarray(T_init, dtype=np.float64)

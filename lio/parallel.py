@@ -26,3 +26,8 @@ def use_threads(threads: int) -> None:
     """Run the kernels on ``threads`` threads (LIO-SAM numberOfCores; -1 or 0: all)."""
     available = numba.config.NUMBA_NUM_THREADS
     numba.set_num_threads(available if threads < 1 else min(int(threads), available))
+
+
+def threads() -> int:
+    """How many threads the kernels run on (``use_threads``)."""
+    return int(numba.get_num_threads())

@@ -266,7 +266,13 @@ class _Run:
         self.mapper = MapOptimizer(cfg, gps_enabled=reader.has_gps, spill_dir=spill_dir)
         verifier = {} if loop_verifier is None else {"verifier": loop_verifier}
         self.loops = LoopClosure(
-            cfg.loop, cfg.mapping.surf_leaf_m, reader.start_s, loop_detector, worker=loop_worker, **verifier
+            cfg.loop,
+            cfg.mapping.surf_leaf_m,
+            reader.start_s,
+            loop_detector,
+            worker=loop_worker,
+            icp_threads=parallel.threads(),
+            **verifier,
         )
         self.bag_start_s, self.bag_end_s = reader.start_s, reader.start_s + reader.duration_s
         self.bag_t_s, self.bag_first_s = 0.0, None

@@ -52,8 +52,10 @@ class LoopClosure:
         detector: LoopDetector | None = None,
         verifier: Callable = verify_loop,
         worker: LoopWorker | None = None,
+        icp_threads: int = 1,
     ) -> None:
         self.cfg = cfg
+        self.icp_threads = int(icp_threads)  # for the submap's normals; the answer is the same on any number
         self.surf_leaf_m = surf_leaf_m
         self.bag_start_s = bag_start_s
         self.detector = detector if detector is not None else LoopDetector(cfg)
@@ -159,6 +161,7 @@ class LoopClosure:
             "leaf_m": self.surf_leaf_m,
             "T_map_source_est": T_q,
             "iterations": LOOP_ICP_ITERATIONS,
+            "threads": self.icp_threads,
         }
 
     def _join(self) -> LoopConstraint | None:

@@ -141,17 +141,24 @@ def verify_loop(
     min_overlap: float = 0.3,
     leaf_m: float = 0.4,
     T_map_source_est: np.ndarray | None = None,
+    threads: int = 1,
 ) -> LoopVerification:
     """Coarse-to-fine point-to-plane ICP of the current keyframe (source) onto the submap (target).
 
     ``T_map_source_est`` (the current keyframe's estimated pose) sets the frame of the
     information matrix, the frame of the loop factor's error; without it the source centroid
-    with map axes stands in.
+    with map axes stands in. ``threads`` estimate the submap's normals (``lio.alignment.align``).
     """
     t0 = time.perf_counter()
     T_init = np.asarray(T_init_correction, dtype=np.float64)
     result = align(
-        source_xyz_map, target_xyz_map, T_init, coarse_gate_m=max_correspondence_m, iterations=iterations, leaf_m=leaf_m
+        source_xyz_map,
+        target_xyz_map,
+        T_init,
+        coarse_gate_m=max_correspondence_m,
+        iterations=iterations,
+        leaf_m=leaf_m,
+        threads=threads,
     )
     if result is None:
         n_source = len(voxelise(source_xyz_map, leaf_m))

@@ -261,6 +261,22 @@ def test_verify_reverse_revisit_needs_the_yaw_guess(town, loop_scene):
     assert not (without.accepted and without.fitness_score < with_guess.fitness_score)
 
 
+def test_verify_is_the_same_on_any_number_of_threads(town, loop_scene):
+    """The submap's normals may be estimated on several threads (the loop helper does): each
+    point's normal is its own neighbours' alone, so the verification is the same bit for bit."""
+    T_true = loop_scene["T_same"]
+    source = transform(pose(0.6, -0.8, 5.0, z=0.0) @ T_true, town.scan(T_true))
+    one, two = (verify_loop(source, loop_scene["target"], np.eye(4), threads=n) for n in (1, 2))
+    assert one.accepted and two.accepted
+    np.testing.assert_array_equal(one.T_correction, two.T_correction)
+    np.testing.assert_array_equal(one.information, two.information)
+    assert (one.fitness_score, one.inlier_rmse_m, one.plane_rmse_m) == (
+        two.fitness_score,
+        two.inlier_rmse_m,
+        two.plane_rmse_m,
+    )
+
+
 def test_verify_rejects_different_place(town, loop_scene):
     T_other = pose(95.0, 0.5, 0.0)  # another part of the street, placed at the candidate
     xyz_lidar = town.scan(T_other)
@@ -390,8 +406,8 @@ def test_the_helper_verifies_as_the_run_would(town, loop_scene):
     jobs = _jobs(town, loop_scene)
     here = verify_in_order(jobs, verify_loop)
     assert [v.accepted for v in here] == [False, True]  # stops at the first accepted, as the run
-    with LoopWorker() as worker:
-        assert worker.submit(jobs)
+    with LoopWorker() as worker:  # the run hands it its thread count for the normals
+        assert worker.submit([job | {"threads": 2} for job in jobs])
         assert not worker.submit(jobs)  # one query at a time
         there = worker.result()
     assert there is not None and len(there) == len(here)
