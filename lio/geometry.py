@@ -122,6 +122,13 @@ def pose_change(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     return float(np.linalg.norm(dT[:3, 3])), rotation_angle(dT[:3, :3])
 
 
+def pose_changes(T_a: np.ndarray, T_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``pose_change`` of each pair of (K,4,4) poses: (translations m (K,), rotations rad (K,))."""
+    dT = inv(T_a) @ np.asarray(T_b, dtype=np.float64)
+    cos = (np.trace(dT[:, :3, :3], axis1=1, axis2=2) - 1.0) / 2.0
+    return np.linalg.norm(dT[:, :3, 3], axis=1), np.arccos(np.clip(cos, -1.0, 1.0))
+
+
 def orthonormalised(R: np.ndarray) -> np.ndarray:
     """The rotation nearest to R (SVD): removes drift from repeated small updates."""
     u, _, vt = np.linalg.svd(R)

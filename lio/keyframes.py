@@ -372,10 +372,8 @@ class KeyframeStore:
 
         built = self._built_revs
         new = [int(i) for i in selected if int(i) not in built]
-        kept_moved = any(
-            built[int(i)] != self._pose_rev[int(i)] and self._moved_since_built(int(i))
-            for i in selected
-            if int(i) in built
+        kept_moved = self._moved_since_built(
+            [int(i) for i in selected if int(i) in built and built[int(i)] != self._pose_rev[int(i)]]
         )
         stale = len(set(built) - set(int(i) for i in selected))
         if (
@@ -415,14 +413,19 @@ class KeyframeStore:
         self.last_selection = selected
         return self._local_map
 
-    def _moved_since_built(self, i: int) -> bool:
-        """A keyframe in the map moved enough to matter: loop and GPS corrections are often
-        millimetres for most keyframes, and a full rebuild for those buys nothing."""
-        T0 = self._built_poses.get(i)
-        if T0 is None:
+    def _moved_since_built(self, indices: list[int]) -> bool:
+        """A keyframe of ``indices`` (in the map, its pose revised since) moved enough to
+        matter: loop and GPS corrections are often millimetres for most keyframes, and a full
+        rebuild for those buys nothing. All at once: with loops or GPS every pose of the map is
+        revised at each optimisation, and one by one this was a fifth of the local map's time."""
+        if not indices:
+            return False
+        if any(i not in self._built_poses for i in indices):
             return True
-        moved_m, moved_rad = geometry.pose_change(T0, self._poses[i])
-        return bool(moved_m > MOVED_TRANSLATION_M or moved_rad > MOVED_ROTATION_RAD)
+        moved_m, moved_rad = geometry.pose_changes(
+            np.stack([self._built_poses[i] for i in indices]), self._poses[indices]
+        )
+        return bool(np.any((moved_m > MOVED_TRANSLATION_M) | (moved_rad > MOVED_ROTATION_RAD)))
 
     def map_parts(self, kind: str, poses: np.ndarray) -> MapParts:
         """Every keyframe's ``kind`` ("corner" or "surf") features at ``poses`` (K,4,4), one

@@ -364,10 +364,14 @@ def test_local_map_of_50_keyframes_is_cached_and_updated():
     assert len(store.last_selection) >= 45 and len(m.corner_xyz) and len(m.surf_xyz)
     assert store.local_map(49.6) is m and store.local_map_builds == builds  # nothing changed: cached
     poses = store.poses()
+    poses[:, 1, 3] += 0.001  # every pose revised by a millimetre (a GPS or loop update): not rebuilt
+    store.update_poses(poses)
+    full = store.local_map_full_builds
+    assert store.local_map(49.5) is m and store.local_map_full_builds == full
     poses[-1, 0, 3] += 0.5  # one keyframe moved enough to matter: the map is built again
     store.update_poses(poses)
     moved = store.local_map(49.5)
-    assert moved is not m and store.local_map_builds == builds + 1
+    assert moved is not m and store.local_map_builds == builds + 1 and store.local_map_full_builds == full + 1
 
 
 def test_neighbourhood_fits_agree_with_eigh():
@@ -498,3 +502,21 @@ def test_archive_reads_the_same_without_preadv(monkeypatch):
     monkeypatch.delattr(os, "preadv")
     back = archive.read(slot, 0)
     assert back.tobytes() == xyz.tobytes() and back.flags.writeable and archive.read(slot, 1).shape == (0,)
+
+
+def test_pose_changes_is_pose_change_of_each_pair():
+    """The local map's moved-keyframe check takes all its keyframes at once: the same numbers as
+    one pair at a time, bit for bit."""
+    from lio.geometry import pose_change, pose_changes
+
+    rng = np.random.default_rng(11)
+    A = np.tile(np.eye(4), (200, 1, 1))
+    A[:, :3, :3], A[:, :3, 3] = Rotation.random(200, random_state=3).as_matrix(), rng.normal(0, 50, (200, 3))
+    B = A.copy()
+    B[:, :3, :3] = A[:, :3, :3] @ Rotation.from_rotvec(rng.normal(0, 1e-3, (200, 3))).as_matrix()
+    B[:, :3, 3] += rng.normal(0, 0.02, (200, 3))
+    moved_m, moved_rad = pose_changes(A, B)
+    one_by_one = np.array([pose_change(a, b) for a, b in zip(A, B)])
+    np.testing.assert_array_equal(moved_m, one_by_one[:, 0])
+    np.testing.assert_array_equal(moved_rad, one_by_one[:, 1])
+    assert moved_m.min() > 0 and moved_rad.min() > 0
