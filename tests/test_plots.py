@@ -122,3 +122,29 @@ def test_loops_accepted_and_rejected(tmp_path, run):
 def test_loop_colours_differ_by_method():
     assert plots._loop_colour("radius") != plots._loop_colour("scancontext")
     assert plots._loop_colour("unknown") not in (plots._loop_colour("radius"), plots._loop_colour("scancontext"))
+
+
+def test_saving_skips_the_extra_draw_and_writes_the_same_file(tmp_path, run, monkeypatch):
+    """``_save`` drops the layout engine tight_layout leaves behind, so savefig does not draw
+    the figure twice; the file is byte for byte the one tight_layout + savefig writes."""
+    import matplotlib.figure
+    import matplotlib.pyplot as plt
+
+    t, positions, _ = run
+
+    def figure():
+        fig, ax = plt.subplots(figsize=(6, 5))
+        sc = ax.scatter(positions[:, 0], positions[:, 1], c=t, s=6)
+        fig.colorbar(sc, ax=ax, label="time (s)")
+        return fig
+
+    fig = figure()
+    fig.tight_layout()
+    fig.savefig(tmp_path / "plain.png", dpi=plots._DPI)
+    plt.close(fig)
+    draws = []
+    real_draw = matplotlib.figure.Figure.draw
+    monkeypatch.setattr(matplotlib.figure.Figure, "draw", lambda self, r: draws.append(1) or real_draw(self, r))
+    plots._save(figure(), tmp_path / "saved.png")
+    assert (tmp_path / "saved.png").read_bytes() == (tmp_path / "plain.png").read_bytes()
+    assert len(draws) == 1
