@@ -418,10 +418,8 @@ class KeyframeStore:
         matter: loop and GPS corrections are often millimetres for most keyframes, and a full
         rebuild for those buys nothing. All at once: with loops or GPS every pose of the map is
         revised at each optimisation, and one by one this was a fifth of the local map's time."""
-        if not indices:
+        if not indices:  # every keyframe in the map has its pose in _built_poses (set with _built_revs)
             return False
-        if any(i not in self._built_poses for i in indices):
-            return True
         moved_m, moved_rad = geometry.pose_changes(
             np.stack([self._built_poses[i] for i in indices]), self._poses[indices]
         )
