@@ -4,14 +4,20 @@ Messages stream from rosbags' AnyReader one at a time, in the bag's (record time
 memory stays bounded whatever the bag size. A bag whose recording was cut off (ROS1 file
 without its index, ROS2 db3 missing its tail) is read up to where it breaks: rosbags refuses
 both, so they go through small recovery readers here that scan what is on disk in order.
+
+IMU messages, a few hundred a second, are read in place from their bytes (``_raw_imu``)
+instead of through rosbags' per-field objects, once the first message of the topic has
+decoded to the same values both ways; any other layout goes through rosbags.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import struct
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import NamedTuple
 
 import apsw
 import numpy as np
@@ -187,6 +193,7 @@ class BagReader:
         self.stats = BagStats()
         self.decode = DecodeStats()  # per-point findings of this reader's scans
         self.imu_clock_offset_ns = 0  # subtracted from IMU stamps (see measure_clock_offset)
+        self._fast_imu: dict[str, bool] = {}  # per IMU topic: read in place (_raw_imu), once checked
         self._source = open_source(self.path)
         try:
             for note in self._source.notes:
@@ -327,6 +334,18 @@ class BagReader:
                     if not scan_gate(stamp_ns):
                         continue
                     gated = True
+            if kind == "imu":
+                fast = self._fast_imu.get(topic)
+                if fast is not False:
+                    raw = _raw_imu(data, cdr=self._source.storage != "ros1")
+                    if fast is None:  # the first message: trust the layout only if rosbags agrees
+                        fast = self._fast_imu[topic] = raw is not None and self._same_as_rosbags(raw, data, msgtype)
+                    if fast and raw is not None:
+                        record = self._imu(raw, record_ns, topic, last_imu_ns)
+                        if record is not None:
+                            self.stats.messages[kind] = self.stats.messages.get(kind, 0) + 1
+                            yield record
+                        continue
             try:
                 msg = self._source.deserialize(data, msgtype)
             except Exception as err:  # noqa: BLE001 - rosbags raises several types for one corrupt message
@@ -339,6 +358,8 @@ class BagReader:
                 and not scan_gate(ros_stamp_ns(msg.header, record_ns))
             ):
                 continue
+            if kind == "imu":
+                msg = RawImu.of(msg)
             record = getattr(self, f"_{kind}")(msg, record_ns, topic, last_imu_ns)
             if record is not None:
                 self.stats.messages[kind] = self.stats.messages.get(kind, 0) + 1
@@ -438,8 +459,15 @@ class BagReader:
             return None
         return scan
 
-    def _imu(self, msg, record_ns, topic, last_imu_ns):
-        stamp_ns = header_stamp_ns(msg.header)
+    def _same_as_rosbags(self, raw: RawImu, data, msgtype: str) -> bool:
+        try:
+            msg = RawImu.of(self._source.deserialize(data, msgtype))
+        except Exception:  # noqa: BLE001 - undecodable: the usual path reports it
+            return False
+        return raw.stamp_ns == msg.stamp_ns and np.array_equal(raw.values, msg.values, equal_nan=True)
+
+    def _imu(self, msg: RawImu, record_ns, topic, last_imu_ns):
+        stamp_ns = msg.stamp_ns
         if stamp_ns == 0:
             self._zero_stamp("imu", topic, "taken as each sample's time")
             stamp_ns = int(record_ns)
@@ -474,17 +502,71 @@ class BagReader:
         self.close()
 
 
-def imu_sample(msg, stamp_ns: int) -> ImuSample | None:
-    """sensor_msgs/Imu as an ImuSample; None when acceleration or rate is not finite."""
-    a, w, q = msg.linear_acceleration, msg.angular_velocity, msg.orientation
-    acc = np.array([a.x, a.y, a.z], dtype=np.float64)
-    gyr = np.array([w.x, w.y, w.z], dtype=np.float64)
-    if not (np.isfinite(acc).all() and np.isfinite(gyr).all()):
+# sensor_msgs/Imu after its header: 37 float64, each field at its offset in ``RawImu.values``.
+_IMU_FLOATS = 37
+_ORIENTATION, _ORIENTATION_COV0, _GYR, _ACC = slice(0, 4), 4, slice(13, 16), slice(25, 28)
+
+
+class RawImu(NamedTuple):
+    """What the run takes from a sensor_msgs/Imu: its header stamp and the 37 float64 of its
+    body (orientation xyzw, orientation_covariance, angular_velocity and its covariance,
+    linear_acceleration and its covariance), in message order."""
+
+    stamp_ns: int
+    values: np.ndarray  # (37,) float64
+
+    @classmethod
+    def of(cls, msg) -> RawImu:
+        """From a message rosbags decoded."""
+        q, w, a = msg.orientation, msg.angular_velocity, msg.linear_acceleration
+        values = np.concatenate(
+            [
+                [q.x, q.y, q.z, q.w],
+                np.asarray(msg.orientation_covariance, dtype=np.float64).reshape(9),
+                [w.x, w.y, w.z],
+                np.asarray(msg.angular_velocity_covariance, dtype=np.float64).reshape(9),
+                [a.x, a.y, a.z],
+                np.asarray(msg.linear_acceleration_covariance, dtype=np.float64).reshape(9),
+            ]
+        ).astype(np.float64)
+        return cls(header_stamp_ns(msg.header), values)
+
+
+def _raw_imu(data, cdr: bool) -> RawImu | None:
+    """A serialised sensor_msgs/Imu read in place, without rosbags: a Python object per field
+    made decoding cost ~70 us per message, more than the rest of an IMU sample's way through
+    the run. ROS1: seq, secs, nsecs, frame_id, then the floats; CDR: a 4-byte encapsulation
+    header, sec, nanosec, frame_id, then the floats aligned to 8 bytes. None when the bytes
+    do not have exactly that layout (rosbags then decodes them)."""
+    if len(data) < 16:
         return None
-    quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
+    if cdr:
+        if data[0] != 0 or data[1] not in (0, 1):  # plain CDR, big or little endian
+            return None
+        order = "<" if data[1] == 1 else ">"
+        sec, nsec, length = struct.unpack_from(order + "iII", data, 4)
+        start = 4 + ((12 + length + 7) & ~7)  # alignment counts from after the encapsulation header
+    else:
+        order = "<"
+        _seq, sec, nsec, length = struct.unpack_from("<IIII", data, 0)
+        start = 16 + length
+    if nsec >= 1_000_000_000 or len(data) != start + 8 * _IMU_FLOATS:
+        return None
+    values = np.frombuffer(data, dtype=order + "f8", count=_IMU_FLOATS, offset=start).astype(np.float64)
+    return RawImu(sec * 1_000_000_000 + nsec, values)
+
+
+def imu_sample(msg: RawImu, stamp_ns: int) -> ImuSample | None:
+    """sensor_msgs/Imu (``RawImu``) as an ImuSample; None when acceleration or rate is not finite."""
+    v = msg.values
+    floats = v.tolist()  # the tests on Python floats: a numpy call per test cost more than the decoding
+    if not all(map(math.isfinite, floats[_ACC] + floats[_GYR])):
+        return None
+    q = floats[_ORIENTATION]
     # ROS: orientation_covariance[0] == -1 means "no orientation estimate" (6-axis IMU).
-    no_orientation = msg.orientation_covariance[0] == -1 or not quat.any() or not np.isfinite(quat).all()
-    return ImuSample(stamp_ns, acc, gyr, None if no_orientation else quat / np.linalg.norm(quat))
+    no_orientation = floats[_ORIENTATION_COV0] == -1 or not any(q) or not all(map(math.isfinite, q))
+    quat = None if no_orientation else v[_ORIENTATION].copy()
+    return ImuSample(stamp_ns, v[_ACC].copy(), v[_GYR].copy(), None if quat is None else quat / np.linalg.norm(quat))
 
 
 def gps_record(msg, stamp_ns: int) -> GpsFix | GpsOdom | None:

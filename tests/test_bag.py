@@ -8,16 +8,20 @@ import pytest
 from rosmsgs import (
     IMU,
     NAVSATFIX,
+    NOETIC,
     ODOMETRY,
     POINTCLOUD2,
+    TYPESTORE,
+    encode_humble,
     make_imu,
     make_navsatfix,
     make_odometry,
     make_pointcloud2,
     write_bag,
+    write_raw,
 )
 
-from lio.bag import BagReader
+from lio.bag import BagReader, RawImu, _raw_imu
 from lio.config import Sensor, Topics
 from lio.errors import BagError, TopicError
 from lio.records import GpsFix, GpsOdom, ImuSample, Scan
@@ -203,3 +207,70 @@ def test_zero_header_stamp_falls_back_to_record_time_at_the_sweep_end(tmp_path):
     assert abs(scan.stamp_ns + float(scan.t_rel_s.max()) * 1e9 - (T0 + 7)) < 1e3
     assert stats.repaired == {"scan_zero_stamp": 1}
     assert any("header stamps are zero" in w and "record time" in w for w in stats.warnings)
+
+
+def _random_imu(rng, stamp_ns: int, frame_id: str):
+    msg = make_imu(
+        stamp_ns, acc=rng.normal(size=3), gyr=rng.normal(size=3), quat_xyzw=rng.normal(size=4), frame_id=frame_id
+    )
+    msg.orientation_covariance = rng.normal(size=9)
+    msg.angular_velocity_covariance = rng.normal(size=9)
+    msg.linear_acceleration_covariance = rng.normal(size=9)
+    return msg
+
+
+@pytest.mark.parametrize("form", ["ros1", "cdr", "cdr_big_endian"])
+def test_imu_read_in_place_is_what_rosbags_decodes(form):
+    rng = np.random.default_rng(7)
+    cdr = form != "ros1"
+    for n in range(10):  # frame ids of every length up to 9: every padding before the floats
+        msg = _random_imu(rng, T0 + 123_456_789 * n, "i" * n)
+        if cdr:
+            data = bytes(TYPESTORE.serialize_cdr(msg, IMU, little_endian=form == "cdr"))
+            decoded = TYPESTORE.deserialize_cdr(data, IMU)
+        else:
+            data = encode_humble(msg, IMU)  # with the Header's seq, as ROS1 drivers write it
+            decoded = NOETIC.deserialize_ros1(data, IMU)
+        raw, expected = _raw_imu(data, cdr=cdr), RawImu.of(decoded)
+        assert raw.stamp_ns == expected.stamp_ns == T0 + 123_456_789 * n
+        assert raw.values.dtype == np.float64 and raw.values.dtype.isnative
+        assert np.array_equal(raw.values, expected.values)
+        # Any other length is not this layout: rosbags decodes it.
+        assert _raw_imu(data + bytes(8), cdr=cdr) is None and _raw_imu(data[:-8], cdr=cdr) is None
+
+
+def test_imu_read_in_place_only_where_the_first_message_agrees_with_rosbags(tmp_path):
+    rng = np.random.default_rng(8)
+    stamps = [T0 + 10**7 * k for k in range(20)]
+    imus = [_random_imu(rng, t, "imu_link") for t in stamps]
+    scan = ("/points_raw", POINTCLOUD2, T0, _scan_msg(0, T0))
+    # A ROS1 bag as drivers write it (Header with seq), and one whose Header has no seq (ROS2
+    # definitions in a ROS1 bag): the bytes read in place would be shifted by 4.
+    with_seq = write_raw(
+        tmp_path / "seq.bag",
+        [[scan[0], scan[1], scan[2], encode_humble(scan[3], POINTCLOUD2)]]
+        + [["/imu_correct", IMU, t, encode_humble(m, IMU)] for t, m in zip(stamps, imus)],
+    )
+    without_seq = write_bag(
+        tmp_path / "noseq.bag", "ros1", [scan] + [("/imu_correct", IMU, t, m) for t, m in zip(stamps, imus)]
+    )
+    read = {}
+    for name, bag in (("seq", with_seq), ("noseq", without_seq)):
+        for fast in (True, False):
+            with BagReader(bag, TOPICS, SENSOR) as reader:
+                if not fast:
+                    reader._fast_imu["/imu_correct"] = False
+                read[name, fast] = [r for r in reader.messages() if isinstance(r, ImuSample)]
+                if fast:
+                    assert reader._fast_imu == {"/imu_correct": name == "seq"}
+    for key, samples in read.items():
+        assert [s.stamp_ns for s in samples] == stamps, key
+        for s, m in zip(samples, imus):
+            assert np.array_equal(
+                s.acc_imu, [m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z]
+            )
+            assert np.array_equal(s.gyr_imu, [m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z])
+        assert all(
+            np.array_equal(a.quat_xyzw, b.quat_xyzw) and np.array_equal(a.acc_imu, b.acc_imu)
+            for a, b in zip(samples, read["seq", False])
+        )
