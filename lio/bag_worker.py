@@ -3,8 +3,9 @@
 The helper opens the bag itself and does all the work on the data that does not depend on the
 motion estimate: reading and decoding every message, LIO-SAM's mappingProcessInterval gate,
 and each scan's range image and feature choice (``lio.frontend.prepare_scan``). The run
-receives the records in bag order, exactly as ``BagReader.messages`` yields them in-process,
-so the result is the same, byte for byte. A thread would not overlap: rosbags deserialises in
+receives the records in bag order, as ``BagReader.messages`` yields them in-process, except
+that consecutive IMU samples come as one ``ImuRun`` (columns), which the run takes as it
+would take the samples one by one; so the result is the same, byte for byte. A thread would not overlap: rosbags deserialises in
 Python and holds the GIL (measured, see ``lio.frontend``).
 
 The helper sends its reader's counts, warnings and gate counts with every batch, so an
@@ -105,19 +106,6 @@ def _pack_imu(records: list) -> list:
             out.append(record)
     close_run()
     return out
-
-
-def _unpack_imu(records: list) -> Iterator:
-    """The records ``_pack_imu`` was given, in order; the samples' arrays are rows of the run's."""
-    from lio.records import ImuRun, ImuSample
-
-    for record in records:
-        if isinstance(record, ImuRun):
-            acc, gyr, quat = record.acc_imu, record.gyr_imu, record.quat_xyzw
-            for i, stamp_ns in enumerate(record.stamps_ns):
-                yield ImuSample(stamp_ns, acc[i], gyr[i], None if quat is None else quat[i])
-        else:
-            yield record
 
 
 def _stream(conn, job: dict, ring: SharedRing | None) -> None:  # pragma: no cover - runs in the helper process
@@ -265,7 +253,7 @@ class BagWorker:
             gate_read, gate_skipped = read, Counter(skipped)
             for level, message in logs:
                 log.log(level, message)
-            yield from _unpack_imu(records)
+            yield from records  # ImuRuns as they came: the run takes them in pieces
             if kind == "error":
                 raise payload
             if kind == "end":

@@ -25,7 +25,7 @@ from lio.factors.imu import ImuNoise, ImuPreintegrator
 from lio.factors.imu_init import check_gyro_units_at_rest, check_imu_units, initial_attitude, orientation_from_imu
 from lio.features.deskew import constant_velocity_poses
 from lio.features.voxel import voxel_downsample
-from lio.records import ImuSample, Scan, SweepMotion
+from lio.records import ImuRun, ImuSample, Scan, SweepMotion
 
 log = logging.getLogger("lio")
 
@@ -160,6 +160,16 @@ class ImuOdometry:
                 self.start()
             return
         self.preint.add_imu(imu.stamp_s, self.R_lidar_imu @ imu.acc_imu, self.R_lidar_imu @ imu.gyr_imu)
+
+    def on_imu_run(self, run: ImuRun, piece: slice, stamps_s: list[float]) -> None:
+        """``on_imu`` for the samples ``piece`` of ``run`` at once (stamps ``stamps_s``,
+        increasing), once the IMU has started; the same state, sample for sample."""
+        self._report["samples"] += len(stamps_s)
+        if run.quat_xyzw is not None:
+            self._recent_quats.extend(zip(stamps_s, run.quat_xyzw[piece]))
+        self.last_imu_s = stamps_s[-1]
+        R = self.R_lidar_imu
+        self.preint.add_imu_batch(stamps_s, [R @ a for a in run.acc_imu[piece]], [R @ w for w in run.gyr_imu[piece]])
 
     def start(self) -> None:
         """Unit and extrinsic checks, then the initial attitude, from the first IMU samples."""

@@ -22,6 +22,7 @@ timers, and returns a ``RunResult``.
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import logging
 import signal
@@ -42,12 +43,12 @@ from lio.loop.worker import LoopWorker
 from lio.mapping import MapOptimizer
 from lio.odometry import make_odometry
 from lio.plot_worker import PlotWorker
-from lio.records import GpsFix, GpsOdom, ImuSample, Scan
+from lio.records import GpsFix, GpsOdom, ImuRun, ImuSample, Scan
 from lio.report import ScanReport, build_result, nothing_mapped_reason
 from lio.results import RunResult
 from lio.run_control import RunLog, StopFlag, Timers
 from lio.scan_matching import refine_lidar_only
-from lio.sync import SensorSync, preflight
+from lio.sync import IMU_WAIT_S, SensorSync, preflight
 from lio.trajfile import read_tum
 
 log = logging.getLogger("lio")
@@ -282,6 +283,9 @@ class _Run:
 
     # -- stream ------------------------------------------------------------------------------
     def on_message(self, msg) -> None:
+        if type(msg) is ImuRun:
+            self._on_imu_run(msg)
+            return
         if self.bag_first_s is None:
             self.bag_first_s = msg.stamp_s
         self.bag_t_s = max(self.bag_t_s, msg.stamp_s)
@@ -296,6 +300,42 @@ class _Run:
         self._run_ready(
             self.sync.ready(self.odometry.has_imu, self.odometry.started, self.odometry.last_imu_s, self.bag_t_s)
         )
+
+    def _on_imu_run(self, run: ImuRun) -> None:
+        """The samples of ``run`` (the bag helper's), as ``on_message`` would take them one by
+        one, in pieces: each piece ends at the sample after which the oldest waiting scan's
+        turn comes, and that scan is mapped before the next piece. The per-sample Python of
+        ~40 calls was 3 % of a VLP-16 drive."""
+        stamps_s = [ns * 1e-9 for ns in run.stamps_ns]
+        n, i = len(stamps_s), 0
+        increasing = all(b > a for a, b in zip(stamps_s, stamps_s[1:]))
+        while i < n:
+            if not (increasing and self.odometry.has_imu and self.odometry.started):  # start-up: one by one
+                quat = None if run.quat_xyzw is None else run.quat_xyzw[i]
+                self.on_message(ImuSample(run.stamps_ns[i], run.acc_imu[i], run.gyr_imu[i], quat))
+                i += 1
+                continue
+            end = self._imu_piece_end(stamps_s, i)
+            if self.bag_first_s is None:
+                self.bag_first_s = stamps_s[i]
+            self.bag_t_s = max(self.bag_t_s, stamps_s[end - 1])
+            with self.timers.clock("imu"):
+                self.odometry.on_imu_run(run, slice(i, end), stamps_s[i:end])
+            self._run_ready(
+                self.sync.ready(self.odometry.has_imu, self.odometry.started, self.odometry.last_imu_s, self.bag_t_s)
+            )
+            i = end
+
+    def _imu_piece_end(self, stamps_s: list[float], i: int) -> int:
+        """One past the sample (from ``i`` on) after which ``sync.ready`` lets the oldest
+        waiting scan through: the first at or past its sweep's end (``bag_t_s`` past the end
+        plus the IMU wait lets it through at once); the run's end when no scan waits."""
+        waiting = self.sync.waiting_sweep_end_s()
+        if waiting is None:
+            return len(stamps_s)
+        if self.bag_t_s >= waiting + IMU_WAIT_S:
+            return i + 1
+        return min(bisect.bisect_left(stamps_s, waiting, lo=i) + 1, len(stamps_s))
 
     def finish(self, flush: bool) -> None:
         if flush:

@@ -55,6 +55,10 @@ class SensorSync:
         self.read += 1
         self._pending.append(scan)
 
+    def waiting_sweep_end_s(self) -> float | None:
+        """When the oldest waiting scan's sweep ends (s, its clock), None when none waits."""
+        return _sweep_end_s(self._pending[0]) if self._pending else None
+
     def ready(self, has_imu: bool, imu_started: bool, last_imu_s: float, bag_t_s: float) -> Iterator[Scan]:
         """Scans whose turn has come, oldest first."""
         while self._pending:
@@ -66,7 +70,7 @@ class SensorSync:
                         self.skipped["before_imu"] += 1
                         continue
                     return
-                sweep_end_s = scan.stamp_s + (float(scan.t_rel_s.max()) if len(scan) else 0.0)
+                sweep_end_s = _sweep_end_s(scan)
                 if last_imu_s < sweep_end_s and bag_t_s < sweep_end_s + IMU_WAIT_S:
                     return
             yield self._pending.popleft()
@@ -78,6 +82,10 @@ class SensorSync:
 
     def drop_pending(self) -> None:
         self._pending.clear()
+
+
+def _sweep_end_s(scan: Scan) -> float:
+    return scan.stamp_s + (float(scan.t_rel_s.max()) if len(scan) else 0.0)
 
 
 CLOCK_SAMPLE_S = 3.0  # bag seconds whose stamps and record times tell the sensors' clocks apart

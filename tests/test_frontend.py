@@ -131,9 +131,9 @@ def test_a_script_without_a_main_guard_runs_once(tmp_path, drive_bag):
 
 
 def test_imu_samples_cross_to_the_run_as_columns_and_come_back_the_same():
-    """lio.bag_worker packs runs of ImuSamples into columns for the message and unpacks them
-    into the same samples, in the same order, around the records that are not samples."""
-    from lio.bag_worker import _pack_imu, _unpack_imu
+    """lio.bag_worker packs runs of ImuSamples into columns for the message: the same samples,
+    in the same order, around the records that are not samples."""
+    from lio.bag_worker import _pack_imu
     from lio.records import GpsFix, ImuRun, ImuSample
 
     rng = np.random.default_rng(2)
@@ -142,6 +142,15 @@ def test_imu_samples_cross_to_the_run_as_columns_and_come_back_the_same():
         quat = rng.normal(size=4) if nine_axis else None
         return ImuSample(stamp_ns, rng.normal(size=3).astype(dtype), rng.normal(size=3), quat)
 
+    def unpacked(records):
+        for r in records:
+            if isinstance(r, ImuRun):
+                for i, stamp_ns in enumerate(r.stamps_ns):
+                    quat = None if r.quat_xyzw is None else r.quat_xyzw[i]
+                    yield ImuSample(stamp_ns, r.acc_imu[i], r.gyr_imu[i], quat)
+            else:
+                yield r
+
     fix = GpsFix(5, 1.0, 2.0, 3.0, 0, np.eye(3))
     records = [imu(1), imu(2), imu(3, nine_axis=False), imu(4, nine_axis=False), fix, imu(6)]
     records += [imu(7, dtype=np.float32), imu(8), imu(1_700_000_000_123_456_789)]
@@ -149,7 +158,7 @@ def test_imu_samples_cross_to_the_run_as_columns_and_come_back_the_same():
     assert [type(r).__name__ for r in packed] == ["ImuRun", "ImuRun", "GpsFix", "ImuRun", "ImuSample", "ImuRun"]
     assert isinstance(packed[0], ImuRun) and packed[0].acc_imu.shape == (2, 3)
     assert pickle.loads(pickle.dumps(packed[0])).stamps_ns == [1, 2]  # importable where the run unpickles it
-    back = list(_unpack_imu(packed))
+    back = list(unpacked(packed))
     assert len(back) == len(records)
     for a, b in zip(records, back):
         assert type(a) is type(b)

@@ -627,6 +627,41 @@ def test_loop_icp_and_bag_read_beside_the_odometry_change_nothing(tmp_path, caps
     assert rep1["loops"], "no loop candidate was verified: the test no longer covers loop ICP"
 
 
+def test_imu_recorded_late_maps_the_same_with_the_bag_helper(tmp_path, capsys, base, drive_bag, monkeypatch):
+    """IMU messages recorded 35 ms after their stamps, so each scan reaches the run before the
+    samples that cover its sweep: it waits, and its turn comes in the middle of a run of IMU
+    samples. The bag helper hands those runs over as columns (``ImuRun``), which the run takes
+    in pieces that end at that sample; reading the bag in the run takes them one by one. Every
+    result file is the same."""
+    from lio import bag_worker
+
+    late = sorted(
+        ([t, typ, rec + 35_000_000 if typ == IMU_T else rec, raw] for t, typ, rec, raw in base), key=lambda m: m[2]
+    )
+    bag = write_raw(tmp_path / "late_imu.bag", late)
+    monkeypatch.setattr(bag_worker, "MIN_READ_BYTES", 0)  # the 6 s bag is below the helper's threshold
+    started = []
+    monkeypatch.setattr(bag_worker, "take", lambda take=bag_worker.take: started.append(1) or take())
+    outs = {}
+    for threads in (1, 2):
+        folder = tmp_path / f"threads{threads}"
+        folder.mkdir()
+        cfg = write_config(folder, drive_bag, lambda c, threads=threads: setattr(c.mapping, "threads", threads))
+        outs[threads] = folder / "out"
+        rc, err = run(capsys, bag, cfg, outs[threads])
+        assert rc == 0, err
+
+    def files(out: Path) -> dict[str, bytes]:
+        return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+
+    one, two = files(outs[1]), files(outs[2])
+    assert one.keys() == two.keys()
+    assert [n for n in one if n not in MEASURED_FILES | {"config.yaml", "report.json"} and one[n] != two[n]] == []
+    rep1, rep2 = report(outs[1]), report(outs[2])
+    assert {k: v for k, v in rep1.items() if k != "config"} == {k: v for k, v in rep2.items() if k != "config"}
+    assert started == [1] and rep1["scans"]["mapped"] > 20
+
+
 def test_a_bag_helper_that_dies_stops_the_run_with_an_error_and_saves_the_part_mapped(tmp_path, drive_bag, monkeypatch):
     """numberOfCores 2 reads the bag in a helper process (lio.bag_worker). Killed mid-run, the
     run says so, names the way out, and keeps what it mapped."""
