@@ -168,8 +168,12 @@ class ImuOdometry:
         if run.quat_xyzw is not None:
             self._recent_quats.extend(zip(stamps_s, run.quat_xyzw[piece]))
         self.last_imu_s = stamps_s[-1]
+        # R @ each sample, as on_imu does: the stacked product runs numpy's kernel per 3-vector
+        # (acc @ R.T, one matrix product, differs in the last bit for half the samples).
         R = self.R_lidar_imu
-        self.preint.add_imu_batch(stamps_s, [R @ a for a in run.acc_imu[piece]], [R @ w for w in run.gyr_imu[piece]])
+        acc = np.matmul(R, run.acc_imu[piece, :, None])[:, :, 0]
+        gyr = np.matmul(R, run.gyr_imu[piece, :, None])[:, :, 0]
+        self.preint.add_imu_batch(stamps_s, acc, gyr)
 
     def start(self) -> None:
         """Unit and extrinsic checks, then the initial attitude, from the first IMU samples."""

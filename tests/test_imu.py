@@ -346,3 +346,38 @@ def test_degenerate_first_correction_after_initialise_does_not_reset():
     p.add_imu_batch(t, np.tile([0, 0, 9.80511], (40, 1)), np.zeros((40, 3)))
     assert p.correct(0.2, np.eye(4), degenerate=True)
     assert not p.resets
+
+
+def test_imu_runs_as_columns_give_the_state_of_one_sample_at_a_time():
+    """ImuOdometry.on_imu_run (the bag helper's columns, lio.pipeline) against on_imu sample
+    by sample, with an extrinsic rotation whose products round: bit for bit the same buffer."""
+    from lio.config import Imu as ImuConfig
+    from lio.odometry import ImuOdometry
+    from lio.records import ImuRun, ImuSample
+
+    R = Rotation.from_euler("xyz", [0.3, -0.2, 1.1]).as_matrix()  # LiDAR <- IMU
+    cfg = ImuConfig(extrinsic_rot=R.tolist(), extrinsic_rpy=R.tolist())
+    rng = np.random.default_rng(4)
+    n = 600
+    stamps_ns = [1_700_000_000_000_000_000 + 5_000_000 * k for k in range(n)]
+    acc = (R.T @ np.array([0.0, 0.0, 9.80511])) + rng.normal(scale=0.02, size=(n, 3))
+    gyr = rng.normal(scale=0.002, size=(n, 3))
+    quat = np.tile(Rotation.from_matrix(R.T).as_quat(), (n, 1))
+    one, cols = ImuOdometry(cfg), ImuOdometry(cfg)
+    for k in range(n):
+        one.on_imu(ImuSample(stamps_ns[k], acc[k], gyr[k], quat[k]))
+    start = 150  # the start-up window (0.5 s) is over by then
+    for k in range(start):
+        cols.on_imu(ImuSample(stamps_ns[k], acc[k], gyr[k], quat[k]))
+    assert cols.started
+    run = ImuRun(stamps_ns[start:], acc[start:], gyr[start:], quat[start:])
+    stamps_s = [ns * 1e-9 for ns in run.stamps_ns]
+    for lo, hi in ((0, 7), (7, 8), (8, 300), (300, n - start)):
+        cols.on_imu_run(run, slice(lo, hi), stamps_s[lo:hi])
+    a, b = one.preint._buffer, cols.preint._buffer
+    assert a._t == b._t
+    assert all(np.array_equal(x, y) for x, y in zip(a._acc, b._acc)) and len(a._acc) == len(b._acc)
+    assert all(np.array_equal(x, y) for x, y in zip(a._gyr, b._gyr)) and len(a._gyr) == len(b._gyr)
+    assert one.last_imu_s == cols.last_imu_s and one.report()["samples"] == cols.report()["samples"] == n
+    assert [t for t, _ in one._recent_quats] == [t for t, _ in cols._recent_quats]
+    assert one.roll_pitch(stamps_s[-1]) == cols.roll_pitch(stamps_s[-1])
