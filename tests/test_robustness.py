@@ -580,23 +580,24 @@ def test_same_bag_and_config_give_identical_files(tmp_path, capsys, base_bag, dr
         rc = main(["run", str(base_bag), "--config", str(cfg), "--out", str(out), "-q"])
         assert rc == 0, capsys.readouterr().err
 
-    def files(out: Path) -> dict[str, bytes]:
-        return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
-
-    first, second = files(outs[0]), files(outs[1])
+    first, second = result_files(outs[0]), result_files(outs[1])
     assert first.keys() == second.keys() and "Scans/000000.pcd" in first and "map.png" in first
     differ = [name for name in first if name not in MEASURED_FILES and first[name] != second[name]]
     assert differ == []
     assert report(outs[0])["loops"], "no loop candidate was verified: the test no longer covers loop ICP"
 
 
-def test_loop_icp_and_bag_read_beside_the_odometry_change_nothing(tmp_path, capsys, base_bag, drive_bag, monkeypatch):
-    """numberOfCores 2 reads the bag (lio.bag_worker) and verifies loops (lio.loop.worker) in
-    helper processes, 1 in the run; records and loop answers join at the same points either
-    way, so every result file is the same."""
+def result_files(out: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+
+
+def same_on_one_and_two_cores(tmp_path, capsys, bag, drive_bag, monkeypatch, edit=None) -> dict:
+    """Maps ``bag`` with numberOfCores 1 (everything in the run) and 2 (the bag read and loop
+    ICP in helper processes), asserts that every result file is the same, and returns the
+    report."""
     from lio import bag_worker
 
-    monkeypatch.setattr(bag_worker, "MIN_READ_BYTES", 0)  # the 12 s bag is below the helper's threshold
+    monkeypatch.setattr(bag_worker, "MIN_READ_BYTES", 0)  # the short bags are below the helper's threshold
     started = []
     monkeypatch.setattr(bag_worker, "take", lambda take=bag_worker.take: started.append(1) or take())
     outs = {}
@@ -604,27 +605,36 @@ def test_loop_icp_and_bag_read_beside_the_odometry_change_nothing(tmp_path, caps
         folder = tmp_path / f"threads{threads}"
         folder.mkdir()
 
-        def edit(cfg, threads=threads):
+        def edit_threads(cfg, threads=threads):
             cfg.mapping.threads = threads
-            cfg.loop.time_diff_s = 1.0
-            cfg.loop.search_num = 2
+            if edit is not None:
+                edit(cfg)
 
-        cfg = write_config(folder, drive_bag, edit)
+        cfg = write_config(folder, drive_bag, edit_threads)
         outs[threads] = folder / "out"
-        rc = main(["run", str(base_bag), "--config", str(cfg), "--out", str(outs[threads]), "-q", "--no-plots"])
-        assert rc == 0, capsys.readouterr().err
-
-    def files(out: Path) -> dict[str, bytes]:
-        return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
-
-    one, two = files(outs[1]), files(outs[2])
+        rc, err = run(capsys, bag, cfg, outs[threads])
+        assert rc == 0, err
+    one, two = result_files(outs[1]), result_files(outs[2])
     assert one.keys() == two.keys()
     names_the_config = {"config.yaml", "report.json"}  # the config's path and its numberOfCores
     assert [n for n in one if n not in MEASURED_FILES | names_the_config and one[n] != two[n]] == []
     rep1, rep2 = report(outs[1]), report(outs[2])
     assert {k: v for k, v in rep1.items() if k != "config"} == {k: v for k, v in rep2.items() if k != "config"}
     assert started == [1]  # the helper read the bag of the numberOfCores 2 run
-    assert rep1["loops"], "no loop candidate was verified: the test no longer covers loop ICP"
+    return rep1
+
+
+def test_loop_icp_and_bag_read_beside_the_odometry_change_nothing(tmp_path, capsys, base_bag, drive_bag, monkeypatch):
+    """numberOfCores 2 reads the bag (lio.bag_worker) and verifies loops (lio.loop.worker) in
+    helper processes, 1 in the run; records and loop answers join at the same points either
+    way, so every result file is the same."""
+
+    def loops_soon(cfg):
+        cfg.loop.time_diff_s = 1.0
+        cfg.loop.search_num = 2
+
+    rep = same_on_one_and_two_cores(tmp_path, capsys, base_bag, drive_bag, monkeypatch, loops_soon)
+    assert rep["loops"], "no loop candidate was verified: the test no longer covers loop ICP"
 
 
 def test_imu_recorded_late_maps_the_same_with_the_bag_helper(tmp_path, capsys, base, drive_bag, monkeypatch):
@@ -633,33 +643,12 @@ def test_imu_recorded_late_maps_the_same_with_the_bag_helper(tmp_path, capsys, b
     samples. The bag helper hands those runs over as columns (``ImuRun``), which the run takes
     in pieces that end at that sample; reading the bag in the run takes them one by one. Every
     result file is the same."""
-    from lio import bag_worker
-
     late = sorted(
         ([t, typ, rec + 35_000_000 if typ == IMU_T else rec, raw] for t, typ, rec, raw in base), key=lambda m: m[2]
     )
     bag = write_raw(tmp_path / "late_imu.bag", late)
-    monkeypatch.setattr(bag_worker, "MIN_READ_BYTES", 0)  # the 6 s bag is below the helper's threshold
-    started = []
-    monkeypatch.setattr(bag_worker, "take", lambda take=bag_worker.take: started.append(1) or take())
-    outs = {}
-    for threads in (1, 2):
-        folder = tmp_path / f"threads{threads}"
-        folder.mkdir()
-        cfg = write_config(folder, drive_bag, lambda c, threads=threads: setattr(c.mapping, "threads", threads))
-        outs[threads] = folder / "out"
-        rc, err = run(capsys, bag, cfg, outs[threads])
-        assert rc == 0, err
-
-    def files(out: Path) -> dict[str, bytes]:
-        return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
-
-    one, two = files(outs[1]), files(outs[2])
-    assert one.keys() == two.keys()
-    assert [n for n in one if n not in MEASURED_FILES | {"config.yaml", "report.json"} and one[n] != two[n]] == []
-    rep1, rep2 = report(outs[1]), report(outs[2])
-    assert {k: v for k, v in rep1.items() if k != "config"} == {k: v for k, v in rep2.items() if k != "config"}
-    assert started == [1] and rep1["scans"]["mapped"] > 20
+    rep = same_on_one_and_two_cores(tmp_path, capsys, bag, drive_bag, monkeypatch)
+    assert rep["scans"]["mapped"] > 20
 
 
 def test_a_bag_helper_that_dies_stops_the_run_with_an_error_and_saves_the_part_mapped(tmp_path, drive_bag, monkeypatch):
