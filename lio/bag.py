@@ -187,14 +187,15 @@ class BagReader:
     ``stats`` counts what was read and skipped (by reason) and holds the warnings given.
     """
 
-    def __init__(self, path: str | Path, topics: Topics, sensor: Sensor):
+    def __init__(self, path: str | Path, topics: Topics, sensor: Sensor, source=None):
+        """``source``: ``open_source(path)``'s answer when it was opened already (the bag helper)."""
         self.path = Path(path)
         self.sensor = sensor
         self.stats = BagStats()
         self.decode = DecodeStats()  # per-point findings of this reader's scans
         self.imu_clock_offset_ns = 0  # subtracted from IMU stamps (see measure_clock_offset)
         self._fast_imu: dict[str, bool] = {}  # per IMU topic: read in place (_raw_imu), once checked
-        self._source = open_source(self.path)
+        self._source = source if source is not None else open_source(self.path)
         try:
             for note in self._source.notes:
                 self._warn(note)

@@ -108,7 +108,7 @@ def _pack_imu(records: list) -> list:
     return out
 
 
-def _stream(conn, job: dict, ring: SharedRing | None) -> None:  # pragma: no cover - runs in the helper process
+def _stream(conn, job: dict, ring: SharedRing | None, source=None) -> None:  # pragma: no cover - in the helper
     from lio.bag import BagReader
     from lio.frontend import prepare_scan
     from lio.records import Scan
@@ -118,7 +118,7 @@ def _stream(conn, job: dict, ring: SharedRing | None) -> None:  # pragma: no cov
     if ring is not None:
         ring.use(job["ring_bytes"])
     sync = SensorSync(cfg.mapping.process_interval_s, job["first_scan_s"])
-    with BagReader(job["bag"], cfg.topics, cfg.sensor) as reader:
+    with BagReader(job["bag"], cfg.topics, cfg.sensor, source=source) as reader:
         reader.imu_clock_offset_ns = job["imu_clock_offset_ns"]
         collect = _Collect()
         log.addHandler(collect)  # after the reader's own start-up warnings, which the run gave
@@ -181,27 +181,50 @@ def _serve(conn, ring: SharedRing | None) -> None:  # pragma: no cover - runs in
 
         _warm_up()
         helper_process.serving(conn)
-        job = conn.recv()
+        job, source = conn.recv(), None
+        if isinstance(job, tuple) and job[:1] == (_OPEN,):  # the bag, while the run loads and checks
+            path, source = job[1], _open_quietly(job[1])
+            job = conn.recv()
+            if source is not None and (job is None or job["bag"] != path):
+                source.close()
+                source = None
         if job is None:
             return
-        _stream(conn, job, ring)
+        _stream(conn, job, ring, source)
         while conn.recv() is not None:  # acknowledgements still on their way, then the goodbye
             pass
     except (EOFError, OSError, KeyboardInterrupt):
         return
 
 
+def _open_quietly(path: str):  # pragma: no cover - runs in the helper process
+    """The bag's source (``lio.bag.open_source``: its index read), or None when that fails (the
+    job opens it again and reports why)."""
+    from lio.bag import open_source
+
+    try:
+        return open_source(path)
+    except Exception:  # noqa: BLE001 - reported where the job opens it
+        return None
+
+
+_OPEN = "open"  # the run's first message may name the bag, to be opened before the job comes
+
+
 class BagWorker:
     """The helper process, started early so that its imports overlap the run's checks.
     ``messages(...)`` is the helper's record stream, or None when it is not available (the run
-    then reads the bag itself)."""
+    then reads the bag itself). Given ``bag_path``, the helper opens that bag (reads its index)
+    as soon as its imports are done, while the run still loads and checks."""
 
-    def __init__(self) -> None:
+    def __init__(self, bag_path=None) -> None:
         self._proc = self._conn = None
         self._ring = SharedRing.create()  # None: records come through the socket
         fds, args = ((), ()) if self._ring is None else ((self._ring.fd,), (str(self._ring.fd), str(self._ring.size)))
         try:
             self._proc, self._conn = helper_process.start("lio.bag_worker", pass_fds=fds, args=args)
+            if bag_path is not None:
+                self._conn.send((_OPEN, str(bag_path)))
         except (OSError, RuntimeError, ValueError) as exc:
             log.debug("bag helper not started (%s): the run reads the bag", exc)
             self.close()
@@ -293,12 +316,13 @@ def worth_prestarting(bag_path) -> bool:
     return bag_bytes(bag_path) >= PRESTART_MIN_BYTES
 
 
-def prestart() -> None:
+def prestart(bag_path=None) -> None:
     """Start a helper now, for the next run in this process: ``lio run`` calls this before its
-    own imports, so that the helper's start-up (about 1.5 s of imports) overlaps them."""
+    own imports, so that the helper's start-up (about 1.5 s of imports) and its opening of
+    ``bag_path`` overlap them."""
     global _PRESTARTED
     if _PRESTARTED is None:
-        _PRESTARTED = BagWorker()
+        _PRESTARTED = BagWorker(bag_path)
         atexit.register(discard)
 
 

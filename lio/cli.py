@@ -123,7 +123,7 @@ def run(
     from lio.errors import LaserScanBag
 
     if bag_worker.worth_prestarting(bag):
-        bag_worker.prestart()  # its imports overlap ours
+        bag_worker.prestart(bag)  # its imports and its opening of the bag overlap ours
     from lio.pipeline import Pipeline
 
     # Every input is checked before --out is touched (the pipeline checks the bag and the folder).

@@ -594,10 +594,12 @@ def result_files(out: Path) -> dict[str, bytes]:
 def same_on_one_and_two_cores(tmp_path, capsys, bag, drive_bag, monkeypatch, edit=None) -> dict:
     """Maps ``bag`` with numberOfCores 1 (everything in the run) and 2 (the bag read and loop
     ICP in helper processes), asserts that every result file is the same, and returns the
-    report."""
+    report. As for a big bag, `lio run` starts the bag helper before its imports and has it
+    open the bag meanwhile."""
     from lio import bag_worker
 
     monkeypatch.setattr(bag_worker, "MIN_READ_BYTES", 0)  # the short bags are below the helper's threshold
+    monkeypatch.setattr(bag_worker, "PRESTART_MIN_BYTES", 0)
     started = []
     monkeypatch.setattr(bag_worker, "take", lambda take=bag_worker.take: started.append(1) or take())
     outs = {}
