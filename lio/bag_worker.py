@@ -5,8 +5,8 @@ motion estimate: reading and decoding every message, LIO-SAM's mappingProcessInt
 and each scan's range image and feature choice (``lio.frontend.prepare_scan``). The run
 receives the records in bag order, as ``BagReader.messages`` yields them in-process, except
 that consecutive IMU samples come as one ``ImuRun`` (columns), which the run takes as it
-would take the samples one by one; so the result is the same, byte for byte. A thread would not overlap: rosbags deserialises in
-Python and holds the GIL (measured, see ``lio.frontend``).
+would take the samples one by one; so the result is the same, byte for byte. A thread would
+not overlap: rosbags deserialises in Python and holds the GIL (measured, see ``lio.frontend``).
 
 The helper sends its reader's counts, warnings and gate counts with every batch, so an
 interrupted run reports what was read. Warnings it logs are logged again by the run. A scan
