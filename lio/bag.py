@@ -335,32 +335,22 @@ class BagReader:
                     if not scan_gate(stamp_ns):
                         continue
                     gated = True
-            if kind == "imu":
-                fast = self._fast_imu.get(topic)
-                if fast is not False:
-                    raw = _raw_imu(data, cdr=self._source.storage != "ros1")
-                    if fast is None:  # the first message: trust the layout only if rosbags agrees
-                        fast = self._fast_imu[topic] = raw is not None and self._same_as_rosbags(raw, data, msgtype)
-                    if fast and raw is not None:
-                        record = self._imu(raw, record_ns, topic, last_imu_ns)
-                        if record is not None:
-                            self.stats.messages[kind] = self.stats.messages.get(kind, 0) + 1
-                            yield record
-                        continue
-            try:
-                msg = self._source.deserialize(data, msgtype)
-            except Exception as err:  # noqa: BLE001 - rosbags raises several types for one corrupt message
-                self._skip("undecodable", f"message on {topic} at {record_ns * 1e-9:.3f} s not decodable ({err})")
-                continue
-            if (
-                scan_gate is not None
-                and kind == "scan"
-                and not gated
-                and not scan_gate(ros_stamp_ns(msg.header, record_ns))
-            ):
-                continue
-            if kind == "imu":
-                msg = RawImu.of(msg)
+            msg = self._imu_in_place(topic, data, msgtype) if kind == "imu" else None
+            if msg is None:
+                try:
+                    msg = self._source.deserialize(data, msgtype)
+                except Exception as err:  # noqa: BLE001 - rosbags raises several types for one corrupt message
+                    self._skip("undecodable", f"message on {topic} at {record_ns * 1e-9:.3f} s not decodable ({err})")
+                    continue
+                if (
+                    scan_gate is not None
+                    and kind == "scan"
+                    and not gated
+                    and not scan_gate(ros_stamp_ns(msg.header, record_ns))
+                ):
+                    continue
+                if kind == "imu":
+                    msg = RawImu.of(msg)
             record = getattr(self, f"_{kind}")(msg, record_ns, topic, last_imu_ns)
             if record is not None:
                 self.stats.messages[kind] = self.stats.messages.get(kind, 0) + 1
@@ -459,6 +449,19 @@ class BagReader:
             self._skip("scan_empty", f"PointCloud2 on {topic} at {record_ns * 1e-9:.3f} s has no finite points")
             return None
         return scan
+
+    def _imu_in_place(self, topic: str, data, msgtype: str) -> RawImu | None:
+        """The IMU message read from its bytes (``_raw_imu``), or None for rosbags to decode it.
+        The topic's first message decides: it is read in place from then on only if rosbags
+        decodes it to the same values."""
+        fast = self._fast_imu.get(topic)
+        if fast is False:
+            return None
+        raw = _raw_imu(data, cdr=self._source.storage != "ros1")
+        if fast is None:
+            self._fast_imu[topic] = raw is not None and self._same_as_rosbags(raw, data, msgtype)
+            return raw if self._fast_imu[topic] else None
+        return raw
 
     def _same_as_rosbags(self, raw: RawImu, data, msgtype: str) -> bool:
         try:
@@ -566,8 +569,11 @@ def imu_sample(msg: RawImu, stamp_ns: int) -> ImuSample | None:
     q = floats[_ORIENTATION]
     # ROS: orientation_covariance[0] == -1 means "no orientation estimate" (6-axis IMU).
     no_orientation = floats[_ORIENTATION_COV0] == -1 or not any(q) or not all(map(math.isfinite, q))
-    quat = None if no_orientation else v[_ORIENTATION].copy()
-    return ImuSample(stamp_ns, v[_ACC].copy(), v[_GYR].copy(), None if quat is None else quat / np.linalg.norm(quat))
+    quat = None
+    if not no_orientation:
+        quat = v[_ORIENTATION].copy()
+        quat = quat / np.linalg.norm(quat)
+    return ImuSample(stamp_ns, v[_ACC].copy(), v[_GYR].copy(), quat)
 
 
 def gps_record(msg, stamp_ns: int) -> GpsFix | GpsOdom | None:

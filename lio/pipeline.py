@@ -22,7 +22,6 @@ timers, and returns a ``RunResult``.
 
 from __future__ import annotations
 
-import bisect
 import contextlib
 import logging
 import signal
@@ -48,7 +47,7 @@ from lio.report import ScanReport, build_result, nothing_mapped_reason
 from lio.results import RunResult
 from lio.run_control import RunLog, StopFlag, Timers
 from lio.scan_matching import refine_lidar_only
-from lio.sync import IMU_WAIT_S, SensorSync, preflight
+from lio.sync import SensorSync, preflight
 from lio.trajfile import read_tum
 
 log = logging.getLogger("lio")
@@ -315,7 +314,7 @@ class _Run:
                 self.on_message(ImuSample(run.stamps_ns[i], run.acc_imu[i], run.gyr_imu[i], quat))
                 i += 1
                 continue
-            end = self._imu_piece_end(stamps_s, i)
+            end = self.sync.imu_piece_end(stamps_s, i, self.bag_t_s)
             if self.bag_first_s is None:
                 self.bag_first_s = stamps_s[i]
             self.bag_t_s = max(self.bag_t_s, stamps_s[end - 1])
@@ -325,17 +324,6 @@ class _Run:
                 self.sync.ready(self.odometry.has_imu, self.odometry.started, self.odometry.last_imu_s, self.bag_t_s)
             )
             i = end
-
-    def _imu_piece_end(self, stamps_s: list[float], i: int) -> int:
-        """One past the sample (from ``i`` on) after which ``sync.ready`` lets the oldest
-        waiting scan through: the first at or past its sweep's end (``bag_t_s`` past the end
-        plus the IMU wait lets it through at once); the run's end when no scan waits."""
-        waiting = self.sync.waiting_sweep_end_s()
-        if waiting is None:
-            return len(stamps_s)
-        if self.bag_t_s >= waiting + IMU_WAIT_S:
-            return i + 1
-        return min(bisect.bisect_left(stamps_s, waiting, lo=i) + 1, len(stamps_s))
 
     def finish(self, flush: bool) -> None:
         if flush:

@@ -8,6 +8,7 @@ scans that pile up while the IMU has not started are dropped, oldest first.
 
 from __future__ import annotations
 
+import bisect
 from collections import Counter, deque
 from collections.abc import Iterator
 
@@ -55,9 +56,17 @@ class SensorSync:
         self.read += 1
         self._pending.append(scan)
 
-    def waiting_sweep_end_s(self) -> float | None:
-        """When the oldest waiting scan's sweep ends (s, its clock), None when none waits."""
-        return _sweep_end_s(self._pending[0]) if self._pending else None
+    def imu_piece_end(self, stamps_s: list[float], i: int, bag_t_s: float) -> int:
+        """For IMU samples at ``stamps_s`` (increasing) taken from ``i`` on, once the IMU has
+        started: one past the sample after which ``ready`` lets the oldest waiting scan
+        through (the first at or past its sweep's end; ``bag_t_s`` past the end plus the IMU
+        wait lets it through at once), or ``len(stamps_s)`` when no scan waits."""
+        if not self._pending:
+            return len(stamps_s)
+        sweep_end_s = _sweep_end_s(self._pending[0])
+        if bag_t_s >= sweep_end_s + IMU_WAIT_S:
+            return i + 1
+        return min(bisect.bisect_left(stamps_s, sweep_end_s, lo=i) + 1, len(stamps_s))
 
     def ready(self, has_imu: bool, imu_started: bool, last_imu_s: float, bag_t_s: float) -> Iterator[Scan]:
         """Scans whose turn has come, oldest first."""
