@@ -119,12 +119,13 @@ def run(
     ),
 ) -> None:
     """Map a bag: poses, maps (PCD; map.pgm/map.yaml for LaserScan bags), plots and report.json in --out."""
-    from lio import bag_worker
+    from lio import bag_worker, loading
     from lio.errors import LaserScanBag
 
     if bag_worker.worth_prestarting(bag):
         bag_worker.prestart(bag)  # its imports and its opening of the bag overlap ours
-    from lio.pipeline import Pipeline
+    with loading.paused():
+        from lio.pipeline import Pipeline
 
     # Every input is checked before --out is touched (the pipeline checks the bag and the folder).
     validate.window(start, duration)

@@ -47,15 +47,21 @@ def start(
 
 def connection_from_argv() -> Connection:
     """In the helper: its end of the connection (the file descriptor in argv[1]); the
-    allocator tuned as in the run (``lio.malloc``)."""
-    from lio import malloc
+    allocator tuned as in the run (``lio.malloc``), and the garbage collector paused while the
+    helper loads (``lio.loading``; ``serving`` resumes it)."""
+    from lio import loading, malloc
 
+    loading.pause()
     malloc.tune()
     return Connection(int(sys.argv[1]))
 
 
 def serving(conn: Connection) -> None:
-    """In the helper, once its imports are done: Ctrl-C is the run's to handle; tell the run."""
+    """In the helper, once its imports are done: the garbage collector back on (paused by
+    ``connection_from_argv``), Ctrl-C is the run's to handle; tell the run."""
+    from lio import loading
+
+    loading.resume()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     conn.send(READY)

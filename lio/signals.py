@@ -43,10 +43,11 @@ def entry() -> None:
     """The console script and ``python -m lio``."""
     install()
     try:
-        from lio import malloc
+        from lio import loading, malloc
 
         malloc.tune()
-        from lio.cli import main
+        with loading.paused():
+            from lio.cli import main
     except BaseException:  # noqa: BLE001 - a signal while the program loads
         if received:
             sys.stderr.write(f"lio: interrupted by {signal.Signals(received[0]).name}\n")

@@ -521,3 +521,34 @@ def test_demo_runs_end_to_end_and_keeps_earlier_results(tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path / "demo"), "--duration", "8", "--quiet"]) == 0
     assert (tmp_path / "demo" / "run_2" / "report.json").is_file()
     assert (run / "report.json").is_file()
+
+
+def test_loading_pauses_the_collector_and_freezes_what_it_loaded():
+    import gc
+
+    from lio import loading
+
+    assert gc.isenabled()
+    frozen_before = gc.get_freeze_count()
+    try:
+        with loading.paused():
+            assert not gc.isenabled()
+            loaded = [[i] for i in range(1000)]  # tracked containers, as modules' objects are
+        assert gc.isenabled()
+        assert gc.get_freeze_count() >= frozen_before + len(loaded)
+        gc.disable()
+        with loading.paused():
+            pass
+        assert not gc.isenabled(), "a collector that was off stays off"
+    finally:
+        gc.enable()
+        gc.unfreeze()
+
+
+def test_run_turns_the_collector_back_on(tmp_path):
+    import gc
+
+    rc = main(["run", str(tmp_path / "missing.bag"), "--out", str(tmp_path / "out"), "-q"])
+    assert rc != 0
+    assert gc.isenabled(), "lio run paused the garbage collector for its imports and left it off"
+    gc.unfreeze()
