@@ -506,7 +506,9 @@ def test_archive_reads_the_same_without_preadv(monkeypatch):
 
 def test_pose_changes_is_pose_change_of_each_pair():
     """The local map's moved-keyframe check takes all its keyframes at once: the same numbers as
-    one pair at a time, bit for bit."""
+    one pair at a time, to rounding. Not bit for bit: the batched inverse (einsum) and norm
+    reduce in another order than the single pair's, and on an AVX-512 machine the translations
+    differ in the last bits (1e-12 relative), which a centimetre threshold cannot see."""
     from lio.geometry import pose_change, pose_changes
 
     rng = np.random.default_rng(11)
@@ -517,6 +519,6 @@ def test_pose_changes_is_pose_change_of_each_pair():
     B[:, :3, 3] += rng.normal(0, 0.02, (200, 3))
     moved_m, moved_rad = pose_changes(A, B)
     one_by_one = np.array([pose_change(a, b) for a, b in zip(A, B)])
-    np.testing.assert_array_equal(moved_m, one_by_one[:, 0])
-    np.testing.assert_array_equal(moved_rad, one_by_one[:, 1])
+    np.testing.assert_allclose(moved_m, one_by_one[:, 0], rtol=1e-10, atol=0.0)
+    np.testing.assert_allclose(moved_rad, one_by_one[:, 1], rtol=1e-10, atol=0.0)
     assert moved_m.min() > 0 and moved_rad.min() > 0
