@@ -131,6 +131,23 @@ def test_scan_context_bins_max_height():
     np.testing.assert_allclose(sector_key(desc)[0], 5.0 / 20)
 
 
+def test_scan_context_is_max_lifted_height_per_bin_of_any_cloud():
+    """Every bin holds the largest lifted height of its points, in any point order, with
+    heights below the ground reference as empty, at any azimuth (both signs) and range."""
+    rng = np.random.default_rng(5)
+    n = 3000
+    az, r = rng.uniform(-np.pi, np.pi, n), rng.uniform(0.0, 100.0, n)
+    xyz = np.c_[r * np.cos(az), r * np.sin(az), rng.normal(0.0, 3.0, n)].astype(np.float32)
+    expected = np.zeros((20, 60))
+    for x, y, z in xyz.astype(np.float64):
+        range_m, azimuth = np.hypot(x, y), np.mod(np.arctan2(y, x), 2.0 * np.pi)
+        if 0.0 < range_m < 80.0:
+            ring, sector = min(int(range_m / 80.0 * 20), 19), min(int(azimuth / (2.0 * np.pi) * 60), 59)
+            expected[ring, sector] = max(expected[ring, sector], z + 2.0)
+    for order in (np.arange(n), rng.permutation(n)):
+        np.testing.assert_array_equal(make_scan_context(xyz[order], sensor_height_m=2.0), expected)
+
+
 def test_shift_to_yaw_sign_on_rotated_scan(town):
     """Rotating the query's points by the returned yaw maps them into the candidate frame."""
     candidate = town.scan(pose(30.0, 0.0, 0.0))
