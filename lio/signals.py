@@ -17,13 +17,29 @@ def _on_signal(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
+_hook_before: list = []  # sys.unraisablehook as it was when install() first replaced it
+
+
+def _unraisable(unraisable) -> None:
+    """Python's report of an exception it cannot raise, one from a weakref callback or a
+    ``__del__``: quiet for the KeyboardInterrupt of a signal ``received`` holds (a signal
+    during an import can land in importlib's module-lock callback, and the report was a
+    traceback on the user's screen). The command sees ``received`` and exits 130 or 143."""
+    if received and isinstance(unraisable.exc_value, KeyboardInterrupt):
+        return
+    (_hook_before[0] if _hook_before else sys.__unraisablehook__)(unraisable)
+
+
 def install() -> None:
     received.clear()
     try:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, _on_signal)
     except ValueError:  # not the main thread (an embedding program): leave its handlers alone
-        pass
+        return
+    if sys.unraisablehook is not _unraisable:
+        _hook_before[:] = [sys.unraisablehook]
+        sys.unraisablehook = _unraisable
 
 
 def exit_now(rc: int) -> None:

@@ -246,6 +246,40 @@ def test_run_exits_130_or_143_whenever_the_signal_comes(tmp_path, cut_bag, confi
     _complete_or_absent(out)
 
 
+def test_a_signal_inside_a_callback_is_not_reported_and_other_errors_are(monkeypatch):
+    """A signal can land while Python runs a callback that cannot raise (importlib's module-lock
+    weakref callback, during an import): Python reports such an exception on stderr, with a
+    traceback. The KeyboardInterrupt of a received signal stays quiet (the command exits
+    130/143 from ``received``); any other exception is still reported."""
+    import weakref
+
+    from lio import signals
+
+    reported = []
+    monkeypatch.setattr(sys, "unraisablehook", reported.append)
+    monkeypatch.setattr(signals, "_hook_before", [])
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        signals.install()
+
+        class Held:
+            pass
+
+        def dropped(callback) -> None:
+            held = Held()
+            ref = weakref.ref(held, callback)  # noqa: F841 - alive until the object goes
+            del held
+
+        dropped(lambda _: signals._on_signal(signal.SIGINT, None))
+        assert signals.received == [signal.SIGINT] and reported == []
+        dropped(lambda _: 1 / 0)
+        assert [type(u.exc_value) for u in reported] == [ZeroDivisionError]
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+        signals.received.clear()
+
+
 TWO_SIGNALS = """
 import os, signal, sys
 import lio.cli, lio.results
