@@ -120,9 +120,11 @@ class Pipeline:
                 )
             if stage is not None:
                 stage.open()
-            plotter = PlotWorker(start=stage is not None and write_plots)  # loads matplotlib while we map
-            # Loop ICP beside the odometry; numberOfCores 1 keeps everything in this process.
-            looper = LoopWorker() if self.config.loop.enable and self.config.mapping.threads != 1 else None
+            # The plot helper (it loads matplotlib while we map) and the loop ICP helper start
+            # once the first scan is mapped: until then their imports would compete with the
+            # run's start on the cores. numberOfCores 1 keeps loop ICP in this process.
+            plotter = PlotWorker(start=stage is not None and write_plots, later=True)
+            looper = LoopWorker(later=True) if self.config.loop.enable and self.config.mapping.threads != 1 else None
             with (
                 plotter,
                 contextlib.closing(looper) if looper is not None else contextlib.nullcontext(),
@@ -132,6 +134,7 @@ class Pipeline:
                 # Keyframe features wait on disk in the staging folder (lio.keyframes.FeatureArchive).
                 spill_dir = stage.path if stage is not None else None
                 run = _Run(self.config, reader, self.loop_detector, self.loop_verifier, looper, spill_dir)
+                run.after_first_scan = [plotter.launch] + ([looper.launch] if looper is not None else [])
                 run.warnings.extend(notes or [])
                 interrupted, error = self._read(run, reader, stop, stage, start_s, duration_s, wall0, bag_helper)
                 result = build_result(
@@ -279,6 +282,7 @@ class _Run:
         self.scans = ScanReport()
         self._last_progress = 0.0
         self._heading_seeded = False
+        self.after_first_scan: list = []  # called once the first scan is mapped
 
     # -- stream ------------------------------------------------------------------------------
     def on_message(self, msg) -> None:
@@ -389,6 +393,10 @@ class _Run:
             T = self.mapper.transform_update(res, self.odometry.roll_pitch(t0))
         self.scans.mapped += 1
         self.timers.first_scan_mapped()
+        if self.after_first_scan:
+            for start in self.after_first_scan:
+                start()
+            self.after_first_scan = []
         if not self._heading_seeded and getattr(self.odometry, "heading_from_imu", False):
             # The map frame has the IMU's (magnetic, ENU) heading: GPS alignment starts from yaw 0
             # and refines it once the track has spread.

@@ -1,8 +1,8 @@
 """PNG plots drawn by a helper process, beside the run.
 
 matplotlib takes about a second to load and each figure about a third of a second to draw. A
-run starts the helper when mapping starts, so the import happens on the core the front end
-leaves free; at the end the helper draws the figures while the run writes its maps and poses,
+run starts the helper once its first scan is mapped (before, the import would compete with the
+run's own start), so the import happens on the core the front end leaves free; at the end the helper draws the figures while the run writes its maps and poses,
 half of them in a forked copy of itself on the other core (Linux, two cores or more). The
 figures are the same bytes as when drawn in the run's own process (``draw_here``), which is
 also the fallback when the helper cannot start or dies.
@@ -137,14 +137,23 @@ class PlotWorker:
         """No helper: ``collect`` draws every job in this process."""
         return cls(start=False)
 
-    def __init__(self, start: bool = True) -> None:
+    def __init__(self, start: bool = True, *, later: bool = False) -> None:
+        """``start`` False: no helper, ``collect`` draws here. ``later``: the helper starts at
+        ``launch()`` (or at ``submit``), not now."""
         self._proc = None
         self._conn = None
         self._jobs: list[PlotJob] = []
         self._sent = False
         self._checked = False
-        if not start:
+        self._to_launch = start
+        if not later:
+            self.launch()
+
+    def launch(self) -> None:
+        """Start the helper, once; it loads matplotlib while the run goes on."""
+        if not self._to_launch:
             return
+        self._to_launch = False
         try:
             self._proc, self._conn = helper_process.start("lio.plot_worker")
         except (OSError, RuntimeError, ValueError) as exc:
@@ -155,6 +164,7 @@ class PlotWorker:
         """Hand the figures to the helper, which starts drawing; ``collect`` waits for them."""
         self._jobs = list(jobs)
         self._sent = False
+        self.launch()
         if self._proc is not None and self._ready():
             try:
                 self._conn.send(self._jobs)
@@ -202,6 +212,7 @@ class PlotWorker:
 
     def close(self, wait: bool = True) -> None:
         """Stop the helper; ``wait`` False stops it at once, in the middle of a figure."""
+        self._to_launch = False
         helper_process.close(self._proc, self._conn, (2.0 if self._sent else 0.2) if wait else 0.0)
         self._proc = self._conn = None
 

@@ -84,12 +84,22 @@ class LoopWorker:
     """The helper process. ``submit(jobs)`` starts verifying; ``result()`` waits for the list of
     verifications, or returns None when the helper failed (the caller then verifies)."""
 
-    def __init__(self) -> None:
+    def __init__(self, *, later: bool = False) -> None:
+        """``later``: the helper starts at ``launch()`` (or at the first ``submit``), not now."""
         self._proc = None
         self._conn = None
         self._ready = False
         self._busy = False
         self._archive_fd = None  # the run's archive descriptor the helper has a copy of
+        self._to_launch = True
+        if not later:
+            self.launch()
+
+    def launch(self) -> None:
+        """Start the helper, once."""
+        if not self._to_launch:
+            return
+        self._to_launch = False
         try:
             self._proc, self._conn = helper_process.start("lio.loop.worker")
         except (OSError, RuntimeError, ValueError) as exc:
@@ -103,6 +113,7 @@ class LoopWorker:
     def submit(self, jobs: list[dict], archive_fd: int | None = None) -> bool:
         """True when the helper took the jobs. ``archive_fd``: the keyframe archive their
         ``ArchiveRef``s point into (its descriptor is passed to the helper once)."""
+        self.launch()
         if self._proc is None or self._busy:
             return False
         try:
@@ -141,6 +152,7 @@ class LoopWorker:
         return value
 
     def close(self) -> None:
+        self._to_launch = False
         helper_process.close(self._proc, self._conn, 0.5)
         self._proc = self._conn = None
         self._busy = False

@@ -8,7 +8,7 @@ import pickle
 
 import numpy as np
 
-from lio import plot_worker
+from lio import helper_process, plot_worker
 from lio.frontend import timed
 from lio.plot_worker import PlotJob, PlotWorker, draw_here
 from lio.records import Scan
@@ -171,3 +171,60 @@ def test_imu_samples_cross_to_the_run_as_columns_and_come_back_the_same():
                 assert np.array_equal(a.quat_xyzw, b.quat_xyzw)
         else:
             assert b is a
+
+
+def test_a_later_helper_starts_at_launch_or_submit_and_never_after_close(tmp_path, monkeypatch):
+    started = []
+    real_start = helper_process.start
+
+    def start(module, *args, **kwargs):
+        started.append(module)
+        return real_start(module, *args, **kwargs)
+
+    monkeypatch.setattr(helper_process, "start", start)
+    worker = PlotWorker(later=True)
+    assert started == [] and worker._proc is None
+    worker.launch()
+    worker.launch()  # once
+    assert started == ["lio.plot_worker"] and worker._proc is not None
+    worker.close()
+
+    submitted = PlotWorker(later=True)  # never launched: submit starts it, and it draws
+    submitted.submit(_jobs(tmp_path, "submit"))
+    assert started == ["lio.plot_worker"] * 2 and submitted._sent
+    assert submitted.collect()["map.png"] is None
+
+    closed = PlotWorker(later=True)
+    closed.close()
+    closed.launch()
+    assert len(started) == 2 and closed._proc is None
+    in_run = PlotWorker(start=False, later=True)
+    in_run.launch()
+    assert len(started) == 2
+
+
+def test_the_run_starts_the_plot_and_loop_helpers_once_the_first_scan_is_mapped(drive_bag, tmp_path, monkeypatch):
+    """Until the first scan is mapped their imports would only slow the run's start."""
+    from lio import Pipeline, load_config, run_control
+
+    events = []
+    real_start, real_first = helper_process.start, run_control.Timers.first_scan_mapped
+
+    def start(module, *args, **kwargs):
+        events.append(module)
+        return real_start(module, *args, **kwargs)
+
+    def first_scan_mapped(self):
+        if not self.first_mapped:
+            events.append("first scan mapped")
+        real_first(self)
+
+    monkeypatch.setattr(helper_process, "start", start)
+    monkeypatch.setattr(run_control.Timers, "first_scan_mapped", first_scan_mapped)
+    cfg, _ = load_config(drive_bag.config_yaml)
+    cfg.loop.enable, cfg.mapping.threads = True, 2
+    Pipeline(cfg).run(drive_bag.bag_path, tmp_path / "out", duration_s=4.0)
+    first = events.index("first scan mapped")
+    assert sorted(events[first + 1 :]) == ["lio.loop.worker", "lio.plot_worker"], events
+    assert not {"lio.loop.worker", "lio.plot_worker"} & set(events[:first]), events
+    assert (tmp_path / "out" / "trajectory.png").is_file()

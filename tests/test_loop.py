@@ -496,3 +496,16 @@ def test_a_dead_helper_hands_the_query_back(town, loop_scene):
     worker._proc.wait()
     assert not worker.submit(_jobs(town, loop_scene)) and not worker.alive
     assert worker.result() is None
+
+
+def test_a_later_helper_starts_at_the_first_submit_and_not_after_close(town, loop_scene):
+    worker = LoopWorker(later=True)
+    assert not worker.alive  # nothing started yet
+    with worker:
+        assert worker.submit(_jobs(town, loop_scene)) and worker.alive
+        there = worker.result()
+    assert [v.accepted for v in there] == [v.accepted for v in verify_in_order(_jobs(town, loop_scene), verify_loop)]
+    closed = LoopWorker(later=True)
+    closed.close()
+    closed.launch()
+    assert not closed.alive and not closed.submit(_jobs(town, loop_scene))
