@@ -26,6 +26,10 @@ fi
 echo "setup: installing the project${extras:+ with $extras} (first time takes a few minutes)"
 .venv/bin/python -m pip install -q -e ".${extras}"
 .venv/bin/python -c "import open3d, gtsam, rosbags" >/dev/null
+# An editable install leaves the project's own modules uncompiled, and where
+# PYTHONDONTWRITEBYTECODE is set (CI images, containers) every run and helper process would
+# compile them again: about 0.2 s of each start-up.
+.venv/bin/python -m compileall -q lio features factors loop >/dev/null
 echo "setup: compiling the numba kernels once, on two short simulated bags (about a minute)"
 .venv/bin/python -m lio.warmup || echo "setup: warm-up failed; the first run compiles its kernels instead"
 echo "setup: done. Run: .venv/bin/lio --help"
