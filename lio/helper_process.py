@@ -11,6 +11,7 @@ user's Ctrl-C reaches the run alone. It exits when the run closes the connection
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import signal
 import socket
@@ -18,6 +19,7 @@ import subprocess
 import sys
 from multiprocessing.connection import Connection
 
+log = logging.getLogger(__name__)
 START_TIMEOUT_S = 60.0  # a helper loads matplotlib or small_gicp; a machine that slow works in the run
 READY = "ready"
 
@@ -43,6 +45,16 @@ def start(
     finally:
         theirs.close()
     return proc, Connection(ours.detach())
+
+
+def start_or_none(module: str, otherwise: str) -> tuple[subprocess.Popen | None, Connection | None]:
+    """``start(module)``, or (None, None) when it cannot start; the debug log then says why and
+    ``otherwise``, what the run does instead."""
+    try:
+        return start(module)
+    except (OSError, RuntimeError, ValueError) as exc:
+        log.debug("%s not started (%s): %s", module, exc, otherwise)
+        return None, None
 
 
 def connection_from_argv() -> Connection:

@@ -154,11 +154,7 @@ class PlotWorker:
         if not self._to_launch:
             return
         self._to_launch = False
-        try:
-            self._proc, self._conn = helper_process.start("lio.plot_worker")
-        except (OSError, RuntimeError, ValueError) as exc:
-            log.debug("plot helper not started (%s): plots are drawn in the run", exc)
-            self.close()
+        self._proc, self._conn = helper_process.start_or_none("lio.plot_worker", "plots are drawn in the run")
 
     def submit(self, jobs: Sequence[PlotJob]) -> None:
         """Hand the figures to the helper, which starts drawing; ``collect`` waits for them."""

@@ -100,11 +100,7 @@ class LoopWorker:
         if not self._to_launch:
             return
         self._to_launch = False
-        try:
-            self._proc, self._conn = helper_process.start("lio.loop.worker")
-        except (OSError, RuntimeError, ValueError) as exc:
-            log.debug("loop helper not started (%s): loops are verified in the run", exc)
-            self.close()
+        self._proc, self._conn = helper_process.start_or_none("lio.loop.worker", "loops are verified in the run")
 
     @property
     def alive(self) -> bool:

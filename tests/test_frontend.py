@@ -228,3 +228,16 @@ def test_the_run_starts_the_plot_and_loop_helpers_once_the_first_scan_is_mapped(
     assert sorted(events[first + 1 :]) == ["lio.loop.worker", "lio.plot_worker"], events
     assert not {"lio.loop.worker", "lio.plot_worker"} & set(events[:first]), events
     assert (tmp_path / "out" / "trajectory.png").is_file()
+
+
+def test_a_helper_that_cannot_start_leaves_the_work_to_the_run(tmp_path, monkeypatch):
+    from lio.loop.worker import LoopWorker
+
+    def cannot(module, *args, **kwargs):
+        raise OSError("no processes left")
+
+    monkeypatch.setattr(helper_process, "start", cannot)
+    plots, loops = PlotWorker(), LoopWorker()
+    assert plots._proc is None and not loops.alive and not loops.submit([])
+    plots.submit(_jobs(tmp_path, "nostart"))
+    assert plots.collect()["map.png"] is None and (tmp_path / "nostart" / "map.png").is_file()
