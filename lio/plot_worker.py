@@ -2,8 +2,9 @@
 
 matplotlib takes about a second to load and each figure about a third of a second to draw. A
 run starts the helper once its first scan is mapped (before, the import would compete with the
-run's own start), so the import happens on the core the front end leaves free; at the end the helper draws the figures while the run writes its maps and poses,
-half of them in a forked copy of itself on the other core (Linux, two cores or more). The
+run's own start), so the import happens on the core the front end leaves free; at the end the
+helper draws the figures while the run writes its maps and poses, half of them in a forked
+copy of itself on the other core (Linux, two cores or more). The
 figures are the same bytes as when drawn in the run's own process (``draw_here``), which is
 also the fallback when the helper cannot start or dies.
 """
