@@ -47,14 +47,29 @@ def start(
     return proc, Connection(ours.detach())
 
 
-def start_or_none(module: str, otherwise: str) -> tuple[subprocess.Popen | None, Connection | None]:
-    """``start(module)``, or (None, None) when it cannot start; the debug log then says why and
-    ``otherwise``, what the run does instead."""
-    try:
-        return start(module)
-    except (OSError, RuntimeError, ValueError) as exc:
-        log.debug("%s not started (%s): %s", module, exc, otherwise)
-        return None, None
+class StartsOnce:
+    """A run-side worker whose helper (``python -m <module>``) starts once: when made, or at
+    ``launch()`` when made with ``later``. A helper that cannot start leaves ``_proc`` None;
+    the worker then does the work in the run, as ``otherwise`` says."""
+
+    module: str
+    otherwise: str
+
+    def _start_now_or_later(self, wanted: bool, later: bool) -> None:
+        self._proc, self._conn = None, None
+        self._to_launch = wanted
+        if not later:
+            self.launch()
+
+    def launch(self) -> None:
+        """Start the helper, once; after ``close`` (``_to_launch`` False) never."""
+        if not self._to_launch:
+            return
+        self._to_launch = False
+        try:
+            self._proc, self._conn = start(self.module)
+        except (OSError, RuntimeError, ValueError) as exc:
+            log.debug("%s not started (%s): %s", self.module, exc, self.otherwise)
 
 
 def connection_from_argv() -> Connection:

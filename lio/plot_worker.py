@@ -129,9 +129,11 @@ def _serve(conn) -> None:  # pragma: no cover - runs in the helper process
         return
 
 
-class PlotWorker:
+class PlotWorker(helper_process.StartsOnce):
     """The helper process. ``submit(jobs)`` hands the figures over; ``collect()`` returns
     {name: error or None}, each job drawn by the helper or, when it is not there, here."""
+
+    module, otherwise = "lio.plot_worker", "plots are drawn in the run"
 
     @classmethod
     def in_process(cls) -> PlotWorker:
@@ -141,21 +143,10 @@ class PlotWorker:
     def __init__(self, start: bool = True, *, later: bool = False) -> None:
         """``start`` False: no helper, ``collect`` draws here. ``later``: the helper starts at
         ``launch()`` (or at ``submit``), not now."""
-        self._proc = None
-        self._conn = None
         self._jobs: list[PlotJob] = []
         self._sent = False
         self._checked = False
-        self._to_launch = start
-        if not later:
-            self.launch()
-
-    def launch(self) -> None:
-        """Start the helper, once; it loads matplotlib while the run goes on."""
-        if not self._to_launch:
-            return
-        self._to_launch = False
-        self._proc, self._conn = helper_process.start_or_none("lio.plot_worker", "plots are drawn in the run")
+        self._start_now_or_later(start, later)  # the helper loads matplotlib while the run goes on
 
     def submit(self, jobs: Sequence[PlotJob]) -> None:
         """Hand the figures to the helper, which starts drawing; ``collect`` waits for them."""

@@ -80,27 +80,18 @@ def _serve(conn) -> None:  # pragma: no cover - runs in the helper process
         return
 
 
-class LoopWorker:
+class LoopWorker(helper_process.StartsOnce):
     """The helper process. ``submit(jobs)`` starts verifying; ``result()`` waits for the list of
     verifications, or returns None when the helper failed (the caller then verifies)."""
 
+    module, otherwise = "lio.loop.worker", "loops are verified in the run"
+
     def __init__(self, *, later: bool = False) -> None:
         """``later``: the helper starts at ``launch()`` (or at the first ``submit``), not now."""
-        self._proc = None
-        self._conn = None
         self._ready = False
         self._busy = False
         self._archive_fd = None  # the run's archive descriptor the helper has a copy of
-        self._to_launch = True
-        if not later:
-            self.launch()
-
-    def launch(self) -> None:
-        """Start the helper, once."""
-        if not self._to_launch:
-            return
-        self._to_launch = False
-        self._proc, self._conn = helper_process.start_or_none("lio.loop.worker", "loops are verified in the run")
+        self._start_now_or_later(True, later)
 
     @property
     def alive(self) -> bool:
