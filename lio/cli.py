@@ -222,7 +222,7 @@ def _simulate_staged(out: Path, overwrite: bool, **kwargs):
     from lio.outputs import ResultStage
     from lio.sim import simulate as sim
 
-    stage = ResultStage(out, SIM_NAMES, overwrite)
+    stage = ResultStage(out, SIM_NAMES, overwrite, kind="simulate")
     stage.open()
     try:
         res = sim(stage.path, **kwargs)

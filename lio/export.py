@@ -73,6 +73,38 @@ RESULT_FILES: tuple[str, ...] = (
 )
 
 
+# What a 2D (LaserScan) run writes; a run folder holds one of the two sets.
+RESULT_FILES_2D: tuple[str, ...] = (
+    "map.pgm",
+    "map.yaml",
+    TUM_FILE,
+    KEYFRAMES_TUM_FILE,
+    "odometry.tum",
+    "trajectory.png",
+    "map.png",
+    REPORT_FILE,
+    TIMING_FILE,
+    CONFIG_FILE,
+    RUN_LOG_FILE,
+)
+PLOT_FILES_2D = ("trajectory.png", "map.png")
+RUN_FAMILY: tuple[str, ...] = tuple(dict.fromkeys(RESULT_FILES + RESULT_FILES_2D))
+
+
+def run_names(cfg, write_plots: bool = True) -> tuple[str, ...]:
+    """The names a run with ``cfg`` may write into --out: the user's files at the others
+    (a map.png beside a run without plots, a GlobalMap.las beside a map-frame run) are left
+    alone."""
+    skip = set()
+    if not write_plots:
+        skip |= set(PLOT_FILES)
+    if not cfg.output.save_scans:
+        skip.add(SCANS_DIR)
+    las = cfg.output.las if cfg.output.frame != "map" else "none"
+    skip |= {LAS_FILE, LAZ_FILE} - ({LAS_FILE} if las == "las" else {LAZ_FILE} if las == "laz" else set())
+    return tuple(n for n in RESULT_FILES if n not in skip)
+
+
 # ---------------------------------------------------------------------------------------------
 # Atomic writes
 # ---------------------------------------------------------------------------------------------

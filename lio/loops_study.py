@@ -85,7 +85,7 @@ def score_loops(
     }
 
 
-SUMMARY_NAMES = ("loops.png", "loops_summary.json")
+SUMMARY_NAMES = ("loops.png", "loops_summary.json", "timing.json")
 
 
 def compare_loop_methods(
@@ -115,7 +115,7 @@ def compare_loop_methods(
     # Everything checked before the first run: a folder that would be refused after an hour of
     # mapping is refused now.
     gt = read_tum(gt_path, "--gt", min_poses=2) if gt_path is not None else None
-    outputs.check_folder(out, SUMMARY_NAMES, overwrite)
+    outputs.check_folder(out, SUMMARY_NAMES, overwrite, kind="loops")
     for method in methods:
         outputs.check_folder(out / method, export.RESULT_FILES, overwrite)
         validate.not_an_output(
@@ -162,9 +162,22 @@ def compare_loop_methods(
             for r in rep.get("loops", [])
             if method != "both"
         )
-    if positions is not None and len(positions):
-        plots.plot_loops(out / "loops.png", positions, edges, title_suffix=f"{Path(str(bag)).name}")
-    write_report(out / "loops_summary.json", {"bag": str(bag), "rows": rows})
+    stage = outputs.ResultStage(out, SUMMARY_NAMES, overwrite, kind="loops")
+    path = stage.open()
+    try:
+        if positions is not None and len(positions):
+            plots.plot_loops(path / "loops.png", positions, edges, title_suffix=f"{Path(str(bag)).name}")
+        # Wall-clock times go to timing.json, so that a rerun writes the same summary.
+        timed = ("query_ms", "verify_ms")
+        write_report(
+            path / "loops_summary.json",
+            {"bag": str(bag), "rows": [{k: v for k, v in r.items() if k not in timed} for r in rows]},
+        )
+        write_report(path / "timing.json", {r["method"]: {k: r[k] for k in timed} for r in rows})
+        stage.commit()
+    except BaseException:
+        stage.discard()
+        raise
     return format_table(rows) + f"\nplot: {out / 'loops.png'}\nsummary: {out / 'loops_summary.json'}"
 
 

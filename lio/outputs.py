@@ -1,19 +1,29 @@
 """A result folder that always describes one run: results are staged, then moved into place.
 
 A command writes every file into a hidden staging folder inside ``--out``. Only when the set
-is complete does ``commit`` move it into ``--out``: with ``--overwrite`` the earlier run's
-result files (and only those: names in ``names``) are first moved aside into a hidden folder,
-then the new ones moved in, then the old ones removed. A failed or interrupted command that
-never commits leaves ``--out`` as it was; a crash during the commit leaves both sets on disk
-(hidden folders ``.lio-staging-*`` and ``.lio-replaced-*``), never half of one.
+is complete does ``commit`` move it into ``--out``. Each command records the files it wrote
+in a hidden manifest, ``.lio-<kind>.json`` (``kind`` is ``run``, ``tune``, ``batch``, ...), so
+that the next one knows which files are its own:
 
-Files of the user's in ``--out`` are never touched, and a symlink with a result name (say
-``Scans``) is replaced as a link: nothing is written or deleted through it.
+- a file or folder at one of the command's result names that the manifest does not list is
+  the user's: the folder is refused, with or without ``--overwrite``;
+- the files of an earlier run of the same kind are refused without ``--overwrite`` (or taken
+  over, for commands that continue their earlier work: ``resume``); with it they are
+  replaced as one set: moved aside into a hidden folder, the new ones moved in, the old
+  removed. A file of the earlier set that the new run does not write goes with its set.
+
+A failed or interrupted command that never commits leaves ``--out`` as it was; a crash during
+the commit leaves both sets on disk (hidden folders ``.lio-staging-*`` and
+``.lio-replaced-*``), never half of one. A symlink with a result name is moved as a link:
+nothing is written or deleted through it.
 """
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -22,14 +32,93 @@ from lio.errors import OutputError
 
 STAGING_PREFIX = ".lio-staging-"
 REPLACED_PREFIX = ".lio-replaced-"
+MANIFEST_PREFIX = ".lio-"
+# Written before manifests existed: a run's report.json listed its files, and Scans/ held
+# the keyframe scans under these names.
+_LEGACY_SCAN_NAME = re.compile(r"^\d{6}\.pcd$")
+NAME_MAX_BYTES = 255
+PATH_MAX_BYTES = 4000
 
 
-def check_folder(out_dir: Path, names: tuple[str, ...], overwrite: bool) -> None:
-    """``out_dir`` can take the results: not a file, no earlier results unless ``overwrite``.
+def manifest_path(out_dir: Path, kind: str) -> Path:
+    return Path(out_dir) / f"{MANIFEST_PREFIX}{kind}.json"
 
-    Read-only: nothing is created here (the folder itself is made by ``ResultStage.open``).
+
+def _read_manifest(out_dir: Path, kind: str) -> set[str] | None:
+    """The relative paths (posix) an earlier command of ``kind`` wrote into ``out_dir``; None
+    when there is no readable manifest."""
+    try:
+        data = json.loads(manifest_path(out_dir, kind).read_text(encoding="utf-8"))
+        files = data["files"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if not isinstance(files, list) or not all(isinstance(f, str) for f in files):
+        return None
+    return set(files)
+
+
+def _legacy_run_files(out_dir: Path) -> set[str]:
+    """A run folder from before manifests: the files its report.json lists, and in Scans/ the
+    keyframe scans by their names."""
+    try:
+        report = json.loads((Path(out_dir) / "report.json").read_text(encoding="utf-8"))
+        names = report.get("files") if isinstance(report, dict) else None
+    except (OSError, ValueError):
+        return set()
+    if not isinstance(names, list):
+        return set()
+    found = {n for n in names if isinstance(n, str) and "/" not in n}
+    scans = Path(out_dir) / "Scans"
+    if "Scans" in found and scans.is_dir() and not scans.is_symlink():
+        found |= {f"Scans/{p.name}" for p in scans.iterdir() if _LEGACY_SCAN_NAME.match(p.name) and p.is_file()}
+    return found
+
+
+def owned_files(out_dir: Path, kind: str) -> set[str]:
+    """What earlier commands of ``kind`` wrote into ``out_dir`` (relative paths)."""
+    found = _read_manifest(out_dir, kind)
+    if found is None and kind == "run":
+        return _legacy_run_files(out_dir)
+    return found or set()
+
+
+def _tree(path: Path, rel: str) -> list[str]:
+    """``rel`` and every path below it (a folder's content; links are not followed)."""
+    out = [rel]
+    if path.is_dir() and not path.is_symlink():
+        for child in sorted(path.iterdir()):
+            out += _tree(child, f"{rel}/{child.name}")
+    return out
+
+
+def _shown(names: list[str]) -> str:
+    return ", ".join(names[:4]) + (", ..." if len(names) > 4 else "")
+
+
+def check_path(out_dir: Path, option: str = "--out") -> None:
+    """A path the system can hold: no name over 255 bytes, not longer than PATH_MAX."""
+    raw = os.fsencode(Path(out_dir).absolute())
+    if len(raw) > PATH_MAX_BYTES:
+        raise OutputError(f"{option} is a path of {len(raw)} bytes; the system takes at most {PATH_MAX_BYTES}")
+    long = [p for p in raw.split(b"/") if len(p) > NAME_MAX_BYTES]
+    if long:
+        raise OutputError(
+            f"{option} has a folder name of {len(long[0])} bytes ({os.fsdecode(long[0][:40])}...); "
+            f"a name takes at most {NAME_MAX_BYTES}: choose a shorter one"
+        )
+
+
+def check_folder(
+    out_dir: Path, names: tuple[str, ...], overwrite: bool, kind: str = "run", resume: bool = False
+) -> None:
+    """``out_dir`` can take the results of a command of ``kind``; see the module docstring.
+
+    ``names`` are the names the command may write. Read-only: nothing is created here (the
+    folder itself is made by ``ResultStage.open``). ``resume``: the earlier results of the
+    same kind are taken over without ``overwrite`` (a study or batch that goes on).
     """
     out_dir = Path(out_dir)
+    check_path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise OutputError(f"output folder {out_dir} cannot be created: a file is in the way; choose another --out")
     parent = next((p for p in (out_dir, *out_dir.parents) if p.exists()), Path("."))
@@ -40,28 +129,77 @@ def check_folder(out_dir: Path, names: tuple[str, ...], overwrite: bool) -> None
             f"output folder {out_dir} is not writable ({parent} is read-only); fix its permissions "
             "or choose another --out"
         )
-    if out_dir.is_dir():
-        existing = [n for n in names if os.path.lexists(out_dir / n)]
-        if existing and not overwrite:
-            shown = ", ".join(existing[:4]) + (", ..." if len(existing) > 4 else "")
-            raise OutputError(
-                f"output folder {out_dir} already holds results ({shown}); use --overwrite to "
-                "replace them, or choose another --out"
-            )
+    if not out_dir.is_dir():
+        return
+    ours = owned_files(out_dir, kind)
+    foreign, earlier = [], []
+    for name in names:
+        path = out_dir / name
+        if not os.path.lexists(path):
+            continue
+        if name not in ours:
+            foreign.append(name)
+            continue
+        earlier.append(name)
+        foreign += [p for p in _tree(path, name) if p not in ours]
+    if foreign:
+        raise OutputError(
+            f"output folder {out_dir} holds {_shown(foreign)}, which lio {kind} did not write; lio never "
+            "replaces your files, also not with --overwrite: move them away or choose another --out"
+        )
+    if earlier and not overwrite and not resume:
+        raise OutputError(
+            f"output folder {out_dir} already holds results ({_shown(earlier)}); use --overwrite to "
+            "replace them, or choose another --out"
+        )
+
+
+def write_manifest(out_dir: Path, kind: str, files: set[str] | list[str]) -> None:
+    """Record ``files`` (relative paths) as written by ``kind`` in ``out_dir``, atomically."""
+    path = manifest_path(out_dir, kind)
+    text = json.dumps({"kind": kind, "files": sorted(files)}, indent=1) + "\n"
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=out_dir)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
 
 
 class ResultStage:
-    """Staging folder for one command's results in ``out_dir``; see the module docstring."""
+    """Staging folder for one command's results in ``out_dir``; see the module docstring.
 
-    def __init__(self, out_dir: Path, names: tuple[str, ...], overwrite: bool) -> None:
+    ``names`` are the names this command may write, ``family`` every name a result set of its
+    kind may hold (default ``names``): the earlier set's files at those names are replaced as a
+    whole, also those this command does not write again. ``adopt(rel)`` records a file or
+    folder the command wrote into ``out_dir`` directly (not staged), so the manifest lists it
+    as the command's own.
+    """
+
+    def __init__(
+        self,
+        out_dir: Path,
+        names: tuple[str, ...],
+        overwrite: bool,
+        kind: str = "run",
+        resume: bool = False,
+        family: tuple[str, ...] | None = None,
+    ) -> None:
         self.out_dir = Path(out_dir)
-        self.names = tuple(names)
+        self.names = tuple(names)  # what this command may write
+        self.family = tuple(family) if family is not None else self.names  # what an earlier set of its kind held
         self.overwrite = overwrite
+        self.kind = kind
+        self.resume = resume
         self.path: Path | None = None  # the staging folder once opened
         self._created = False  # out_dir was made by open()
+        self._adopted: set[str] = set()
 
     def open(self) -> Path:
-        check_folder(self.out_dir, self.names, self.overwrite)
+        check_folder(self.out_dir, self.names, self.overwrite, self.kind, self.resume)
         try:
             self._created = not self.out_dir.exists()
             self.out_dir.mkdir(parents=True, exist_ok=True)
@@ -79,27 +217,51 @@ class ResultStage:
         """Names staged so far (result names only)."""
         if self.path is None or not self.path.is_dir():
             return []
-        return sorted(n for n in os.listdir(self.path) if n in self.names)
+        return sorted(n for n in os.listdir(self.path) if n in self.names or n in self.family)
+
+    def adopt(self, rel: str) -> None:
+        self._adopted.add(rel)
 
     def commit(self) -> list[str]:
         """Move the staged results into ``out_dir``, replacing the earlier run's; returns the names."""
         if self.path is None:
             raise RuntimeError("ResultStage.commit before open")
         staged = self.written()
-        earlier = [n for n in self.names if os.path.lexists(self.out_dir / n)]
-        if earlier and not self.overwrite:  # appeared while we ran: another process
+        ours = owned_files(self.out_dir, self.kind)
+        in_the_way = [n for n in staged if os.path.lexists(self.out_dir / n) and n not in ours]
+        if in_the_way:  # appeared while we ran: another process, or the user
+            raise OutputError(
+                f"output folder {self.out_dir} got {_shown(in_the_way)} from elsewhere meanwhile; "
+                f"the new results are kept in {self.path}"
+            )
+        earlier = sorted({p.split("/")[0] for p in ours} & set(self.family))
+        earlier = [n for n in earlier if os.path.lexists(self.out_dir / n)]
+        if earlier and not (self.overwrite or self.resume):  # appeared while we ran: another process
             raise OutputError(
                 f"output folder {self.out_dir} got results of another run meanwhile "
-                f"({', '.join(earlier[:4])}); the new results are kept in {self.path}"
+                f"({_shown(earlier)}); the new results are kept in {self.path}"
             )
+        new_files = {p for n in staged for p in _tree(self.path / n, n)}
+        adopted = {p for rel in self._adopted for p in _tree(self.out_dir / rel, rel)}
+        kept = {p for p in ours if p.split("/")[0] not in self.family and os.path.lexists(self.out_dir / p)}
         replaced = None
         try:
+            # Until the old set is gone, the manifest lists both: a crash half-way leaves no
+            # file of ours looking like the user's.
+            write_manifest(self.out_dir, self.kind, ours | new_files | adopted)
             if earlier:
                 replaced = Path(tempfile.mkdtemp(prefix=REPLACED_PREFIX, dir=self.out_dir))
                 for name in earlier:
+                    foreign = [p for p in _tree(self.out_dir / name, name) if p not in ours]
+                    if foreign:
+                        raise OutputError(
+                            f"{self.out_dir / name} got {_shown(foreign)} from elsewhere meanwhile; "
+                            f"nothing of it was moved, and the new results are kept in {self.path}"
+                        )
                     os.replace(self.out_dir / name, replaced / name)  # moves a symlink, not its target
             for name in staged:
                 os.replace(self.path / name, self.out_dir / name)
+            write_manifest(self.out_dir, self.kind, new_files | adopted | kept)
         except OSError as exc:
             raise OutputError(
                 f"moving the results into {self.out_dir} failed ({exc.strerror or exc}); "
@@ -121,6 +283,24 @@ class ResultStage:
                 self.out_dir.rmdir()
         except OSError:
             pass
+
+
+def remove_owned(out_dir: Path, kind: str, names: tuple[str, ...]) -> list[str]:
+    """Delete the files an earlier command of ``kind`` wrote at ``names`` in ``out_dir`` (after
+    ``check_folder`` found no file of the user's among them); returns what went."""
+    ours = owned_files(out_dir, kind)
+    gone = []
+    for name in names:
+        path = Path(out_dir) / name
+        if name not in ours or not os.path.lexists(path):
+            continue
+        if path.is_dir() and not path.is_symlink():
+            _remove_tree(path)
+        else:
+            path.unlink()
+        gone.append(name)
+    write_manifest(out_dir, kind, {p for p in ours if p.split("/")[0] not in gone})
+    return gone
 
 
 def _remove_tree(path: Path) -> None:

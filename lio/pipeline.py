@@ -93,15 +93,16 @@ class Pipeline:
         validate.window(start_s, duration_s)
         parallel.use_threads(self.config.mapping.threads)
         out = Path(out_dir) if out_dir is not None else None
+        names = export.run_names(self.config, write_plots)
         if out is not None:
-            outputs.check_folder(out, export.RESULT_FILES, overwrite)
+            outputs.check_folder(out, names, overwrite)
             validate.not_an_output(
                 {"--gt": gt_path, "--config": config_path, "the bag": bag_path}, out, export.RESULT_FILES
             )
         if gt_path is not None:
             read_tum(gt_path, "--gt")  # a bad ground truth fails now, not after the run
         wall0 = time.perf_counter()
-        stage = outputs.ResultStage(out, export.RESULT_FILES, overwrite) if out is not None else None
+        stage = outputs.ResultStage(out, names, overwrite, family=export.RUN_FAMILY) if out is not None else None
         with (
             StopFlag() as stop,
             BagReader(bag_path, self.config.topics, self.config.sensor) as reader,

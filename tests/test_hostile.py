@@ -189,11 +189,63 @@ def test_overwrite_replaces_the_whole_earlier_result_set(capsys, tmp_path, good_
     os.symlink(outside, out / "Scans")  # a link with a result name: replaced as a link
     rc, _, err = lio(capsys, "run", cut_bag, "-c", config, "-o", out, "--overwrite", "--no-plots", "-q")
     assert rc == 0, err
-    names = {p.name for p in out.iterdir()}
+    names = {p.name for p in out.iterdir()} - {".lio-run.json"}  # the run's record of what it wrote
     assert not names & {"Scans", "map.png", "trajectory.png", "timing.png"}  # nothing stale from the earlier run
     assert set(json.loads((out / "report.json").read_text())["files"]) | {"my_notes.txt"} == names
     assert (out / "my_notes.txt").read_text() == "keep me\n"
     assert snapshot(outside) == {"precious.pcd": b"mine\n"}
+
+
+def test_overwrite_without_plots_keeps_a_users_map_png(capsys, tmp_path, cut_bag, config):
+    out = tmp_path / "out"
+    assert lio(capsys, "run", cut_bag, "-c", config, "-o", out, "--no-plots", "-q")[0] == 0
+    (out / "map.png").write_bytes(b"the user's own figure")  # not a file the run wrote
+    rc, _, err = lio(capsys, "run", cut_bag, "-c", config, "-o", out, "--overwrite", "--no-plots", "-q")
+    assert rc == 0, err
+    assert (out / "map.png").read_bytes() == b"the user's own figure"
+    # With plots the run would write map.png: it refuses rather than replace the user's.
+    before = snapshot(out)
+    rc, _, err = lio(capsys, "run", cut_bag, "-c", config, "-o", out, "--overwrite", "-q")
+    assert_user_error(rc, err, "map.png", "did not write")
+    assert snapshot(out) == before
+
+
+def test_out_in_the_bags_own_folder_keeps_the_users_config(capsys, tmp_path, cut_bag, config):
+    folder = tmp_path / "recording"
+    folder.mkdir()
+    bag = folder / "cut.bag"
+    shutil.copy(cut_bag, bag)
+    (folder / "config.yaml").write_text("# the user's notes on this recording\n")
+    shutil.copy(config, tmp_path / "cfg.yaml")
+    before = snapshot(folder)
+    for extra in ((), ("--overwrite",)):
+        rc, _, err = lio(capsys, "run", bag, "-c", tmp_path / "cfg.yaml", "-o", folder, *extra, "-q")
+        assert_user_error(rc, err, "config.yaml", "did not write")
+        assert snapshot(folder) == before
+
+
+def test_overwrite_never_deletes_a_users_file_or_run_under_scans(capsys, tmp_path, good_run, cut_bag, config):
+    scans_cfg = shutil.copy(good_run / "config.yaml", tmp_path / "scans.yaml")  # output.save_scans: true
+    for intruder in ("note", "nested run"):
+        out = copy_run(good_run, tmp_path / intruder.replace(" ", "_"))
+        if intruder == "note":
+            (out / "Scans" / "README.txt").write_text("scans of the first lap\n")
+        else:
+            shutil.copytree(good_run, out / "Scans" / "old_run", symlinks=True)
+        before = snapshot(out)
+        rc, _, err = lio(capsys, "run", cut_bag, "-c", scans_cfg, "-o", out, "--overwrite", "-q")
+        assert_user_error(rc, err, "Scans/", "did not write")
+        assert snapshot(out) == before
+
+
+def test_overwrite_replaces_a_run_written_before_manifests(capsys, tmp_path, good_run, cut_bag, config):
+    """A folder from an earlier version has no .lio-run.json: its report.json lists the run's files."""
+    out = copy_run(good_run, tmp_path)
+    (out / ".lio-run.json").unlink()
+    rc, _, err = lio(capsys, "run", cut_bag, "-c", config, "-o", out, "--overwrite", "--no-plots", "-q")
+    assert rc == 0, err
+    assert not (out / "Scans").exists() and not (out / "map.png").exists()
+    assert (out / "my_notes.txt").read_text() == "keep me\n"
 
 
 def test_simulate_refuses_an_earlier_simulation_unless_overwrite(capsys, tmp_path):
@@ -216,8 +268,8 @@ def _complete_or_absent(out: Path) -> None:
     """A result folder after a signal: nothing, or one complete set, never a staging folder."""
     if not out.exists():
         return
-    assert not [p for p in out.iterdir() if p.name.startswith(".lio-")]
-    names = {p.name for p in out.iterdir()}
+    assert not [p for p in out.iterdir() if p.name.startswith((".lio-staging-", ".lio-replaced-"))]
+    names = {p.name for p in out.iterdir()} - {".lio-run.json"}
     if names:
         listed = set(json.loads((out / "report.json").read_text())["files"])
         assert listed == names

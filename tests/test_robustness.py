@@ -464,7 +464,7 @@ def test_sigterm_in_subprocess_saves_results_and_exits_143(tmp_path, drive_bag):
     assert rep["interrupted"] == "SIGTERM"
     assert 0 < rep["scans"]["mapped"] < 40
     assert len(tum_stamps_s(out)) == rep["scans"]["mapped"]
-    assert not [p for p in out.iterdir() if p.name.startswith(".lio-")]  # staging moved into place
+    assert not [p for p in out.iterdir() if p.name.startswith((".lio-staging-", ".lio-replaced-"))]  # moved into place
 
 
 FINISH = """
@@ -527,7 +527,7 @@ def test_disk_full_while_saving_keeps_earlier_results_and_says_where_the_new_are
     out = tmp_path / "out"
     rc, err = run(capsys, base_bag, cfg, out)
     assert rc == 0, err
-    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    before = {p.name: p.read_bytes() for p in out.iterdir() if not p.name.startswith(".lio-")}
 
     def full(*args, **kwargs):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
@@ -545,16 +545,28 @@ def test_existing_results_need_overwrite_and_user_files_survive(tmp_path, capsys
     cfg = write_config(tmp_path, drive_bag)
     out = tmp_path / "out"
     out.mkdir()
-    (out / "report.json").write_text("{}\n")
     (out / "my_notes.txt").write_text("keep me\n")
+    rc, err = run(capsys, base_bag, cfg, out)
+    assert rc == 0, err
     rc, err = run(capsys, base_bag, cfg, out)
     assert rc == 2
     assert_one_line_error(err, str(out), "already holds results", "--overwrite")
-    assert (out / "report.json").read_text() == "{}\n"
     rc, err = run(capsys, base_bag, cfg, out, "--overwrite")
     assert rc == 0, err
     assert report(out)["scans"]["mapped"] >= 20
     assert (out / "my_notes.txt").read_text() == "keep me\n"
+
+
+def test_a_file_of_the_users_at_a_result_name_is_never_replaced(tmp_path, capsys, base_bag, drive_bag):
+    cfg = write_config(tmp_path, drive_bag)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "report.json").write_text("{}\n")  # the user's own, not a run's
+    for extra in ((), ("--overwrite",)):
+        rc, err = run(capsys, base_bag, cfg, out, *extra)
+        assert rc == 2
+        assert_one_line_error(err, str(out), "report.json", "did not write")
+        assert (out / "report.json").read_text() == "{}\n"
 
 
 # --- determinism ---------------------------------------------------------------------------------

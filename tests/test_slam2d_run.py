@@ -86,8 +86,13 @@ def test_rerun_is_byte_identical(capsys, tmp_path, house_bag):
             rc, _, err = _lio(capsys, "run", house_bag.bag_path, "--config", cfg, "--out", out, "--quiet", "--no-plots")
             assert rc == 0, err
             outs.append(out)
-        for name in ("poses.tum", "keyframes.tum", "map.pgm", "map.yaml"):
-            assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes(), (method, name)
+        files = [
+            {p.name: p.read_bytes() for p in out.iterdir() if p.name not in ("run.log", "timing.json")} for out in outs
+        ]
+        assert {"poses.tum", "keyframes.tum", "map.pgm", "map.yaml", "report.json"} <= set(files[0])
+        for name in files[0]:  # report.json too: the wall-clock times are in timing.json
+            assert files[0][name] == files[1][name], (method, name)
+        assert json.loads((outs[0] / "timing.json").read_text())["wall_time_s"] > 0
 
 
 def test_compare2d_prints_the_table_and_draws_both_maps(capsys, tmp_path, house_bag):

@@ -20,7 +20,7 @@ from lio.slam2d.run2d import RESULT_FILES_2D, run_2d
 log = logging.getLogger("lio")
 
 METHODS = ("graphslam", "gmapping")
-COMPARE_FILES = ("comparison.png", "comparison.json")
+COMPARE_FILES = ("comparison.png", "comparison.json", "timing.json")
 SIM2D_NAMES = (
     "sim.bag",
     "gt_base.tum",
@@ -121,9 +121,15 @@ def compare(bag, cfg: Config, out: Path, gt, true_map, methods: str, overwrite: 
     for path, what in ((gt, "--gt"), (true_map, "--true-map")):
         if path is not None and not Path(path).is_file():
             raise LioError(f"{what} {path}: no such file")
-    outputs.check_folder(out, COMPARE_FILES + tuple(chosen), overwrite)
+    outputs.check_folder(out, COMPARE_FILES, overwrite, kind="compare2d")
     for m in chosen:
         outputs.check_folder(out / m, RESULT_FILES_2D, overwrite)
+        validate.not_an_output(
+            {"--gt": gt, "--true-map": true_map, "--config": config_path, "the bag": bag}, out / m, RESULT_FILES_2D
+        )
+    validate.not_an_output(
+        {"--gt": gt, "--true-map": true_map, "--config": config_path, "the bag": bag}, out, COMPARE_FILES
+    )
     if "gmapping" in chosen:  # what gmapping needs is checked before any method writes its folder
         _check_gmapping(bag, cfg)
     results = {}
@@ -138,7 +144,7 @@ def compare(bag, cfg: Config, out: Path, gt, true_map, methods: str, overwrite: 
             progress.close()
     rows = comparison_rows(results)
     table = format_table(rows)
-    stage = outputs.ResultStage(out, COMPARE_FILES, overwrite)
+    stage = outputs.ResultStage(out, COMPARE_FILES, overwrite, kind="compare2d")
     path = stage.open()
     try:
         from lio.slam2d import plots2d
@@ -147,7 +153,13 @@ def compare(bag, cfg: Config, out: Path, gt, true_map, methods: str, overwrite: 
         first = next(iter(results.values()))
         gt_map = _gt_in_map(gt, first.stamps_ns) if gt is not None else None
         plots2d.plot_comparison(path / "comparison.png", results, gt_map)
-        export.write_json(path / "comparison.json", {"bag": str(bag), "rows": rows})
+        # Wall-clock times go to timing.json, so that a rerun writes the same comparison.json.
+        timed = ("run_time_s", "real_time_factor")
+        export.write_json(
+            path / "comparison.json",
+            {"bag": str(bag), "rows": [{k: v for k, v in r.items() if k not in timed} for r in rows]},
+        )
+        export.write_json(path / "timing.json", {r["method"]: {k: r.get(k) for k in timed} for r in rows})
         stage.commit()
     except BaseException:
         stage.discard()
@@ -189,8 +201,8 @@ def comparison_rows(results: dict) -> list[dict]:
                 "map_f1": r.get("map_agreement", {}).get("f1"),
                 "map_precision": r.get("map_agreement", {}).get("precision"),
                 "map_recall": r.get("map_agreement", {}).get("recall"),
-                "run_time_s": r["timing"]["wall_time_s"],
-                "real_time_factor": r["timing"]["real_time_factor"],
+                "run_time_s": res.timing["wall_time_s"],
+                "real_time_factor": res.timing["real_time_factor"],
             }
         )
     return rows
@@ -238,7 +250,7 @@ def simulate_staged(out: Path, overwrite: bool, **kwargs):
     """Simulate into a staging folder and move the set into place once complete."""
     from lio.sim.turtlebot import simulate_2d
 
-    stage = outputs.ResultStage(out, SIM2D_NAMES, overwrite)
+    stage = outputs.ResultStage(out, SIM2D_NAMES, overwrite, kind="simulate")
     stage.open()
     try:
         res = simulate_2d(stage.path, **kwargs)

@@ -31,18 +31,7 @@ from lio.trajfile import read_tum
 
 log = logging.getLogger("lio")
 
-RESULT_FILES_2D = (
-    "map.pgm",
-    "map.yaml",
-    "poses.tum",
-    "keyframes.tum",
-    "odometry.tum",
-    "trajectory.png",
-    "map.png",
-    "report.json",
-    export.CONFIG_FILE,
-    export.RUN_LOG_FILE,
-)
+RESULT_FILES_2D = export.RESULT_FILES_2D
 MAP_AGREEMENT_TOLERANCE_M = 0.05
 
 
@@ -123,8 +112,9 @@ def run_2d(
     out_dir = Path(out_dir) if out_dir is not None else None
     gt_path = Path(gt_path) if gt_path is not None else None
     true_map = Path(true_map) if true_map is not None else None
+    names = tuple(n for n in RESULT_FILES_2D if write_plots or n not in export.PLOT_FILES_2D)
     if out_dir is not None:
-        outputs.check_folder(out_dir, RESULT_FILES_2D, overwrite)
+        outputs.check_folder(out_dir, names, overwrite)
         validate.not_an_output(
             {"--gt": gt_path, "--true-map": true_map, "--config": config_path, "the bag": bag_path},
             out_dir,
@@ -172,7 +162,6 @@ def run_2d(
             "processed_s": processed_s,
             "real_time_factor": processed_s / wall_s if wall_s > 0 else None,
         }
-        result.report["timing"] = result.timing
         if stop.signal is not None:
             result.report["interrupted"] = {
                 "signal": signal.Signals(stop.signal).name,
@@ -279,7 +268,8 @@ def _ate(evaluate, gt_path: Path, stamps_ns, poses_world) -> dict:
 
 
 def _save(result: Run2DResult, out_dir: Path, cfg: Config, overwrite: bool, write_plots: bool, gt_path, stop) -> None:
-    stage = outputs.ResultStage(out_dir, RESULT_FILES_2D, overwrite)
+    names = tuple(n for n in RESULT_FILES_2D if write_plots or n not in export.PLOT_FILES_2D)
+    stage = outputs.ResultStage(out_dir, names, overwrite, family=export.RUN_FAMILY)
     path = stage.open()
     try:
         with RunLog(path / export.RUN_LOG_FILE):
@@ -301,6 +291,7 @@ def _save(result: Run2DResult, out_dir: Path, cfg: Config, overwrite: bool, writ
                 gt = _gt_in_map(gt_path, result.stamps_ns) if gt_path is not None else None
                 plots2d.plot_trajectory(path / "trajectory.png", result, gt)
                 plots2d.plot_map(path / "map.png", result, gt)
+            export.write_report(path / export.TIMING_FILE, result.timing)  # wall-clock times: not in report.json
             export.write_report(path / "report.json", result.report)
         result.files = stage.commit()
     except BaseException:
