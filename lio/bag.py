@@ -365,6 +365,22 @@ class BagReader:
             )
             self._source.read_error = None
 
+    def gps_records(self, start_s: float | None = None, duration_s: float | None = None) -> Iterator[GpsFix | GpsOdom]:
+        """The GPS topic's records alone, in bag order (undecodable and NaN messages left out),
+        for the checks before a run; the run's own counts are not touched."""
+        topics = [t for t, k in self._kind.items() if k == "gps"]
+        start_ns = self._source.start_ns + int(round((start_s or 0.0) * 1e9))
+        stop_ns = None if duration_s is None else start_ns + int(round(duration_s * 1e9))
+        for _topic, msgtype, record_ns, data in self._source.raw(topics, start_ns, stop_ns):
+            try:
+                msg = self._source.deserialize(data, msgtype)
+            except Exception:  # noqa: BLE001 - rosbags raises several types for one corrupt message
+                continue
+            record = gps_record(msg, ros_stamp_ns(msg.header, record_ns))
+            if record is not None:
+                yield record
+        self._source.read_error = None  # the run reports an unreadable part itself
+
     def _repaired(self, reason: str, message: str) -> None:
         self.stats.repaired[reason] = self.stats.repaired.get(reason, 0) + 1
         if self.stats.repaired[reason] == 1:

@@ -2,9 +2,15 @@
 
 Each bag gets its own result folder in ``--out`` (named after the bag) and is one task. The
 cluster is a ``LocalCluster`` with ``jobs`` worker processes (one task each at a time), or an
-existing scheduler. A bag that fails is reported with its error and the others go on; a worker
-that dies has its task retried once. A bag whose folder already holds a complete run is
-skipped unless ``overwrite``. ``summary.csv`` in ``--out`` has one row per bag.
+existing scheduler (``lio.cluster``). A bag that fails is reported with its error and the
+others go on; a worker that dies has its task retried once. A bag whose folder already holds
+a complete run is skipped unless ``overwrite``. ``summary.csv`` in ``--out`` has one row per
+bag; it is the batch's own file (``.lio-batch.json``), and a summary.csv of the user's is
+never replaced.
+
+Everything is checked before anything runs: the bags, their result folders, the ground truth.
+On SIGINT or SIGTERM the running bags are told to stop (they leave their folders as they
+were), the finished ones stay in place, and summary.csv lists every bag with its status.
 """
 
 from __future__ import annotations
@@ -12,12 +18,13 @@ from __future__ import annotations
 import csv
 import io
 import json
+import signal
 from dataclasses import dataclass
 from pathlib import Path
 
-from lio import export
+from lio import cluster, export, outputs, signals, validate
 from lio.config import Config
-from lio.errors import ConfigError, LioError
+from lio.errors import Cancelled, ConfigError, Interrupted, LioError
 
 SUMMARY_FILE = "summary.csv"
 SUMMARY_COLUMNS = (
@@ -35,12 +42,8 @@ SUMMARY_COLUMNS = (
     "error",
 )
 TASK_RETRIES = 1  # a task whose worker died runs once more elsewhere
-# Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536, and setting any of glibc's
-# malloc thresholds turns off its adaptive mmap threshold: every array above 128 KiB was then
-# mapped and unmapped afresh (75,000 times for one VLP-16 drive), which made a mapping run in a
-# worker 45 % slower (34.9 against 24.2 s; 16.7 against 2.0 s of system time). Fixed at the
-# ceiling glibc's adaptation reaches on 64-bit (32 MiB, trim at twice that), as in a plain run.
-WORKER_MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": 32 << 20, "MALLOC_TRIM_THRESHOLD_": 64 << 20}
+STOP_WAIT_S = 30.0  # how long the running bags get to stop after SIGINT/SIGTERM
+WORKER_MALLOC_ENV = {k: v for k, v in cluster.WORKER_ENV.items() if k.startswith("MALLOC_")}
 
 
 class BatchError(LioError):
@@ -60,6 +63,8 @@ def _complete(out: Path) -> bool:
         report = json.loads((out / export.REPORT_FILE).read_text())
     except (OSError, ValueError):
         return False
+    if not isinstance(report, dict):
+        return False
     files = report.get("files") or []
     return not report.get("interrupted") and not report.get("error") and all((out / f).exists() for f in files)
 
@@ -67,7 +72,7 @@ def _complete(out: Path) -> bool:
 def _row(task: BagTask, report: dict, timing: dict) -> dict:
     evaluation = report.get("evaluation") or {}
     rpe = next((p for p in evaluation.get("rpe", []) if p.get("trans_pct") is not None), None)
-    return {
+    row = {
         "bag": task.bag,
         "status": "ok",
         "out": task.out,
@@ -81,16 +86,22 @@ def _row(task: BagTask, report: dict, timing: dict) -> dict:
         "rel_err_pct": rpe["trans_pct"] if rpe else None,
         "error": "",
     }
+    if task.gt is not None and not evaluation:  # a score asked for that could not be computed
+        why = report.get("evaluation_error", "no pose could be compared")
+        row.update(status="failed", error=f"mapped into {task.out}, but --gt could not score it: {why}")
+    return row
 
 
-def map_bag(task: BagTask, cfg: Config, config_path: str | None, overwrite: bool) -> dict:
+def map_bag(task: BagTask, cfg: Config, config_path: str | None, overwrite: bool, stop: str | None = None) -> dict:
     """One batch task (runs on a Dask worker): map the bag into its folder; a summary row."""
     from lio.pipeline import Pipeline
 
     try:
-        result = Pipeline(cfg).run(
+        result = Pipeline(cfg, progress=cluster.stop_check(stop)).run(
             task.bag, task.out, overwrite=overwrite, gt_path=task.gt, write_plots=True, config_path=config_path
         )
+    except Cancelled:
+        return {"bag": task.bag, "status": "interrupted", "out": task.out, "error": "stopped before it finished"}
     except LioError as exc:
         return {"bag": task.bag, "status": "failed", "out": task.out, "error": str(exc)}
     except Exception as exc:  # noqa: BLE001 - one bag's bug must not end the batch: report it
@@ -105,9 +116,13 @@ def _skipped_row(task: BagTask) -> dict:
     return {**_row(task, report, timing), "status": "skipped (complete)"}
 
 
-def plan(bags, out_dir: Path, gts=None) -> list[BagTask]:
-    """The tasks, one folder per bag (its file or folder name without suffix); checked before
-    anything runs: every bag exists, names do not collide, one --gt per bag when given."""
+def plan(bags, out_dir: Path, gts=None, cfg: Config | None = None, overwrite: bool = False) -> list[BagTask]:
+    """The tasks, one folder per bag (its file or folder name without suffix), with absolute
+    paths (a scheduler's workers run elsewhere). Checked before anything runs: every bag
+    exists, names do not collide, one readable --gt per bag when given, and no bag, ground
+    truth or summary is another's output."""
+    from lio.trajfile import read_tum
+
     bags = [Path(b) for b in bags]
     if not bags:
         raise ConfigError("lio batch needs at least one bag")
@@ -117,32 +132,35 @@ def plan(bags, out_dir: Path, gts=None) -> list[BagTask]:
     gts = [Path(g) for g in gts] if gts else None
     if gts is not None and len(gts) != len(bags):
         raise ConfigError(f"{len(gts)} --gt files for {len(bags)} bags: give one per bag, in the same order")
+    for gt in gts or []:
+        read_tum(gt, "--gt")  # a bad ground truth fails now, not after every bag was mapped
+    out_dir = Path(out_dir).absolute()
     names = [b.stem if b.is_file() else b.name for b in bags]
     seen: dict[str, Path] = {}
     for name, bag in zip(names, bags):
         if name in seen:
             raise ConfigError(f"two bags would share the result folder '{name}': {seen[name]} and {bag}; rename one")
         seen[name] = bag
-    return [
-        BagTask(str(bag), str(out_dir / name), str(gts[k]) if gts else None)
-        for k, (bag, name) in enumerate(zip(bags, names))
-    ]
+    inputs = {f"bag {b}": b for b in bags} | {f"--gt {g}": g for g in gts or []}
+    validate.not_an_output(inputs, out_dir, (SUMMARY_FILE,))
+    outputs.check_folder(out_dir, (SUMMARY_FILE,), overwrite, kind="batch", resume=True)
+    tasks = []
+    for k, (bag, name) in enumerate(zip(bags, names)):
+        task_out = out_dir / name
+        if bag.is_dir() and validate.same_or_within(task_out, bag):
+            raise ConfigError(
+                f"the result folder {task_out} of {bag} would be inside the bag itself; choose another --out"
+            )
+        validate.not_an_output(inputs, task_out, export.RUN_FAMILY)
+        if cfg is not None and (overwrite or not _complete(task_out)):
+            outputs.check_folder(task_out, export.run_names(cfg), overwrite)
+        tasks.append(BagTask(str(bag.absolute()), str(task_out), str(gts[k].absolute()) if gts else None))
+    return tasks
 
 
 def dask_client(jobs: int, scheduler: str | None):
-    """A Dask client: of the cluster at ``scheduler``, or of a new LocalCluster with ``jobs``
-    single-threaded worker processes (started with ``WORKER_MALLOC_ENV``); (client, that
-    cluster or None)."""
-    import dask
-    from dask.distributed import Client, LocalCluster
-
-    if scheduler:
-        return Client(scheduler), None
-    # The nannies read the environment their workers start with when they are made.
-    with dask.config.set({"distributed.nanny.pre-spawn-environ": WORKER_MALLOC_ENV}):
-        # Dashboard on any free port: two studies on one machine must not fight over 8787.
-        cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=":0")
-    return Client(cluster), cluster
+    """(client, LocalCluster or None); see ``lio.cluster.open_cluster``."""
+    return cluster.open_cluster(jobs, scheduler)
 
 
 def batch(
@@ -159,11 +177,11 @@ def batch(
 ) -> list[dict]:
     """Map ``bags`` with ``cfg``, one result folder each in ``out_dir``; returns the summary rows
     (also in ``out_dir/summary.csv``) in bag order. Raises BatchError after writing them when a
-    bag failed. ``on_done(row, done, total)`` is called as each bag finishes."""
-    if jobs < 1:
-        raise ConfigError(f"--jobs must be at least 1, got {jobs}")
-    out_dir = Path(out_dir)
-    tasks = plan(bags, out_dir, gts)
+    bag failed, Interrupted when stopped by a signal. ``on_done(row, done, total)`` is called
+    as each bag finishes."""
+    validate.number("--jobs", jobs, lo=1, hi=1024, integer=True)
+    out_dir = Path(out_dir).absolute()
+    tasks = plan(bags, out_dir, gts, cfg, overwrite)
     rows: dict[int, dict] = {}
     todo = []
     for k, task in enumerate(tasks):
@@ -171,33 +189,37 @@ def batch(
             rows[k] = _skipped_row(task)
         else:
             todo.append(k)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    before = {k: _staging_folders(Path(tasks[k].out)) for k in todo}  # an earlier crash's may hold results: kept
+    client = dask_cluster = None
+    if todo:
+        client, dask_cluster = dask_client(jobs, scheduler)  # before anything is written: a bad scheduler is refused
+    stage = outputs.ResultStage(out_dir, (SUMMARY_FILE,), overwrite, kind="batch", resume=True)
+    stage.open()
     for k in sorted(rows):
         if on_done is not None:
             on_done(rows[k], len(rows), len(tasks))
-    if todo:
-        from dask.distributed import as_completed
-
-        client, cluster = dask_client(jobs, scheduler)
-        try:
-            futures = {
-                client.submit(map_bag, tasks[k], cfg, config_path, overwrite, retries=TASK_RETRIES, pure=False): k
-                for k in todo
-            }
-            for future in as_completed(futures):
-                k = futures[future]
-                try:
-                    rows[k] = future.result()
-                except Exception as exc:  # noqa: BLE001 - the task's worker died twice, or the cluster failed
-                    rows[k] = {"bag": tasks[k].bag, "status": "failed", "out": tasks[k].out, "error": repr(exc)}
-                if on_done is not None:
-                    on_done(rows[k], len(rows), len(tasks))
-        finally:
-            client.close()
-            if cluster is not None:
-                cluster.close()
-    ordered = [rows[k] for k in range(len(tasks))]
-    write_summary(out_dir / SUMMARY_FILE, ordered)
+    stopped_by = None
+    try:
+        if todo:
+            stopped_by = _run_tasks(client, tasks, todo, rows, cfg, config_path, overwrite, on_done)
+    finally:
+        if client is not None:
+            cluster.close(client, dask_cluster)
+        for k in todo:
+            rows.setdefault(k, {"bag": tasks[k].bag, "status": "interrupted", "out": tasks[k].out, "error": ""})
+            if rows[k]["status"] == "interrupted":
+                _leave_as_it_was(Path(tasks[k].out), before[k])
+        ordered = [rows[k] for k in range(len(tasks))]
+        with signals.deferred():
+            write_summary(stage.path / SUMMARY_FILE, ordered)
+            stage.commit()
+    if stopped_by is not None:
+        done = sum(r["status"] == "ok" for r in ordered)
+        raise Interrupted(
+            f"interrupted by {signal.Signals(stopped_by).name}: {done} of {len(ordered)} bags mapped; the unfinished "
+            f"ones left their folders as they were; {out_dir / SUMMARY_FILE} lists all",
+            stopped_by,
+        )
     failed = [r for r in ordered if r["status"] == "failed"]
     if failed:
         raise BatchError(
@@ -206,6 +228,75 @@ def batch(
             + f"); the others are in {out_dir}, and {out_dir / SUMMARY_FILE} lists all"
         )
     return ordered
+
+
+def _run_tasks(client, tasks, todo, rows, cfg, config_path, overwrite, on_done) -> int | None:
+    """Submit the bags and collect them as they finish; on SIGINT/SIGTERM tell the running
+    ones to stop and wait for them. Returns the signal, or None."""
+
+    stop = cluster.StopSignal(Path(tasks[0].out).parent)
+    try:
+        return _collect(client, tasks, todo, rows, cfg, config_path, overwrite, on_done, stop)
+    finally:
+        stop.close()
+
+
+def _collect(client, tasks, todo, rows, cfg, config_path, overwrite, on_done, stop) -> int | None:
+    from dask.distributed import as_completed
+
+    futures = {
+        client.submit(map_bag, tasks[k], cfg, config_path, overwrite, stop.name, retries=TASK_RETRIES, pure=False): k
+        for k in todo
+    }
+
+    def collect(future) -> None:
+        k = futures[future]
+        try:
+            rows[k] = future.result()
+        except Exception as exc:  # noqa: BLE001 - the task's worker died twice, or the cluster failed
+            rows[k] = {"bag": tasks[k].bag, "status": "failed", "out": tasks[k].out, "error": repr(exc)}
+        if on_done is not None:
+            on_done(rows[k], len(rows), len(tasks))
+
+    try:
+        for future in as_completed(futures, loop=client.loop):
+            collect(future)
+        return None
+    except KeyboardInterrupt:
+        signum = signals.received[-1] if signals.received else signal.SIGINT
+    with signals.deferred():  # a second Ctrl-C must not cut the stopping short
+        stop.set()
+        pending = [f for f in futures if futures[f] not in rows]
+        try:
+            for future in as_completed(pending, timeout=STOP_WAIT_S, loop=client.loop):
+                collect(future)
+        except Exception:  # noqa: BLE001 - TimeoutError: the cluster is closed on them
+            pass
+    return signum
+
+
+def _staging_folders(folder: Path) -> set[str] | None:
+    """The staging folders in a bag's result folder; None when the folder does not exist."""
+    if not folder.is_dir():
+        return None
+    return {p.name for p in folder.iterdir() if p.name.startswith(outputs.STAGING_PREFIX)}
+
+
+def _leave_as_it_was(folder: Path, before: set[str] | None) -> None:
+    """After a run was stopped or its worker killed: no staging folder this batch made is
+    left, nor the folder itself when the batch made it and it is empty."""
+    now = _staging_folders(folder)
+    if now is None:
+        return
+    for name in now - (before or set()):
+        path = folder / name
+        if path.is_dir() and not path.is_symlink():
+            outputs.remove_tree(path)
+    try:
+        if before is None and not any(folder.iterdir()):
+            folder.rmdir()
+    except OSError:
+        pass
 
 
 def write_summary(path: Path, rows: list[dict]) -> Path:

@@ -151,14 +151,24 @@ def run(
     except LaserScanBag:
         from lio.slam2d import commands
 
-        commands.run(
+        result = commands.run(
             bag, cfg, out, quiet, start_s=start, duration_s=duration, overwrite=overwrite, gt_path=gt,
             true_map=true_map, write_plots=not no_plots, notes=notes, config_path=config,
         )  # fmt: skip
+        require_score(result.report, gt, out)
         return
     if true_map is not None:
         log.warning("--true-map is for 2D LaserScan bags; not used")
     _print_summary(result, quiet)
+    require_score(result.report, gt, out)
+
+
+def require_score(report: dict, gt: Path | None, out: Path) -> None:
+    """A score asked for with --gt that could not be computed is an error (exit 2), after the
+    results were saved."""
+    if gt is not None and "evaluation" not in report and not report.get("interrupted"):
+        why = report.get("evaluation_error", "no pose could be compared")
+        raise LioError(f"--gt {gt} could not score the run ({why}); the results are in {out}")
 
 
 def _print_summary(result, quiet: bool) -> None:
@@ -470,7 +480,7 @@ def batch(
     except LioError as exc:
         from lio.batching import BatchError
 
-        if isinstance(exc, BatchError):
+        if isinstance(exc, (BatchError, Interrupted)) and (out / SUMMARY_FILE).is_file():
             _print_batch(out / SUMMARY_FILE)
         raise
     _print_batch(out / SUMMARY_FILE)
@@ -503,9 +513,18 @@ def _print_batch(summary: Path) -> None:
 def tune(
     bags: list[Path] = typer.Argument(..., help="bags every trial maps"),
     config: Path | None = typer.Option(None, "--config", "-c", help="the base config (ours or LIO-SAM's)"),
-    out: Path = typer.Option(Path("lio_tune"), "--out", "-o"),
+    out: Path = typer.Option(Path("lio_tune"), "--out", "-o", help="the study folder; a second call continues it"),
     gt: list[Path] | None = typer.Option(None, "--gt", help="ground truth TUM per bag, in the bags' order"),
-    space: Path | None = typer.Option(None, help="YAML of config keys with [low, high]; default: README's list"),
+    validate_bag: list[Path] | None = typer.Option(
+        None, "--validate", help="a bag the search never scores, mapped with the leading trials (repeatable)"
+    ),
+    validate_gt: list[Path] | None = typer.Option(
+        None, "--validate-gt", help="ground truth TUM per --validate bag, in their order"
+    ),
+    validate_top: int = typer.Option(3, help="how many leading trials are validated"),
+    space: Path | None = typer.Option(
+        None, help="YAML of config keys, each with [low, high] or {low, high, log}; default: the README's list"
+    ),
     trials: int = typer.Option(50, help="trials to run in this call (a resumed study adds them)"),
     jobs: int = typer.Option(2, help="worker processes of the local Dask cluster; trials run this many at a time"),
     objective: str = typer.Option(
@@ -515,11 +534,12 @@ def tune(
     ),
     study: str = typer.Option("lio-tune", help="study name: the same name continues it"),
     storage: str | None = typer.Option(
-        None, help="Optuna storage URL (sqlite:///..., postgresql://...) or journal:PATH; default sqlite in --out"
+        None, help="Optuna storage URL (sqlite:///FILE, postgresql://...) or journal:FILE; default: study.db in --out"
     ),
     scheduler: str | None = typer.Option(None, help="an existing Dask scheduler, e.g. tcp://host:8786"),
     trial_timeout: float | None = typer.Option(None, help="seconds a bag's run may take; past it the trial fails"),
-    quiet: bool = typer.Option(False, "--quiet", "-q"),
+    overwrite: bool = typer.Option(False, help="start afresh: replace the study and results in --out"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar, errors only"),
 ) -> None:
     """Search config values with Optuna (TPE); trials run as tasks on Dask."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
@@ -546,14 +566,23 @@ def tune(
         else:
             why = trial.user_attrs.get("error") or trial.user_attrs.get("pruned", "")
             state = f"{trial.state.name.lower()} ({why[:60]})"
-        bar.console.print(f"trial {trial.number}: {state}", style="dim")
+        if not quiet:
+            bar.console.print(f"trial {trial.number}: {state}", style="dim")
         bar.update(task, advance=1, info=best_text)
 
-    with bar:
-        task = bar.add_task("trials", total=trials, info="")
-        st = tuning.tune(bags, cfg, out, gts=gt or None, space=params, trials=trials, jobs=jobs, objective=objective,
-                         study_name=study, storage=storage, scheduler=scheduler, trial_timeout_s=trial_timeout,
-                         on_trial=report)  # fmt: skip
+    try:
+        with bar:
+            task = bar.add_task("trials", total=trials, info="")
+            st = tuning.tune(
+                bags, cfg, out, gts=gt or None, space=params, trials=trials, jobs=jobs, objective=objective,
+                study_name=study, storage=storage, scheduler=scheduler, trial_timeout_s=trial_timeout,
+                validate_bags=validate_bag or None, validate_gts=validate_gt or None, validate_top=validate_top,
+                overwrite=overwrite, config_path=config, space_path=space, on_trial=report,
+            )  # fmt: skip
+    except Interrupted as exc:
+        if getattr(exc, "study", None) is not None:
+            typer.echo(tuning.summary(exc.study, cfg))
+        raise
     typer.echo(tuning.summary(st, cfg))
     if tuning.best_trial(st) is None:
         raise LioError(f"no trial of study '{study}' completed: the reasons are in {out / 'trials.csv'}")
@@ -579,6 +608,7 @@ def eval_cmd(
         raise LioError(f"--align must be se3, sim3, origin or none, got {validate.shown(align)}")
     for s_m in segment or []:
         validate.number("--segment", s_m, lo=0.0, lo_open=True, unit="m")
+    validate.not_an_input({"--plot": plot, "--json": json_out}, {"the ground truth": gt, "the estimate": est})
     validate.output_file("--plot", plot, overwrite)
     validate.output_file("--json", json_out, overwrite)
     gt_traj, est_traj = load_tum(gt, "ground truth"), load_tum(est, "estimate")
@@ -615,8 +645,9 @@ def view(
     """Open the map in an Open3D window, or render an image when there is no display."""
     from lio.viewer import view_map
 
+    validate.not_an_input({"--image": image}, {"the map": out_dir / map_name})
     validate.output_file("--image", image, overwrite)
-    typer.echo(view_map(out_dir, map_name, image))
+    typer.echo(view_map(out_dir, map_name, image, overwrite))
 
 
 @config_app.command("show")

@@ -93,6 +93,9 @@ class Sensor(_Section):
         return self
 
 
+MAX_LEVER_ARM_M = 100.0  # LiDAR to IMU, or antenna to base: more is a unit or sign mistake
+
+
 def _identity() -> list[list[float]]:
     return [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
 
@@ -107,6 +110,11 @@ def _as_rotation(value: Any, name: str) -> list[list[float]]:
     if not np.isfinite(m).all():
         raise ValueError(f"{name} must be 9 finite numbers, got {shown(value)}")
     m = m.reshape(3, 3)
+    if np.abs(m).max() > 1.0 + 1e-2:  # no entry of a rotation exceeds 1 (and the products below stay finite)
+        raise ValueError(
+            f"{name} is not a rotation matrix (an entry is {m.flat[np.argmax(np.abs(m))]:.3g}; every entry of "
+            "a rotation lies in [-1, 1]); give an orthonormal 3x3 matrix with determinant +1, row-major"
+        )
     err = np.abs(m @ m.T - np.eye(3)).max()
     if err > 1e-2 or abs(np.linalg.det(m) - 1.0) > 1e-2:
         raise ValueError(
@@ -134,6 +142,11 @@ class Imu(_Section):
     def _trans(cls, v: list[float]) -> list[float]:
         if len(v) != 3 or not all(np.isfinite(v)):
             raise ValueError(f"extrinsic_trans must be 3 finite numbers, got {v}")
+        if max(abs(x) for x in v) > MAX_LEVER_ARM_M:
+            raise ValueError(
+                f"extrinsic_trans {shown(v)} puts the IMU more than {MAX_LEVER_ARM_M:g} m from the LiDAR; give the "
+                "LiDAR-to-IMU translation in metres (LIO-SAM extrinsicTrans)"
+            )
         return [float(x) for x in v]
 
     @field_validator("extrinsic_rot", mode="before")
@@ -227,6 +240,10 @@ class Gps(_Section):
     def _three_finite(cls, v: list[float]) -> list[float]:
         if len(v) != 3 or not all(math.isfinite(float(x)) for x in v):
             raise ValueError(f"antenna_offset_m must be 3 finite numbers (x, y, z in metres), got {v}")
+        if max(abs(float(x)) for x in v) > MAX_LEVER_ARM_M:
+            raise ValueError(
+                f"antenna_offset_m {shown(v)} is more than {MAX_LEVER_ARM_M:g} m from the IMU; give metres"
+            )
         return [float(x) for x in v]
 
 
@@ -256,7 +273,9 @@ class Slam2d(_Section):
     laser_upside_down: bool = Field(False, description="the laser is mounted upside down: its beam angles are mirrored")
     seed: int = Field(0, ge=0, description="random seed of the particle filter (runs are deterministic per seed)")
     # shared: the grid and the usable range
-    delta: float = Field(0.05, gt=0.0, le=1.0, description="GMapping delta: occupancy grid resolution, m")
+    delta: float = Field(
+        0.05, ge=0.01, le=1.0, description="GMapping delta: occupancy grid resolution, m (1 cm or coarser)"
+    )
     maxUrange: float = Field(
         0.0, ge=0.0, description="GMapping maxUrange: beams used up to this range, m; 0 = range_max, at most 80"
     )

@@ -61,3 +61,8 @@ class Interrupted(LioError):
         super().__init__(message)
         self.signum = int(signum)
         self.exit_code = 128 + self.signum
+
+
+class Cancelled(LioError):
+    """The command that started a run (``lio batch``, ``lio tune``) asked it to stop: the run
+    writes nothing and leaves its folder as it was."""

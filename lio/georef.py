@@ -23,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import pymap3d
 
 from lio.errors import ConfigError, LioError
 from lio.factors.gps import EnuConverter, GpsFactorizer, fit_yaw_translation
@@ -348,6 +349,56 @@ def check_frame(cfg, has_gps: bool, gps_type: str | None, gps_topic: str) -> Non
                 f"output.utm_epsg {cfg.output.utm_epsg} is {crs.name}, not a projected CRS in metres: "
                 "give a UTM zone such as 32632 (WGS 84 / UTM zone 32N)"
             )
+
+
+def check_fixes(reader, cfg, start_s: float | None = None, duration_s: float | None = None) -> None:
+    """Before the run, for ``output.frame`` enu or utm: the mapped part of the bag holds GPS
+    that can place the map (MIN_PAIRS usable fixes spread over MIN_SPREAD_M), and in utm the
+    first fix lies in a UTM zone unless ``output.utm_epsg`` names the CRS. Reads the GPS
+    topic until that is shown; the fit at the end can still fail (the fixes must also fall on
+    the mapped trajectory), and then the map-frame results are kept."""
+    from lio.factors.gps import validate_fix
+
+    frame = cfg.output.frame
+    if frame == "map":
+        return
+    reasons: dict[str, int] = {}
+    first = None
+    usable = 0
+    far_m = 0.0
+    for msg in reader.gps_records(start_s, duration_s):
+        why = validate_fix(msg)
+        if why is not None:
+            reasons[why] = reasons.get(why, 0) + 1
+            continue
+        usable += 1
+        if first is None:
+            first = msg
+            if frame == "utm" and cfg.output.utm_epsg is None:
+                try:
+                    utm_epsg_for(msg.latitude_deg, msg.longitude_deg)
+                except GeorefError:
+                    raise ConfigError(
+                        f"output.frame utm: the first GPS fix is at latitude {msg.latitude_deg:.4f}, outside the UTM "
+                        "zones (80°S to 84°N); near the poles set output.utm_epsg to a polar projection such as "
+                        "5041 or 5042 (UPS north or south), or use output.frame: enu"
+                    ) from None
+        far_m = max(far_m, _distance_m(first, msg))
+        if usable >= MIN_PAIRS and far_m >= MIN_SPREAD_M:
+            return
+    rejected = ", ".join(f"{n} {why}" for why, n in sorted(reasons.items())) or "none"
+    raise ConfigError(
+        f"output.frame is '{frame}', but the GPS in the part of the bag to map cannot place the map: {usable} usable "
+        f"fixes spread over {far_m:.1f} m (need {MIN_PAIRS} over {MIN_SPREAD_M:.0f} m; rejected: {rejected}); "
+        "use output.frame: map, or a bag part with GPS"
+    )
+
+
+def _distance_m(a, b) -> float:
+    if hasattr(a, "latitude_deg"):
+        e, n, _ = pymap3d.geodetic2enu(b.latitude_deg, b.longitude_deg, 0.0, a.latitude_deg, a.longitude_deg, 0.0)
+        return float(np.hypot(e, n))
+    return float(np.linalg.norm(np.asarray(b.position_m)[:2] - np.asarray(a.position_m)[:2]))
 
 
 # --- GeoJSON -------------------------------------------------------------------------------

@@ -13,6 +13,7 @@ import numpy as np
 
 from lio.bag import GPS_TYPES, IMU, NAVSATFIX, ODOMETRY, POINTCLOUD2, laser_topic, match_topic, open_source
 from lio.config import Sensor, Topics
+from lio.errors import BagError
 from lio.factors.imu_init import acc_units
 from lio.pointcloud import RING_NAMES, TIME_NAMES, describe_fields
 
@@ -41,6 +42,13 @@ def bag_info(
     sensor = sensor or Sensor()
     src = open_source(path)
     try:
+        if not sum(count for _, count in src.topics.values()):
+            damage = next((n for n in src.notes if "truncated" in n or "damaged" in n), None)
+            why = f" ({damage})" if damage else ""
+            raise BagError(
+                f"{path}: no message can be read{why}; the file is damaged or was cut short (a copy that did "
+                "not finish?): copy or record it again"
+            )
         scan2d = laser_topic(src.topics, topics.pointcloud if topics else "")
         pc = None if scan2d else _choose(src, topics.pointcloud if topics else None, (POINTCLOUD2,))
         odom2d = _choose(src, topics.wheel_odom if topics else None, (ODOMETRY,)) if scan2d else None

@@ -74,11 +74,27 @@ def _legacy_run_files(out_dir: Path) -> set[str]:
     return found
 
 
+def _legacy_tune_files(out_dir: Path) -> set[str]:
+    """A study folder from before manifests: its study.db (an SQLite file), the trial
+    folders and the summary files beside it."""
+    study = Path(out_dir) / "study.db"
+    try:
+        with study.open("rb") as f:
+            if f.read(16) != b"SQLite format 3\x00":
+                return set()
+    except OSError:
+        return set()
+    names = ("trials.csv", "best.yaml", "best_params.yaml", "history.png", "importances.png", "pareto.png")
+    return {"study.db", "trials", "trials/**", *(n for n in names if (Path(out_dir) / n).is_file())}
+
+
 def owned_files(out_dir: Path, kind: str) -> set[str]:
     """What earlier commands of ``kind`` wrote into ``out_dir`` (relative paths)."""
     found = _read_manifest(out_dir, kind)
     if found is None and kind == "run":
         return _legacy_run_files(out_dir)
+    if found is None and kind == "tune":
+        return _legacy_tune_files(out_dir)
     return found or set()
 
 
@@ -89,6 +105,21 @@ def _tree(path: Path, rel: str) -> list[str]:
         for child in sorted(path.iterdir()):
             out += _tree(child, f"{rel}/{child.name}")
     return out
+
+
+def _is_ours(rel: str, ours: set[str]) -> bool:
+    """``rel`` is listed, or lies under a folder claimed whole (``folder/**``)."""
+    if rel in ours or f"{rel}/**" in ours:
+        return True
+    parts = rel.split("/")
+    return any("/".join(parts[:k]) + "/**" in ours for k in range(1, len(parts)))
+
+
+def claim(out_dir: Path, kind: str, entries: set[str] | list[str]) -> None:
+    """Add ``entries`` to the manifest of ``kind`` now, before they are written: a folder
+    given as ``folder/**`` is claimed with whatever will be in it (a study's trial folders,
+    written by workers, stay the study's even if the command is killed)."""
+    write_manifest(out_dir, kind, owned_files(out_dir, kind) | set(entries))
 
 
 def _shown(names: list[str]) -> str:
@@ -137,11 +168,11 @@ def check_folder(
         path = out_dir / name
         if not os.path.lexists(path):
             continue
-        if name not in ours:
+        if name not in ours and f"{name}/**" not in ours:
             foreign.append(name)
             continue
         earlier.append(name)
-        foreign += [p for p in _tree(path, name) if p not in ours]
+        foreign += [p for p in _tree(path, name) if not _is_ours(p, ours)]
     if foreign:
         raise OutputError(
             f"output folder {out_dir} holds {_shown(foreign)}, which lio {kind} did not write; lio never "
@@ -162,6 +193,9 @@ def write_manifest(out_dir: Path, kind: str, files: set[str] | list[str]) -> Non
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             f.write(text)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # as the result files: mkstemp makes it private
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
@@ -228,7 +262,7 @@ class ResultStage:
             raise RuntimeError("ResultStage.commit before open")
         staged = self.written()
         ours = owned_files(self.out_dir, self.kind)
-        in_the_way = [n for n in staged if os.path.lexists(self.out_dir / n) and n not in ours]
+        in_the_way = [n for n in staged if os.path.lexists(self.out_dir / n) and not _is_ours(n, ours)]
         if in_the_way:  # appeared while we ran: another process, or the user
             raise OutputError(
                 f"output folder {self.out_dir} got {_shown(in_the_way)} from elsewhere meanwhile; "
@@ -243,7 +277,11 @@ class ResultStage:
             )
         new_files = {p for n in staged for p in _tree(self.path / n, n)}
         adopted = {p for rel in self._adopted for p in _tree(self.out_dir / rel, rel)}
-        kept = {p for p in ours if p.split("/")[0] not in self.family and os.path.lexists(self.out_dir / p)}
+        kept = {
+            p
+            for p in ours
+            if p.split("/")[0] not in self.family and os.path.lexists(self.out_dir / p.removesuffix("/**"))
+        }
         replaced = None
         try:
             # Until the old set is gone, the manifest lists both: a crash half-way leaves no
@@ -252,7 +290,7 @@ class ResultStage:
             if earlier:
                 replaced = Path(tempfile.mkdtemp(prefix=REPLACED_PREFIX, dir=self.out_dir))
                 for name in earlier:
-                    foreign = [p for p in _tree(self.out_dir / name, name) if p not in ours]
+                    foreign = [p for p in _tree(self.out_dir / name, name) if not _is_ours(p, ours)]
                     if foreign:
                         raise OutputError(
                             f"{self.out_dir / name} got {_shown(foreign)} from elsewhere meanwhile; "
@@ -268,15 +306,15 @@ class ResultStage:
                 f"new results are in {self.path}" + (f", the earlier ones in {replaced}" if replaced else "")
             ) from exc
         if replaced is not None:
-            _remove_tree(replaced)
-        _remove_tree(self.path)
+            remove_tree(replaced)
+        remove_tree(self.path)
         self.path = None
         return staged
 
     def discard(self) -> None:
         """Remove the staging folder and what it holds (all of it written by this command)."""
         if self.path is not None:
-            _remove_tree(self.path)
+            remove_tree(self.path)
             self.path = None
         try:  # the folder was made for this command and is still empty: leave no trace
             if self._created and self.out_dir.is_dir() and not any(self.out_dir.iterdir()):
@@ -295,7 +333,7 @@ def remove_owned(out_dir: Path, kind: str, names: tuple[str, ...]) -> list[str]:
         if name not in ours or not os.path.lexists(path):
             continue
         if path.is_dir() and not path.is_symlink():
-            _remove_tree(path)
+            remove_tree(path)
         else:
             path.unlink()
         gone.append(name)
@@ -303,6 +341,6 @@ def remove_owned(out_dir: Path, kind: str, names: tuple[str, ...]) -> list[str]:
     return gone
 
 
-def _remove_tree(path: Path) -> None:
+def remove_tree(path: Path) -> None:
     """Delete a folder this module made; links inside are removed as links, never followed."""
     shutil.rmtree(path, ignore_errors=True)

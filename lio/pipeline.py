@@ -33,7 +33,7 @@ import numpy as np
 from lio import bag_worker, export, georef, outputs, parallel, results, validate
 from lio.bag import BagReader
 from lio.config import Config
-from lio.errors import ConfigError, Interrupted, NothingMapped, OutputError, SensorError
+from lio.errors import Cancelled, ConfigError, Interrupted, NothingMapped, OutputError, SensorError
 from lio.features.extraction import cloud_info
 from lio.features.image_projection import deskew_cloud
 from lio.frontend import prepare_scan, timed
@@ -99,8 +99,7 @@ class Pipeline:
             validate.not_an_output(
                 {"--gt": gt_path, "--config": config_path, "the bag": bag_path}, out, export.RESULT_FILES
             )
-        if gt_path is not None:
-            read_tum(gt_path, "--gt")  # a bad ground truth fails now, not after the run
+        gt_stamps_ns = read_tum(gt_path, "--gt")[0] if gt_path is not None else None  # fails now, not after the run
         wall0 = time.perf_counter()
         stage = outputs.ResultStage(out, names, overwrite, family=export.RUN_FAMILY) if out is not None else None
         with (
@@ -109,11 +108,20 @@ class Pipeline:
             contextlib.ExitStack() as helpers,
         ):
             validate.window(start_s, duration_s, reader.duration_s)
+            if gt_stamps_ns is not None:
+                lo_s = reader.start_s + (start_s or 0.0)
+                hi_s = (
+                    reader.start_s + reader.duration_s
+                    if duration_s is None
+                    else min(lo_s + duration_s, reader.start_s + reader.duration_s)
+                )
+                validate.gt_overlaps(gt_stamps_ns, (lo_s, hi_s), path=gt_path)
             bag_helper = self._bag_helper(reader, start_s, duration_s)  # started before the checks
             if bag_helper is not None:
                 helpers.callback(bag_helper.close)
             preflight(reader, self.config, start_s)
             georef.check_frame(self.config, reader.has_gps, reader.gps_type, self.config.topics.gps)
+            georef.check_fixes(reader, self.config, start_s, duration_s)
             if stop.signal is not None:
                 raise Interrupted(
                     f"interrupted by {signal.Signals(stop.signal).name} before mapping started; nothing was written",
@@ -213,7 +221,7 @@ class Pipeline:
                         interrupted = stop.signal
                         break
             run.finish(flush=interrupted is None)
-        except (SensorError, ConfigError):  # the data contradicts the config: no result
+        except (SensorError, ConfigError, Cancelled):  # the data contradicts the config, or the caller stopped us
             if stage is not None:
                 stage.discard()
             raise

@@ -196,6 +196,9 @@ def _georeference(run, stamps_ns: np.ndarray, poses: np.ndarray, report: dict):
     if out.utm_epsg is not None:
         geo.epsg = int(out.utm_epsg)
     elif geo.origin_lla is not None:
-        geo.epsg = georef.utm_epsg_for(geo.origin_lla[0], geo.origin_lla[1])
+        try:  # named in georef.json for every frame; only frame utm needs it (checked before the run)
+            geo.epsg = georef.utm_epsg_for(geo.origin_lla[0], geo.origin_lla[1])
+        except georef.GeorefError:
+            geo.epsg = None
     report["gps"]["agreement"] = geo.agreement()
     return geo

@@ -119,6 +119,7 @@ def save_run(
                 report["evaluation"] = evaluate(gt_path, out / export.TUM_FILE)
             except LioError as exc:  # a ground truth that does not fit the run must not lose its results
                 report["warnings"].append(f"evaluation against {gt_path} failed: {exc}")
+                report["evaluation_error"] = str(exc)
         for name, error in worker.collect(skip_optional).items():
             if error is None:
                 files[name] = str(out / name)

@@ -112,7 +112,7 @@ class RunLog:
     def __init__(self, path: Path | None) -> None:
         self.handler = None
         if path is not None:
-            self.handler = logging.FileHandler(path, mode="w", encoding="utf-8")
+            self.handler = logging.FileHandler(path, mode="w", encoding="utf-8", errors="backslashreplace")
             self.handler.setLevel(logging.INFO)
             self.handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
 
@@ -122,11 +122,13 @@ class RunLog:
                 self._old_level = log.level
                 log.setLevel(logging.INFO)
             log.addHandler(self.handler)
+            logging.getLogger("py.warnings").addHandler(self.handler)  # where warnings are captured (Dask workers)
         return self
 
     def __exit__(self, *exc) -> None:
         if self.handler is not None:
             log.removeHandler(self.handler)
+            logging.getLogger("py.warnings").removeHandler(self.handler)
             self.handler.close()
             if hasattr(self, "_old_level"):
                 log.setLevel(self._old_level)

@@ -30,6 +30,27 @@ def _unraisable(unraisable) -> None:
     (_hook_before[0] if _hook_before else sys.__unraisablehook__)(unraisable)
 
 
+def _record(signum, frame) -> None:
+    received.append(signum)
+
+
+@contextlib.contextmanager
+def deferred():
+    """SIGINT and SIGTERM are recorded in ``received`` but raise nothing inside the block: a
+    second Ctrl-C must not cut short the saving of what the first one stopped. The command
+    exits 130/143 from ``received`` afterwards."""
+    try:
+        before = {sig: signal.signal(sig, _record) for sig in (signal.SIGINT, signal.SIGTERM)}
+    except ValueError:  # not the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        for sig, handler in before.items():
+            signal.signal(sig, handler)
+
+
 def install() -> None:
     received.clear()
     try:

@@ -8,158 +8,73 @@ A trial is one config: the base config with the sampled values set. It maps ever
 - ``gps``: the horizontal RMS between the trajectory and the GPS fixes the run accepted (m);
 - ``map``: no reference at all: the mean plane variance of the keyframes' whole scans at the
   optimised poses (``lio.map_quality``), a map-sharpness score that feature and leaf
-  settings do not move, only the poses (``tools/map_objective_study.py`` measures how well it
-  ranks trials as ATE does);
+  settings do not move, only the poses. With ``--gt`` beside it, the summary gives how far
+  it ranked the trials as ATE does (Spearman's rho);
 - ``time``, beside one of those (``ate,time``): the run's wall time (s). Two objectives make
   the study multi-objective: its answer is a Pareto front of error against time.
 
 The trial's value is the mean over its bags (lower is better); every score that can be
-computed is kept with the trial (``trials.csv``), whichever is optimised. With several bags,
-a trial whose first bags already score worse than the median trial is pruned (single
-objective). A trial whose run raises, maps nothing, diverges (``divergence``) or passes
-``trial_timeout_s`` is recorded as failed with its reason, and the study goes on. The study lives in
-Optuna storage: ``study.db`` (SQLite) in ``--out`` by default, or any Optuna storage URL, so a
-second call with the same ``--study`` continues it. TPE is seeded, and trials are asked in
-rounds of ``jobs`` and told in trial order, so a rerun of a study samples the same configs.
+computed cheaply is kept with the trial (``trials.csv``). With several bags, a trial whose
+first bags already score worse than the median trial is pruned (single objective). A trial
+whose run raises, maps nothing, diverges (``divergence``) or passes ``trial_timeout_s`` is
+recorded as failed with its reason, and the study goes on.
 
-Output in ``--out``: ``best.yaml`` (native), ``best_params.yaml`` (LIO-SAM's params.yaml),
-``trials.csv``, ``history.png``, ``importances.png`` and (multi-objective) ``pareto.png``, and
-each trial's ``poses.tum`` and ``report.json`` per bag under ``trials/``.
+Validation bags (``validate``): after each round, the leading trials on the tuning bags
+(``validate_top`` of them, and trial 0) are also mapped on bags the search never scores, and
+``best.yaml`` is the trial with the best validation score.
+
+The study lives in Optuna storage (``lio.tune_storage``): ``study.db`` in ``--out`` by
+default, so a second call continues it. The sampler of trial n is TPE seeded with n: a study
+is deterministic, and a resumed one samples as if it had never stopped (with ``jobs`` 1; with
+more, each round's trials see the trials finished before the round).
+
+Output in ``--out`` (``lio.tune_results``): ``best.yaml`` (native), ``best_params.yaml``
+(LIO-SAM's params.yaml), ``trials.csv``, ``history.png``, ``importances.png`` and
+(multi-objective) ``pareto.png``, and each trial's ``poses.tum``, ``report.json`` and
+``run.log`` per bag under ``trials/``. The folder follows the rules of every result folder
+(``lio.outputs``): files of the user's are never replaced; ``overwrite`` starts afresh.
 """
 
 from __future__ import annotations
 
-import difflib
+import contextlib
 import math
+import signal
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import yaml
 
-from lio import export
-from lio.batching import dask_client, write_csv
-from lio.config import LIOSAM_KEYS, Config
-from lio.errors import ConfigError, LioError
+from lio import cluster, export, outputs, signals, validate
+from lio.config import Config
+from lio.errors import Cancelled, ConfigError, Interrupted, LioError
+from lio.tune_results import SUMMARY_FILES, best_trial, objectives_of, summary, validation_of, write_outputs
+from lio.tune_space import DEFAULT_SPACE, Param, apply, clip, load_space, parse_space, suggest, to_liosam_params
+from lio.tune_storage import STUDY_FILE, StudyLock, check_storage, open_storage, owner, storage_path, take_over_running
 
-STUDY_FILE = "study.db"
+__all__ = [
+    "tune",
+    "parse_space",
+    "load_space",
+    "to_liosam_params",
+    "summary",
+    "best_trial",
+    "parse_objectives",
+    "divergence",
+    "DEFAULT_SPACE",
+]
+
 DEFAULT_STUDY = "lio-tune"
 OBJECTIVES = ("ate", "rpe", "gps", "map")
 TIME = "time"  # the run's wall time, only beside an error objective
 SEED = 0
 # Pruning (single objective, several bags): trials are compared once this many have finished.
 PRUNER_STARTUP_TRIALS = 4
-
-# The parameters the README calls worth tuning, with ranges around LIO-SAM's defaults.
-DEFAULT_SPACE: dict[str, dict] = {
-    "mapping.keyframe_dist_m": {"low": 0.3, "high": 2.0},
-    "mapping.keyframe_angle_rad": {"low": 0.1, "high": 0.5},
-    "mapping.keyframe_search_radius_m": {"low": 20.0, "high": 80.0},
-    "mapping.keyframe_density_m": {"low": 0.5, "high": 4.0},
-    "mapping.corner_leaf_m": {"low": 0.1, "high": 0.4},
-    "mapping.surf_leaf_m": {"low": 0.2, "high": 0.8},
-    "features.edge_threshold": {"low": 0.5, "high": 2.0},
-    "features.surf_threshold": {"low": 0.05, "high": 0.3},
-    "loop.search_radius_m": {"low": 5.0, "high": 25.0},
-    "loop.fitness_score": {"low": 0.1, "high": 0.6},
-    "imu.acc_noise": {"low": 1e-3, "high": 1e-1, "log": True},
-    "imu.gyr_noise": {"low": 1e-4, "high": 1e-2, "log": True},
-}
-
-
-@dataclass(frozen=True)
-class Param:
-    key: str  # native "section.field"
-    low: float
-    high: float
-    log: bool
-    integer: bool
-
-
-def _native_key(key: str) -> str:
-    """A native ``section.field`` or LIO-SAM's name (``surroundingkeyframeAddingDistThreshold``)."""
-    if key in LIOSAM_KEYS and LIOSAM_KEYS[key] is not None:
-        return ".".join(LIOSAM_KEYS[key])
-    return key
-
-
-def parse_space(space: dict) -> list[Param]:
-    """The search space, checked before any trial: every key a numeric config value, every
-    range non-empty. Values: ``[low, high]`` or ``{low, high, log}``."""
-    if not isinstance(space, dict) or not space:
-        raise ConfigError("the search space is empty: give config keys with [low, high] ranges")
-    fields = {f"{s}.{k}": f for s, sec in Config.model_fields.items() for k, f in sec.annotation.model_fields.items()}
-    params = []
-    for key, spec in space.items():
-        native = _native_key(str(key))
-        if native not in fields:
-            close = difflib.get_close_matches(native, list(fields) + list(LIOSAM_KEYS), n=1)
-            hint = f" (did you mean '{close[0]}'?)" if close else ""
-            raise ConfigError(f"search space: unknown config key '{key}'{hint}")
-        annotation = fields[native].annotation
-        if annotation not in (int, float):
-            raise ConfigError(f"search space: '{key}' is not a number ({annotation}); only numeric keys can be tuned")
-        if isinstance(spec, (list, tuple)) and len(spec) == 2:
-            spec = {"low": spec[0], "high": spec[1]}
-        if not isinstance(spec, dict) or not {"low", "high"} <= set(spec):
-            raise ConfigError(f"search space: '{key}' needs [low, high] or {{low: .., high: ..}}, got {spec!r}")
-        unknown = set(spec) - {"low", "high", "log"}
-        if unknown:
-            raise ConfigError(f"search space: '{key}' has unknown fields {sorted(unknown)} (low, high, log)")
-        try:
-            low, high = float(spec["low"]), float(spec["high"])
-        except (TypeError, ValueError):
-            raise ConfigError(f"search space: '{key}' low/high must be numbers, got {spec!r}") from None
-        log = bool(spec.get("log", False))
-        if not (math.isfinite(low) and math.isfinite(high)) or not low < high:
-            raise ConfigError(f"search space: '{key}' has an empty range [{low:g}, {high:g}]: low must be below high")
-        if log and low <= 0:
-            raise ConfigError(f"search space: '{key}' is log-scaled, so low must be above 0, got {low:g}")
-        params.append(Param(native, low, high, log, annotation is int))
-    return params
-
-
-def load_space(path: Path | None) -> list[Param]:
-    if path is None:
-        return parse_space(DEFAULT_SPACE)
-    try:
-        return parse_space(yaml.safe_load(Path(path).read_text()))
-    except (OSError, yaml.YAMLError) as exc:
-        raise ConfigError(f"--space {path}: not readable as YAML ({exc})") from None
-
-
-def _suggest(trial, params: list[Param]) -> dict[str, float]:
-    values = {}
-    for p in params:
-        if p.integer:
-            values[p.key] = trial.suggest_int(p.key, int(math.ceil(p.low)), int(math.floor(p.high)), log=p.log)
-        else:
-            values[p.key] = trial.suggest_float(p.key, p.low, p.high, log=p.log)
-    return values
-
-
-def apply(cfg: Config, values: dict[str, float]) -> Config:
-    """A copy of ``cfg`` with the values set (each checked as the config loader does)."""
-    out = cfg.model_copy(deep=True)
-    for key, value in values.items():
-        section, name = key.split(".")
-        setattr(getattr(out, section), name, value)
-    return out
-
-
-def to_liosam_params(cfg: Config) -> str:
-    """The config as LIO-SAM's params.yaml (``lio_sam:`` block): every key LIO-SAM has."""
-    params = {}
-    for liosam_key, target in LIOSAM_KEYS.items():
-        if target is None:
-            continue
-        value = getattr(getattr(cfg, target[0]), target[1])
-        params[liosam_key] = list(value) if isinstance(value, tuple) else value
-    return yaml.safe_dump({"lio_sam": params}, sort_keys=False)
-
-
-# --- one bag of one trial (a Dask task) ------------------------------------------------------
+VALIDATE_TOP = 3
+TRIAL_DIR = "trials"
+OUT_NAMES = (*SUMMARY_FILES, TRIAL_DIR, STUDY_FILE)
+STOP_WAIT_S = 30.0
 
 
 class TrialTimeout(LioError):
@@ -180,35 +95,39 @@ def _deadline(timeout_s: float | None):
 
 
 def parse_objectives(objective: str | list[str] | tuple[str, ...]) -> list[str]:
-    """``ate`` or ``ate,time`` (a list works too): what the study minimises, in order."""
+    """``ate`` or ``ate,time`` (a list works too): one error objective, optionally with time."""
     names = [o.strip() for o in objective.split(",")] if isinstance(objective, str) else [str(o) for o in objective]
-    known = (*OBJECTIVES, TIME)
-    bad = [o for o in names if o not in known]
-    if not names or bad or len(set(names)) != len(names) or not any(o in OBJECTIVES for o in names):
+    errors = [o for o in names if o in OBJECTIVES]
+    ok = names and len(errors) == 1 and names[0] in OBJECTIVES and set(names[1:]) <= {TIME} and len(names) <= 2
+    if not ok:
         raise ConfigError(
-            f"--objective must be one of {', '.join(OBJECTIVES)}, optionally with ',time' for a "
-            f"Pareto front of error and wall time; got {objective!r}"
+            f"--objective must be one of {', '.join(OBJECTIVES)}, optionally followed by ',time' for a "
+            f"Pareto front of error and wall time; got {validate.shown(objective)}"
         )
     return names
 
 
-def score_run(result, gt: str | None, poses_tum: Path) -> dict[str, float | None]:
-    """Every score of one run that can be computed: ate and rpe (with ``gt``), gps, map (mean
-    plane variance, m²) and map_entropy (mean map entropy), and time (the run's wall time, s). The map
-    scores are of the keyframes' whole scans when the run kept them (``output.save_scans``,
-    which trials set), else of the GlobalMap."""
-    from lio.map_quality import map_sharpness, scan_map
+# --- one bag of one trial (a Dask task) ------------------------------------------------------
 
-    sharp = map_sharpness(scan_map(result) if result.saved_scans else result.global_map[0])
+
+def score_run(result, gt: str | None, poses_tum: Path, wanted: set[str]) -> dict[str, float | None]:
+    """The scores of one run: time, gps, and with ``gt`` ate and rpe; the map scores (mean plane
+    variance, m², and mean map entropy) only when ``wanted``, as they cost a pass over the
+    keyframes' whole scans."""
     agreement = result.report["gps"].get("agreement") or {}
     scores = {
         "time": float(result.timing["wall_time_s"]),
-        "map": sharp["mean_plane_variance_m2"],
-        "map_entropy": sharp["mean_map_entropy"],
+        "map": None,
+        "map_entropy": None,
         "gps": agreement.get("horizontal_rms_m"),
         "ate": None,
         "rpe": None,
     }
+    if "map" in wanted:
+        from lio.map_quality import map_sharpness, scan_map
+
+        sharp = map_sharpness(scan_map(result) if result.saved_scans else result.global_map[0])
+        scores["map"], scores["map_entropy"] = sharp["mean_plane_variance_m2"], sharp["mean_map_entropy"]
     if gt is not None:
         from lio.evaluation import evaluate
 
@@ -243,34 +162,157 @@ _MISSING = {
 
 
 def score_bag(
-    bag: str, gt: str | None, cfg: Config, out: str, objectives: list[str], timeout_s: float | None = None
+    bag: str,
+    gt: str | None,
+    cfg: Config,
+    out: str,
+    objectives: list[str],
+    timeout_s: float | None = None,
+    stop: str | None = None,
 ) -> dict:
-    """Map one bag with ``cfg`` and score it: {"values": [per objective], "scores": {...}}
-    or {"error": str}."""
+    """Map one bag with ``cfg`` and score it (runs on a Dask worker): {"values": [per
+    objective], "scores": {...}} or {"error": str}. The run's log goes to ``out/run.log``."""
     from lio.pipeline import Pipeline
+    from lio.run_control import RunLog
 
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    cfg = cfg.model_copy(deep=True)
     # The map score is of the keyframes' whole scans, so that leaf sizes and feature thresholds
     # (which change the feature maps' density) do not move it; only the poses do.
-    cfg = cfg.model_copy(deep=True)
-    cfg.output.save_scans = True
+    cfg.output.save_scans = "map" in objectives
     try:
-        result = Pipeline(cfg, progress=_deadline(timeout_s)).run(bag, None, write_plots=False)
-        export.write_tum(out_dir / export.TUM_FILE, result.stamps_ns, result.poses)
-        export.write_report(out_dir / export.REPORT_FILE, result.report)
-        diverged = divergence(result.report)
-        if diverged is not None:
-            raise LioError(diverged)
-        scores = score_run(result, gt, out_dir / export.TUM_FILE)
+        with RunLog(out_dir / export.RUN_LOG_FILE):
+            result = Pipeline(cfg, progress=cluster.stop_check(stop, _deadline(timeout_s))).run(
+                bag, None, write_plots=False
+            )
+            export.write_tum(out_dir / export.TUM_FILE, result.stamps_ns, result.poses)
+            export.write_report(out_dir / export.REPORT_FILE, result.report)
+            diverged = divergence(result.report)
+            if diverged is not None:
+                raise LioError(diverged)
+            scores = score_run(result, gt, out_dir / export.TUM_FILE, set(objectives))
         missing = [o for o in objectives if scores[o] is None]
         if missing:
             raise LioError(_MISSING[missing[0]])
+    except Cancelled:
+        return {"bag": bag, "error": "interrupted", "cancelled": True, "wall_s": time.perf_counter() - t0}
     except Exception as exc:  # noqa: BLE001 - a failed run is a failed trial, recorded with its reason
         return {"bag": bag, "error": f"{type(exc).__name__}: {exc}", "wall_s": time.perf_counter() - t0}
     values = [float(scores[o]) for o in objectives]
     return {"bag": bag, "values": values, "scores": scores, "wall_s": time.perf_counter() - t0}
+
+
+# --- the inputs, checked before anything is written -------------------------------------------
+
+
+@dataclass
+class Inputs:
+    bags: list[str]
+    gts: list[str] | None
+    validate_bags: list[str]
+    validate_gts: list[str] | None
+    objectives: list[str]
+    params: list[Param]
+    out_dir: Path
+    storage: str
+    default_storage: bool
+    names: list[str] = field(default_factory=list)  # each bag's folder in a trial
+
+
+def _bag_list(bags, option: str) -> list[Path]:
+    bags = [Path(b) for b in bags or []]
+    missing = [str(b) for b in bags if not b.exists()]
+    if missing:
+        raise ConfigError(f"{option} not found: {', '.join(missing)}")
+    return bags
+
+
+def _gt_list(gts, bags: list[Path], option: str, for_what: str) -> list[str] | None:
+    from lio.trajfile import read_tum
+
+    if not gts:
+        return None
+    gts = [Path(g) for g in gts]
+    if len(gts) != len(bags):
+        raise ConfigError(f"give one {option} per {for_what} ({len(bags)}), got {len(gts)}")
+    for g in gts:
+        read_tum(g, option)  # a bad ground truth fails now, not after every trial
+    return [str(g.absolute()) for g in gts]
+
+
+def check_inputs(
+    bags,
+    out_dir,
+    *,
+    gts,
+    validate_bags,
+    validate_gts,
+    space,
+    objective,
+    trials,
+    jobs,
+    trial_timeout_s,
+    storage,
+    overwrite,
+    input_files: dict,
+) -> Inputs:
+    """Every input of a study, checked before anything is written (ConfigError, exit 2)."""
+    bag_paths = _bag_list(bags, "bags")
+    if not bag_paths:
+        raise ConfigError("lio tune needs at least one bag")
+    val_paths = _bag_list(validate_bags, "--validate bags")
+    names = [b.stem if b.is_file() else b.name for b in bag_paths]
+    seen: dict[str, Path] = {}
+    for name, bag in zip(names, bag_paths):
+        if name in seen:
+            raise ConfigError(
+                f"two bags would share a trial's result folder '{name}': {seen[name]} and {bag}; rename or link one"
+            )
+        seen[name] = bag
+    objectives = parse_objectives(objective)
+    gt_list = _gt_list(gts, bag_paths, "--gt", "bag")
+    val_gts = _gt_list(validate_gts, val_paths, "--validate-gt", "--validate bag")
+    needs_gt = objectives[0] in ("ate", "rpe")
+    if needs_gt and gt_list is None:
+        raise ConfigError(
+            f"objective {objectives[0]} needs one --gt per bag ({len(bag_paths)}); without one use map or gps"
+        )
+    if needs_gt and val_paths and val_gts is None:
+        raise ConfigError(f"objective {objectives[0]} needs one --validate-gt per --validate bag ({len(val_paths)})")
+    validate.number("--trials", trials, lo=1, hi=100_000, integer=True)
+    validate.number("--jobs", jobs, lo=1, hi=1024, integer=True)
+    validate.number("--trial-timeout", trial_timeout_s, lo=0.0, lo_open=True, unit="s")
+    params = space if space is not None else parse_space(DEFAULT_SPACE)
+    out_dir = Path(out_dir).absolute()
+    outputs.check_path(out_dir)
+    url = check_storage(storage, out_dir)
+    inputs = {**input_files}
+    inputs |= {f"bag {b}": b for b in bag_paths} | {f"--validate {b}": b for b in val_paths}
+    inputs |= {f"--gt {g}": Path(g) for g in gt_list or []} | {f"--validate-gt {g}": Path(g) for g in val_gts or []}
+    validate.not_an_output(inputs, out_dir, OUT_NAMES)
+    file = storage_path(url)
+    if file is not None:
+        if any(
+            file.exists() and Path(p).exists() and validate.same_or_within(Path(p), file) for p in inputs.values() if p
+        ):
+            raise ConfigError(f"--storage {file} is one of the study's inputs; name another file")
+        if storage is not None and file.parent == out_dir and file.name in OUT_NAMES and file.name != STUDY_FILE:
+            raise ConfigError(f"--storage {file} is one of the study's output files; name another file")
+    outputs.check_folder(out_dir, OUT_NAMES, overwrite, kind="tune", resume=True)
+    return Inputs(
+        [str(b.absolute()) for b in bag_paths],
+        gt_list,
+        [str(b.absolute()) for b in val_paths],
+        val_gts,
+        objectives,
+        params,
+        out_dir,
+        url,
+        storage is None,
+        names,
+    )
 
 
 # --- the study -------------------------------------------------------------------------------
@@ -290,98 +332,223 @@ def tune(
     storage: str | None = None,
     scheduler: str | None = None,
     trial_timeout_s: float | None = None,
+    validate_bags=None,
+    validate_gts=None,
+    validate_top: int = VALIDATE_TOP,
+    overwrite: bool = False,
+    config_path=None,
+    space_path=None,
     on_trial=None,
 ):
     """Run ``trials`` more trials of the study (created, or continued when it exists) and write
     the results into ``out_dir``; returns the Optuna study. ``objective`` is one name of
-    OBJECTIVES, or two with ``time`` (``"ate,time"``) for a multi-objective study.
-    ``on_trial(trial, study)`` is called as each finishes."""
+    OBJECTIVES, or it and ``time`` (``"ate,time"``) for a multi-objective study.
+    ``on_trial(trial, study)`` is called as each finishes. Raises Interrupted on SIGINT or
+    SIGTERM, after marking the running trials failed and writing what was finished."""
     import optuna
 
-    bags = [str(Path(b)) for b in bags]
-    if not bags:
-        raise ConfigError("lio tune needs at least one bag")
-    missing = [b for b in bags if not Path(b).exists()]
-    if missing:
-        raise ConfigError(f"bags not found: {', '.join(missing)}")
-    objectives = parse_objectives(objective)
-    gts = [str(Path(g)) for g in gts] if gts else None
-    if gts is not None and len(gts) != len(bags):
-        raise ConfigError(f"give one --gt per bag ({len(bags)} bags), got {len(gts)}")
-    needs_gt = [o for o in objectives if o in ("ate", "rpe")]
-    if needs_gt and gts is None:
-        raise ConfigError(f"objective {needs_gt[0]} needs one --gt per bag ({len(bags)}); without one use map or gps")
-    if trials < 1 or jobs < 1:
-        raise ConfigError(f"--trials and --jobs must be at least 1, got {trials} and {jobs}")
-    if trial_timeout_s is not None and not trial_timeout_s > 0:
-        raise ConfigError(f"--trial-timeout must be above 0 s, got {trial_timeout_s:g}")
-    params = space if space is not None else parse_space(DEFAULT_SPACE)
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    storage = storage or f"sqlite:///{(out_dir / STUDY_FILE).resolve()}"
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
-    study = _open_study(study_name, storage, objectives)
-    _fail_stale(study)
-    if not study.trials:
-        # Trial 0 is the base config itself: what the search has to beat.
-        study.enqueue_trial({p.key: _clip(p, _value(base, p.key)) for p in params}, skip_if_exists=True)
-    client, cluster = dask_client(jobs, scheduler)
+    inp = check_inputs(
+        bags,
+        out_dir,
+        gts=gts,
+        validate_bags=validate_bags,
+        validate_gts=validate_gts,
+        space=space,
+        objective=objective,
+        trials=trials,
+        jobs=jobs,
+        trial_timeout_s=trial_timeout_s,
+        storage=storage,
+        overwrite=overwrite,
+        input_files={"--config": config_path, "--space": space_path},
+    )
+    validate.number("validate_top", validate_top, lo=1, hi=1000, integer=True)
+    client, dask_cluster = (cluster.check_scheduler(scheduler), None) if scheduler else (None, None)
+    out = inp.out_dir
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    lock = StudyLock(out)
     try:
-        left = trials
+        lock.acquire()
+    except ConfigError:
+        if client is not None:
+            cluster.close(client, None)
+        raise
+    try:
+        try:
+            if overwrite:
+                _start_afresh(inp, study_name)
+            optuna.logging.set_verbosity(optuna.logging.WARNING)
+            if inp.default_storage:
+                outputs.claim(out, "tune", {STUDY_FILE})
+            study = _open_study(study_name, inp.storage, inp.objectives)
+            take_over_running(study)
+            if not study.trials:
+                # Trial 0 is the base config itself: what the search has to beat.
+                study.enqueue_trial({p.key: clip(p, _value(base, p.key)) for p in inp.params}, skip_if_exists=True)
+            if client is None:
+                client, dask_cluster = cluster.open_cluster(jobs, None)
+            stop = cluster.StopSignal(out)
+            stage = outputs.ResultStage(out, SUMMARY_FILES, overwrite, kind="tune", resume=True)
+            stage.open()
+        except BaseException:
+            if client is not None:
+                cluster.close(client, dask_cluster)
+            lock.release()
+            if created:  # everything in it was made by this call, which did nothing
+                outputs.remove_tree(out)
+            raise
+        interrupted = None
+        try:
+            interrupted = _search(study, base, inp, trials, jobs, trial_timeout_s, validate_top, client, stop, on_trial)
+        finally:
+            with signals.deferred():
+                stop.set()
+                _fail_own_running(study, "interrupted" if interrupted else "its call ended before it finished")
+                cluster.close(client, dask_cluster)
+                stop.close()
+                write_outputs(study, base, inp.params, stage.path)
+                stage.commit()
+    finally:
+        lock.release()
+    if interrupted is not None:
+        finished = sum(t.state == optuna.trial.TrialState.COMPLETE for t in study.trials)
+        error = Interrupted(
+            f"interrupted by {signal.Signals(interrupted).name}: the running trials were marked failed; "
+            f"{finished} trials of study '{study_name}' are complete; results in {out}",
+            interrupted,
+        )
+        error.study = study
+        raise error
+    return study
+
+
+def _start_afresh(inp: Inputs, study_name: str) -> None:
+    """--overwrite: the earlier study of this folder goes, as a set (never a file of the user's)."""
+    if not inp.default_storage:
+        import optuna
+
+        try:
+            optuna.load_study(study_name=study_name, storage=open_storage(inp.storage))
+        except KeyError:
+            pass
+        else:
+            raise ConfigError(
+                f"study '{study_name}' exists in --storage {inp.storage}; --overwrite deletes only the study in --out's "
+                f"{STUDY_FILE}: give another --study to start afresh"
+            )
+    outputs.remove_owned(inp.out_dir, "tune", OUT_NAMES)
+
+
+def _search(study, base, inp: Inputs, trials, jobs, timeout_s, validate_top, client, stop, on_trial) -> int | None:
+    """The rounds of ``jobs`` trials; returns the signal that stopped them, or None."""
+    import optuna
+
+    left = trials
+    rounds = []
+    try:
         while left > 0:
-            batch = [study.ask() for _ in range(min(jobs, left))]
-            left -= len(batch)
             pending = []
-            for trial in batch:
-                values = _suggest(trial, params)
+            for _ in range(min(jobs, left)):
+                # The sampler of trial n is seeded with n: a resumed study samples as if it had never stopped.
+                study.sampler = optuna.samplers.TPESampler(seed=SEED + len(study.trials))
+                trial = study.ask()
+                trial.set_user_attr("owner", owner())
+                values = suggest(trial, inp.params)
                 try:
                     cfg = apply(base, values)
                 except (ValueError, LioError) as exc:
-                    pending.append((trial, None, f"config rejected: {exc}"))
+                    pending.append((trial, None, f"config rejected: {' '.join(str(exc).split())[:300]}"))
                     continue
-                where = out_dir / "trials" / f"{trial.number:05d}"
+                where = inp.out_dir / TRIAL_DIR / f"{trial.number:05d}"
+                outputs.claim(inp.out_dir, "tune", {TRIAL_DIR, f"{TRIAL_DIR}/{trial.number:05d}/**"})
                 futures = [
                     client.submit(
                         score_bag,
                         bag,
-                        gts[k] if gts else None,
+                        inp.gts[k] if inp.gts else None,
                         cfg,
-                        str(where / Path(bag).stem),
-                        objectives,
-                        trial_timeout_s,
+                        str(where / inp.names[k]),
+                        inp.objectives,
+                        timeout_s,
+                        stop.name,
                         retries=1,
                         pure=False,
                     )  # fmt: skip
-                    for k, bag in enumerate(bags)
+                    for k, bag in enumerate(inp.bags)
                 ]
                 pending.append((trial, futures, None))
+            left -= len(pending)
+            rounds.append(pending)
             for trial, futures, error in pending:
                 _finish(study, trial, futures, error)
                 if on_trial is not None:
                     on_trial(study.trials[trial.number], study)
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
-        write_outputs(study, base, params, out_dir)
-    return study
+            if inp.validate_bags:
+                _validate_leaders(study, base, inp, validate_top, timeout_s, client, stop)
+    except KeyboardInterrupt:
+        return signals.received[-1] if signals.received else signal.SIGINT
+    return None
 
 
-JOURNAL_PREFIX = "journal:"
+def _fail_own_running(study, why: str) -> None:
+    """Trials this call started and did not finish are marked failed now, not at the next call."""
+    import optuna
+
+    me = owner()
+    for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
+        if t.user_attrs.get("owner") == me:
+            with contextlib.suppress(Exception):  # noqa: BLE001 - a storage gone away: the next call takes them over
+                study._storage.set_trial_user_attr(t._trial_id, "error", why)
+                study._storage.set_trial_state_values(t._trial_id, optuna.trial.TrialState.FAIL)
 
 
-def storage_of(url: str):
-    """An Optuna storage: an RDB URL as Optuna takes it (``sqlite:///...``,
-    ``postgresql://...``), or ``journal:PATH``, a journal file (for file systems where SQLite
-    locking is unreliable, such as NFS)."""
-    if url.startswith(JOURNAL_PREFIX):
-        from optuna.storages import JournalStorage
-        from optuna.storages.journal import JournalFileBackend
+def _validate_leaders(study, base, inp: Inputs, top: int, timeout_s, client, stop) -> None:
+    """Map the leading trials (and trial 0) on the validation bags; the scores are kept in the
+    study (its user attribute ``validation``), the mean over the bags of the first objective."""
+    import optuna
 
-        path = Path(url[len(JOURNAL_PREFIX) :]).expanduser()
-        path.parent.mkdir(parents=True, exist_ok=True)
-        return JournalStorage(JournalFileBackend(str(path)))
-    return url
+    done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    leaders = sorted(done, key=lambda t: (t.values[0], t.number))[:top]
+    leaders += [t for t in done if t.number == 0 and t not in leaders]
+    validation = {str(k): v for k, v in validation_of(study).items()}
+    todo = [t for t in leaders if str(t.number) not in validation]
+    objective = inp.objectives[:1]
+    jobs = []
+    for t in todo:
+        cfg = apply(base, t.params)
+        where = inp.out_dir / TRIAL_DIR / f"{t.number:05d}" / "validate"
+        futures = [
+            client.submit(
+                score_bag,
+                bag,
+                inp.validate_gts[k] if inp.validate_gts else None,
+                cfg,
+                str(where / (Path(bag).stem or f"bag{k}")),
+                objective,
+                timeout_s,
+                stop.name,
+                retries=1,
+                pure=False,
+            )  # fmt: skip
+            for k, bag in enumerate(inp.validate_bags)
+        ]
+        jobs.append((t, futures))
+    for t, futures in jobs:
+        results = []
+        for f in futures:
+            try:
+                results.append(f.result())
+            except Exception as exc:  # noqa: BLE001 - the task's worker died twice
+                results.append({"error": f"worker lost: {exc!r}"})
+        if any(r.get("cancelled") for r in results):
+            raise KeyboardInterrupt
+        errors = [r["error"] for r in results if "error" in r]
+        entry = {"error": "; ".join(errors)} if errors else {}
+        entry["value"] = None if errors else float(np.mean([r["values"][0] for r in results]))
+        entry["per_bag"] = {Path(r["bag"]).name: r["values"][0] for r in results if "values" in r}
+        validation[str(t.number)] = entry
+        study.set_user_attr("validation", validation)
 
 
 def _open_study(name: str, storage_url: str, objectives: list[str]):
@@ -389,7 +556,7 @@ def _open_study(name: str, storage_url: str, objectives: list[str]):
     was created for the same ones."""
     import optuna
 
-    storage = storage_of(storage_url)
+    storage = open_storage(storage_url)
     try:
         existing = optuna.load_study(study_name=name, storage=storage)
     except KeyError:
@@ -413,32 +580,16 @@ def _open_study(name: str, storage_url: str, objectives: list[str]):
     return study
 
 
-def objectives_of(study) -> list[str]:
-    return list(study.user_attrs.get("objectives", ["value"]))
-
-
 def _value(cfg: Config, key: str) -> float:
     section, name = key.split(".")
     return getattr(getattr(cfg, section), name)
 
 
-def _clip(p: Param, value: float) -> float:
-    return min(max(value, p.low), p.high)
-
-
-def _fail_stale(study) -> None:
-    """Trials left RUNNING by an interrupted call are marked failed, so the study can go on."""
-    import optuna
-
-    for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
-        study._storage.set_trial_user_attr(t._trial_id, "error", "interrupted before it finished")
-        study._storage.set_trial_state_values(t._trial_id, optuna.trial.TrialState.FAIL)
-
-
 def _finish(study, trial, futures, error: str | None) -> None:
     """Collect a trial's bags in bag order and tell the study. With one objective, the mean
     over the bags so far is reported after each bag, and a trial the pruner calls hopeless
-    stops there (its other bags are cancelled)."""
+    stops there (its other bags are cancelled). A trial whose runs were stopped by the
+    command's interrupt raises KeyboardInterrupt (the caller marks it failed)."""
     import optuna
 
     results = []
@@ -448,6 +599,8 @@ def _finish(study, trial, futures, error: str | None) -> None:
             results.append(future.result())
         except Exception as exc:  # noqa: BLE001 - the task's worker died twice
             results.append({"error": f"worker lost: {exc!r}"})
+        if results[-1].get("cancelled"):
+            raise KeyboardInterrupt
         if "error" in results[-1] or not single or len(futures) < 2 or k == len(futures) - 1:
             continue
         trial.report(float(np.mean([r["values"][0] for r in results])), step=k)
@@ -470,135 +623,11 @@ def _finish(study, trial, futures, error: str | None) -> None:
         scores[name] = float(np.mean(got)) if all(v is not None for v in got) else None
     trial.set_user_attr("scores", scores)
     values = [float(v) for v in np.mean([r["values"] for r in results], axis=0)]
+    if not all(math.isfinite(v) for v in values):
+        trial.set_user_attr("error", f"a score is not finite: {values}")
+        study.tell(trial, state=optuna.trial.TrialState.FAIL)
+        return
     study.tell(trial, values if not single else values[0])
 
 
-SCORE_COLUMNS = ("ate", "rpe", "gps", "map", "map_entropy", "time")
-LABELS = {
-    "ate": "ATE RMSE (m)",
-    "rpe": "relative error (%)",
-    "gps": "GPS horizontal RMS (m)",
-    "map": "mean plane variance (m²)",
-    "time": "wall time (s)",
-}
-
-
-def best_trial(study):
-    """The best complete trial; in a multi-objective study, the Pareto trial with the lowest
-    first objective (the error). None when no trial completed."""
-    import optuna
-
-    if not any(t.state == optuna.trial.TrialState.COMPLETE for t in study.trials):
-        return None
-    if len(study.directions) == 1:
-        return study.best_trial
-    return min(study.best_trials, key=lambda t: (t.values[0], t.number))
-
-
-def write_outputs(study, base: Config, params: list[Param], out_dir: Path) -> dict[str, Path]:
-    """best.yaml, best_params.yaml, trials.csv and the plots, from the study as it stands."""
-    import optuna
-
-    names = objectives_of(study)
-    pareto = {t.number for t in study.best_trials} if len(names) > 1 and best_trial(study) else set()
-    files = {}
-    rows = []
-    for t in study.trials:
-        values = t.values or [None] * len(names)
-        scores = t.user_attrs.get("scores", {})
-        rows.append(
-            {
-                "number": t.number,
-                "state": t.state.name,
-                **{f"value_{n}": v for n, v in zip(names, values)},
-                **({"pareto": t.number in pareto} if len(names) > 1 else {}),
-                **{f"score_{c}": scores.get(c) for c in SCORE_COLUMNS},
-                "wall_s": t.user_attrs.get("wall_s"),
-                "error": t.user_attrs.get("error", t.user_attrs.get("pruned", "")),
-                **{f"params_{k}": v for k, v in t.params.items()},
-            }
-        )
-    head = ["number", "state", *(f"value_{n}" for n in names), *(["pareto"] if len(names) > 1 else [])]
-    head += [f"score_{c}" for c in SCORE_COLUMNS] + ["wall_s", "error"]
-    files["trials.csv"] = write_csv(out_dir / "trials.csv", rows, head + [f"params_{p.key}" for p in params])
-    best = best_trial(study)
-    if best is not None:
-        cfg = apply(base, best.params)
-        export.write_text(out_dir / "best.yaml", cfg.to_yaml())
-        export.write_text(out_dir / "best_params.yaml", to_liosam_params(cfg))
-        files.update({"best.yaml": out_dir / "best.yaml", "best_params.yaml": out_dir / "best_params.yaml"})
-        n_complete = sum(t.state == optuna.trial.TrialState.COMPLETE for t in study.trials)
-        files.update(_plots(study, out_dir, n_complete, names))
-    return files
-
-
-def _plots(study, out_dir: Path, n_complete: int, names: list[str]) -> dict[str, Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import warnings
-
-    import matplotlib.pyplot as plt
-    from optuna.exceptions import ExperimentalWarning
-    from optuna.visualization import matplotlib as ovm
-
-    warnings.filterwarnings("ignore", category=ExperimentalWarning)
-
-    def save(ax, name: str) -> None:
-        ax.figure.savefig(out_dir / name, dpi=110, bbox_inches="tight")
-        plt.close(ax.figure)
-        files[name] = out_dir / name
-
-    files = {}
-    # Multi-objective: history and importances of the error (the first objective).
-    target = (lambda t: t.values[0]) if len(names) > 1 else None
-    labels = [LABELS.get(n, n) for n in names]
-    save(ovm.plot_optimization_history(study, target=target, target_name=labels[0]), "history.png")
-    if len(names) > 1:
-        ax = ovm.plot_pareto_front(study, target_names=labels)
-        save(ax if not isinstance(ax, np.ndarray) else ax.flat[0], "pareto.png")
-    if n_complete >= 2 and len(study.trials[0].params) >= 2:
-        try:
-            with warnings.catch_warnings():  # "importances are for low target values": they are
-                warnings.simplefilter("ignore", UserWarning)
-                ax = ovm.plot_param_importances(study, target=target, target_name=labels[0])
-        except (RuntimeError, ValueError):  # too few distinct trials to rank parameters
-            return files
-        save(ax, "importances.png")
-    return files
-
-
-def summary(study, base: Config) -> str:
-    """One screen: best value, best parameters and their change from the base config; the
-    Pareto front when multi-objective."""
-    import optuna
-
-    names = objectives_of(study)
-    states = [t.state for t in study.trials]
-    done = states.count(optuna.trial.TrialState.COMPLETE)
-    failed = states.count(optuna.trial.TrialState.FAIL)
-    pruned = states.count(optuna.trial.TrialState.PRUNED)
-    lines = [
-        f"study '{study.study_name}' ({', '.join(names)}): {len(states)} trials, {done} complete, "
-        f"{failed} failed, {pruned} pruned"
-    ]
-    best = best_trial(study)
-    if best is None:
-        return "\n".join(lines + ["no trial completed: see the errors in trials.csv"])
-
-    def shown(t) -> str:
-        return ", ".join(f"{n} {v:.4g}" for n, v in zip(names, t.values))
-
-    line = f"best: trial {best.number}, {shown(best)}"
-    base_trial = next((t for t in study.trials if t.number == 0 and t.values is not None), None)
-    if base_trial is not None:
-        clipped = any(v != _value(base, k) for k, v in base_trial.params.items())
-        line += f" (trial 0, the base config{' clipped to the space' if clipped else ''}: {shown(base_trial)})"
-    lines.append(line)
-    for key, value in best.params.items():
-        was = _value(base, key)
-        lines.append(f"  {key}: {value:.4g} (base {was:.4g})")
-    if len(names) > 1:
-        front = sorted(study.best_trials, key=lambda t: tuple(t.values))
-        lines.append(f"Pareto front ({len(front)} trials): " + "; ".join(f"#{t.number} {shown(t)}" for t in front[:8]))
-    return "\n".join(lines)
+__all__ += ["objectives_of", "write_outputs", "TrialTimeout"]

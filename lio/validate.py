@@ -123,3 +123,47 @@ def output_file(option: str, path: Path | None, overwrite: bool = False) -> Path
             f"{option} {path}: folder {folder} is not writable; fix its permissions or choose another path"
         )
     return path
+
+
+def not_an_input(outputs: dict[str, Path | None], inputs: dict[str, Path | None]) -> None:
+    """Refuse an output file that is one of the command's inputs, or another of its outputs:
+    an input is never an output, also not with --overwrite."""
+    given = [(o, Path(p)) for o, p in outputs.items() if p is not None]
+    for k, (option, path) in enumerate(given):
+        if not path.exists():
+            continue
+        for other, source in list(inputs.items()) + given[:k]:
+            if source is not None and Path(source).exists() and _same_file(path, Path(source)):
+                raise OutputError(
+                    f"{option} {path} is {other} {source}: an input is never overwritten, also not with "
+                    "--overwrite; choose another file name"
+                )
+    names = [p.resolve() for _, p in given]
+    if len(set(names)) != len(names):
+        raise OutputError(f"{' and '.join(o for o, _ in given)} name the same file; give each its own")
+
+
+# evo associates a ground-truth pose with an estimate within this much (lio.evaluation).
+GT_MATCH_S = 0.01
+
+
+def gt_overlaps(gt_stamps_ns, span_s: tuple[float, float], option: str = "--gt", path=None) -> None:
+    """The ground truth has poses inside the part of the bag that will be mapped (``span_s``,
+    seconds of bag time); otherwise the score the user asked for could not be computed."""
+    import numpy as np
+
+    t = np.asarray(gt_stamps_ns, dtype=np.int64) * 1e-9
+    lo, hi = span_s
+    inside = int(np.count_nonzero((t >= lo - GT_MATCH_S) & (t <= hi + GT_MATCH_S)))
+    if inside < 2:
+        where = f"{option} {path}" if path is not None else option
+        raise LioError(
+            f"{where} has {inside} poses inside the mapped part of the bag (ground truth {t[0]:.3f}..{t[-1]:.3f} s, "
+            f"bag {lo:.3f}..{hi:.3f} s), so the run could not be scored: give the ground truth of this recording, "
+            "in ROS time (seconds), or leave out --gt"
+        )
+
+
+def same_or_within(path: Path, folder: Path) -> bool:
+    """``path`` is ``folder`` or lies inside it (resolved, links followed)."""
+    return _is_within(Path(path), Path(folder))

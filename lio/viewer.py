@@ -11,20 +11,30 @@ from lio.errors import LioError
 
 
 def _load_colored(path: Path):
+    """The map as a legacy Open3D cloud coloured by height, and the offset subtracted from its
+    points. The tensor reader keeps float64 coordinates (frame utm, about 10⁶ m), which the
+    legacy reader returns as zeros; the points are shifted to their centre so that the
+    window's float32 rendering keeps millimetres."""
     import open3d as o3d
     from matplotlib import colormaps
 
-    pcd = o3d.io.read_point_cloud(str(path))
-    xyz = np.asarray(pcd.points)
-    if len(xyz) == 0:
+    cloud = o3d.t.io.read_point_cloud(str(path))
+    if "positions" not in cloud.point or len(cloud.point.positions) == 0:
         raise LioError(f"{path} holds no points; was the run too short to make a keyframe?")
+    xyz = cloud.point.positions.numpy().astype(np.float64)
+    finite = np.isfinite(xyz).all(axis=1)
+    xyz = xyz[finite]
+    if len(xyz) == 0:
+        raise LioError(f"{path} holds no finite points; rerun `lio run`")
+    offset = np.floor(np.median(xyz, axis=0)) if np.abs(xyz).max() > 1e5 else np.zeros(3)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz - offset))
     z = xyz[:, 2]
     lo, hi = np.percentile(z, [2, 98])
     pcd.colors = o3d.utility.Vector3dVector(colormaps["viridis"](np.clip((z - lo) / max(hi - lo, 1e-6), 0, 1))[:, :3])
-    return pcd
+    return pcd, offset
 
 
-def render_image(pcd, image: Path, width: int = 1280, height: int = 960) -> None:
+def render_image(pcd, image: Path, width: int = 1280, height: int = 960, offset=(0.0, 0.0, 0.0)) -> None:
     """Top-down render of a coloured cloud without a display, through matplotlib (Open3D's
     off-screen renderer needs EGL, which a headless server often lacks)."""
     import matplotlib
@@ -40,15 +50,20 @@ def render_image(pcd, image: Path, width: int = 1280, height: int = 960) -> None
     fig, ax = plt.subplots(figsize=(width / 100, height / 100), dpi=100)
     ax.scatter(xyz[:, 0], xyz[:, 1], c=colors, s=0.2, linewidths=0)
     ax.set_aspect("equal")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
+    shifted = any(offset)
+    ax.set_xlabel(f"x - {offset[0]:.0f} [m]" if shifted else "x [m]")
+    ax.set_ylabel(f"y - {offset[1]:.0f} [m]" if shifted else "y [m]")
     ax.set_title(f"{len(np.asarray(pcd.points))} points, coloured by elevation")
     fig.tight_layout()
     fig.savefig(image)
     plt.close(fig)
 
 
-def view_map(out_dir: Path, map_name: str = "GlobalMap.pcd", image: Path | None = None) -> str:
+def view_map(out_dir: Path, map_name: str = "GlobalMap.pcd", image: Path | None = None, overwrite: bool = False) -> str:
+    """Show the map in a window, or render it to ``image`` (by default ``<map>_view.png`` in the
+    run folder, refused when it exists unless ``overwrite``)."""
+    from lio import validate
+
     path = Path(out_dir) / map_name
     if not path.is_file() and (Path(out_dir) / "map.yaml").is_file():
         raise LioError(
@@ -59,21 +74,25 @@ def view_map(out_dir: Path, map_name: str = "GlobalMap.pcd", image: Path | None 
             f"{path} does not exist; give a folder written by `lio run` (maps: GlobalMap.pcd, "
             "CornerMap.pcd, SurfMap.pcd)"
         )
+    has_display = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    if image is None and not has_display:
+        image = Path(out_dir) / (Path(map_name).stem + "_view.png")
+        validate.output_file("the image (no display)", image, overwrite)
     try:
-        pcd = _load_colored(path)
+        pcd, offset = _load_colored(path)
     except LioError:
         raise
     except Exception as exc:  # noqa: BLE001 - Open3D raises RuntimeError and others for a damaged file
         raise LioError(f"{path} is not a readable PCD ({type(exc).__name__}); rerun `lio run`") from None
-    has_display = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-    if image is None and has_display:
+    if image is None:
         import open3d as o3d
 
         o3d.visualization.draw_geometries([pcd], window_name=f"lio view {path}")
-        return f"showed {path}"
-    image = image or Path(out_dir) / (Path(map_name).stem + "_view.png")
+        return f"showed {path}" + (
+            f" (shifted by {offset[0]:.0f}, {offset[1]:.0f}, {offset[2]:.0f} m)" if any(offset) else ""
+        )
     try:
-        render_image(pcd, image)
+        render_image(pcd, image, offset=offset)
     except OSError as exc:
         raise LioError(
             f"the image {image} cannot be written ({exc.strerror or exc}); give --image PATH in a writable folder"

@@ -222,3 +222,104 @@ def test_fit_recovers_yaw_tilt_and_translation_and_leaves_an_unobservable_tilt_a
     fixes = line + rng.normal(0, [0.5, 0.5, 1.0], line.shape)
     geo = fit_georeference(_factorizer_with(fixes, t[:200]), (t[:200] * 1e9).astype(np.int64), poses)
     np.testing.assert_array_equal(geo.tilt_rad, [0.0, 0.0])  # nothing across the road to tilt about
+
+
+# --- GPS that cannot place the map: found before the run, or the map-frame results kept --------
+
+
+def _gps_edited(bag, tmp_path, edit, name="edited.bag"):
+    """The drive bag with ``edit(k, msg)`` applied to every NavSatFix (k counts them)."""
+    from rosmsgs import decode, encode, read_raw, write_raw
+
+    msgs, k = [], 0
+    for topic, typ, rec, raw in read_raw(bag):
+        if typ == "sensor_msgs/msg/NavSatFix":
+            msg = decode(raw, typ)
+            edit(k, msg)
+            raw = encode(msg, typ)
+            k += 1
+        msgs.append([topic, typ, rec, raw])
+    return write_raw(tmp_path / name, msgs)
+
+
+def _config(drive_bag, tmp_path, frame: str, **output) -> str:
+    cfg, _ = load_config(drive_bag.config_yaml)
+    cfg.output.frame = frame
+    for key, value in output.items():
+        setattr(cfg.output, key, value)
+    path = tmp_path / f"{frame}.yaml"
+    path.write_text(cfg.to_yaml())
+    return str(path)
+
+
+@pytest.mark.parametrize(
+    "case, edit",
+    [
+        ("every fix NaN", lambda k, m: setattr(m, "latitude", float("nan"))),
+        ("every status -1", lambda k, m: setattr(m.status, "status", -1)),
+        ("all fixes identical", lambda k, m: (setattr(m, "latitude", 48.1), setattr(m, "longitude", 11.5))),
+        ("an infinite longitude", lambda k, m: setattr(m, "longitude", float("inf"))),
+    ],
+)
+def test_gps_that_cannot_place_the_map_is_an_error_before_the_run(drive_bag, tmp_path, capsys, case, edit):
+    bag = _gps_edited(drive_bag.bag_path, tmp_path, edit)
+    out = tmp_path / "out"
+    for frame in ("utm", "enu"):
+        rc = main(["run", str(bag), "-c", _config(drive_bag, tmp_path, frame), "-o", str(out), "-q"])
+        err = capsys.readouterr().err
+        assert rc == 2, (case, err)
+        assert "cannot place the map" in err and "usable fixes" in err, err
+        assert not out.exists()
+
+
+def test_utm_near_the_pole_names_ups_and_enu_needs_no_zone(drive_bag, tmp_path, capsys):
+    meta = json.loads(drive_bag.metadata_json.read_text())
+    lat0, lon0, h0 = meta["world"]["origin_lat_lon_alt"]
+
+    def polar(k, msg):  # the same route, its origin moved to 89.9° north
+        enu = pymap3d.geodetic2enu(msg.latitude, msg.longitude, msg.altitude, lat0, lon0, h0)
+        msg.latitude, msg.longitude, msg.altitude = pymap3d.enu2geodetic(*enu, 89.9, lon0, h0)
+
+    bag = _gps_edited(drive_bag.bag_path, tmp_path, polar)
+    out = tmp_path / "utm"
+    rc = main(["run", str(bag), "-c", _config(drive_bag, tmp_path, "utm"), "-o", str(out), "-q"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "5041" in err and "UTM zones" in err, err
+    assert not out.exists()
+    out = tmp_path / "enu"
+    rc = main(["run", str(bag), "-c", _config(drive_bag, tmp_path, "enu"), "-o", str(out), "-q", "--no-plots"])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    geo = json.loads((out / "georef.json").read_text())
+    assert geo["epsg"] is None and geo["frame"] == "enu"
+    rc = main(
+        [
+            "run",
+            str(bag),
+            "-c",
+            _config(drive_bag, tmp_path, "utm", utm_epsg=5041),
+            "-o",
+            str(tmp_path / "ups"),
+            "-q",
+            "--no-plots",
+        ]
+    )
+    assert rc == 0, capsys.readouterr().err
+
+
+def test_a_fit_that_fails_at_the_end_keeps_the_map_frame_results(drive_bag, tmp_path, capsys, monkeypatch):
+    from lio import georef
+
+    def fails(*args, **kwargs):
+        raise georef.GeorefError("the fixes do not fall on the mapped trajectory")
+
+    monkeypatch.setattr(georef, "fit_georeference", fails)
+    out = tmp_path / "out"
+    rc = main(
+        ["run", str(drive_bag.bag_path), "-c", _config(drive_bag, tmp_path, "utm"), "-o", str(out), "-q", "--no-plots"]
+    )
+    err = capsys.readouterr().err
+    assert rc == 2 and "map frame" in err and str(out) in err, err
+    report = json.loads((out / "report.json").read_text())
+    assert report["output_frame"] == "map" and report["scans"]["mapped"] > 20
+    assert (out / "poses.tum").is_file() and (out / "GlobalMap.pcd").is_file()

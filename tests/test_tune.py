@@ -143,7 +143,7 @@ def test_multi_objective_map_scores_and_pareto_front(drive_bag, bad_config, tmp_
     assert {r["pareto"] for r in rows} <= {"True", "False"} and "True" in {r["pareto"] for r in rows}
     for r, t in zip(rows, study.trials):
         assert float(r["value_ate"]) == pytest.approx(t.values[0]) == pytest.approx(float(r["score_ate"]))
-        assert float(r["score_map"]) > 0 and float(r["score_map_entropy"]) < 0
+        assert r["score_map"] == "" and float(r["score_time"]) > 0  # the map score costs a pass: only when asked
     text = summary(study, bad_config)
     assert "Pareto front" in text and "ate" in text and "time" in text
     with pytest.raises(ConfigError, match="optimises ate,time, not ate"):
@@ -156,6 +156,7 @@ def test_map_objective_needs_no_reference_and_a_timeout_fails_the_trial(drive_ba
                  objective="map")  # fmt: skip
     assert [t.state.name for t in study.trials] == ["COMPLETE"] * 2
     assert all(t.value == pytest.approx(t.user_attrs["scores"]["map"]) for t in study.trials)
+    assert all(t.user_attrs["scores"]["map_entropy"] < 0 for t in study.trials)
     assert all(t.user_attrs["scores"]["ate"] is None for t in study.trials)  # no --gt given
     cfg_path = tmp_path / "bad.yaml"
     cfg_path.write_text(bad_config.to_yaml())
@@ -216,6 +217,7 @@ def test_package_level_tune_and_batch_are_the_functions():
 def test_a_journal_file_storage_holds_the_study(tmp_path):
     from lio.tuning import _finish, _open_study
 
+    (tmp_path / "j").mkdir()
     url = f"journal:{tmp_path / 'j' / 'study.log'}"
     study = _open_study("j", url, ["ate"])
     _finish(study, study.ask(), [_Done(0.7)], None)

@@ -120,12 +120,14 @@ def run_2d(
             out_dir,
             RESULT_FILES_2D,
         )
-    if gt_path is not None:
-        read_tum(gt_path, "--gt")
+    gt_stamps_ns = read_tum(gt_path, "--gt")[0] if gt_path is not None else None
     if true_map is not None:
         _read_true_map(true_map)
     with StopFlag() as stop:
         inputs = read_inputs(bag_path, cfg.topics, start_s, duration_s)
+        if gt_stamps_ns is not None and len(inputs.stamps_ns):
+            span_s = (inputs.stamps_ns[0] * 1e-9, inputs.stamps_ns[-1] * 1e-9)
+            validate.gt_overlaps(gt_stamps_ns, span_s, path=gt_path)
         if cfg.slam2d.laser_upside_down:  # z down: a beam counter-clockwise in the laser is clockwise above
             inputs.angles = -inputs.angles
         if method == "gmapping":
@@ -229,6 +231,7 @@ def _result(inputs, est, grid, spec, cfg, method, gt_path, true_map, notes, conf
             _evaluate(result, gt_path, true_map)
         except LioError as exc:  # a ground truth that does not fit the run must not lose its results
             report["warnings"].append(f"evaluation against {gt_path} failed: {exc}")
+            report["evaluation_error"] = str(exc)
             log.warning(report["warnings"][-1])
     elif true_map is not None:
         report["map_agreement"] = _agreement(grid, spec, true_map, np.zeros(3))
