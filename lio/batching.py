@@ -126,6 +126,7 @@ def plan(bags, out_dir: Path, gts=None, cfg: Config | None = None, overwrite: bo
     bags = [Path(b) for b in bags]
     if not bags:
         raise ConfigError("lio batch needs at least one bag")
+    outputs.check_path(out_dir)
     missing = [str(b) for b in bags if not b.exists()]
     if missing:
         raise ConfigError(f"bags not found: {', '.join(missing)}")

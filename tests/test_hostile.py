@@ -688,6 +688,44 @@ def test_output_paths_of_view_convert_and_plot(capsys, tmp_path, good_run, drive
     assert_user_error(rc, err, "report.json")
 
 
+def test_view_without_a_display_never_replaces_an_existing_image(capsys, tmp_path, good_run, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    out = copy_run(good_run, tmp_path)
+    (out / "GlobalMap_view.png").write_bytes(b"the user's own render")
+    rc, _, err = lio(capsys, "view", out)
+    assert_user_error(rc, err, "GlobalMap_view.png", "already exists", "--overwrite")
+    assert (out / "GlobalMap_view.png").read_bytes() == b"the user's own render"
+    rc, stdout, err = lio(capsys, "view", out, "--overwrite")
+    assert rc == 0, err
+    assert (out / "GlobalMap_view.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    rc, _, err = lio(capsys, "view", out, "--image", out / "GlobalMap.pcd", "--overwrite")
+    assert_user_error(rc, err, "--image", "an input is never overwritten")
+
+
+def test_view_draws_a_utm_map_where_it_is(capsys, tmp_path, good_run):
+    """float64 x/y/z (frame utm): Open3D's legacy reader returned zeros, and the image was a dot."""
+    import numpy as np
+    from pypcd4 import PointCloud
+
+    pc = PointCloud.from_path(good_run / "GlobalMap.pcd")
+    xyz = pc.numpy(("x", "y", "z")).astype(np.float64) + np.array([691_000.0, 5_334_000.0, 500.0])
+    utm = PointCloud.from_points(
+        np.column_stack([xyz, pc.numpy(("intensity",))]).astype(np.float64), ("x", "y", "z", "intensity"),
+        (np.float64, np.float64, np.float64, np.float64),
+    )  # fmt: skip
+    run = tmp_path / "utm"
+    run.mkdir()
+    utm.save(run / "GlobalMap.pcd")
+    rc, stdout, err = lio(capsys, "view", run, "--image", tmp_path / "v.png")
+    assert rc == 0, err
+    from lio.viewer import _load_colored
+
+    pcd, offset = _load_colored(run / "GlobalMap.pcd")
+    pts = np.asarray(pcd.points) + offset
+    assert np.allclose(pts.mean(0), xyz.mean(0), atol=1e-3) and np.ptp(np.asarray(pcd.points)[:, 0]) > 1.0
+
+
 # --- configs ------------------------------------------------------------------------------------
 
 BOMB = (

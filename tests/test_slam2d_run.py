@@ -296,14 +296,28 @@ def test_lio_plot_redraws_a_2d_run(capsys, tmp_path, house_bag):
     assert rc == 2 and "2D run" in err
 
 
-def test_a_ground_truth_that_does_not_fit_keeps_the_results(capsys, tmp_path, house_bag):
+def test_a_ground_truth_that_does_not_fit_is_an_error_and_keeps_the_results(capsys, tmp_path, house_bag, monkeypatch):
     rows = np.loadtxt(house_bag.gt_tum)
-    rows[:, 0] += 5000.0  # no stamp in common with the bag
+    rows[:, 0] += 5000.0  # no stamp in common with the bag: found before the run
     gt = tmp_path / "other.tum"
     np.savetxt(gt, rows, fmt="%.9f")
     out = tmp_path / "out"
     rc, stdout, err = _lio(capsys, "run", house_bag.bag_path, "-c", house_bag.config_yaml, "-o", out, "--gt", gt)
-    assert rc == 0, err
+    assert rc == 2 and "0 poses inside the mapped part" in err, err
+    assert not out.exists()
+
+    # A score that fails only at the end: the results are kept, and the run is not a success.
+    from lio import evaluation
+    from lio.errors import TrajectoryError
+
+    def fails(*args, **kwargs):
+        raise TrajectoryError("no estimated pose is within 0.01 s of a ground-truth pose")
+
+    monkeypatch.setattr(evaluation, "evaluate", fails)
+    rc, stdout, err = _lio(
+        capsys, "run", house_bag.bag_path, "-c", house_bag.config_yaml, "-o", out, "--gt", house_bag.gt_tum
+    )
+    assert rc == 2 and "could not score the run" in err and str(out) in err, err
     report = json.loads((out / "report.json").read_text())
     assert "evaluation" not in report and any("evaluation against" in w for w in report["warnings"])
     assert (out / "map.pgm").is_file()
