@@ -522,4 +522,4 @@ def test_a_non_utf8_out_folder_is_mapped_without_a_logging_error(tmp_path, short
     err = proc.stderr.decode("utf-8", "replace")
     assert proc.returncode == 0, err
     assert "Logging error" not in err and "Traceback" not in err
-    assert os.path.isfile(out + b"/poses.tum") and b"out_" in open(out + b"/run.log", "rb").read()
+    assert os.path.isfile(out + b"/poses.tum") and b"out_" in Path(os.fsdecode(out + b"/run.log")).read_bytes()
