@@ -92,12 +92,14 @@ def _row(task: BagTask, report: dict, timing: dict) -> dict:
     return row
 
 
-def map_bag(task: BagTask, cfg: Config, config_path: str | None, overwrite: bool, stop: str | None = None) -> dict:
+def map_bag(
+    task: BagTask, cfg: Config, config_path: str | None, overwrite: bool, stop: str | None = None, threads=None
+) -> dict:
     """One batch task (runs on a Dask worker): map the bag into its folder; a summary row."""
     from lio.pipeline import Pipeline
 
     try:
-        result = Pipeline(cfg, progress=cluster.stop_check(stop)).run(
+        result = Pipeline(cfg, progress=cluster.stop_check(stop), threads=threads).run(
             task.bag, task.out, overwrite=overwrite, gt_path=task.gt, write_plots=True, config_path=config_path
         )
     except Cancelled:
@@ -202,7 +204,8 @@ def batch(
     stopped_by = None
     try:
         if todo:
-            stopped_by = _run_tasks(client, tasks, todo, rows, cfg, config_path, overwrite, on_done)
+            threads = cluster.task_threads(jobs, scheduler)
+            stopped_by = _run_tasks(client, tasks, todo, rows, cfg, config_path, overwrite, on_done, threads)
     finally:
         if client is not None:
             cluster.close(client, dask_cluster)
@@ -231,22 +234,24 @@ def batch(
     return ordered
 
 
-def _run_tasks(client, tasks, todo, rows, cfg, config_path, overwrite, on_done) -> int | None:
+def _run_tasks(client, tasks, todo, rows, cfg, config_path, overwrite, on_done, threads) -> int | None:
     """Submit the bags and collect them as they finish; on SIGINT/SIGTERM tell the running
     ones to stop and wait for them. Returns the signal, or None."""
 
     stop = cluster.StopSignal(Path(tasks[0].out).parent)
     try:
-        return _collect(client, tasks, todo, rows, cfg, config_path, overwrite, on_done, stop)
+        return _collect(client, tasks, todo, rows, cfg, config_path, overwrite, on_done, stop, threads)
     finally:
         stop.close()
 
 
-def _collect(client, tasks, todo, rows, cfg, config_path, overwrite, on_done, stop) -> int | None:
+def _collect(client, tasks, todo, rows, cfg, config_path, overwrite, on_done, stop, threads) -> int | None:
     from dask.distributed import as_completed
 
     futures = {
-        client.submit(map_bag, tasks[k], cfg, config_path, overwrite, stop.name, retries=TASK_RETRIES, pure=False): k
+        client.submit(
+            map_bag, tasks[k], cfg, config_path, overwrite, stop.name, threads, retries=TASK_RETRIES, pure=False
+        ): k
         for k in todo
     }
 

@@ -179,3 +179,11 @@ def stop_check(name: str | None, then=None):
             raise Cancelled(f"stopped by the command that started the run (pid {os.getppid()})")
 
     return check
+
+
+def task_threads(jobs: int, scheduler: str | None) -> int | None:
+    """Cores each run may use: the machine's share of one of ``jobs`` local workers (runs side
+    by side must not each start helpers for all cores); on a scheduler's workers, the config's."""
+    if scheduler:
+        return None
+    return max(1, (os.cpu_count() or 1) // max(int(jobs), 1))

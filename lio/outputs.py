@@ -44,17 +44,68 @@ def manifest_path(out_dir: Path, kind: str) -> Path:
     return Path(out_dir) / f"{MANIFEST_PREFIX}{kind}.json"
 
 
-def _read_manifest(out_dir: Path, kind: str) -> set[str] | None:
-    """The relative paths (posix) an earlier command of ``kind`` wrote into ``out_dir``; None
-    when there is no readable manifest."""
+def _read_manifest(out_dir: Path, kind: str) -> dict[str, dict | None] | None:
+    """{relative path (posix): what it was when written, or None} an earlier command of
+    ``kind`` wrote into ``out_dir``; None when there is no readable manifest."""
     try:
         data = json.loads(manifest_path(out_dir, kind).read_text(encoding="utf-8"))
         files = data["files"]
     except (OSError, ValueError, KeyError, TypeError):
         return None
-    if not isinstance(files, list) or not all(isinstance(f, str) for f in files):
+    if isinstance(files, list) and all(isinstance(f, str) for f in files):
+        return dict.fromkeys(files)
+    if isinstance(files, dict) and all(isinstance(f, str) for f in files):
+        return {f: m if isinstance(m, dict) else None for f, m in files.items()}
+    return None
+
+
+# Small files (plots, YAML, JSON, short trajectories) are recognised by their content as well:
+# one the user replaced with their own is theirs, even at the same name. Larger ones (maps,
+# scans) by their size, so that checking a big run folder stays cheap.
+HASHED_MAX_BYTES = 256 << 10
+# Files that record an execution (wall-clock times, log lines): known by name alone, so that
+# the manifest of a rerun is the same bytes, as the results are.
+MEASURED_FILES = frozenset({"run.log", "timing.json", "timing.png"})
+
+
+def _fingerprint(path: Path) -> dict | None:
+    """What identifies the file at ``path`` as the one written: its size and, for small files,
+    the SHA-256 of its content; {"dir": true} for a folder; None when absent or measured."""
+    import hashlib
+
+    if path.name in MEASURED_FILES:
         return None
-    return set(files)
+    try:
+        st = os.lstat(path)
+    except OSError:
+        return None
+    if os.path.isdir(path) and not os.path.islink(path):
+        return {"dir": True}
+    meta = {"size": st.st_size}
+    if st.st_size <= HASHED_MAX_BYTES and not os.path.islink(path):
+        with contextlib.suppress(OSError):
+            meta["sha256"] = hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    return meta
+
+
+def _unchanged(path: Path, meta: dict | None) -> bool:
+    """The file at ``path`` is still the one the manifest recorded."""
+    if meta is None or meta.get("dir") or meta.get("live"):
+        return True
+    try:
+        st = os.lstat(path)
+    except OSError:
+        return True  # gone: nothing of anyone's to protect
+    if st.st_size != meta.get("size"):
+        return False
+    if "sha256" not in meta:
+        return True
+    import hashlib
+
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest() == meta["sha256"]
+    except OSError:
+        return False
 
 
 def _legacy_run_files(out_dir: Path) -> set[str]:
@@ -89,13 +140,16 @@ def _legacy_tune_files(out_dir: Path) -> set[str]:
 
 
 def owned_files(out_dir: Path, kind: str) -> set[str]:
-    """What earlier commands of ``kind`` wrote into ``out_dir`` (relative paths)."""
+    """What earlier commands of ``kind`` wrote into ``out_dir`` and is still as they wrote it
+    (relative paths; ``folder/**`` claims a whole folder)."""
     found = _read_manifest(out_dir, kind)
     if found is None and kind == "run":
         return _legacy_run_files(out_dir)
     if found is None and kind == "tune":
         return _legacy_tune_files(out_dir)
-    return found or set()
+    if not found:
+        return set()
+    return {rel for rel, meta in found.items() if rel.endswith("/**") or _unchanged(Path(out_dir) / rel, meta)}
 
 
 def _tree(path: Path, rel: str) -> list[str]:
@@ -115,11 +169,12 @@ def _is_ours(rel: str, ours: set[str]) -> bool:
     return any("/".join(parts[:k]) + "/**" in ours for k in range(1, len(parts)))
 
 
-def claim(out_dir: Path, kind: str, entries: set[str] | list[str]) -> None:
+def claim(out_dir: Path, kind: str, entries: set[str] | list[str], live: bool = False) -> None:
     """Add ``entries`` to the manifest of ``kind`` now, before they are written: a folder
     given as ``folder/**`` is claimed with whatever will be in it (a study's trial folders,
-    written by workers, stay the study's even if the command is killed)."""
-    write_manifest(out_dir, kind, owned_files(out_dir, kind) | set(entries))
+    written by workers, stay the study's even if the command is killed). ``live``: files the
+    command goes on updating, known by name only."""
+    write_manifest(out_dir, kind, owned_files(out_dir, kind) | set(entries), set(entries) if live else frozenset())
 
 
 def _shown(names: list[str]) -> str:
@@ -185,10 +240,23 @@ def check_folder(
         )
 
 
-def write_manifest(out_dir: Path, kind: str, files: set[str] | list[str]) -> None:
-    """Record ``files`` (relative paths) as written by ``kind`` in ``out_dir``, atomically."""
+LIVE = {"live": True}  # a file the command goes on updating (a study's database): known by name
+
+
+def write_manifest(
+    out_dir: Path, kind: str, files: set[str] | list[str], live: set[str] | frozenset = frozenset()
+) -> None:
+    """Record ``files`` (relative paths, as they are on disk now) as written by ``kind`` in
+    ``out_dir``, atomically. ``live`` files, and those an earlier manifest marked so, are
+    recorded by name only."""
     path = manifest_path(out_dir, kind)
-    text = json.dumps({"kind": kind, "files": sorted(files)}, indent=1) + "\n"
+    before = _read_manifest(out_dir, kind) or {}
+    live = set(live) | {rel for rel, meta in before.items() if meta == LIVE}
+    entries = {
+        rel: (LIVE if rel in live else None if rel.endswith("/**") else _fingerprint(Path(out_dir) / rel))
+        for rel in sorted(files)
+    }
+    text = json.dumps({"kind": kind, "files": entries}, indent=0) + "\n"
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=out_dir)
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:

@@ -63,8 +63,13 @@ class Pipeline:
     (a ``lio.loop.detector.LoopDetector``) and its ICP verification (``lio.loop.icp.verify_loop``).
     """
 
-    def __init__(self, config: Config | None = None, *, progress=None, loop_detector=None, loop_verifier=None) -> None:
+    def __init__(
+        self, config: Config | None = None, *, progress=None, loop_detector=None, loop_verifier=None, threads=None
+    ) -> None:
         self.config = config or Config()
+        # Cores this run may use (helpers, parallel kernels): the config's numberOfCores unless
+        # the caller shares the machine among runs (lio batch, lio tune). Results do not depend on it.
+        self.threads = self.config.mapping.threads if threads is None else int(threads)
         self.progress = progress  # callable(bag_t_s, bag_start_s, bag_end_s, info: dict) or None
         self.loop_detector = loop_detector
         self.loop_verifier = loop_verifier
@@ -91,7 +96,7 @@ class Pipeline:
         raises ``Interrupted``.
         """
         validate.window(start_s, duration_s)
-        parallel.use_threads(self.config.mapping.threads)
+        parallel.use_threads(self.threads)
         out = Path(out_dir) if out_dir is not None else None
         names = export.run_names(self.config, write_plots)
         if out is not None:
@@ -133,7 +138,7 @@ class Pipeline:
             # once the first scan is mapped: until then their imports would compete with the
             # run's start on the cores. numberOfCores 1 keeps loop ICP in this process.
             plotter = PlotWorker(start=stage is not None and write_plots, later=True)
-            looper = LoopWorker(later=True) if self.config.loop.enable and self.config.mapping.threads != 1 else None
+            looper = LoopWorker(later=True) if self.config.loop.enable and self.threads != 1 else None
             with (
                 plotter,
                 contextlib.closing(looper) if looper is not None else contextlib.nullcontext(),
@@ -194,7 +199,7 @@ class Pipeline:
         least MIN_READ_BYTES of bag to read: less would not repay the helper's start-up."""
         span_s = duration_s if duration_s is not None else reader.duration_s - (start_s or 0.0)
         fraction = min(max(span_s, 0.0) / reader.duration_s, 1.0) if reader.duration_s > 0 else 1.0
-        if self.config.mapping.threads == 1 or fraction * bag_worker.bag_bytes(reader.path) < bag_worker.MIN_READ_BYTES:
+        if self.threads == 1 or fraction * bag_worker.bag_bytes(reader.path) < bag_worker.MIN_READ_BYTES:
             bag_worker.discard()
             return None
         return bag_worker.take()

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lio import export
+from lio import export, outputs
 from lio.errors import LioError
 
 
@@ -48,11 +48,16 @@ def replot(out_dir: Path) -> list[str]:
 
         if not os.access(out_dir, os.W_OK | os.X_OK):
             raise LioError(f"{out_dir} is not writable: the plots cannot be redrawn there")
-        return replot_2d(out_dir, _read_json(report_path))
+        # A PNG of the user's at a plot's name is never replaced (the run's manifest says whose it is).
+        outputs.check_folder(out_dir, export.PLOT_FILES_2D, overwrite=True)
+        written = replot_2d(out_dir, _read_json(report_path))
+        outputs.claim(out_dir, "run", {Path(p).name for p in written})
+        return written
     if not kf_path.is_file() or not report_path.is_file():
         raise LioError(f"{out_dir} is not a folder written by `lio run` (no keyframes.tum / report.json)")
     if not os.access(out_dir, os.W_OK | os.X_OK):
         raise LioError(f"{out_dir} is not writable: the plots cannot be redrawn there")
+    outputs.check_folder(out_dir, export.PLOT_FILES, overwrite=True)
     report = _read_json(report_path)
     timing = _read_json(out_dir / export.TIMING_FILE) if (out_dir / export.TIMING_FILE).is_file() else {}
     title = f"{Path(str(report.get('bag', ''))).name} — config {Path(str(report.get('config', 'defaults'))).name}"
@@ -89,4 +94,5 @@ def replot(out_dir: Path) -> list[str]:
         if len(pts):
             plots.plot_map(out_dir / "map.png", pts, title_suffix=title)
             written.append(str(out_dir / "map.png"))
+    outputs.claim(out_dir, "run", {Path(p).name for p in written})
     return written

@@ -169,6 +169,7 @@ def score_bag(
     objectives: list[str],
     timeout_s: float | None = None,
     stop: str | None = None,
+    threads: int | None = None,
 ) -> dict:
     """Map one bag with ``cfg`` and score it (runs on a Dask worker): {"values": [per
     objective], "scores": {...}} or {"error": str}. The run's log goes to ``out/run.log``."""
@@ -184,7 +185,7 @@ def score_bag(
     cfg.output.save_scans = "map" in objectives
     try:
         with RunLog(out_dir / export.RUN_LOG_FILE):
-            result = Pipeline(cfg, progress=cluster.stop_check(stop, _deadline(timeout_s))).run(
+            result = Pipeline(cfg, progress=cluster.stop_check(stop, _deadline(timeout_s)), threads=threads).run(
                 bag, None, write_plots=False
             )
             export.write_tum(out_dir / export.TUM_FILE, result.stamps_ns, result.poses)
@@ -271,6 +272,11 @@ def check_inputs(
                 f"two bags would share a trial's result folder '{name}': {seen[name]} and {bag}; rename or link one"
             )
         seen[name] = bag
+    val_names = [b.stem if b.is_file() else b.name for b in val_paths]
+    if len(set(val_names)) != len(val_names):
+        raise ConfigError(
+            f"two --validate bags share the name of their result folder ({', '.join(val_names)}); rename one"
+        )
     objectives = parse_objectives(objective)
     gt_list = _gt_list(gts, bag_paths, "--gt", "bag")
     val_gts = _gt_list(validate_gts, val_paths, "--validate-gt", "--validate bag")
@@ -380,7 +386,7 @@ def tune(
                 _start_afresh(inp, study_name)
             optuna.logging.set_verbosity(optuna.logging.WARNING)
             if inp.default_storage:
-                outputs.claim(out, "tune", {STUDY_FILE})
+                outputs.claim(out, "tune", {STUDY_FILE}, live=True)
             study = _open_study(study_name, inp.storage, inp.objectives)
             take_over_running(study)
             if not study.trials:
@@ -400,7 +406,10 @@ def tune(
             raise
         interrupted = None
         try:
-            interrupted = _search(study, base, inp, trials, jobs, trial_timeout_s, validate_top, client, stop, on_trial)
+            threads = cluster.task_threads(jobs, scheduler)
+            interrupted = _search(
+                study, base, inp, trials, jobs, trial_timeout_s, validate_top, client, stop, on_trial, threads
+            )
         finally:
             with signals.deferred():
                 stop.set()
@@ -440,7 +449,9 @@ def _start_afresh(inp: Inputs, study_name: str) -> None:
     outputs.remove_owned(inp.out_dir, "tune", OUT_NAMES)
 
 
-def _search(study, base, inp: Inputs, trials, jobs, timeout_s, validate_top, client, stop, on_trial) -> int | None:
+def _search(
+    study, base, inp: Inputs, trials, jobs, timeout_s, validate_top, client, stop, on_trial, threads
+) -> int | None:
     """The rounds of ``jobs`` trials; returns the signal that stopped them, or None."""
     import optuna
 
@@ -472,6 +483,7 @@ def _search(study, base, inp: Inputs, trials, jobs, timeout_s, validate_top, cli
                         inp.objectives,
                         timeout_s,
                         stop.name,
+                        threads,
                         retries=1,
                         pure=False,
                     )  # fmt: skip
@@ -485,7 +497,7 @@ def _search(study, base, inp: Inputs, trials, jobs, timeout_s, validate_top, cli
                 if on_trial is not None:
                     on_trial(study.trials[trial.number], study)
             if inp.validate_bags:
-                _validate_leaders(study, base, inp, validate_top, timeout_s, client, stop)
+                _validate_leaders(study, base, inp, validate_top, timeout_s, client, stop, threads)
     except KeyboardInterrupt:
         return signals.received[-1] if signals.received else signal.SIGINT
     return None
@@ -503,7 +515,7 @@ def _fail_own_running(study, why: str) -> None:
                 study._storage.set_trial_state_values(t._trial_id, optuna.trial.TrialState.FAIL)
 
 
-def _validate_leaders(study, base, inp: Inputs, top: int, timeout_s, client, stop) -> None:
+def _validate_leaders(study, base, inp: Inputs, top: int, timeout_s, client, stop, threads) -> None:
     """Map the leading trials (and trial 0) on the validation bags; the scores are kept in the
     study (its user attribute ``validation``), the mean over the bags of the first objective."""
     import optuna
@@ -524,10 +536,11 @@ def _validate_leaders(study, base, inp: Inputs, top: int, timeout_s, client, sto
                 bag,
                 inp.validate_gts[k] if inp.validate_gts else None,
                 cfg,
-                str(where / (Path(bag).stem or f"bag{k}")),
+                str(where / (Path(bag).stem if Path(bag).is_file() else Path(bag).name)),
                 objective,
                 timeout_s,
                 stop.name,
+                threads,
                 retries=1,
                 pure=False,
             )  # fmt: skip

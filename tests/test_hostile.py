@@ -703,6 +703,19 @@ def test_view_without_a_display_never_replaces_an_existing_image(capsys, tmp_pat
     assert_user_error(rc, err, "--image", "an input is never overwritten")
 
 
+def test_plot_redraws_the_runs_pngs_and_never_a_users(capsys, tmp_path, good_run):
+    out = copy_run(good_run, tmp_path)
+    before = (out / "map.png").read_bytes()
+    (out / "map.png").unlink()
+    rc, stdout, err = lio(capsys, "plot", out)
+    assert rc == 0 and (out / "map.png").read_bytes() == before, err  # redrawn, the same bytes
+    (out / "elevation.png").unlink()
+    (out / "elevation.png").write_bytes(b"the user's own figure")
+    rc, _, err = lio(capsys, "plot", out)
+    assert_user_error(rc, err, "elevation.png", "did not write")
+    assert (out / "elevation.png").read_bytes() == b"the user's own figure"
+
+
 def test_view_draws_a_utm_map_where_it_is(capsys, tmp_path, good_run):
     """float64 x/y/z (frame utm): Open3D's legacy reader returned zeros, and the image was a dot."""
     import numpy as np

@@ -630,7 +630,8 @@ def same_on_one_and_two_cores(tmp_path, capsys, bag, drive_bag, monkeypatch, edi
         assert rc == 0, err
     one, two = result_files(outs[1]), result_files(outs[2])
     assert one.keys() == two.keys()
-    names_the_config = {"config.yaml", "report.json"}  # the config's path and its numberOfCores
+    # The config's path and its numberOfCores, and the manifest that fingerprints those two.
+    names_the_config = {"config.yaml", "report.json", ".lio-run.json"}
     assert [n for n in one if n not in MEASURED_FILES | names_the_config and one[n] != two[n]] == []
     rep1, rep2 = report(outs[1]), report(outs[2])
     assert {k: v for k, v in rep1.items() if k != "config"} == {k: v for k, v in rep2.items() if k != "config"}
