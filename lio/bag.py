@@ -145,6 +145,8 @@ def open_source(path: str | Path):
                 f"with 'ros2 bag reindex {p.parent}' and pass the folder; {EXPECTED}"
             )
         p = p.parent
+    if not p.is_file() and not p.is_dir():
+        raise BagError(f"{p}: not a regular file or a folder (a FIFO or device?); {EXPECTED}")
     if p.is_file():
         with p.open("rb") as f:
             magic = f.read(len(ROS1_MAGIC))
@@ -162,10 +164,13 @@ def open_source(path: str | Path):
             f"{p}: folder without metadata.yaml (run 'ros2 bag reindex' on it if it is a ROS2 bag); {EXPECTED}"
         )
     try:
-        meta = yaml.safe_load(meta_path.read_text())["rosbag2_bagfile_information"]
+        meta = yaml.safe_load(meta_path.read_text(encoding="utf-8"))["rosbag2_bagfile_information"]
         storage = str(meta["storage_identifier"])
+    except UnicodeDecodeError:
+        raise BagError(f"{meta_path}: not a text file, so not a rosbag2 metadata file; {EXPECTED}") from None
     except (yaml.YAMLError, KeyError, TypeError) as err:
-        raise BagError(f"{meta_path}: not a rosbag2 metadata file ({err}); {EXPECTED}") from None
+        why = " ".join(str(err).split())[:160]  # the parser's message spans lines, with a caret
+        raise BagError(f"{meta_path}: not a rosbag2 metadata file ({type(err).__name__}: {why}); {EXPECTED}") from None
     if storage not in ("sqlite3", "mcap"):
         raise BagError(f"{p}: storage '{storage}' is not supported; {EXPECTED}")
     try:
@@ -176,6 +181,18 @@ def open_source(path: str | Path):
             return Db3Salvage(p, files[0], meta, f"rosbags cannot open it ({err})")
         hint = "; try 'mcap recover' on the file" if storage == "mcap" else ""
         raise BagError(f"{p}: ROS2 bag not readable ({err}){hint}; {EXPECTED}") from None
+
+
+def bag_kind(path, topics: Topics, sensor: Sensor) -> str:
+    """ "3d" (PointCloud2) or "2d" (LaserScan) for a bag whose topics resolve with the config,
+    after opening it (its index or metadata only); BagError or TopicError otherwise."""
+    from lio.errors import LaserScanBag
+
+    try:
+        with BagReader(path, topics, sensor):
+            return "3d"
+    except LaserScanBag:
+        return "2d"
 
 
 # --- the reader the pipeline uses -----------------------------------------------------------

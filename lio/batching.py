@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from lio import cluster, export, outputs, signals, validate
+from lio.bag import bag_kind
 from lio.config import Config
 from lio.errors import Cancelled, ConfigError, Interrupted, LioError
 
@@ -55,6 +56,7 @@ class BagTask:
     bag: str
     out: str
     gt: str | None
+    kind: str = "3d"  # "2d": a LaserScan bag, mapped by lio.slam2d
 
 
 def _complete(out: Path) -> bool:
@@ -76,18 +78,18 @@ def _row(task: BagTask, report: dict, timing: dict) -> dict:
         "bag": task.bag,
         "status": "ok",
         "out": task.out,
-        "duration_s": timing.get("bag_time_processed_s"),
+        "duration_s": timing.get("bag_time_processed_s", timing.get("processed_s")),
         "length_m": report.get("path_length_m"),
         "wall_s": timing.get("wall_time_s"),
         "real_time_factor": timing.get("real_time_factor"),
-        "keyframes": report.get("keyframes"),
+        "keyframes": report.get("keyframes", report.get("filter_updates")),
         "loops": report.get("loops_accepted"),
         "ate_rmse_m": evaluation.get("ate_rmse_m"),
         "rel_err_pct": rpe["trans_pct"] if rpe else None,
         "error": "",
     }
-    if task.gt is not None and not evaluation:  # a score asked for that could not be computed
-        why = report.get("evaluation_error", "no pose could be compared")
+    if task.gt is not None and not validate.has_score(report):  # a score asked for that could not be computed
+        why = report.get("evaluation_error", "the error is not finite: the trajectory diverged")
         row.update(status="failed", error=f"mapped into {task.out}, but --gt could not score it: {why}")
     return row
 
@@ -96,12 +98,19 @@ def map_bag(
     task: BagTask, cfg: Config, config_path: str | None, overwrite: bool, stop: str | None = None, threads=None
 ) -> dict:
     """One batch task (runs on a Dask worker): map the bag into its folder; a summary row."""
-    from lio.pipeline import Pipeline
-
     try:
-        result = Pipeline(cfg, progress=cluster.stop_check(stop), threads=threads).run(
-            task.bag, task.out, overwrite=overwrite, gt_path=task.gt, write_plots=True, config_path=config_path
-        )
+        if task.kind == "2d":
+            from lio.slam2d.run2d import run_2d
+
+            check = cluster.stop_check(stop)
+            result = run_2d(task.bag, task.out, cfg, gt_path=task.gt, overwrite=overwrite, config_path=config_path,
+                            progress=(lambda k, n: check()) if check is not None else None)  # fmt: skip
+        else:
+            from lio.pipeline import Pipeline
+
+            result = Pipeline(cfg, progress=cluster.stop_check(stop), threads=threads).run(
+                task.bag, task.out, overwrite=overwrite, gt_path=task.gt, write_plots=True, config_path=config_path
+            )
     except Cancelled:
         return {"bag": task.bag, "status": "interrupted", "out": task.out, "error": "stopped before it finished"}
     except LioError as exc:
@@ -144,6 +153,11 @@ def plan(bags, out_dir: Path, gts=None, cfg: Config | None = None, overwrite: bo
         if name in seen:
             raise ConfigError(f"two bags would share the result folder '{name}': {seen[name]} and {bag}; rename one")
         seen[name] = bag
+    for name, bag in zip(names, bags):
+        if name == SUMMARY_FILE or name.startswith(outputs.MANIFEST_PREFIX):
+            raise ConfigError(
+                f"{bag} would be mapped into {out_dir / name}, a name the batch keeps for itself; rename or link the bag"
+            )
     inputs = {f"bag {b}": b for b in bags} | {f"--gt {g}": g for g in gts or []}
     validate.not_an_output(inputs, out_dir, (SUMMARY_FILE,))
     outputs.check_folder(out_dir, (SUMMARY_FILE,), overwrite, kind="batch", resume=True)
@@ -155,9 +169,11 @@ def plan(bags, out_dir: Path, gts=None, cfg: Config | None = None, overwrite: bo
                 f"the result folder {task_out} of {bag} would be inside the bag itself; choose another --out"
             )
         validate.not_an_output(inputs, task_out, export.RUN_FAMILY)
+        kind = bag_kind(bag, cfg.topics, cfg.sensor) if cfg is not None else "3d"  # a bag that cannot be read fails now
         if cfg is not None and (overwrite or not _complete(task_out)):
-            outputs.check_folder(task_out, export.run_names(cfg), overwrite)
-        tasks.append(BagTask(str(bag.absolute()), str(task_out), str(gts[k].absolute()) if gts else None))
+            names_written = export.run_names(cfg) if kind == "3d" else export.RESULT_FILES_2D
+            outputs.check_folder(task_out, names_written, overwrite)
+        tasks.append(BagTask(str(bag.absolute()), str(task_out), str(gts[k].absolute()) if gts else None, kind))
     return tasks
 
 
@@ -206,15 +222,17 @@ def batch(
         if todo:
             threads = cluster.task_threads(jobs, scheduler)
             stopped_by = _run_tasks(client, tasks, todo, rows, cfg, config_path, overwrite, on_done, threads)
+    except KeyboardInterrupt:  # between the last bag and here: the rows are complete
+        stopped_by = signals.received[-1] if signals.received else signal.SIGINT
     finally:
-        if client is not None:
-            cluster.close(client, dask_cluster)
-        for k in todo:
-            rows.setdefault(k, {"bag": tasks[k].bag, "status": "interrupted", "out": tasks[k].out, "error": ""})
-            if rows[k]["status"] == "interrupted":
-                _leave_as_it_was(Path(tasks[k].out), before[k])
-        ordered = [rows[k] for k in range(len(tasks))]
-        with signals.deferred():
+        with signals.deferred():  # what finished is kept and listed, whatever signal comes now
+            if client is not None:
+                cluster.close(client, dask_cluster)
+            for k in todo:
+                rows.setdefault(k, {"bag": tasks[k].bag, "status": "interrupted", "out": tasks[k].out, "error": ""})
+                if rows[k]["status"] == "interrupted":
+                    _leave_as_it_was(Path(tasks[k].out), before[k])
+            ordered = [rows[k] for k in range(len(tasks))]
             write_summary(stage.path / SUMMARY_FILE, ordered)
             stage.commit()
     if stopped_by is not None:

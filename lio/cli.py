@@ -166,8 +166,8 @@ def run(
 def require_score(report: dict, gt: Path | None, out: Path) -> None:
     """A score asked for with --gt that could not be computed is an error (exit 2), after the
     results were saved."""
-    if gt is not None and "evaluation" not in report and not report.get("interrupted"):
-        why = report.get("evaluation_error", "no pose could be compared")
+    if gt is not None and not validate.has_score(report) and not report.get("interrupted"):
+        why = report.get("evaluation_error", "the error is not finite: the trajectory diverged")
         raise LioError(f"--gt {gt} could not score the run ({why}); the results are in {out}")
 
 
@@ -270,6 +270,28 @@ def simulate(
     if profile.startswith("turtlebot"):
         from lio.slam2d import commands
 
+        given_3d = [
+            name
+            for name, value, default in (
+                ("--layout", layout, "velodyne"),
+                ("--n-scan", n_scan, 16),
+                ("--horizon-scan", horizon_scan, 1800),
+                ("--six-axis", six_axis, False),
+                ("--imu-rotated", imu_rotated, False),
+                ("--no-gps", no_gps, False),
+                ("--no-imu", no_imu, False),
+                ("--rate-hz", rate_hz, 10.0),
+                ("--vfov", tuple(vfov), (-15.0, 15.0)),
+                ("--spin", spin, "cw"),
+                ("--imu-clock-offset", imu_clock_offset, 0.0),
+            )  # fmt: skip
+            if value != default
+        ]
+        if given_3d:
+            raise LioError(
+                f"{', '.join(given_3d)}: for the 3D profiles (walk, drive, corridor) only; the TurtleBot3 profiles "
+                "simulate their own LDS laser, wheels and IMU"
+            )
         commands.simulate(out, profile, seed, duration, laps, format, overwrite)
         return
     if profile not in ("walk", "drive", "corridor"):
@@ -290,7 +312,7 @@ def simulate(
     if layout not in ("velodyne", "ouster", "hesai", "xyzi"):
         raise LioError(f"--layout must be velodyne, ouster, hesai or xyzi, got {validate.shown(layout)}")
     validate.number("--seed", seed, lo=0, hi=2**32 - 1, integer=True)
-    validate.number("--duration", duration, lo=0.0, lo_open=True, hi=SIM_MAX_DURATION_S, unit="s")
+    validate.number("--duration", duration, lo=max(1.0, 2.0 / rate_hz), hi=SIM_MAX_DURATION_S, unit="s")
     validate.number("--laps", laps, lo=1, hi=SIM_MAX_LAPS, integer=True)
     validate.number("--n-scan", n_scan, lo=1, hi=SIM_MAX_RINGS, integer=True)
     validate.number("--horizon-scan", horizon_scan, lo=16, hi=SIM_MAX_COLUMNS, integer=True)
@@ -607,9 +629,9 @@ def eval_cmd(
     if align not in ("se3", "sim3", "origin", "none"):
         raise LioError(f"--align must be se3, sim3, origin or none, got {validate.shown(align)}")
     for s_m in segment or []:
-        validate.number("--segment", s_m, lo=0.0, lo_open=True, unit="m")
+        validate.number("--segment", s_m, lo=0.01, hi=1e7, unit="m")
     validate.not_an_input({"--plot": plot, "--json": json_out}, {"the ground truth": gt, "the estimate": est})
-    validate.output_file("--plot", plot, overwrite)
+    validate.output_file("--plot", plot, overwrite, image=True)
     validate.output_file("--json", json_out, overwrite)
     gt_traj, est_traj = load_tum(gt, "ground truth"), load_tum(est, "estimate")
     metrics = evaluate(gt_traj, est_traj, align=align, segment_lengths_m=tuple(segment) if segment else (100.0,))
@@ -646,7 +668,7 @@ def view(
     from lio.viewer import view_map
 
     validate.not_an_input({"--image": image}, {"the map": out_dir / map_name})
-    validate.output_file("--image", image, overwrite)
+    validate.output_file("--image", image, overwrite, image=True)
     typer.echo(view_map(out_dir, map_name, image, overwrite))
 
 
@@ -666,6 +688,7 @@ def config_convert(
     overwrite: bool = typer.Option(False, help="replace an existing --out file"),
 ) -> None:
     """Convert LIO-SAM's params.yaml into our native YAML."""
+    validate.not_an_input({"--out": out}, {"the params file": params})
     validate.output_file("--out", out, overwrite)
     cfg, notes = _load(params)
     text = "".join(f"# note: {n}\n" for n in notes) + f"# converted from {params}\n" + cfg.to_yaml()

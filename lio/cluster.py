@@ -17,6 +17,7 @@ import logging
 import os
 import re
 import signal
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -68,19 +69,26 @@ def quiet_dask_logging() -> None:
 
 
 @contextlib.contextmanager
-def _sigint_ignored():
-    """Processes started inside inherit SIGINT ignored (an ignored signal survives exec, and
-    Python then installs no KeyboardInterrupt handler): a Ctrl-C reaches the whole process
-    group, and only the command is to act on it."""
-    try:
-        before = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    except ValueError:  # not the main thread: leave signals alone
+def _spawning():
+    """While the cluster's processes start: SIGINT is held (blocked) in this thread, so the
+    event-loop thread Dask starts here, and every worker process it spawns, inherit it blocked
+    (a signal mask survives fork and exec): a terminal's Ctrl-C reaches the whole process group,
+    and only the command is to act on it. SIGTERM is recorded meanwhile. Afterwards a held
+    Ctrl-C, or a recorded SIGTERM, raises KeyboardInterrupt here: neither is lost."""
+    from lio import signals
+
+    if threading.current_thread() is not threading.main_thread():
         yield
         return
+    seen = len(signals.received)
+    held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
-        yield
+        with signals.deferred():
+            yield
     finally:
-        signal.signal(signal.SIGINT, before)
+        signal.pthread_sigmask(signal.SIG_SETMASK, held)  # a held Ctrl-C is delivered now, and raises
+    if len(signals.received) > seen:
+        raise KeyboardInterrupt
 
 
 @contextlib.contextmanager
@@ -110,13 +118,27 @@ def open_cluster(jobs: int, scheduler: str | None):
     from dask.distributed import Client, LocalCluster
 
     settings = {"distributed.nanny.pre-spawn-environ": WORKER_ENV, "distributed.worker.preload": ["lio.cluster"]}
-    with dask.config.set(settings), _environ(WORKER_ENV), _sigint_ignored():
-        # Dashboard on any free port: two studies on one machine must not fight over 8787.
-        cluster = LocalCluster(
-            n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=":0", silence_logs=logging.CRITICAL
-        )
-        client = Client(cluster, set_as_default=False)
-    return client, cluster
+    made: list = []
+    try:
+        with dask.config.set(settings), _environ(WORKER_ENV), _spawning():
+            # Dashboard on any free port: two studies on one machine must not fight over 8787.
+            made.append(
+                LocalCluster(
+                    n_workers=jobs,
+                    threads_per_worker=1,
+                    processes=True,
+                    dashboard_address=":0",
+                    silence_logs=logging.CRITICAL,
+                )
+            )
+            made.append(Client(made[0], set_as_default=False))
+    except BaseException:
+        from lio import signals
+
+        with signals.deferred():  # a second Ctrl-C must not leave the processes half started
+            close(made[1] if len(made) > 1 else None, made[0] if made else None)
+        raise
+    return made[1], made[0]
 
 
 def dask_setup(worker=None) -> None:
@@ -125,6 +147,7 @@ def dask_setup(worker=None) -> None:
     run.log)."""
     with contextlib.suppress(ValueError):
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # held at spawn: now ignored, dropped
     lio_log = logging.getLogger("lio")
     lio_log.propagate = False
     lio_log.setLevel(logging.INFO)
@@ -135,8 +158,9 @@ def dask_setup(worker=None) -> None:
 
 def close(client, cluster, timeout_s: float = 10.0) -> None:
     """Close the client and the local cluster without Dask's shutdown noise."""
-    with contextlib.suppress(Exception):  # noqa: BLE001 - a cluster already gone is closed
-        client.close(timeout=timeout_s)
+    if client is not None:
+        with contextlib.suppress(Exception):  # noqa: BLE001 - a cluster already gone is closed
+            client.close(timeout=timeout_s)
     if cluster is not None:
         with contextlib.suppress(Exception):  # noqa: BLE001
             cluster.close(timeout=timeout_s)

@@ -94,6 +94,7 @@ class Sensor(_Section):
 
 
 MAX_LEVER_ARM_M = 100.0  # LiDAR to IMU, or antenna to base: more is a unit or sign mistake
+MAX_SIGMA = 100.0  # a factor sigma (m or rad) beyond this says nothing: a unit mistake
 
 
 def _identity() -> list[list[float]]:
@@ -277,22 +278,27 @@ class Slam2d(_Section):
         0.05, ge=0.01, le=1.0, description="GMapping delta: occupancy grid resolution, m (1 cm or coarser)"
     )
     maxUrange: float = Field(
-        0.0, ge=0.0, description="GMapping maxUrange: beams used up to this range, m; 0 = range_max, at most 80"
+        0.0,
+        ge=0.0,
+        le=1000.0,
+        description="GMapping maxUrange: beams used up to this range, m; 0 = range_max, at most 80",
     )
     occ_thresh: float = Field(
         0.25, gt=0.0, lt=1.0, description="GMapping occ_thresh: hit ratio above which a cell is occupied"
     )
     # graphslam
-    keyframe_dist_m: float = Field(0.25, gt=0.0, description="new keyframe after this travel")
+    keyframe_dist_m: float = Field(0.25, gt=0.0, le=100.0, description="new keyframe after this travel")
     keyframe_angle_rad: float = Field(0.35, gt=0.0, description="new keyframe after this rotation")
-    local_map_keyframes: int = Field(12, gt=0, description="latest keyframes a scan is matched against")
-    match_max_dist_m: float = Field(0.3, gt=0.0, description="largest point-to-line correspondence distance")
+    local_map_keyframes: int = Field(12, gt=0, le=1000, description="latest keyframes a scan is matched against")
+    match_max_dist_m: float = Field(0.3, gt=0.0, le=10.0, description="largest point-to-line correspondence distance")
     match_min_overlap: float = Field(0.5, gt=0.0, le=1.0, description="scan points with a correspondence, fraction")
     odom_sigmas: list[float] = Field(
         default_factory=lambda: [0.02, 0.02, 0.01], description="scan-match factor sigmas: x, y (m), yaw (rad)"
     )
     loop_enable: bool = True
-    loop_search_radius_m: float = Field(2.0, gt=0.0, description="loop candidates this close to the new keyframe")
+    loop_search_radius_m: float = Field(
+        2.0, gt=0.0, le=1000.0, description="loop candidates this close to the new keyframe"
+    )
     loop_time_diff_s: float = Field(20.0, ge=0.0, description="candidates at least this much older")
     loop_max_rmse_m: float = Field(0.05, gt=0.0, description="verification: largest point-to-line RMSE")
     loop_min_overlap: float = Field(0.7, gt=0.0, le=1.0, description="verification: scan points matched, fraction")
@@ -309,31 +315,43 @@ class Slam2d(_Section):
     angularUpdate: float = Field(0.25, ge=0.0, description="GMapping angularUpdate: ... or after this rotation, rad")
     temporalUpdate: float = Field(-1.0, description="GMapping temporalUpdate: ... or after this time, s; < 0 off")
     resampleThreshold: float = Field(0.5, gt=0.0, le=1.0, description="GMapping: resample when Neff/N is below this")
-    sigma: float = Field(0.05, gt=0.0, description="GMapping sigma: scan matcher's endpoint sigma")
+    sigma: float = Field(0.05, gt=0.0, le=10.0, description="GMapping sigma: scan matcher's endpoint sigma")
     kernelSize: int = Field(1, ge=0, le=5, description="GMapping kernelSize: cells searched around an endpoint")
-    lstep: float = Field(0.05, gt=0.0, description="GMapping lstep: initial translation step of the optimiser, m")
-    astep: float = Field(0.05, gt=0.0, description="GMapping astep: initial rotation step, rad")
-    iterations: int = Field(5, gt=0, description="GMapping iterations: step halvings of the optimiser")
-    lsigma: float = Field(0.075, gt=0.0, description="GMapping lsigma: endpoint sigma of the likelihood")
-    ogain: float = Field(3.0, gt=0.0, description="GMapping ogain: smoothing of the weights")
-    lskip: int = Field(0, ge=0, description="GMapping lskip: beams skipped between two used ones")
+    lstep: float = Field(
+        0.05, gt=0.0, le=10.0, description="GMapping lstep: initial translation step of the optimiser, m"
+    )
+    astep: float = Field(0.05, gt=0.0, le=3.2, description="GMapping astep: initial rotation step, rad")
+    iterations: int = Field(5, gt=0, le=100, description="GMapping iterations: step halvings of the optimiser")
+    lsigma: float = Field(0.075, gt=0.0, le=10.0, description="GMapping lsigma: endpoint sigma of the likelihood")
+    ogain: float = Field(3.0, gt=0.0, le=1000.0, description="GMapping ogain: smoothing of the weights")
+    lskip: int = Field(0, ge=0, le=100, description="GMapping lskip: beams skipped between two used ones")
     minimumScore: float = Field(0.0, ge=0.0, description="GMapping minimumScore: below it the odometry pose is kept")
-    srr: float = Field(0.1, ge=0.0, description="GMapping srr: translation noise from translation")
+    srr: float = Field(0.1, ge=0.0, le=10.0, description="GMapping srr: translation noise from translation")
     srt: float = Field(
-        0.2, ge=0.0, description="GMapping srt: rotation noise per metre of travel (as GMapping's code uses it)"
+        0.2,
+        ge=0.0,
+        le=10.0,
+        description="GMapping srt: rotation noise per metre of travel (as GMapping's code uses it)",
     )
     str: float = Field(
-        0.1, ge=0.0, description="GMapping str: translation noise per radian of rotation (as GMapping's code uses it)"
+        0.1,
+        ge=0.0,
+        le=10.0,
+        description="GMapping str: translation noise per radian of rotation (as GMapping's code uses it)",
     )
-    stt: float = Field(0.2, ge=0.0, description="GMapping stt: rotation noise from rotation")
+    stt: float = Field(0.2, ge=0.0, le=10.0, description="GMapping stt: rotation noise from rotation")
 
     @field_validator("base_T_laser", "odom_sigmas", "loop_sigmas")
     @classmethod
     def _three(cls, v: list[float], info: ValidationInfo) -> list[float]:
         if len(v) != 3:
             raise ValueError(f"{info.field_name} must be 3 numbers (x, y in metres, yaw in radians), got {v}")
-        if info.field_name != "base_T_laser" and not all(float(x) > 0 for x in v):
-            raise ValueError(f"{info.field_name} must be 3 positive sigmas, got {v}")
+        if not all(math.isfinite(float(x)) for x in v):
+            raise ValueError(f"{info.field_name} must be 3 finite numbers, got {v}")
+        if info.field_name != "base_T_laser" and not all(0 < float(x) <= MAX_SIGMA for x in v):
+            raise ValueError(f"{info.field_name} must be 3 sigmas above 0 and at most {MAX_SIGMA:g}, got {v}")
+        if info.field_name == "base_T_laser" and max(abs(float(x)) for x in v[:2]) > MAX_LEVER_ARM_M:
+            raise ValueError(f"base_T_laser puts the laser more than {MAX_LEVER_ARM_M:g} m from the base, got {v}")
         return [float(x) for x in v]
 
 

@@ -30,7 +30,7 @@ from evo.core.geometry import GeometryException
 from evo.core.trajectory import PoseTrajectory3D
 
 from lio.errors import LioError, TrajectoryError
-from lio.trajfile import read_kitti, read_tum, sniff_kitti, to_evo
+from lio.trajfile import MAX_POSITION_M, read_kitti, read_tum, sniff_kitti, to_evo
 
 ALIGN_MODES = ("se3", "sim3", "none", "origin")
 
@@ -89,7 +89,13 @@ def _rpe(gt: PoseTrajectory3D, est: PoseTrajectory3D, segment_m: float, rel_delt
             gt.poses_se3, float(segment_m), metrics.Unit.meters, rel_delta_tol, all_pairs=True
         )
     except FilterException:
-        return out  # the GT path is shorter than the segment
+        # No pair of poses is L apart along the path (within the tolerance): the path is shorter
+        # than L, or its poses are farther apart than a short L.
+        short = gt.path_length < segment_m
+        out["why"] = (
+            "GT path shorter than the segment" if short else f"no two poses {segment_m:g} m apart along the path"
+        )
+        return out
     i, j = np.array(id_pairs).T
     path_m = gt.distances[j] - gt.distances[i]
     per_100m = {}
@@ -118,6 +124,13 @@ def associate(
     actually used is appended to ``used`` when given."""
     gt = _as_trajectory(gt_path_or_traj, "ground truth")
     est = _as_trajectory(est_path_or_traj, "estimate")
+    for traj, what in ((gt, "ground truth"), (est, "estimate")):
+        xyz = traj.positions_xyz
+        if not np.all(np.isfinite(xyz)) or (len(xyz) and np.abs(xyz).max() > MAX_POSITION_M):
+            raise TrajectoryError(
+                f"the {what} has positions that are not finite or beyond {MAX_POSITION_M:.0e} m: it diverged, "
+                "or its units are not metres"
+            )
     try:
         gt, est = sync.associate_trajectories(gt, est, max_diff=max_diff_s)
     except sync.SyncException:
@@ -189,9 +202,9 @@ def evaluate(
     }
 
 
-def _fmt(value, unit: str = "") -> str:
+def _fmt(value, unit: str = "", why: str = "GT path shorter than the segment") -> str:
     if value is None:
-        return "n/a (GT path shorter than the segment)"
+        return f"n/a ({why})"
     if isinstance(value, float):
         return f"{value:.4f}{unit}"
     return f"{value}{unit}"
@@ -209,8 +222,9 @@ def format_metrics(m: dict) -> str:
     ]
     for r in m["rpe"]:
         L = f"{r['segment_m']:g} m"
-        rows.append((f"RPE translation ({L} segments)", _fmt(r["trans_pct"], " %")))
-        rows.append((f"RPE rotation ({L} segments)", _fmt(r["rot_deg_per_100m"], " deg/100 m")))
+        why = r.get("why", "GT path shorter than the segment")
+        rows.append((f"RPE translation ({L} segments)", _fmt(r["trans_pct"], " %", why)))
+        rows.append((f"RPE rotation ({L} segments)", _fmt(r["rot_deg_per_100m"], " deg/100 m", why)))
         rows.append((f"RPE pairs ({L} segments)", str(r["pairs"])))
     rows += [
         ("end error after alignment", _fmt(m["end_to_end_aligned_m"], " m")),

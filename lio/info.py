@@ -140,11 +140,16 @@ def bag_info(
     return info
 
 
+def shown_text(text: str, limit: int = 80) -> str:
+    """A name from the bag, cut for the terminal (a driver can write anything there)."""
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
 def _laser(msg, topic: str) -> dict:
     r = np.asarray(msg.ranges, dtype=np.float64)
     return {
         "topic": topic,
-        "frame_id": str(msg.header.frame_id),
+        "frame_id": shown_text(str(msg.header.frame_id)),
         "beams": int(len(r)),
         "angle_min_deg": float(np.degrees(msg.angle_min)),
         "angle_max_deg": float(np.degrees(msg.angle_max)),
@@ -205,6 +210,9 @@ def _gps_summary(src, topic: str) -> dict:
 
 def _advice_2d(info: dict) -> list[str]:
     las = info["laserscan"]
+    count = next((r["count"] for r in info["topics"] if r["name"] == las["topic"]), 0)
+    if not count:
+        return [f"the LaserScan topic {las['topic']} has no message: nothing to map (record the laser's topic)"]
     advice = [
         f"LaserScan bag: `lio run` maps it in 2D with slam2d.method {las['method']} "
         "(graphslam: scan matching + pose graph with loops; gmapping: particle filter)"

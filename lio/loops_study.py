@@ -154,6 +154,7 @@ def compare_loop_methods(
             ev = evaluate(gt_path, out / method / "poses.tum")
             row["ate_rmse_m"] = ev["ate_rmse_m"]
         write_report(out / method / "report.json", rep)
+        outputs.claim(out / method, "run", {"report.json"})  # rewritten with the loop scores: still the run's
         rows.append(row)
         if positions is None or len(res.keyframe_poses) > len(positions):
             positions = res.keyframe_poses[:, :3, 3]

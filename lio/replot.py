@@ -70,29 +70,65 @@ def replot(out_dir: Path) -> list[str]:
     if (out_dir / export.ODOMETRY_TUM_FILE).is_file():
         _, odom_poses = read_tum(out_dir / export.ODOMETRY_TUM_FILE)
         odom = odom_poses[:, :3, 3] if len(odom_poses) == len(poses) else None
-    loops = report.get("loops", [])
+    loops = report.get("loops") if isinstance(report.get("loops"), list) else []
+
+    def index(v) -> bool:
+        return isinstance(v, int) and not isinstance(v, bool) and 0 <= v < len(xyz)
+
     edges = [
-        (r["query"], r["match"], r["method"])
+        (r["query"], r["match"], str(r["method"]))
         for r in loops
         if isinstance(r, dict)
-        and r.get("accepted")
+        and r.get("accepted") is True
         and all(k in r for k in ("query", "match", "method"))
-        and 0 <= r["query"] < len(xyz)
-        and 0 <= r["match"] < len(xyz)
+        and index(r["query"])
+        and index(r["match"])
     ]
     written = []
     plots.plot_trajectory(out_dir / "trajectory.png", xyz, t, loop_edges=edges, odom_positions=odom, title_suffix=title)
     written.append(str(out_dir / "trajectory.png"))
     plots.plot_elevation(out_dir / "elevation.png", t, xyz[:, 2], title_suffix=title)
     written.append(str(out_dir / "elevation.png"))
-    per_scan = timing.get("timing_per_scan_ms")
-    if isinstance(per_scan, dict) and per_scan:
+    per_scan = _per_scan_ms(timing.get("timing_per_scan_ms"))
+    if per_scan:
         plots.plot_timing(out_dir / "timing.png", None, per_scan, title_suffix=title)
         written.append(str(out_dir / "timing.png"))
-    if (out_dir / export.GLOBAL_MAP_FILE).is_file():
-        pts = read_map_xyz(out_dir / export.GLOBAL_MAP_FILE)
-        if len(pts):
-            plots.plot_map(out_dir / "map.png", pts, title_suffix=title)
-            written.append(str(out_dir / "map.png"))
-    outputs.claim(out_dir, "run", {Path(p).name for p in written})
+    problem = None
+    map_path = out_dir / export.GLOBAL_MAP_FILE
+    outputs.claim(out_dir, "run", {Path(p).name for p in written})  # redrawn: the manifest knows them again
+    if os.path.lexists(map_path):
+        if not map_path.is_file():
+            problem = f"{map_path} is not a file"
+        else:
+            try:
+                pts = read_map_xyz(map_path)
+            except LioError as exc:
+                problem = str(exc)
+                pts = np.zeros((0, 3))
+            pts = pts[np.isfinite(pts).all(axis=1)]
+            if len(pts):
+                plots.plot_map(out_dir / "map.png", pts, title_suffix=title)
+                written.append(str(out_dir / "map.png"))
+                outputs.claim(out_dir, "run", {"map.png"})
+            elif problem is None:
+                problem = f"{map_path} holds no points"
+    if problem is not None:
+        raise LioError(
+            f"{problem}: map.png was not redrawn (the other plots were: {', '.join(Path(p).name for p in written)})"
+        )
     return written
+
+
+def _per_scan_ms(value) -> dict[str, list[float]] | None:
+    """timing.json's per-scan milliseconds, when they are what `lio run` writes: lists of
+    numbers, one per stage, of one length."""
+    if not isinstance(value, dict) or not value:
+        return None
+    rows = list(value.values())
+    if not all(
+        isinstance(r, list) and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in r) for r in rows
+    ):
+        return None
+    if len({len(r) for r in rows}) != 1:
+        return None
+    return {str(k): v for k, v in value.items()}

@@ -92,6 +92,12 @@ def entry() -> None:
         raise
     rc = main(install_handlers=False)
     if rc in (128 + signal.SIGINT, 128 + signal.SIGTERM):
+        # The exit handlers still run (helpers stopped, a cluster's semaphores released, else
+        # multiprocessing's resource tracker warns of leaks), with further signals recorded only.
+        run_exit_handlers = getattr(__import__("atexit"), "_run_exitfuncs", None)
+        if run_exit_handlers is not None:
+            with deferred(), contextlib.suppress(BaseException):
+                run_exit_handlers()
         exit_now(rc)
     finish(rc)
 

@@ -20,6 +20,9 @@ from lio.errors import TrajectoryError
 MAX_FILE_BYTES = 2 * 1024**3  # a TUM file this large is not a trajectory
 MIN_QUATERNION_NORM = 1e-6
 MAX_STAMP_NS = 9 * 10**18  # int64 nanoseconds reach 9.2e9 s (year 2262)
+# Positions beyond this are no trajectory on Earth (UTM northings are below 1e7 m, ECEF below
+# 6.4e6 m); evo's alignment does not come back from such values (its SVD loops on overflow).
+MAX_POSITION_M = 1e8
 TUM_HINT = "expected a TUM trajectory file: 't x y z qx qy qz qw' per line"
 
 
@@ -63,6 +66,14 @@ def _numbers(fields: list[str], where: str, number: int) -> list[float]:
     return values
 
 
+def _position(xyz, where: str, number: int) -> None:
+    if max(abs(v) for v in xyz) > MAX_POSITION_M:
+        raise TrajectoryError(
+            f"{where} line {number}: a position of {max(abs(v) for v in xyz):.3g} m is no trajectory (at most "
+            f"{MAX_POSITION_M:.0e} m); are the columns 't x y z qx qy qz qw', in metres?"
+        )
+
+
 def parse_stamp_ns(text: str) -> int:
     """Seconds as written in a TUM file -> integer nanoseconds, without float rounding."""
     if any(c in text for c in "eE") or text.lower() in ("nan", "inf", "-inf", "+inf", "infinity"):
@@ -98,6 +109,7 @@ def read_tum(path: str | os.PathLike, option: str = "", min_poses: int = 1) -> t
                 f"{where} line {number}: time {fields[0]} is not after the previous line's; "
                 "sort the file by time and drop duplicates"
             )
+        _position(values[1:4], where, number)
         stamps.append(stamp_ns)
         rows.append(values[1:])
     if len(rows) < min_poses:
@@ -123,7 +135,8 @@ def read_kitti(path: str | os.PathLike, option: str = "", min_poses: int = 1) ->
         T = np.eye(4)
         T[:3, :] = np.asarray(_numbers(fields, where, number)).reshape(3, 4)
         R = T[:3, :3]
-        if np.abs(R @ R.T - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
+        _position(T[:3, 3], where, number)
+        if np.abs(R).max() > 1.0 + 1e-3 or np.abs(R @ R.T - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
             raise TrajectoryError(f"{where} line {number}: the 3x3 block is not a rotation")
         poses.append(T)
     if len(poses) < min_poses:

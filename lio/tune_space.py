@@ -61,8 +61,14 @@ def parse_space(space) -> list[Param]:
         raise ConfigError("the search space is empty: give config keys with [low, high] ranges")
     fields = {f"{s}.{k}": f for s, sec in Config.model_fields.items() for k, f in sec.annotation.model_fields.items()}
     params = []
+    seen: dict[str, str] = {}
     for key, spec in space.items():
         native = _native_key(str(key))
+        if native in seen:
+            raise ConfigError(
+                f"search space: '{key}' and '{seen[native]}' are the same config key ({native}); keep one"
+            )
+        seen[native] = str(key)
         if native not in fields:
             close = difflib.get_close_matches(native, list(fields) + list(LIOSAM_KEYS), n=1)
             hint = f" (did you mean '{close[0]}'?)" if close else ""
@@ -138,6 +144,9 @@ def value_of(cfg: Config, key: str) -> float:
 
 
 def clip(p: Param, value: float) -> float:
+    """``value`` within the range; an integer key's to the nearest whole number inside it."""
+    if p.integer:
+        return int(min(max(round(value), math.ceil(p.low)), math.floor(p.high)))
     return min(max(value, p.low), p.high)
 
 

@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from lio import cluster, export, outputs, signals, validate
+from lio.bag import bag_kind
 from lio.config import Config
 from lio.errors import Cancelled, ConfigError, Interrupted, LioError
 from lio.tune_results import SUMMARY_FILES, best_trial, objectives_of, summary, validation_of, write_outputs
@@ -243,10 +244,26 @@ def _gt_list(gts, bags: list[Path], option: str, for_what: str) -> list[str] | N
     return [str(g.absolute()) for g in gts]
 
 
+def check_space_fits(base: Config, params: list[Param]) -> None:
+    """Every end of every range, and the base value clipped to it, is a value the config takes
+    (``mapping.keyframe_dist_m: [-2, -1]`` would fail every trial)."""
+    for p in params:
+        ends = (math.ceil(p.low), math.floor(p.high)) if p.integer else (p.low, p.high)
+        for value in (*ends, clip(p, _value(base, p.key))):
+            try:
+                apply(base, {p.key: value})
+            except (ValueError, LioError) as exc:
+                why = " ".join(str(exc).split())[:160]
+                raise ConfigError(
+                    f"search space: '{p.key}' = {value:g} is not a value the config takes ({why})"
+                ) from None
+
+
 def check_inputs(
     bags,
     out_dir,
     *,
+    base: Config | None = None,
     gts,
     validate_bags,
     validate_gts,
@@ -291,6 +308,14 @@ def check_inputs(
     validate.number("--jobs", jobs, lo=1, hi=1024, integer=True)
     validate.number("--trial-timeout", trial_timeout_s, lo=0.0, lo_open=True, unit="s")
     params = space if space is not None else parse_space(DEFAULT_SPACE)
+    if base is not None:
+        check_space_fits(base, params)
+        for b in bag_paths + val_paths:
+            if bag_kind(b, base.topics, base.sensor) != "3d":
+                raise ConfigError(
+                    f"{b} is a 2D LaserScan bag: lio tune maps 3D PointCloud2 bags; tune the 2D methods with "
+                    "lio compare2d, or give a 3D bag"
+                )
     out_dir = Path(out_dir).absolute()
     outputs.check_path(out_dir)
     url = check_storage(storage, out_dir)
@@ -356,6 +381,7 @@ def tune(
     inp = check_inputs(
         bags,
         out_dir,
+        base=base,
         gts=gts,
         validate_bags=validate_bags,
         validate_gts=validate_gts,
@@ -369,11 +395,13 @@ def tune(
         input_files={"--config": config_path, "--space": space_path},
     )
     validate.number("validate_top", validate_top, lo=1, hi=1000, integer=True)
+    _check_study(study_name, inp, overwrite)
     client, dask_cluster = (cluster.check_scheduler(scheduler), None) if scheduler else (None, None)
     out = inp.out_dir
     created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     lock = StudyLock(out)
+    lock_was_there = lock.path.exists()
     try:
         lock.acquire()
     except ConfigError:
@@ -403,6 +431,9 @@ def tune(
             lock.release()
             if created:  # everything in it was made by this call, which did nothing
                 outputs.remove_tree(out)
+            elif not lock_was_there:
+                with contextlib.suppress(OSError):
+                    lock.path.unlink()
             raise
         interrupted = None
         try:
@@ -430,6 +461,26 @@ def tune(
         error.study = study
         raise error
     return study
+
+
+def _check_study(name: str, inp: Inputs, overwrite: bool) -> None:
+    """An existing study of that name optimises the same objectives (checked before --out is
+    touched; a new default study.db is not made for it)."""
+    import optuna
+
+    if inp.default_storage and (overwrite or not (inp.out_dir / STUDY_FILE).is_file()):
+        return
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    try:
+        existing = optuna.load_study(study_name=name, storage=open_storage(inp.storage))
+    except KeyError:
+        return
+    was = existing.user_attrs.get("objectives")
+    if was is not None and was != inp.objectives:
+        raise ConfigError(
+            f"study '{name}' in {inp.storage} optimises {','.join(was)}, not {','.join(inp.objectives)}: give the "
+            "same --objective to continue it, or another --study"
+        )
 
 
 def _start_afresh(inp: Inputs, study_name: str) -> None:

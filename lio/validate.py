@@ -102,12 +102,21 @@ def _is_within(path: Path, folder: Path) -> bool:
         return False
 
 
-def output_file(option: str, path: Path | None, overwrite: bool = False) -> Path | None:
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".pdf", ".svg", ".tif", ".tiff", ".webp", ".eps")
+
+
+def output_file(option: str, path: Path | None, overwrite: bool = False, image: bool = False) -> Path | None:
     """A file a command will write: its folder exists and is writable, and the file is new
-    unless ``overwrite``. Checked before the command computes anything."""
+    unless ``overwrite``. ``image``: its name ends in a format the plots can be saved as (the
+    file written is then exactly this one). Checked before the command computes anything."""
     if path is None:
         return None
     path = Path(path)
+    from lio.outputs import check_path
+
+    check_path(path, option)
+    if image and path.suffix.lower() not in IMAGE_SUFFIXES:
+        raise OutputError(f"{option} {path}: give an image file name ending in one of {' '.join(IMAGE_SUFFIXES)}")
     if path.is_dir():
         raise OutputError(f"{option} {path} is a folder; give a file name")
     if path.exists() and not overwrite:
@@ -167,3 +176,10 @@ def gt_overlaps(gt_stamps_ns, span_s: tuple[float, float], option: str = "--gt",
 def same_or_within(path: Path, folder: Path) -> bool:
     """``path`` is ``folder`` or lies inside it (resolved, links followed)."""
     return _is_within(Path(path), Path(folder))
+
+
+def has_score(report: dict) -> bool:
+    """The run's report holds a finite ATE (the score ``--gt`` asked for)."""
+    ev = report.get("evaluation")
+    ate = ev.get("ate_rmse_m") if isinstance(ev, dict) else None
+    return isinstance(ate, (int, float)) and not isinstance(ate, bool) and math.isfinite(ate)

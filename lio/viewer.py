@@ -18,9 +18,17 @@ def _load_colored(path: Path):
     import open3d as o3d
     from matplotlib import colormaps
 
+    try:
+        with open(path, "rb") as f:
+            head = f.read(512)
+    except OSError as exc:
+        raise LioError(f"{path} cannot be read ({exc.strerror or exc})") from None
+    if not any(line.startswith((b"VERSION", b"FIELDS")) for line in head.splitlines()):
+        raise LioError(f"{path} is not a PCD file (no PCD header); give a map `lio run` wrote (GlobalMap.pcd, ...)")
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)  # its warnings are not for the user
     cloud = o3d.t.io.read_point_cloud(str(path))
     if "positions" not in cloud.point or len(cloud.point.positions) == 0:
-        raise LioError(f"{path} holds no points; was the run too short to make a keyframe?")
+        raise LioError(f"{path} holds no readable points (an empty map, or a damaged file); rerun `lio run`")
     xyz = cloud.point.positions.numpy().astype(np.float64)
     finite = np.isfinite(xyz).all(axis=1)
     xyz = xyz[finite]

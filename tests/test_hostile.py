@@ -716,6 +716,34 @@ def test_plot_redraws_the_runs_pngs_and_never_a_users(capsys, tmp_path, good_run
     assert (out / "elevation.png").read_bytes() == b"the user's own figure"
 
 
+def test_plot_says_when_the_map_cannot_be_redrawn(capsys, tmp_path, good_run):
+    for damage in ("empty", "folder"):
+        out = copy_run(good_run, tmp_path / damage)
+        (out / "GlobalMap.pcd").unlink()
+        if damage == "empty":
+            (out / "GlobalMap.pcd").write_bytes(b"")
+        else:
+            (out / "GlobalMap.pcd").mkdir()
+        rc, _, err = lio(capsys, "plot", out)
+        assert_user_error(rc, err, "GlobalMap.pcd", "map.png was not redrawn")
+
+
+def test_plot_takes_what_is_sound_of_a_hand_edited_report(capsys, tmp_path, good_run):
+    out = copy_run(good_run, tmp_path)
+    report = json.loads((out / "report.json").read_text())
+    timing = json.loads((out / "timing.json").read_text())
+    for rep, tim in (
+        ({**report, "loops": None}, timing),
+        ({**report, "loops": [{"accepted": True, "query": "a", "match": 0, "method": "radius"}]}, timing),
+        (report, {**timing, "timing_per_scan_ms": {"a": "x"}}),
+        (report, {**timing, "timing_per_scan_ms": {"a": [1.0, 2.0], "b": [1.0]}}),
+    ):
+        (out / "report.json").write_text(json.dumps(rep))
+        (out / "timing.json").write_text(json.dumps(tim))
+        rc, _, err = lio(capsys, "plot", out)
+        assert rc == 0 and "Traceback" not in err, err
+
+
 def test_view_draws_a_utm_map_where_it_is(capsys, tmp_path, good_run):
     """float64 x/y/z (frame utm): Open3D's legacy reader returned zeros, and the image was a dot."""
     import numpy as np

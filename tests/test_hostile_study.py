@@ -523,3 +523,190 @@ def test_a_non_utf8_out_folder_is_mapped_without_a_logging_error(tmp_path, short
     assert proc.returncode == 0, err
     assert "Logging error" not in err and "Traceback" not in err
     assert os.path.isfile(out + b"/poses.tum") and b"out_" in Path(os.fsdecode(out + b"/run.log")).read_bytes()
+
+
+# --- the third hostile pass's findings ---------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def laser_bag(tmp_path_factory):
+    """A short TurtleBot3 LaserScan bag (2D)."""
+    from lio.sim.turtlebot import simulate_2d
+
+    return simulate_2d(tmp_path_factory.mktemp("laser") / "sim", "turtlebot-house", seed=3, duration_s=10.0)
+
+
+def test_an_image_name_without_a_format_is_refused_before_anything(capsys, tmp_path, drive_bag):
+    (tmp_path / "mine.png").write_text("USER\n")
+    gt = drive_bag.gt_lidar_tum
+    for args in (("eval", gt, gt, "--plot", tmp_path / "mine"), ("eval", gt, gt, "--plot", tmp_path / "p.xyz")):
+        rc, stdout, err = lio(capsys, *args)
+        assert_user_error(rc, err, "--plot", "image file name")
+        assert stdout == ""  # refused before the metrics, not after
+    assert (tmp_path / "mine.png").read_text() == "USER\n"
+
+
+def test_config_convert_never_writes_over_its_input(capsys, tmp_path):
+    params = tmp_path / "params.yaml"
+    shutil.copy(ROOT / "tests" / "data" / "liosam_params.yaml", params)
+    (tmp_path / "link.yaml").symlink_to(params)
+    before = params.read_bytes()
+    for target in (params, tmp_path / "link.yaml"):
+        rc, _, err = lio(capsys, "config", "convert", params, "-o", target, "--overwrite")
+        assert_user_error(rc, err, "an input is never overwritten")
+    assert params.read_bytes() == before
+
+
+@pytest.mark.parametrize("name", ["summary.csv.bag", ".lio-batch.json.bag"])
+def test_a_bag_named_like_the_batchs_own_files(capsys, tmp_path, short_bag, config, name):
+    bag = tmp_path / "in" / name
+    bag.parent.mkdir()
+    shutil.copy(short_bag, bag)
+    out = tmp_path / "maps"
+    rc, _, err = lio(capsys, "batch", bag, "-c", config, "-o", out)
+    assert_user_error(rc, err, "keeps for itself")
+    assert not out.exists()
+
+
+def test_batch_refuses_what_is_not_a_bag_before_anything(capsys, tmp_path, short_bag, config):
+    empty = tmp_path / "empty.bag"
+    empty.write_bytes(b"")
+    folder = tmp_path / "not_a_bag"
+    folder.mkdir()
+    fifo = tmp_path / "pipe.bag"
+    os.mkfifo(fifo)
+    out = tmp_path / "maps"
+    for bad, words in ((empty, "not a ROS1 bag"), (folder, "metadata.yaml"), (fifo, "not a regular file")):
+        rc, _, err = lio(capsys, "batch", short_bag, bad, "-c", config, "-o", out)
+        assert_user_error(rc, err, *words.split(" ", 0))
+        assert not out.exists()
+
+
+def test_tune_refuses_a_laserscan_bag_to_tune_or_to_validate(
+    capsys, tmp_path, short_bag, drive_bag, config, space, laser_bag
+):
+    out = tmp_path / "study"
+    gt = drive_bag.gt_lidar_tum
+    for extra in ((), ("--validate", laser_bag.bag_path, "--validate-gt", laser_bag.gt_tum)):
+        bags = (short_bag,) if extra else (laser_bag.bag_path,)
+        rc, _, err = lio(capsys, "tune", *bags, "-c", config, "--gt", gt, "--space", space, "-o", out, *extra)
+        assert_user_error(rc, err, "2D LaserScan bag", "lio tune maps 3D")
+        assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        ("mapping.keyframe_dist_m: [-2, -1]\n", ("keyframe_dist_m", "not a value the config takes")),
+        (
+            "mapping.keyframe_dist_m: [0.5, 1.0]\nsurroundingkeyframeAddingDistThreshold: [1.5, 2.0]\n",
+            ("same config key",),
+        ),
+        ("mapping.max_iterations: [0, 0.5]\n", ("max_iterations", "not a value the config takes")),
+    ],
+)
+def test_search_spaces_the_config_cannot_take(capsys, tmp_path, short_bag, drive_bag, config, text, words):
+    space = tmp_path / "space.yaml"
+    space.write_text(text)
+    out = tmp_path / "study"
+    rc, _, err = lio(capsys, *tune_args(short_bag, config, drive_bag.gt_lidar_tum, space, out))
+    assert_user_error(rc, err, *words)
+    assert not out.exists()
+
+
+def test_an_integer_key_keeps_trial_0_a_whole_number_inside_the_range():
+    from lio.tune_space import clip
+
+    (p,) = parse_space({"mapping.max_iterations": [3, 7.5]})
+    assert clip(p, 30) == 7 and clip(p, 0.2) == 3 and isinstance(clip(p, 5.4), int)
+
+
+def test_a_study_that_optimises_something_else_is_refused_before_the_folder_is_touched(
+    capsys, tmp_path, short_bag, drive_bag, config, space
+):
+    import optuna
+
+    from lio.tuning import _open_study
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    storage = f"sqlite:///{tmp_path / 'ext.db'}"
+    _open_study("s1", storage, ["map"])
+    user = tmp_path / "user"
+    user.mkdir()
+    (user / "notes.txt").write_text("mine\n")
+    rc, _, err = lio(capsys, *tune_args(short_bag, config, drive_bag.gt_lidar_tum, space, user, "--storage", storage,
+                                        "--study", "s1"))  # fmt: skip
+    assert_user_error(rc, err, "optimises map, not ate")
+    assert snapshot(user) == {"notes.txt": b"mine\n"} and sorted(p.name for p in user.iterdir()) == ["notes.txt"]
+
+
+def test_eval_of_trajectories_far_beyond_the_earth_or_too_short_segments(capsys, tmp_path, drive_bag):
+    rows = [ln.split() for ln in drive_bag.gt_lidar_tum.read_text().splitlines() if ln and not ln.startswith("#")]
+    huge = tmp_path / "huge.tum"
+    huge.write_text("".join(f"{r[0]} {float(r[1]) * 1e200} {r[2]} {' '.join(r[3:])}\n" for r in rows))
+    rc, _, err = lio(capsys, "eval", drive_bag.gt_lidar_tum, huge)
+    assert_user_error(rc, err, "is no trajectory")
+    rc, _, err = lio(capsys, "eval", drive_bag.gt_lidar_tum, drive_bag.gt_lidar_tum, "--segment", "1e-9")
+    assert_user_error(rc, err, "--segment")
+
+
+def test_simulate_refuses_options_it_would_ignore_and_bags_without_scans(capsys, tmp_path):
+    out = tmp_path / "sim"
+    rc, _, err = lio(capsys, "simulate", out, "--profile", "turtlebot-house", "--duration", "5", "--no-imu")
+    assert_user_error(rc, err, "--no-imu", "3D profiles")
+    for args in (("--profile", "turtlebot-house", "--duration", "0.1"), ("--profile", "drive", "--duration", "0.01")):
+        rc, _, err = lio(capsys, "simulate", out, *args)
+        assert_user_error(rc, err, "--duration")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("content", [bytes(range(256)) * 2, b"rosbag2_bagfile_information: [\n  garbage\n"])
+def test_a_ros2_folder_whose_metadata_is_not_yaml(capsys, tmp_path, content):
+    folder = tmp_path / "bag"
+    folder.mkdir()
+    (folder / "metadata.yaml").write_bytes(content)
+    for command in (("info", folder), ("run", folder, "-o", tmp_path / "out")):
+        rc, _, err = lio(capsys, *command)
+        assert_user_error(rc, err, "metadata")
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.slow
+def test_ctrl_c_while_tune_starts_its_cluster_is_not_lost(tmp_path, short_bag, drive_bag, config, space):
+    out = tmp_path / "study"
+    cmd = [sys.executable, "-m", "lio", *map(str, tune_args(short_bag, config, drive_bag.gt_lidar_tum, space, out,
+           "--trials", "3", "-q"))]  # fmt: skip
+    proc = subprocess.Popen(
+        cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
+    _wait_for(lambda: (out / ".lio-tune.lock").exists(), 60)  # the folder is locked: the cluster starts next
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    _clean_stderr(err)
+    if (out / "trials.csv").exists():
+        with open(out / "trials.csv", newline="") as f:
+            assert [r["state"] for r in csv.DictReader(f)].count("COMPLETE") < 3
+
+
+@pytest.mark.slow
+def test_a_signal_just_after_the_last_bag_keeps_the_summary(tmp_path, short_bag, config):
+    out = tmp_path / "maps"
+    for name in ("a", "b"):
+        shutil.copy(short_bag, tmp_path / f"{name}.bag")
+    cmd = [sys.executable, "-m", "lio", "batch", str(tmp_path / "a.bag"), str(tmp_path / "b.bag"), "-c", str(config),
+           "-o", str(out), "--jobs", "1"]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1)
+    lines = []
+    for line in proc.stderr:
+        lines.append(line)
+        if line.startswith("[2/2]"):
+            proc.send_signal(signal.SIGINT)
+            break
+    stdout, rest = proc.communicate(timeout=120)
+    err = "".join(lines) + rest
+    assert proc.returncode == 130, err
+    assert "resource_tracker" not in err and "Traceback" not in err, err
+    with open(out / "summary.csv", newline="") as f:
+        assert [r["status"] for r in csv.DictReader(f)] == ["ok", "ok"]
+    assert not list(out.glob(".lio-staging-*")) and (out / "a" / "poses.tum").is_file()

@@ -408,3 +408,144 @@ def test_the_gyro_is_used_only_where_it_covers(tmp_path, house_bag):
     np.testing.assert_array_equal(inc[1:, 2][before], wheel_yaw[before])
     assert not np.array_equal(inc[1:, 2][~before], wheel_yaw[~before])
     assert any("IMU does not cover" in w for w in coverage_warnings(inputs))
+
+
+# --- hostile input, third round: 2D runs, lio plot on damaged folders, true maps ------------------
+
+
+def _one_line_error(rc: int, err: str, *words: str) -> None:
+    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+    assert rc == 2 and len(lines) == 1 and lines[0].startswith("lio: error: "), err
+    assert "Traceback" not in err and "internal error" not in err and "Warning" not in err, err
+    for w in words:
+        assert w in lines[0], (w, lines[0])
+
+
+def _rewrite_odometry(src: Path, dst: Path, edit) -> Path:
+    """A copy of a ROS1 bag with its wheel odometry edited by ``edit(msg, k)``."""
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    with AnyReader([src], default_typestore=ts) as reader, Writer(dst) as writer:
+        conns = {c.id: writer.add_connection(c.topic, c.msgtype, typestore=ts) for c in reader.connections}
+        k = 0
+        for c, t, data in reader.messages():
+            if c.msgtype == "nav_msgs/msg/Odometry":
+                msg = reader.deserialize(data, c.msgtype)
+                edit(msg, k)
+                data = ts.serialize_ros1(msg, c.msgtype)
+                k += 1
+            writer.write(conns[c.id], t, data)
+    return dst
+
+
+def test_wheel_odometry_that_jumps_is_bridged_by_scan_matching(capsys, tmp_path, house_bag):
+    def jump(msg, k):  # an odometry reset a third of the way: +1 km from then on
+        if k > 150:
+            msg.pose.pose.position.x += 1000.0
+
+    bag = _rewrite_odometry(house_bag.bag_path, tmp_path / "jump.bag", jump)
+    out = tmp_path / "out"
+    rc, _, err = _lio(capsys, "run", bag, "-c", house_bag.config_yaml, "-o", out, "--gt", house_bag.gt_tum, "-q")
+    assert rc == 0, err
+    report = json.loads((out / "report.json").read_text())
+    assert any("wheel odometry jumps 1 times" in w for w in report["warnings"])
+    assert report["evaluation"]["ate_rmse_m"] < 0.5
+
+
+def test_every_beam_without_a_return_maps_nothing(capsys, tmp_path, house_bag):
+    def blind(msg, k):
+        msg.ranges[:] = np.inf
+
+    bag = _rewrite(house_bag.bag_path, tmp_path / "blind.bag", blind)
+    out = tmp_path / "out"
+    rc, _, err = _lio(capsys, "run", bag, "-c", house_bag.config_yaml, "-o", out, "-q")
+    _one_line_error(rc, err, "no occupied cell")
+    assert not out.exists()
+
+
+def test_2d_window_and_config_values_that_overflow(capsys, tmp_path, house_bag):
+    out = tmp_path / "out"
+    rc, _, err = _lio(capsys, "run", house_bag.bag_path, "-c", house_bag.config_yaml, "-o", out, "--start", "1e308")
+    _one_line_error(rc, err, "--start")
+    for text in ("  iterations: 10000000\n", "  odom_sigmas: [1.0e+300, 1.0e+300, 1.0e+300]\n", "  srr: 1.0e+300\n"):
+        cfg = tmp_path / "c.yaml"
+        cfg.write_text(house_bag.config_yaml.read_text() + text)
+        rc, _, err = _lio(capsys, "run", house_bag.bag_path, "-c", cfg, "-o", out)
+        _one_line_error(rc, err, "invalid config", "slam2d.")
+    assert not out.exists()
+
+
+def test_a_true_map_that_is_not_one(capsys, tmp_path, house_bag):
+    folder = tmp_path / "maps"
+    folder.mkdir()
+    shutil.copy(house_bag.true_map_yaml.parent / "true_map.pgm", folder / "true_map.pgm")
+    (folder / "bomb.pgm").write_bytes(b"P5\n30000 30000\n255\n")
+    good = house_bag.true_map_yaml.read_text()
+    cases = {
+        "bad.yaml": "image: true_map.pgm\nresolution: [0.05\n",
+        "nan.yaml": good.replace("origin: [", "origin: [.nan, "),
+        "neg.yaml": "\n".join("resolution: -1" if ln.startswith("resolution") else ln for ln in good.splitlines()),
+        "bomb.yaml": good.replace("true_map.pgm", "bomb.pgm"),
+    }
+    for name, text in cases.items():
+        (folder / name).write_text(text)
+        out = tmp_path / "out"
+        rc, _, err = _lio(capsys, "run", house_bag.bag_path, "-c", house_bag.config_yaml, "-o", out,
+                          "--true-map", folder / name)  # fmt: skip
+        _one_line_error(rc, err, "--true-map")
+        assert not out.exists()
+
+
+def test_plot_on_a_damaged_2d_run(capsys, tmp_path, house_bag):
+    run_dir = tmp_path / "run"
+    rc, _, err = _lio(capsys, "run", house_bag.bag_path, "-c", house_bag.config_yaml, "-o", run_dir, "-q")
+    assert rc == 0, err
+    report = json.loads((run_dir / "report.json").read_text())
+    for edit in ({"method": None}, {"loops": 5}, {"loops": [[0, 99999]]}, {"evaluation": {"x": 1}}):
+        damaged = {**report, **edit}
+        if edit == {"method": None}:
+            damaged.pop("method")
+        (run_dir / "report.json").write_text(json.dumps(damaged))
+        rc, _, err = _lio(capsys, "plot", run_dir)
+        assert rc == 0, (edit, err)  # what the figures need is taken as far as it is sound
+    yaml_text = (run_dir / "map.yaml").read_text()
+    for bad in ("resolution: .nan", "resolution: 0", "resolution: [0.05"):
+        (run_dir / "map.yaml").write_text(
+            "\n".join(bad if ln.startswith("resolution") else ln for ln in yaml_text.splitlines())
+        )
+        rc, _, err = _lio(capsys, "plot", run_dir)
+        _one_line_error(rc, err, "map.yaml")
+
+
+def test_compare2d_that_fails_half_way_leaves_no_half(capsys, tmp_path, house_bag, monkeypatch):
+    from lio.errors import LioError
+    from lio.slam2d import graphslam
+
+    def fails(self, *args, **kwargs):
+        raise LioError("the pose graph became indeterminate at keyframe 3")
+
+    monkeypatch.setattr(graphslam.GraphSlam2D, "run", fails)
+    out = tmp_path / "cmp"
+    rc, _, err = _lio(capsys, "compare2d", house_bag.bag_path, "-c", house_bag.config_yaml, "--methods",
+                      "gmapping,graphslam", "-o", out, "-q")  # fmt: skip
+    _one_line_error(rc, err, "indeterminate")
+    assert not out.exists()
+
+
+def test_info_on_a_laserscan_topic_without_messages(capsys, tmp_path, house_bag):
+    bag = _without_topic(house_bag.bag_path, tmp_path / "noscan.bag", "/scan", keep_connection=True)
+    rc, stdout, err = _lio(capsys, "info", bag)
+    assert rc == 0, err
+    assert "has no message: nothing to map" in stdout and "maps it in 2D" not in stdout
+
+
+def test_batch_maps_a_2d_bag_beside_a_3d_one(capsys, tmp_path, house_bag):
+    out = tmp_path / "batch"
+    rc, stdout, err = _lio(capsys, "batch", house_bag.bag_path, "-c", house_bag.config_yaml, "-o", out,
+                           "--gt", house_bag.gt_tum, "--jobs", "1", "-q")  # fmt: skip
+    assert rc == 0, err
+    import csv
+
+    with open(out / "summary.csv", newline="") as f:
+        (row,) = list(csv.DictReader(f))
+    assert row["status"] == "ok" and float(row["ate_rmse_m"]) < 0.5 and int(row["keyframes"]) > 5
+    assert (out / "sim" / "map.pgm").is_file()

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lio import validate
 from lio.bag import IMU, LASERSCAN, ODOMETRY, laser_topic, match_topic, open_source, ros_stamp_ns
 from lio.config import Topics
 from lio.errors import NothingMapped, TopicError
@@ -103,8 +104,11 @@ def read_inputs(path: str | Path, topics: Topics, start_s: float | None = None, 
         imu_topic, note = _optional_topic(src.topics, topics.imu, IMU, "topics.imu")
         if note and imu_topic:
             warnings.append(note)
+        bag_s = max(src.end_ns - src.start_ns, 0) * 1e-9
+        validate.window(start_s, duration_s, bag_s)
         start_ns = src.start_ns + int((start_s or 0.0) * 1e9)
-        stop_ns = start_ns + int(duration_s * 1e9) + 1 if duration_s is not None else None
+        # A duration past the bag's end reads to the end (and 1e308 s would not fit in nanoseconds).
+        stop_ns = start_ns + int(duration_s * 1e9) + 1 if duration_s is not None and duration_s <= bag_s else None
         names = [t for t in (scan_topic, odom_topic, imu_topic) if t is not None]
         scans, odom, imu = [], [], []
         skipped: Counter = Counter()
@@ -270,9 +274,54 @@ def _scan_arrays(path, scan_topic, frame_id, scans, skipped: Counter, warnings, 
         inputs.odom_topic = odom_topic
         inputs.odom_stamps_ns = stamps[keep]
         inputs.T_odom_base = arr[keep, 1:].astype(np.float64)
+        _mend_odometry(inputs)
     elif odom_topic:
         warnings.append(f"wheel odometry '{odom_topic}' has fewer than 2 usable messages: not used")
     return inputs
+
+
+# Wheel odometry beyond these is a reset or a fault, not motion: a robot's base neither moves
+# 30 m/s nor turns 20 rad/s, and no odometry frame is 10,000 km across.
+MAX_ODOM_SPEED_M_S = 30.0
+MAX_ODOM_YAW_RATE_RAD_S = 20.0
+MAX_ODOM_POSITION_M = 1e7
+
+
+def _mend_odometry(inputs: Inputs2D) -> None:
+    """Odometry messages at absurd positions are dropped, and a jump between two messages (a
+    reset, a fault) is taken out: the poses after it are moved so that the jump's interval has
+    no motion, and scan matching alone bridges it. Both are counted in the warnings."""
+    from lio.slam2d import pose2
+
+    T = inputs.T_odom_base
+    sane = np.abs(T[:, :2]).max(axis=1) <= MAX_ODOM_POSITION_M
+    if not sane.all():
+        inputs.warnings.append(
+            f"{int((~sane).sum())} wheel odometry messages at positions beyond {MAX_ODOM_POSITION_M:.0e} m dropped"
+        )
+        inputs.odom_stamps_ns, T = inputs.odom_stamps_ns[sane], T[sane]
+    if len(T) < 2:
+        inputs.odom_topic, inputs.odom_stamps_ns, inputs.T_odom_base = None, np.zeros(0, np.int64), np.zeros((0, 3))
+        inputs.warnings.append("wheel odometry has fewer than 2 usable messages: not used")
+        return
+    dt_s = np.diff(inputs.odom_stamps_ns) * 1e-9
+    inc = pose2.between(T[:-1], T[1:])
+    jumps = np.flatnonzero(
+        (np.hypot(inc[:, 0], inc[:, 1]) > MAX_ODOM_SPEED_M_S * dt_s)
+        | (np.abs(inc[:, 2]) > MAX_ODOM_YAW_RATE_RAD_S * dt_s)
+    )
+    if len(jumps):
+        inc[jumps] = 0.0
+        mended = np.zeros_like(T)
+        mended[0] = T[0]
+        for k in range(1, len(T)):
+            mended[k] = pose2.compose(mended[k - 1], inc[k - 1])
+        T = mended
+        inputs.warnings.append(
+            f"wheel odometry jumps {len(jumps)} times (faster than {MAX_ODOM_SPEED_M_S:g} m/s or "
+            f"{MAX_ODOM_YAW_RATE_RAD_S:g} rad/s: a reset?); those intervals are bridged by scan matching alone"
+        )
+    inputs.T_odom_base = T
 
 
 _REASONS = {

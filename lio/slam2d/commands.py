@@ -133,15 +133,29 @@ def compare(bag, cfg: Config, out: Path, gt, true_map, methods: str, overwrite: 
     if "gmapping" in chosen:  # what gmapping needs is checked before any method writes its folder
         _check_gmapping(bag, cfg)
     results = {}
-    for m in chosen:
-        progress = ScanProgress(quiet, m)
-        try:
-            results[m] = run_2d(
-                bag, out / m, cfg, gt_path=gt, true_map=true_map, overwrite=overwrite, notes=notes,
-                config_path=config_path, method=m, progress=progress,
-            )  # fmt: skip
-        finally:
-            progress.close()
+    made = {m: not (out / m).exists() for m in chosen}
+    created_out = not Path(out).exists()
+    try:
+        for m in chosen:
+            progress = ScanProgress(quiet, m)
+            try:
+                results[m] = run_2d(
+                    bag, out / m, cfg, gt_path=gt, true_map=true_map, overwrite=overwrite, notes=notes,
+                    config_path=config_path, method=m, progress=progress,
+                )  # fmt: skip
+            finally:
+                progress.close()
+    except BaseException:
+        # A comparison that failed half-way leaves no half: the methods this call mapped go.
+        for m in results:
+            outputs.remove_owned(out / m, "run", export.RUN_FAMILY)
+            for leftover in (out / m / outputs.manifest_path(out / m, "run").name,):
+                Path(leftover).unlink(missing_ok=True)
+            if made[m] and (out / m).is_dir() and not any((out / m).iterdir()):
+                (out / m).rmdir()
+        if created_out and Path(out).is_dir() and not any(Path(out).iterdir()):
+            Path(out).rmdir()
+        raise
     rows = comparison_rows(results)
     table = format_table(rows)
     stage = outputs.ResultStage(out, COMPARE_FILES, overwrite, kind="compare2d")
@@ -230,7 +244,7 @@ def simulate(out: Path, profile: str, seed: int, duration, laps, fmt: str, overw
     if fmt != "ros1":
         raise LioError("--format: the 2D simulator writes ROS1 bags only; leave --format at ros1")
     validate.number("--seed", seed, lo=0, hi=2**32 - 1, integer=True)
-    validate.number("--duration", duration, lo=0.0, lo_open=True, hi=3600.0, unit="s")
+    validate.number("--duration", duration, lo=1.0, hi=3600.0, unit="s")  # at least a few scans of 5 Hz
     validate.number("--laps", laps, lo=1, hi=50, integer=True)
     t0 = time.perf_counter()
     res = simulate_staged(out, overwrite, profile=profile, seed=seed, duration_s=duration, laps=laps)

@@ -21,6 +21,7 @@ import gtsam
 import numpy as np
 
 from lio.config import Slam2d
+from lio.errors import LioError
 from lio.factors.loop import loop_noise_model
 from lio.slam2d import matching, pose2
 from lio.slam2d.bag2d import Inputs2D
@@ -98,7 +99,13 @@ class GraphSlam2D:
         loop = self._loop_factor(j, stamps_ns) if searching else None
         if loop is not None:
             graph.add(loop)
-        self.isam.update(graph, values)
+        try:
+            self.isam.update(graph, values)
+        except RuntimeError as exc:  # gtsam: an indeterminate system, from motions or sigmas no pose can satisfy
+            raise LioError(
+                f"the pose graph became indeterminate at keyframe {j} ({' '.join(str(exc).split())[:100]}); "
+                "check the wheel odometry for jumps and slam2d.odom_sigmas"
+            ) from None
         if loop is not None:
             for _ in range(LOOP_EXTRA_UPDATES):
                 self.isam.update()

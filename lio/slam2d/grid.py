@@ -203,26 +203,63 @@ def write_map(yaml_path: Path, grid: np.ndarray, spec: GridSpec) -> tuple[Path, 
     return pgm_path, yaml_path
 
 
+MAX_MAP_CELLS = 400_000_000  # 20 km x 20 km at 1 m, or 1 km x 1 km at 5 cm
+
+
 def read_map(yaml_path: Path) -> tuple[np.ndarray, GridSpec]:
     """A map.yaml and its image read the way map_server reads them: int8 grid (row 0 lowest y)
-    of OCCUPIED / FREE / UNKNOWN, and its spec. The origin's yaw must be 0."""
+    of OCCUPIED / FREE / UNKNOWN, and its spec. The origin's yaw must be 0. Every field is
+    checked: ValueError with one line naming the file and the field."""
+    import warnings
+
     from PIL import Image
 
     yaml_path = Path(yaml_path)
-    meta = yaml.safe_load(yaml_path.read_text())
+    try:
+        meta = yaml.safe_load(yaml_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise ValueError(f"{yaml_path}: not a readable YAML file ({type(exc).__name__})") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("image"), str):
+        raise ValueError(f"{yaml_path}: no 'image' entry (a map_server map.yaml names its image)")
+
+    def number(key: str, lo: float, hi: float, default=None) -> float:
+        value = meta.get(key, default)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not (lo <= value <= hi):
+            raise ValueError(f"{yaml_path}: '{key}' must be a number in [{lo:g}, {hi:g}], got {value!r:.40}")
+        return float(value)
+
+    resolution = number("resolution", 1e-4, 100.0)
+    if resolution <= 0:
+        raise ValueError(f"{yaml_path}: 'resolution' must be above 0")
+    occupied, free = number("occupied_thresh", 0.0, 1.0), number("free_thresh", 0.0, 1.0)
+    negate = number("negate", 0, 1, default=0)
+    origin = meta.get("origin")
+    if not (isinstance(origin, list) and len(origin) == 3 and all(isinstance(v, (int, float)) for v in origin)):
+        raise ValueError(f"{yaml_path}: 'origin' must be [x, y, yaw], got {origin!r:.60}")
+    if not all(math.isfinite(v) and abs(v) < 1e7 for v in origin):
+        raise ValueError(f"{yaml_path}: 'origin' must be finite metres (below 1e7), got {origin!r:.60}")
+    if float(origin[2]) != 0.0:
+        raise ValueError(f"{yaml_path}: a rotated origin (yaw {origin[2]}) is not supported")
     image_path = Path(meta["image"])
     if not image_path.is_absolute():
         image_path = yaml_path.parent / image_path
-    pixels = np.asarray(Image.open(image_path).convert("L"), dtype=np.float64)
-    if float(meta["origin"][2]) != 0.0:
-        raise ValueError(f"{yaml_path}: a rotated origin (yaw {meta['origin'][2]}) is not supported")
-    p_occ = pixels / 255.0 if int(meta.get("negate", 0)) else (255.0 - pixels) / 255.0
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(image_path) as im:
+                w, h = im.size
+                if w * h > MAX_MAP_CELLS:
+                    raise ValueError(f"{image_path}: {w} x {h} cells is more than a map ({MAX_MAP_CELLS:.0e} at most)")
+                pixels = np.asarray(im.convert("L"), dtype=np.float64)
+    except ValueError:
+        raise
+    except (OSError, SyntaxError, Image.DecompressionBombError) as exc:  # PIL: truncated, unknown format, bomb
+        raise ValueError(f"{image_path}: not a readable map image ({type(exc).__name__})") from None
+    p_occ = pixels / 255.0 if int(negate) else (255.0 - pixels) / 255.0
     grid = np.full(pixels.shape, UNKNOWN, dtype=np.int8)
-    grid[p_occ > float(meta["occupied_thresh"])] = OCCUPIED
-    grid[p_occ < float(meta["free_thresh"])] = FREE
-    spec = GridSpec(
-        (float(meta["origin"][0]), float(meta["origin"][1])), float(meta["resolution"]), tuple(pixels.shape)
-    )
+    grid[p_occ > occupied] = OCCUPIED
+    grid[p_occ < free] = FREE
+    spec = GridSpec((float(origin[0]), float(origin[1])), resolution, tuple(pixels.shape))
     return grid[::-1].copy(), spec
 
 

@@ -123,12 +123,26 @@ def replot(out_dir: Path, report: dict) -> list[str]:
     try:
         grid, spec = grid_mod.read_map(out_dir / "map.yaml")
     except (OSError, KeyError, TypeError, ValueError, IndexError) as err:
-        raise LioError(f"{out_dir / 'map.yaml'}: not readable with its image ({err}); rerun `lio run`") from None
+        raise LioError(f"{err}; rerun `lio run` to write the map again") from None
+    keyframes = planar(out_dir / "keyframes.tum")
+    pairs = report.get("loops") if isinstance(report.get("loops"), list) else []
+
+    def index(v) -> bool:
+        return isinstance(v, int) and not isinstance(v, bool) and 0 <= v < len(keyframes)
+
     estimate = SimpleNamespace(
         T_map_base=planar(out_dir / "poses.tum"),
-        T_map_keyframe=planar(out_dir / "keyframes.tum"),
-        loops=[tuple(pair) for pair in report.get("loops", [])],
+        T_map_keyframe=keyframes,
+        loops=[tuple(p) for p in pairs if isinstance(p, list) and len(p) == 2 and index(p[0]) and index(p[1])],
     )
+    from lio import validate
+
+    # What the figures take from the report, as `lio run` writes it: a hand-edited field is left out.
+    report = {
+        "method": str(report.get("method", "2D run")),
+        "evaluation": report["evaluation"] if validate.has_score(report) else None,
+        "map": {"width": spec.shape[1], "height": spec.shape[0]},
+    }
     odometry = planar(out_dir / "odometry.tum") if (out_dir / "odometry.tum").is_file() else None
     result = SimpleNamespace(report=report, grid=grid, spec=spec, estimate=estimate, odometry=odometry)
     return [str(plot_trajectory(out_dir / "trajectory.png", result)), str(plot_map(out_dir / "map.png", result))]

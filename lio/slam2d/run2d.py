@@ -20,7 +20,7 @@ import numpy as np
 
 from lio import export, outputs, parallel, validate
 from lio.config import Config
-from lio.errors import Interrupted, LioError
+from lio.errors import Interrupted, LioError, NothingMapped
 from lio.run_control import RunLog, StopFlag
 from lio.slam2d import grid as grid_mod
 from lio.slam2d import pose2
@@ -154,6 +154,13 @@ def run_2d(
         t_map = time.perf_counter()
         grid, spec = estimate_map(inputs, est, cfg, max_range_m)
         map_s = time.perf_counter() - t_map
+        if not np.any(grid == 100) and stop.signal is None:
+            b = inputs.beams
+            raise NothingMapped(
+                f"{bag_path}: the map has no occupied cell: of {b['total']} beams {b['valid']} returned within the "
+                f"laser's limits and none within the usable range ({max_range_m:g} m, slam2d.maxUrange); check "
+                "range_min/range_max of the scans and slam2d.maxUrange"
+            )
         result = _result(inputs, est, grid, spec, cfg, method, gt_path, true_map, notes, config_path)
         wall_s = time.perf_counter() - wall0
         processed_s = (int(inputs.stamps_ns[len(est.T_map_base) - 1]) - int(inputs.stamps_ns[0])) * 1e-9
@@ -184,7 +191,7 @@ def _read_true_map(path: Path):
     try:
         return grid_mod.read_map(path)
     except (OSError, KeyError, TypeError, ValueError, IndexError) as err:
-        raise LioError(f"--true-map {path}: not a map_server map.yaml with its image ({err})") from None
+        raise LioError(f"--true-map: {err} (give a map_server map.yaml and its image)") from None
 
 
 def _result(inputs, est, grid, spec, cfg, method, gt_path, true_map, notes, config_path) -> Run2DResult:
