@@ -5,7 +5,9 @@
 #  - the topics with `lio info BAG`;
 #  - vertical_fov_deg, or better beam_angles_deg with your sensor's calibration, so the
 #    computed rings match the real beams;
-#  - KITTI stamps a sweep when the laser faces forward; deskew derives point times from azimuth.
+#  - KITTI's scans (raw synced and odometry alike) are motion-compensated and carry no point
+#    times: deskew off. Its files store each ring with the azimuth rising, which is not the
+#    firing order (an HDL-64E spins clockwise), so point times cannot be derived from it.
 topics:
   pointcloud: /kitti/velo/pointcloud
   imu: /kitti/oxts/imu
@@ -18,7 +20,8 @@ sensor:
   vertical_fov_deg: [-24.8, 2.0]
   min_range_m: 2.0
   max_range_m: 120.0
-  spin: ccw
+  spin: cw
+  deskew: off
 imu:
   acc_noise: 3.9939570888238808e-03
   gyr_noise: 1.5636343949698187e-03

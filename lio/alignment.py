@@ -60,9 +60,27 @@ def voxelise(xyz: np.ndarray, leaf_m: float) -> np.ndarray:
     return voxel_downsample(xyz, np.zeros(len(xyz), dtype=np.float32), leaf_m)[0]
 
 
+@dataclass
+class Target:
+    """A target cloud made ready once for several alignments onto it: its tree and normals."""
+
+    xyz: np.ndarray
+    cloud: object
+    tree: object
+
+    @classmethod
+    def of(cls, target_xyz: np.ndarray, threads: int = 1) -> Target:
+        xyz = np.ascontiguousarray(np.asarray(target_xyz, dtype=np.float64).reshape(-1, 3))
+        cloud = small_gicp.PointCloud(xyz)
+        tree = small_gicp.KdTree(cloud, num_threads=1)
+        if len(xyz) >= MIN_POINTS:
+            small_gicp.estimate_normals(cloud, tree, num_neighbors=NORMAL_NEIGHBOURS, num_threads=max(int(threads), 1))
+        return cls(xyz, cloud, tree)
+
+
 def align(
     source_xyz: np.ndarray,
-    target_xyz: np.ndarray,
+    target_xyz: np.ndarray | Target,
     T_init: np.ndarray,
     *,
     coarse_gate_m: float = 5.0,
@@ -71,16 +89,21 @@ def align(
     leaf_m: float = 0.4,
     threads: int = 1,
 ) -> Alignment | None:
-    """Point-to-plane ICP of ``source_xyz`` (voxelised at ``leaf_m``) onto ``target_xyz`` from
-    ``T_init``, coarse to fine; None when either cloud has fewer than MIN_POINTS points.
-    ``threads`` estimate the target's normals (the answer does not depend on it)."""
+    """Point-to-plane ICP of ``source_xyz`` (voxelised at ``leaf_m``) onto ``target_xyz`` (or
+    a prepared ``Target``) from ``T_init``, coarse to fine; None when either cloud has fewer
+    than MIN_POINTS points. ``threads`` estimate the target's normals (the answer does not
+    depend on it)."""
     source = voxelise(source_xyz, leaf_m)
-    target_xyz = np.ascontiguousarray(np.asarray(target_xyz, dtype=np.float64).reshape(-1, 3))
+    prepared = target_xyz if isinstance(target_xyz, Target) else None
+    target_xyz = (
+        prepared.xyz
+        if prepared is not None
+        else np.ascontiguousarray(np.asarray(target_xyz, dtype=np.float64).reshape(-1, 3))
+    )
     if len(source) < MIN_POINTS or len(target_xyz) < MIN_POINTS:
         return None
-    target = small_gicp.PointCloud(target_xyz)
-    tree = small_gicp.KdTree(target, num_threads=1)
-    small_gicp.estimate_normals(target, tree, num_neighbors=NORMAL_NEIGHBOURS, num_threads=max(int(threads), 1))
+    prepared = prepared if prepared is not None else Target.of(target_xyz, threads)
+    target, tree = prepared.cloud, prepared.tree
     source_cloud = small_gicp.PointCloud(source)
     gates = [coarse_gate_m] + [g for g in fine_gates_m if g < coarse_gate_m]
     T = np.asarray(T_init, dtype=np.float64)

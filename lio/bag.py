@@ -452,11 +452,32 @@ class BagReader:
             except Exception:  # noqa: BLE001 - the run counts and reports undecodable messages
                 continue
             stamp_ns = header_stamp_ns(msg.header)
-            scan = decode_pointcloud2(msg, self.sensor, stamp_ns or int(record_ns), DecodeStats())
+            scan = decode_pointcloud2(msg, self.sensor, stamp_ns or int(record_ns), DecodeStats(quiet=True))
             self._source.read_error = None
             return scan
         self._source.read_error = None
         return None
+
+    def xyz_at(self, offsets_s) -> list[np.ndarray]:
+        """The finite points (N,3 float64, sensor frame) of the first decodable PointCloud2 at
+        or after each offset (s from the bag's start), for checks before a run; nothing else
+        is decoded, counted or warned (the run reads them again)."""
+        from lio.pointcloud import read_points
+
+        topic = next(t for t, k in self._kind.items() if k == "scan")
+        out = []
+        for offset_s in offsets_s:
+            start_ns = self._source.start_ns + int(round(offset_s * 1e9))
+            for _, msgtype, _, data in self._source.raw([topic], start_ns, None):
+                try:
+                    points, _ = read_points(self._source.deserialize(data, msgtype))
+                except Exception:  # noqa: BLE001 - the run counts and reports undecodable messages
+                    continue
+                xyz = np.column_stack([points["x"], points["y"], points["z"]]).astype(np.float64)
+                out.append(xyz[np.isfinite(xyz).all(axis=1) & (np.abs(xyz).sum(axis=1) > 0)])
+                break
+        self._source.read_error = None
+        return out
 
     def _skip(self, reason: str, message: str | None = None) -> None:
         self.stats.skipped[reason] = self.stats.skipped.get(reason, 0) + 1

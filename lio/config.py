@@ -74,10 +74,21 @@ class Sensor(_Section):
     max_range_m: float = Field(1000.0, gt=0.0)
     scan_period_s: float = Field(0.1, gt=0.0, le=1.0, description="one revolution")
     spin: Literal["cw", "ccw"] = Field("cw", description="spin seen from above; Velodyne and Ouster spin clockwise")
+    deskew: Literal["auto", "time", "azimuth", "off"] = Field(
+        "auto",
+        description="point times for deskew: auto (the time field if the cloud has one, else off, as LIO-SAM), "
+        "time (the field, required), azimuth (from each point's azimuth, with spin; for raw sweeps stored in "
+        "firing order without times), off (scans already motion-compensated, e.g. KITTI odometry)",
+    )
     vertical_fov_deg: tuple[float, float] = (-15.0, 15.0)
     beam_angles_deg: list[float] | None = Field(
         None, description="elevation of each ring, lowest first; used to compute a missing ring field"
     )
+
+    @field_validator("deskew", mode="before")
+    @classmethod
+    def _deskew_off(cls, v: Any) -> Any:
+        return "off" if v is False else v  # YAML 1.1 reads an unquoted `off` as false
 
     @model_validator(mode="after")
     def _check(self) -> Sensor:

@@ -13,9 +13,9 @@ import numpy as np
 
 from lio.bag import GPS_TYPES, IMU, NAVSATFIX, ODOMETRY, POINTCLOUD2, laser_topic, match_topic, open_source
 from lio.config import Sensor, Topics
-from lio.errors import BagError
+from lio.errors import BagError, LayoutError
 from lio.factors.imu_init import acc_units
-from lio.pointcloud import RING_NAMES, TIME_NAMES, describe_fields
+from lio.pointcloud import RING_NAMES, TIME_NAMES, describe_fields, deskew_mode
 
 SAMPLE_S = 2.0  # bag seconds sampled for rates and the IMU check
 IMU_WINDOW_S = 1.0  # accelerometer norm over the first second of IMU data
@@ -237,8 +237,15 @@ def _advice(info: dict, sensor: Sensor) -> list[str]:
     if pc is None:
         advice.append("no PointCloud2 topic: nothing to map")
     else:
-        if pc["time_field"] is None:
-            advice.append("no time field: deskew will derive times from azimuth")
+        try:
+            used, why = deskew_mode(sensor, pc["time_field"] is not None)
+            pc["deskew"] = f"{used} ({why})"
+            if used != "time":
+                advice.append(f"deskew (sensor.deskew {sensor.deskew}): {used}, {why}")
+        except LayoutError as exc:
+            pc["deskew"] = "none possible"
+            advice.append(str(exc))
+
         if pc["ring_field"] is None:
             advice.append(f"no ring field: rings computed from elevation over N_SCAN = {sensor.n_scan}")
     imu = info["imu"]
@@ -295,6 +302,8 @@ def format_info(info: dict) -> str:
             f"point_step {pc['point_step']}): {pc['fields']}"
         )
         lines.append(f"  ring: {pc['ring_field'] or 'absent'}; time: {pc['time_field'] or 'absent'}")
+        if pc.get("deskew"):
+            lines.append(f"  deskew: {pc['deskew']}")
     imu = info["imu"]
     if imu is not None:
         lines.append(

@@ -23,7 +23,7 @@ from lio.config import Imu as ImuConfig
 from lio.errors import SensorError
 from lio.factors.imu import ImuNoise, ImuPreintegrator
 from lio.factors.imu_init import check_gyro_units_at_rest, check_imu_units, initial_attitude, orientation_from_imu
-from lio.features.deskew import constant_velocity_poses
+from lio.features.deskew import constant_velocity_poses, deskew_points
 from lio.features.voxel import voxel_downsample
 from lio.records import ImuRun, ImuSample, Scan, SweepMotion
 
@@ -40,6 +40,9 @@ BOOTSTRAP_GATE_M = 6.0
 BOOTSTRAP_ICP_ITERATIONS = 100
 BOOTSTRAP_MAX_SPEED_M_S = 40.0
 BOOTSTRAP_REST_SPEED_M_S = 0.2
+BOOTSTRAP_TRIES = 3  # scans held in turn while the next one's alignment to it fails
+BOOTSTRAP_PASSES = 2  # alignments: from rest, then with both sweeps deskewed at the velocity found
+DESKEW_SAMPLES = 11  # gyro rotations across a sweep, for the bootstrap's deskew
 
 
 class ConstantVelocityOdometry:
@@ -104,6 +107,12 @@ class ConstantVelocityOdometry:
         self.prev_T, self.prev_t = self.last_T, self.last_t
         self.last_T, self.last_t = T_map_lidar, t_s
 
+    def last_step_m(self) -> float:
+        """How far the LiDAR moved between the last two mapped scans (0 before two)."""
+        if self.prev_T is None or self.last_T is None:
+            return 0.0
+        return float(np.linalg.norm(self.last_T[:3, 3] - self.prev_T[:3, 3]))
+
     def on_map_correction(self, T_before: np.ndarray, T_after: np.ndarray) -> None:
         pass
 
@@ -131,6 +140,7 @@ class ImuOdometry:
         self._recent_quats: deque[tuple[float, np.ndarray]] = deque(maxlen=400)
         self._blend = True  # imuRPYWeight may use the orientation
         self._boot: tuple[float, np.ndarray] | None = None  # the first scan, held for the velocity
+        self._boot_tries = 0
         self.nine_axis: bool | None = None
         self.attitude = None
         self.warnings: list[str] = []
@@ -252,29 +262,45 @@ class ImuOdometry:
     def _bootstrap_velocity(self, scan: Scan, t0: float) -> bool:
         """A bag that starts while moving: LIO-SAM starts the IMU filter at zero velocity, and
         at car speed the first guesses are then metres off, beyond what scan matching recovers.
-        The first scan is held back; the second is aligned to it by coarse-to-fine ICP from the
-        gyro's rotation, and the filter starts at the second scan with the velocity that gives.
-        (An IMU cannot tell cruising at constant velocity from rest: the first two scans tell.)
-        Returns True when mapping can start with this scan."""
-        xyz = voxel_downsample(scan.xyz.astype(np.float64), scan.intensity, BOOTSTRAP_LEAF_M)[0]
+        The first scan is held back; the next is aligned to it by coarse-to-fine ICP from the
+        IMU's prediction, and the filter starts at this scan with the velocity that gives.
+        Twice: the first alignment, from rest, gives the velocity at the held scan; then both
+        sweeps are deskewed with the IMU's motion from that velocity (a handheld sensor turns
+        and bobs within a sweep) and aligned again. The velocity at this scan's time is the
+        one at the held scan, corrected by the second alignment, carried on by the IMU (the
+        average over the interval is not the velocity at its end when the sensor
+        accelerates). An alignment that fails holds this scan instead and tries the next,
+        BOOTSTRAP_TRIES times, before the filter starts at rest. (An IMU cannot tell cruising
+        at constant velocity from rest: the scans tell.) True when mapping starts with this scan."""
         if self._boot is None:
             self.preint.initialize(t0, self.T_init)
-            self._boot = (t0, geometry.transform(self.T_init, xyz))
+            self._boot = (t0, scan)
             return False
-        t_boot, target = self._boot
-        T_pred = self.preint.predict(np.array([t0]))[0][0]  # gyro rotation, no velocity yet
-        # Two single sweeps, not deskewed, overlap only partly: judged on the inliers at the fine
-        # gate (overlap and RMSE), not on LIO-SAM's fitness score over the coarse one.
-        result = alignment.align(
-            geometry.transform(T_pred, xyz),
-            target,
-            np.eye(4),
-            coarse_gate_m=BOOTSTRAP_GATE_M,
-            iterations=BOOTSTRAP_ICP_ITERATIONS,
-            leaf_m=BOOTSTRAP_LEAF_M,
-        )
-        T_now = (result.T_correction if result is not None else np.eye(4)) @ T_pred
-        velocity = (T_now[:3, 3] - self.T_init[:3, 3]) / max(t0 - t_boot, 1e-3)
+        t_boot, held = self._boot
+        dt_s = max(t0 - t_boot, 1e-3)
+        v_boot = np.zeros(3)
+        result = None
+        for _ in range(BOOTSTRAP_PASSES):
+            self.preint.initialize(t_boot, self.T_init, velocity_map=v_boot)
+            target = self._deskewed(held, t_boot)
+            T_pred, v_pred = self.preint.predict(np.array([t0]))
+            T_pred, v_now = T_pred[0], v_pred[0]
+            source = self._deskewed(scan, t0, T_pred)
+            # Two single sweeps overlap only partly: judged on the inliers at the fine gate
+            # (overlap and RMSE), not on LIO-SAM's fitness score over the coarse one.
+            result = alignment.align(
+                source,
+                target,
+                np.eye(4),
+                coarse_gate_m=BOOTSTRAP_GATE_M,
+                iterations=BOOTSTRAP_ICP_ITERATIONS,
+                leaf_m=BOOTSTRAP_LEAF_M,
+            )
+            if not alignment.good_overlap(result):
+                break
+            T_now = result.T_correction @ T_pred
+            v_boot = v_boot + (T_now[:3, 3] - T_pred[:3, 3]) / dt_s
+        velocity = v_now + (T_now[:3, 3] - T_pred[:3, 3]) / dt_s if alignment.good_overlap(result) else np.zeros(3)
         speed = float(np.linalg.norm(velocity))
         message = None
         if not alignment.good_overlap(result) or speed > BOOTSTRAP_MAX_SPEED_M_S:
@@ -283,15 +309,23 @@ class ImuOdometry:
                 if result is None
                 else f"inlier RMSE {result.inlier_rmse_m:.3f} m, overlap {result.overlap:.2f}"
             )
+            self.preint.initialize(t_boot, self.T_init)
+            T_rest = self.preint.predict(np.array([t0]))[0][0]
+            self._boot_tries += 1
+            if self._boot_tries < BOOTSTRAP_TRIES:  # hold this scan instead and align the next to it
+                self.T_init = geometry.make_pose(T_rest[:3, :3])
+                self.preint.initialize(t0, self.T_init)
+                self._boot = (t0, scan)
+                return False
             message = (
-                f"the first two scans could not be aligned ({why}, {speed:.1f} m/s): the IMU filter starts "
-                "at zero velocity, which fails if the bag starts while moving"
+                f"the first {BOOTSTRAP_TRIES + 1} scans could not be aligned ({why}, {speed:.1f} m/s): the IMU filter "
+                "starts at zero velocity, which fails if the bag starts while moving"
             )
-            velocity = np.zeros(3)
+            velocity, T_now = np.zeros(3), T_rest
         elif speed < BOOTSTRAP_REST_SPEED_M_S:
             velocity = np.zeros(3)  # at rest: zero is exact, ICP noise is not
         else:
-            message = f"the bag starts while moving: initial velocity {speed:.1f} m/s from the first two scans"
+            message = f"the bag starts while moving: initial velocity {speed:.1f} m/s from the first scans"
         self._report["initial_velocity_m_s"] = velocity.tolist()
         if message is not None:
             self.warnings.append(message)
@@ -300,6 +334,24 @@ class ImuOdometry:
         self.T_init = geometry.make_pose(T_now[:3, :3])
         self.preint.initialize(t0, self.T_init, velocity_map=velocity)
         return True
+
+    def _deskewed(self, scan: Scan, t0: float, T_at_t0: np.ndarray | None = None) -> np.ndarray:
+        """The scan's points, voxelised, in the filter's frame (posed at ``T_at_t0``, its
+        prediction at the stamp, or the filter's state when ``t0`` is its time), deskewed
+        with the filter's prediction across the sweep from its current state. Stamps at the
+        sweep's end (point times before the stamp) are posed without deskew: the filter does
+        not predict backwards."""
+        xyz = voxel_downsample(scan.xyz.astype(np.float64), scan.intensity, BOOTSTRAP_LEAF_M)[0]
+        T0 = self.T_init if T_at_t0 is None else T_at_t0
+        full = scan.xyz.astype(np.float64)
+        t_rel = np.asarray(scan.t_rel_s, dtype=np.float64)
+        if len(t_rel) and t_rel.min() >= 0.0 and t_rel.max() > 0.0:
+            sample_t = np.linspace(0.0, float(t_rel.max()), DESKEW_SAMPLES)
+            T, _ = self.preint.predict(t0 + sample_t)
+            T_ref = np.einsum("ij,kjl->kil", geometry.inv(T[0]), T)
+            full = deskew_points(full, t_rel, sample_t, T_ref)
+            xyz = voxel_downsample(full, scan.intensity, BOOTSTRAP_LEAF_M)[0]
+        return geometry.transform(T0, xyz)
 
     # -- correction ------------------------------------------------------------------------
     def correct(self, t_s: float, T_map_lidar: np.ndarray, registration=None) -> None:

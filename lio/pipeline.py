@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lio import bag_worker, export, georef, outputs, parallel, results, validate
+from lio import bag_worker, export, georef, outputs, parallel, results, self_returns, validate
 from lio.bag import BagReader
 from lio.config import Config
 from lio.errors import Cancelled, ConfigError, Interrupted, NothingMapped, OutputError, SensorError
@@ -125,8 +125,9 @@ class Pipeline:
             if bag_helper is not None:
                 helpers.callback(bag_helper.close)
             preflight(reader, self.config, start_s)
-            georef.check_frame(self.config, reader.has_gps, reader.gps_type, self.config.topics.gps)
-            georef.check_fixes(reader, self.config, start_s, duration_s)
+            cfg, vehicle = self_returns.adapt(reader, self.config, start_s, duration_s)
+            georef.check_frame(cfg, reader.has_gps, reader.gps_type, cfg.topics.gps)
+            georef.check_fixes(reader, cfg, start_s, duration_s)
             if stop.signal is not None:
                 raise Interrupted(
                     f"interrupted by {signal.Signals(stop.signal).name} before mapping started; nothing was written",
@@ -138,7 +139,7 @@ class Pipeline:
             # once the first scan is mapped: until then their imports would compete with the
             # run's start on the cores. numberOfCores 1 keeps loop ICP in this process.
             plotter = PlotWorker(start=stage is not None and write_plots, later=True)
-            looper = LoopWorker(later=True) if self.config.loop.enable and self.threads != 1 else None
+            looper = LoopWorker(later=True) if cfg.loop.enable and self.threads != 1 else None
             with (
                 plotter,
                 contextlib.closing(looper) if looper is not None else contextlib.nullcontext(),
@@ -147,7 +148,10 @@ class Pipeline:
                 log.info("lio run %s --config %s --out %s", bag_path, config_path, out)
                 # Keyframe features wait on disk in the staging folder (lio.keyframes.FeatureArchive).
                 spill_dir = stage.path if stage is not None else None
-                run = _Run(self.config, reader, self.loop_detector, self.loop_verifier, looper, spill_dir)
+                run = _Run(cfg, reader, self.loop_detector, self.loop_verifier, looper, spill_dir)
+                run.vehicle_returns = vehicle
+                if vehicle is not None and vehicle.get("warning"):
+                    run.warnings.append(vehicle["warning"])
                 run.after_first_scan = [plotter.launch] + ([looper.launch] if looper is not None else [])
                 run.warnings.extend(notes or [])
                 interrupted, error = self._read(run, reader, stop, stage, start_s, duration_s, wall0, bag_helper)
@@ -170,10 +174,10 @@ class Pipeline:
                 result.files = {name: str(out / name) for name in stage.commit()}
         if error is not None:
             raise error
-        if interrupted is None and result.frame != self.config.output.frame:
+        if interrupted is None and result.frame != cfg.output.frame:
             where = f" in {out}" if out is not None else ""
             raise georef.GeorefError(
-                f"output.frame is '{self.config.output.frame}', but the GPS did not place the map "
+                f"output.frame is '{cfg.output.frame}', but the GPS did not place the map "
                 f"({result.report['gps'].get('georeference_error', 'no fit')}); the results{where} "
                 "are in the map frame"
             )
@@ -214,7 +218,7 @@ class Pipeline:
             lead_s = min(IMU_LEAD_S, start_s) if start_s else 0.0  # IMU from before --start
             read_s = duration_s + lead_s if duration_s is not None else None
             start = (start_s - lead_s) if start_s else start_s
-            messages = helper.messages(reader, self.config, run.sync, start, read_s) if helper is not None else None
+            messages = helper.messages(reader, run.cfg, run.sync, start, read_s) if helper is not None else None
             if messages is None:
                 messages = reader.messages(start_s=start, duration_s=read_s, scan_gate=run.sync.gate)
             with contextlib.closing(messages):  # a loop left early closes the bag's reader
@@ -245,7 +249,7 @@ class Pipeline:
                     interrupted,
                 )
             raise NothingMapped(
-                nothing_mapped_reason(run.scans, run.sync, reader.stats.skipped, self.config.topics.pointcloud)
+                nothing_mapped_reason(run.scans, run.sync, reader.stats.skipped, run.cfg.topics.pointcloud)
             )
         return interrupted, error
 
@@ -297,6 +301,7 @@ class _Run:
         self._last_progress = 0.0
         self._heading_seeded = False
         self.after_first_scan: list = []  # called once the first scan is mapped
+        self.vehicle_returns: dict | None = None  # lio.self_returns' finding, for the report
 
     # -- stream ------------------------------------------------------------------------------
     def on_message(self, msg) -> None:

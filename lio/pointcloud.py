@@ -43,12 +43,13 @@ class DecodeStats:
     again and starts from the configured sensor.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, quiet: bool = False) -> None:
+        self.quiet = quiet  # checks before the run: warnings kept, not logged (the run logs them)
         self.counts: dict[str, int] = {}
         self.warnings: list[str] = []
         self._warned: set[str] = set()
         self.vertical_fov_deg: tuple[float, float] | None = None  # measured when the configured one is wrong
-        self.spin: str | None = None  # measured from the azimuth step when times are derived
+        self.deskew: tuple[str, str] | None = None  # (point times used: time/azimuth/off, why), at the first scan
 
     def count(self, reason: str, n: int = 1) -> None:
         if n:
@@ -58,15 +59,19 @@ class DecodeStats:
         if key not in self._warned:
             self._warned.add(key)
             self.warnings.append(message)
-            log.warning(message)
+            if not self.quiet:
+                log.warning(message)
 
     def measured(self) -> dict:
         out = {}
         if self.vertical_fov_deg is not None:
             out["vertical_fov_deg"] = [round(v, 3) for v in self.vertical_fov_deg]
-        if self.spin is not None:
-            out["spin"] = self.spin
         return out
+
+    def chose_deskew(self, used: str, why: str) -> None:
+        """The deskew mode of the run, kept at its first scan (the report and run.log say it)."""
+        if self.deskew is None:
+            self.deskew = (used, why)
 
 
 def describe_fields(msg) -> str:
@@ -147,7 +152,7 @@ POINT_TIME_MAX_OFFSET_S = 1.0  # point times further from the header stamp are o
 
 
 def _checked_times(t_rel_s: np.ndarray, stats: DecodeStats) -> np.ndarray | None:
-    """Point times that can serve for deskew, or None to derive them from azimuth instead."""
+    """Point times that can serve for deskew, or None (that scan is not deskewed)."""
     if len(t_rel_s) == 0:
         return t_rel_s
     lo, hi = float(np.min(t_rel_s)), float(np.max(t_rel_s))
@@ -155,7 +160,7 @@ def _checked_times(t_rel_s: np.ndarray, stats: DecodeStats) -> np.ndarray | None
     if (hi - lo <= 0.0 and not too_few) or hi - lo > POINT_TIME_MAX_OFFSET_S:
         stats.count("scans_time_field_unusable")
         stats.warn_once(
-            "time_span", f"per-point times span {hi - lo:.3g} s, not one sweep: derived from azimuth instead"
+            "time_span", f"per-point times span {hi - lo:.3g} s, not one sweep: such scans are not deskewed"
         )
         return None
     if abs(float(np.median(t_rel_s))) > POINT_TIME_MAX_OFFSET_S:
@@ -288,6 +293,30 @@ def _swept(xyz: np.ndarray, ring: np.ndarray) -> tuple[np.ndarray, int, int]:
     return _swept_azimuth(az, ring64, int(ring64.max()) + 1 if len(ring64) else 1)
 
 
+def deskew_mode(sensor: Sensor, has_time_field: bool) -> tuple[str, str]:
+    """(point times the run uses: "time", "azimuth" or "off", why) from ``sensor.deskew``.
+
+    Storage order does not tell the spin: KITTI stores each ring with its azimuth rising
+    although an HDL-64E spins clockwise. So the spin is never guessed: azimuth times use
+    ``sensor.spin``, and without a time field ``auto`` leaves deskew off, as LIO-SAM does."""
+    mode = sensor.deskew
+    if mode == "off":
+        return "off", "sensor.deskew is off: the scans are taken as motion-compensated"
+    if mode == "azimuth":
+        return "azimuth", f"sensor.deskew is azimuth: point times from each point's azimuth, spin {sensor.spin}"
+    if has_time_field:
+        return "time", "the cloud's per-point time field"
+    if mode == "time":
+        raise LayoutError(
+            "sensor.deskew is 'time' but the PointCloud2 has no per-point time field; set sensor.deskew to "
+            "azimuth (raw sweeps in firing order, with sensor.spin) or off (motion-compensated scans)"
+        )
+    return "off", (
+        "no per-point time field, so deskew is off as in LIO-SAM; if the scans are raw sweeps stored in "
+        "firing order, set sensor.deskew: azimuth (with sensor.spin)"
+    )
+
+
 def _spin_from_counts(n_points: int, moving: int, negative: int) -> str | None:
     if n_points < 100 or moving < 50:
         return None
@@ -308,7 +337,7 @@ def spin_from_azimuth(xyz: np.ndarray, ring: np.ndarray) -> str | None:
     return _spin_from_counts(len(xyz), moving, negative)
 
 
-def _times_from_swept(swept: np.ndarray, sensor: Sensor, spin: str | None) -> np.ndarray:
+def _times_from_swept(swept: np.ndarray, sensor: Sensor, spin: str | None = None) -> np.ndarray:
     if (spin or sensor.spin) == "cw":  # clockwise seen from above: azimuth atan2(y, x) decreases with time
         swept = -swept
     return np.clip(swept / (2 * np.pi), 0.0, 1.0) * sensor.scan_period_s
@@ -450,32 +479,37 @@ def decode_pointcloud2(
         ring = rings_from_elevation(xyz, sensor, stats)
         filled.append("ring")
     t_rel_s, absolute = None, False
-    if "time" in roles:
+    used, why = deskew_mode(sensor, "time" in roles)
+    stats.chose_deskew(used, why)
+    if used == "time":
         raw_t = points["time"][keep]
         t_raw = relative_time_s(raw_t, stamp_ns)
         absolute = raw_t.dtype.kind == "f" and _is_absolute(raw_t, stamp_ns)
         if not np.isfinite(t_raw).all():
             stats.count("scans_time_nonfinite")
             stats.warn_once(
-                "time_nan",
-                "PointCloud2 has non-finite per-point times: that scan's times are derived from azimuth (points kept)",
+                "time_nan", "PointCloud2 has non-finite per-point times: such scans are not deskewed (points kept)"
             )
         else:
             t_rel_s = _checked_times(t_raw, stats)
-    if t_rel_s is None:
-        stats.warn_once("time", "PointCloud2 has no usable per-point time field: times derived from azimuth for deskew")
+    if used == "azimuth":
         swept, moving, negative = _swept(xyz, ring) if len(xyz) else (np.zeros(0), 0, 0)
-        spin = _spin_from_counts(len(xyz), moving, negative)
-        if spin is not None and spin != sensor.spin and stats.spin is None:
+        stored = _spin_from_counts(len(xyz), moving, negative)
+        if stored is not None and stored != sensor.spin:
+            # A hint, not a guess: storage order is firing order for some drivers and not others.
             stats.warn_once(
                 "spin",
-                f"the sensor spins {'counter-clockwise' if spin == 'ccw' else 'clockwise'} "
-                f"(from the azimuth step between points) but sensor.spin is '{sensor.spin}': "
-                f"using '{spin}' for point times",
+                f"along each ring the points are stored turning {'counter-clockwise' if stored == 'ccw' else 'clockwise'}"
+                f", but sensor.spin is '{sensor.spin}': if the points are stored in firing order, set sensor.spin: "
+                f"{stored}; point times use '{sensor.spin}'",
             )
-        if spin is not None and stats.spin is None:
-            stats.spin = spin
-        t_rel_s = _times_from_swept(swept, sensor, stats.spin)
+        t_rel_s = _times_from_swept(swept, sensor)
+        filled.append("time")
+        absolute = False
+    elif t_rel_s is None:
+        if used == "time":  # a scan whose time field is unusable: left as it is, not deskewed
+            stats.count("scans_not_deskewed")
+        t_rel_s = np.zeros(len(xyz), dtype=np.float64)
         filled.append("time")
         absolute = False
     if stamp_from_record and len(t_rel_s) and not absolute:

@@ -7,6 +7,7 @@ wall-clock figures, which differ between reruns.
 
 from __future__ import annotations
 
+import logging
 import resource
 import signal
 from dataclasses import dataclass, field
@@ -39,6 +40,9 @@ class ScanReport:
             "skipped_total": sum(skipped.values()),
             **self.lidar_only,
         }
+
+
+log = logging.getLogger("lio")
 
 
 def nothing_mapped_reason(scans: ScanReport, sync, bag_skipped: dict, pointcloud_topic: str) -> str:
@@ -78,6 +82,7 @@ def run_report(
     degeneracy: dict | None,
     interrupted: int | None,
     error: Exception | None,
+    deskew: dict | None = None,
 ) -> dict:
     """report.json: one section per stage, in the order a scan meets them."""
     report = {
@@ -93,6 +98,8 @@ def run_report(
     }
     if measured:
         report["sensor_measured"] = measured
+    if deskew is not None:
+        report["deskew"] = deskew
     if degeneracy:
         report["degeneracy"] = degeneracy
     if interrupted is not None:
@@ -116,6 +123,19 @@ def timing_report(*, wall_s: float, processed_s: float, timers, loops) -> dict:
         "loop_verify_times_s": [r.verify_time_s for r in loops.records],
         "per_scan_ms": timers.per_scan_ms,
     }
+
+
+def _deskew_report(cfg, decode) -> dict | None:
+    """How the run deskewed its scans, and why (said in the log once, also when the scans
+    were decoded in the bag helper)."""
+    if decode.deskew is None:
+        return None
+    used, why = decode.deskew
+    log.info("deskew: %s (%s)", used, why)
+    out = {"setting": cfg.sensor.deskew, "used": used, "why": why}
+    if decode.counts.get("scans_not_deskewed"):
+        out["scans_not_deskewed"] = decode.counts["scans_not_deskewed"]
+    return out
 
 
 def build_result(run, reader, bag_path, config_path, wall_s: float, interrupted, error) -> RunResult:
@@ -145,7 +165,10 @@ def build_result(run, reader, bag_path, config_path, wall_s: float, interrupted,
         degeneracy=degeneracy,
         interrupted=interrupted,
         error=error,
+        deskew=_deskew_report(run.cfg, reader.decode),
     )
+    if getattr(run, "vehicle_returns", None):
+        report["vehicle_returns"] = {k: v for k, v in run.vehicle_returns.items() if k != "warning"}
     if reader.imu_clock_offset_ns:
         report["imu"]["clock_offset_s"] = reader.imu_clock_offset_ns * 1e-9
     first_s = run.bag_first_s if run.bag_first_s is not None else run.bag_t_s
@@ -155,8 +178,6 @@ def build_result(run, reader, bag_path, config_path, wall_s: float, interrupted,
     config = run.cfg.model_copy(deep=True)  # with what was measured from the data, to reproduce the run
     if "vertical_fov_deg" in measured:
         config.sensor.vertical_fov_deg = tuple(measured["vertical_fov_deg"])
-    if "spin" in measured:
-        config.sensor.spin = measured["spin"]
     report["path_length_m"] = float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum())
     georef = _georeference(run, stamps, poses, report)
     return RunResult(

@@ -50,7 +50,7 @@ def test_info_kitti_style_6axis_in_g(tmp_path):
     assert not info["imu"]["orientation"] and info["imu"]["acc_unit"] == "g"
     text = format_info(info)
     for line in (
-        "no time field: deskew will derive times from azimuth",
+        "deskew (sensor.deskew auto): off, no per-point time field",
         "no ring field: rings computed from elevation over N_SCAN = 64",
         "IMU has no orientation: roll/pitch will be initialised from gravity at standstill",
         "accelerometer norm ≈ 1: IMU reports g, not m/s²",

@@ -12,6 +12,7 @@ from lio.pointcloud import decode_pointcloud2
 
 STAMP_NS = 1_700_000_000_123_456_789
 SENSOR = Sensor(n_scan=16, vertical_fov_deg=(-15.0, 15.0), scan_period_s=0.1, spin="cw")
+AZIMUTH = SENSOR.model_copy(update={"deskew": "azimuth"})  # point times from azimuth: a cloud without a time field
 
 
 def spinning_scan(n_cols=360, n_rings=16, spin="cw"):
@@ -85,7 +86,7 @@ def test_relative_timestamps_in_timestamp_field_are_kept():
 def test_xyzi_fills_ring_and_time():
     xyz, ring, t = spinning_scan()
     msg = make_pointcloud2(xyz, {"intensity": np.full(len(xyz), 0.5)}, layout="xyzi", stamp_ns=STAMP_NS)
-    scan = decode_pointcloud2(msg, SENSOR, STAMP_NS)
+    scan = decode_pointcloud2(msg, AZIMUTH, STAMP_NS)
     assert set(scan.filled) == {"ring", "time"}
     np.testing.assert_array_equal(scan.ring, ring)  # elevations are exactly the 16 beams
     np.testing.assert_allclose(scan.t_rel_s, t, atol=0.1 / 360 + 1e-6)
@@ -94,7 +95,7 @@ def test_xyzi_fills_ring_and_time():
 def test_xyz_fills_intensity_and_ccw_spin():
     xyz, ring, t = spinning_scan(spin="ccw")
     msg = make_pointcloud2(xyz, layout="xyz", stamp_ns=STAMP_NS)
-    sensor = SENSOR.model_copy(update={"spin": "ccw"})
+    sensor = AZIMUTH.model_copy(update={"spin": "ccw"})
     scan = decode_pointcloud2(msg, sensor, STAMP_NS)
     assert set(scan.filled) == {"ring", "time", "intensity"}
     np.testing.assert_allclose(scan.intensity, 0.0)
@@ -106,7 +107,7 @@ def test_time_from_azimuth_for_ring_ordered_cloud():
     xyz, ring, t = spinning_scan()
     order = np.argsort(ring, kind="stable")
     msg = make_pointcloud2(xyz[order], layout="xyz", stamp_ns=STAMP_NS)
-    scan = decode_pointcloud2(msg, SENSOR, STAMP_NS)
+    scan = decode_pointcloud2(msg, AZIMUTH, STAMP_NS)
     np.testing.assert_allclose(scan.t_rel_s, t[order], atol=0.1 / 360 + 1e-6)
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 from rosmsgs import make_pointcloud2
 
@@ -43,12 +45,44 @@ def test_absolute_point_times_on_another_clock_are_measured_from_the_first_point
     assert scan.t_rel_s.min() == 0.0 and 0.09 < scan.t_rel_s.max() <= 0.1
 
 
-def test_constant_point_times_fall_back_to_azimuth():
+def test_constant_point_times_leave_the_scan_as_it_is_unless_azimuth_is_asked_for():
     xyz, column = _sweep(np.linspace(-15, 15, 16))
     fields = {"intensity": np.ones(len(xyz)), "ring": np.tile(np.arange(16), 900), "time": np.zeros(len(xyz))}
-    scan = decode_pointcloud2(make_pointcloud2(xyz, fields, "velodyne", stamp_ns=STAMP_NS), Sensor(), STAMP_NS)
-    assert "time" in scan.filled
+    msg = make_pointcloud2(xyz, fields, "velodyne", stamp_ns=STAMP_NS)
+    stats = DecodeStats()
+    scan = decode_pointcloud2(msg, Sensor(), STAMP_NS, stats)
+    assert "time" in scan.filled and not scan.t_rel_s.any() and stats.counts["scans_not_deskewed"] == 1
+    scan = decode_pointcloud2(msg, Sensor(deskew="azimuth"), STAMP_NS)  # clockwise, the configured spin
     np.testing.assert_allclose(scan.t_rel_s, column / 900 * 0.1, atol=2e-4)
+
+
+KITTI_SCAN = Path(__file__).parent / "data" / "kitti_scan0_every8.npy"  # see tests/data/README.md
+
+
+def test_a_real_kitti_scan_without_times_is_not_deskewed_and_its_storage_order_is_not_taken_for_the_spin():
+    """KITTI stores each ring with its azimuth rising, though an HDL-64E spins clockwise: the
+    old rule read that order as a counter-clockwise spin and deskewed every scan backwards."""
+    xyz = np.load(KITTI_SCAN)
+    msg = make_pointcloud2(xyz, None, "xyz", stamp_ns=STAMP_NS)
+    stats = DecodeStats()
+    scan = decode_pointcloud2(msg, Sensor(n_scan=64), STAMP_NS, stats)  # LIO-SAM's defaults: deskew auto
+    assert not scan.t_rel_s.any()
+    used, why = stats.deskew
+    assert used == "off" and "no per-point time field" in why and "LIO-SAM" in why
+    stats = DecodeStats()
+    scan = decode_pointcloud2(msg, Sensor(n_scan=64, deskew="azimuth"), STAMP_NS, stats)
+    assert stats.deskew[0] == "azimuth" and scan.t_rel_s.max() > 0.05
+    assert any("stored turning counter-clockwise" in w and "sensor.spin is 'cw'" in w for w in stats.warnings)
+
+
+def test_deskew_time_needs_a_time_field():
+    import pytest
+
+    from lio.errors import LayoutError
+
+    msg = make_pointcloud2(np.load(KITTI_SCAN), None, "xyz", stamp_ns=STAMP_NS)
+    with pytest.raises(LayoutError, match="sensor.deskew is 'time'"):
+        decode_pointcloud2(msg, Sensor(n_scan=64, deskew="time"), STAMP_NS)
 
 
 def test_zero_points_for_no_return_are_dropped():

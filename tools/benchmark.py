@@ -1,9 +1,22 @@
-"""Accuracy and speed benchmark on simulated bags. Prints figures; asserts nothing.
+"""Accuracy and speed benchmark on simulated and real bags. Prints figures; asserts nothing.
 
     python -m tools.benchmark                       # drive + walk, odometry only (GPS, loops off)
     python -m tools.benchmark --cases drive_loops,drive_gps_loops --laps 2
     python -m tools.benchmark --cases all --work /tmp/lio_bench
     python -m tools.benchmark --cases hdl64 --duration 20     # 64 beams, xyz+intensity only, no IMU
+    python -m tools.benchmark --cases kitti,kitti_2hz --real-source SOVA   # real KITTI scans
+    python -m tools.benchmark --score --real-source SOVA --json now.json --baseline before.json
+
+**The accuracy score** (``--score``): every simulated case of SCORE_CASES over ``--seeds``
+(3 by default; a seed is another town and route), each ``--score-duration`` seconds, plus every
+real case, combined as the geometric mean of their ATE; the worst case (the largest ATE
+relative to its own case's geometric mean over seeds) is printed beside it. Single-seed ATE
+moves by tens of percent for changes that are neutral on average, so a change is judged by
+the score: with ``--baseline`` (an earlier ``--json``) the score may rise by at most
+SCORE_TOLERANCE (3 %) and no case's geometric mean by more than CASE_TOLERANCE (15 %); the
+verdict is printed. Real cases come from public repositories via ``tools.real_data``
+(``--real-source``: prime-slam/sova as ``fetch`` brings it); without a source they are skipped
+and the score says so.
 
 Each case simulates a bag (kept in --work and reused), runs ``lio run`` as a user would (a
 subprocess, so the wall time includes start-up, bag reading and writing results), and scores
@@ -59,6 +72,11 @@ SENSORS = {
 }  # fmt: skip
 
 
+REAL_CASES = {
+    # name: (tools.real_data sequence folder, what it is)
+    "kitti": ("kitti_sova_10hz", "KITTI odometry, HDL-64E, 101 scans at 10 Hz, LiDAR only (prime-slam/sova)"),
+    "kitti_2hz": ("kitti_sova_2hz", "the same thinned to 2 Hz: 3.4 m between sweeps"),
+}
 CASES = {
     "drive": Case("drive", "drive", loops=False, gps=False),
     "walk": Case("walk", "walk", loops=False, gps=False),
@@ -69,6 +87,11 @@ CASES = {
     "hdl64": Case("hdl64", "drive", loops=False, gps=False, imu=False, sensor="hdl64", duration_s=20.0),
 }
 DEFAULT_CASES = "drive,walk,drive_lidar_only,drive_loops,drive_gps_loops"
+SCORE_CASES = ("drive", "walk", "drive_lidar_only", "drive_gps_loops", "hdl64")
+SCORE_SEEDS = "1,2,3"
+SCORE_DURATION_S = 60.0
+SCORE_TOLERANCE = 0.03
+CASE_TOLERANCE = 0.15
 
 
 def _simulate(work: Path, profile: str, laps: int, seed: int, duration_s: float | None, sensor: str = "vlp16") -> Path:
@@ -163,19 +186,128 @@ def run_case(case: Case, work: Path, laps: int, seed: int, duration_s: float | N
     }
 
 
+def real_data(work: Path, source: Path | None) -> Path | None:
+    """The folder of the real sequences (tools.real_data), written from ``source`` once."""
+    folder = work / "real"
+    if all((folder / seq / "metadata.json").is_file() for seq, _ in REAL_CASES.values()):
+        return folder
+    if source is None:
+        return None
+    from tools.real_data import Source, kitti_sequences
+
+    kitti_sequences(Source(source), [1, 5], folder)
+    return folder
+
+
+def run_real_case(name: str, work: Path, source: Path | None, plots: bool = True) -> dict:
+    """A real sequence mapped with its own config.yaml, as a user would run it."""
+    folder = real_data(work, source)
+    if folder is None:
+        return {"case": name, "error": ["no real data: give --real-source (prime-slam/sova, brought in with fetch)"]}
+    data = folder / REAL_CASES[name][0]
+    out = work / "runs" / f"real_{name}"
+    cmd = [sys.executable, "-m", "lio", "run", str(data / "sim.bag"), "--config", str(data / "config.yaml"),
+           "--out", str(out), "--overwrite", "--quiet"] + ([] if plots else ["--no-plots"])  # fmt: skip
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        return {"case": name, "error": (proc.stderr.strip() or proc.stdout).splitlines()[-1:]}
+    m = evaluate(data / "gt_lidar.tum", out / "poses.tum")
+    meta = json.loads((data / "metadata.json").read_text())
+    return {
+        "case": name,
+        "real": True,
+        "length_m": m["gt_path_length_m"],
+        "duration_s": meta["duration_s"],
+        "wall_s": wall,
+        "rtf": meta["duration_s"] / wall,
+        "ate_rmse_m": m["ate_rmse_m"],
+        "end_to_end_m": m["end_to_end_aligned_m"],
+        "loops": 0,
+        "gps_factors": 0,
+    }
+
+
+def kiss_icp_real(name: str, work: Path) -> dict | None:
+    """KISS-ICP on a real sequence, beside ours (its poses matched to the scans in order)."""
+    exe = shutil.which("kiss_icp_pipeline") or os.environ.get("KISS_ICP_PIPELINE")
+    folder = work / "real"
+    if exe is None or not (folder / REAL_CASES[name][0] / "sim.bag").is_file():
+        return None
+    return _kiss_on(exe, folder / REAL_CASES[name][0], work / "runs" / f"real_{name}_kiss_icp", f"{name} (kiss-icp)")
+
+
+def score(rows: list[dict]) -> dict:
+    """The accuracy score of ``rows`` (see the module docstring): geometric mean of ATE over
+    every run, each case's geometric mean over its seeds, and the worst case."""
+    import math
+
+    good = [r for r in rows if "error" not in r and r.get("ate_rmse_m") and "(kiss-icp)" not in r["case"]]
+    if not good:
+        return {"score_m": None, "runs": 0, "cases": {}, "failed": [r["case"] for r in rows if "error" in r]}
+    per_case: dict[str, list[float]] = {}
+    for r in good:
+        per_case.setdefault(r["case"], []).append(float(r["ate_rmse_m"]))
+    gmean = {c: math.exp(sum(math.log(v) for v in vs) / len(vs)) for c, vs in per_case.items()}
+    all_ate = [float(r["ate_rmse_m"]) for r in good]
+    worst = max(good, key=lambda r: float(r["ate_rmse_m"]) / gmean[r["case"]])
+    return {
+        "score_m": math.exp(sum(math.log(v) for v in all_ate) / len(all_ate)),
+        "runs": len(all_ate),
+        "cases": {c: {"gmean_ate_m": g, "runs": len(per_case[c]), "ate_m": per_case[c]} for c, g in gmean.items()},
+        "worst": {"case": worst["case"], "seed": worst.get("seed"), "ate_m": worst["ate_rmse_m"]},
+        "failed": [r["case"] for r in rows if "error" in r],
+    }
+
+
+def verdict(now: dict, before: dict) -> list[str]:
+    """The acceptance rule against a baseline score: the score up at most 3 %, no case's
+    geometric mean up more than 15 %, no case lost."""
+    lines = []
+    ok = True
+    if now["score_m"] is None or before.get("score_m") is None:
+        return ["no score to compare"]
+    change = now["score_m"] / before["score_m"] - 1.0
+    ok &= change <= SCORE_TOLERANCE
+    lines.append(
+        f"score {before['score_m']:.4f} -> {now['score_m']:.4f} m ({change:+.1%}; at most +{SCORE_TOLERANCE:.0%})"
+    )
+    for case, c in sorted(now["cases"].items()):
+        b = before["cases"].get(case)
+        if b is None:
+            lines.append(f"  {case:<18} {c['gmean_ate_m']:.4f} m (new case)")
+            continue
+        ch = c["gmean_ate_m"] / b["gmean_ate_m"] - 1.0
+        bad = ch > CASE_TOLERANCE
+        ok &= not bad
+        lines.append(
+            f"  {case:<18} {b['gmean_ate_m']:.4f} -> {c['gmean_ate_m']:.4f} m ({ch:+.1%}){'  WORSE' if bad else ''}"
+        )
+    lost = [c for c in before["cases"] if c not in now["cases"]]
+    if lost or now.get("failed"):
+        ok = False
+        lines.append(f"  failed now: {sorted(set(lost) | set(now.get('failed', [])))}")
+    lines.append("verdict: " + ("acceptable" if ok else "NOT acceptable (the score or a case got worse than allowed)"))
+    return lines
+
+
 def run_kiss_icp(work: Path, laps: int, seed: int, duration_s: float | None, profile: str) -> dict | None:
     """KISS-ICP on the same bag, when its command is on PATH (``pip install kiss-icp``).
 
     KISS-ICP stamps poses with the bag's record time (here 0.1 s after the header stamp) and
     4 decimals, so its poses are matched to the ground truth by order, one per scan.
     """
-    exe = shutil.which("kiss_icp_pipeline")
+    exe = shutil.which("kiss_icp_pipeline") or os.environ.get("KISS_ICP_PIPELINE")
     if exe is None:
         return None
+    data = _simulate(work, profile, laps, seed, duration_s)
+    return _kiss_on(exe, data, work / "runs" / f"{data.name}_kiss_icp", f"{profile} (kiss-icp)")
+
+
+def _kiss_on(exe: str, data: Path, out: Path, label: str) -> dict:
     from lio.export import read_tum, write_tum
 
-    data = _simulate(work, profile, laps, seed, duration_s)
-    out = work / "runs" / f"{data.name}_kiss_icp"
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     proc = subprocess.run(
@@ -189,17 +321,17 @@ def run_kiss_icp(work: Path, laps: int, seed: int, duration_s: float | None, pro
     tums = sorted(out.rglob("*_tum.txt"))
     meta = json.loads((data / "metadata.json").read_text())
     if proc.returncode != 0 or not tums:
-        return {"case": f"{profile} (kiss-icp)", "error": [(proc.stderr or "no TUM file written").strip()[-200:]]}
+        return {"case": label, "error": [(proc.stderr or "no TUM file written").strip()[-200:]]}
     gt_ns, _ = read_tum(data / "gt_lidar.tum")
     _, poses = read_tum(tums[-1])
     if len(poses) != len(gt_ns):
-        return {"case": f"{profile} (kiss-icp)", "error": [f"{len(poses)} poses for {len(gt_ns)} scans"]}
+        return {"case": label, "error": [f"{len(poses)} poses for {len(gt_ns)} scans"]}
     est = out / "poses_header_stamps.tum"
     write_tum(est, gt_ns, poses)
     m = evaluate(data / "gt_lidar.tum", est)
     rpe = next((r for r in m.get("rpe", []) if r.get("segment_m") == 100.0), {})
     return {
-        "case": f"{profile} (kiss-icp)",
+        "case": label,
         "length_m": m["gt_path_length_m"],
         "duration_s": meta["duration_s"],
         "wall_s": wall,
@@ -258,34 +390,82 @@ def format_rows(rows: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--cases", default=DEFAULT_CASES, help=f"comma-separated, or 'all' ({', '.join(CASES)})")
+    known = ", ".join([*CASES, *REAL_CASES])
+    ap.add_argument("--cases", default=DEFAULT_CASES, help=f"comma-separated, or 'all' ({known})")
     ap.add_argument("--work", type=Path, default=Path("/tmp/lio_bench"))
     ap.add_argument("--laps", type=int, default=2)
     ap.add_argument("--walk-laps", type=int, default=1, help="laps of the walk route (385 m each)")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--seeds", default=None, help="comma-separated seeds: each simulated case once per seed")
     ap.add_argument("--duration", type=float, default=None, help="seconds instead of laps")
-    ap.add_argument("--json", type=Path, default=None, help="also write the rows here")
+    ap.add_argument("--score", action="store_true", help=f"the accuracy score: {', '.join(SCORE_CASES)} + real cases")
+    ap.add_argument("--score-duration", type=float, default=SCORE_DURATION_S, help="seconds of each scored sim bag")
+    ap.add_argument("--real-source", type=Path, default=None, help="prime-slam/sova (fetch's git dir or a checkout)")
+    ap.add_argument("--baseline", type=Path, default=None, help="an earlier --json: print the verdict against it")
+    ap.add_argument("--json", type=Path, default=None, help="also write the rows (and the score) here")
     ap.add_argument("--no-plots", action="store_true", help="run without the PNG plots")
+    ap.add_argument("--no-kiss", action="store_true", help="do not run KISS-ICP beside (when it is installed)")
     args = ap.parse_args(argv)
-    names = list(CASES) if args.cases == "all" else [c.strip() for c in args.cases.split(",") if c.strip()]
+    if args.score:
+        names = [*SCORE_CASES, *REAL_CASES]
+        seeds = [int(v) for v in (args.seeds or SCORE_SEEDS).split(",")]
+        duration = args.score_duration
+    else:
+        names = [*CASES, *REAL_CASES] if args.cases == "all" else [c.strip() for c in args.cases.split(",") if c]
+        seeds = [int(v) for v in args.seeds.split(",")] if args.seeds else [args.seed]
+        duration = args.duration
     rows = []
     for name in names:
+        if name in REAL_CASES:
+            rows.append(run_real_case(name, args.work, args.real_source, plots=not args.no_plots))
+            print(format_rows(rows[-1:]), flush=True)
+            if not args.no_kiss and (row := kiss_icp_real(name, args.work)) is not None:
+                rows.append(row)
+                print(format_rows(rows[-1:]), flush=True)
+            continue
         if name not in CASES:
-            ap.error(f"unknown case {name}; known: {', '.join(CASES)}")
+            ap.error(f"unknown case {name}; known: {known}")
         case = CASES[name]
         laps = args.laps if case.profile == "drive" else args.walk_laps
-        duration_s = args.duration if args.duration is not None else case.duration_s
-        rows.append(run_case(case, args.work, laps, args.seed, duration_s, plots=not args.no_plots))
-        print(format_rows(rows[-1:]), flush=True)
-    for profile in sorted({CASES[n].profile for n in names if CASES[n].sensor == "vlp16"}):
-        row = run_kiss_icp(
-            args.work, args.laps if profile == "drive" else args.walk_laps, args.seed, args.duration, profile
-        )
-        if row is not None:
+        duration_s = duration if duration is not None else case.duration_s
+        if case.duration_s is not None and args.score:
+            duration_s = min(case.duration_s, duration)  # the 64-beam case stays short
+        for seed in seeds:
+            row = run_case(case, args.work, laps, seed, duration_s, plots=not args.no_plots)
+            row["seed"] = seed
             rows.append(row)
+            print(format_rows(rows[-1:]), flush=True)
+    if not args.no_kiss and not args.score:
+        for profile in sorted({CASES[n].profile for n in names if n in CASES and CASES[n].sensor == "vlp16"}):
+            row = run_kiss_icp(
+                args.work, args.laps if profile == "drive" else args.walk_laps, args.seed, args.duration, profile
+            )
+            if row is not None:
+                rows.append(row)
     print("\n" + format_rows(rows))
+    result = score(rows)
+    if result["score_m"] is not None:
+        print(f"\naccuracy score: {result['score_m']:.4f} m, geometric mean of ATE over {result['runs']} runs")
+        for case, c in result["cases"].items():
+            print(
+                f"  {case:<18} {c['gmean_ate_m']:.4f} m over {c['runs']} ({', '.join(f'{v:.3f}' for v in c['ate_m'])})"
+            )
+        w = result["worst"]
+        print(
+            f"  worst: {w['case']}"
+            + (f" seed {w['seed']}" if w.get("seed") is not None else "")
+            + f", {w['ate_m']:.3f} m"
+        )
+        if result["failed"]:
+            print(f"  failed: {', '.join(result['failed'])}")
+        missing = [n for n in names if n in REAL_CASES and not any(r["case"] == n and "error" not in r for r in rows)]
+        if missing:
+            print(f"  without the real cases {', '.join(missing)}: the score is not comparable to one with them")
+    if args.baseline is not None:
+        before = json.loads(args.baseline.read_text()).get("score") or {}
+        print("\n" + "\n".join(verdict(result, before)))
     if args.json:
-        args.json.write_text(json.dumps(rows, indent=2))
+        args.json.write_text(json.dumps({"rows": rows, "score": result}, indent=2))
     return 0
 
 
