@@ -248,7 +248,7 @@ def _simulate_staged(out: Path, overwrite: bool, **kwargs):
 @app.command()
 def simulate(
     out: Path = typer.Argument(..., help="output folder for the bag, ground truth and config"),
-    profile: str = typer.Option("drive", help="walk | drive | corridor | turtlebot-house | turtlebot-world (2D)"),
+    profile: str = typer.Option("drive", help="walk | drive | corridor | tunnel | turtlebot-house | turtlebot-world"),
     seed: int = typer.Option(0, help="random seed (output is deterministic per seed)"),
     duration: float | None = typer.Option(None, help="seconds to simulate"),
     laps: int | None = typer.Option(None, help="laps of the closed route"),
@@ -264,6 +264,13 @@ def simulate(
     vfov: tuple[float, float] = typer.Option((-15.0, 15.0), help="vertical field of view, degrees"),
     spin: str = typer.Option("cw", help="cw | ccw, seen from above"),
     imu_clock_offset: float = typer.Option(0.0, help="IMU header stamps this many seconds ahead"),
+    vegetation: bool = typer.Option(False, help="leafy trees rays pass through, bushes, hedges, street clutter"),
+    traffic: int = typer.Option(0, help="moving cars and pedestrians (and more parked cars)"),
+    range_noise: float | None = typer.Option(None, help="range noise sigma, m (default model: 0.02)"),
+    dropout: float = typer.Option(0.0, help="share of the returns lost, partly in clusters"),
+    mixed_pixels: bool = typer.Option(False, help="returns between foreground and background at edges"),
+    imu_noise: str = typer.Option("default", help="low | default | high | consumer"),
+    self_returns: bool = typer.Option(False, help="the sensor sees its own car (or operator)"),
     overwrite: bool = typer.Option(False, help="replace an earlier simulation in OUT"),
 ) -> None:
     """Write a simulated bag with ground truth and a matching config."""
@@ -284,19 +291,26 @@ def simulate(
                 ("--vfov", tuple(vfov), (-15.0, 15.0)),
                 ("--spin", spin, "cw"),
                 ("--imu-clock-offset", imu_clock_offset, 0.0),
+                ("--vegetation", vegetation, False),
+                ("--traffic", traffic, 0),
+                ("--range-noise", range_noise, None),
+                ("--dropout", dropout, 0.0),
+                ("--mixed-pixels", mixed_pixels, False),
+                ("--imu-noise", imu_noise, "default"),
+                ("--self-returns", self_returns, False),
             )  # fmt: skip
             if value != default
         ]
         if given_3d:
             raise LioError(
-                f"{', '.join(given_3d)}: for the 3D profiles (walk, drive, corridor) only; the TurtleBot3 profiles "
-                "simulate their own LDS laser, wheels and IMU"
+                f"{', '.join(given_3d)}: for the 3D profiles (walk, drive, corridor, tunnel) only; the TurtleBot3 "
+                "profiles simulate their own LDS laser, wheels and IMU"
             )
         commands.simulate(out, profile, seed, duration, laps, format, overwrite)
         return
-    if profile not in ("walk", "drive", "corridor"):
+    if profile not in ("walk", "drive", "corridor", "tunnel"):
         raise LioError(
-            "--profile must be walk, drive, corridor, turtlebot-house or turtlebot-world, "
+            "--profile must be walk, drive, corridor, turtlebot-house or turtlebot-world (or tunnel), "
             f"got {validate.shown(profile)}"
         )
     if spin not in ("cw", "ccw"):
@@ -316,6 +330,14 @@ def simulate(
     validate.number("--laps", laps, lo=1, hi=SIM_MAX_LAPS, integer=True)
     validate.number("--n-scan", n_scan, lo=1, hi=SIM_MAX_RINGS, integer=True)
     validate.number("--horizon-scan", horizon_scan, lo=16, hi=SIM_MAX_COLUMNS, integer=True)
+    validate.number("--traffic", traffic, lo=0, hi=200, integer=True)  # agents
+    validate.number("--range-noise", range_noise, lo=0.0, hi=1.0, unit="m")
+    validate.number("--dropout", dropout, lo=0.0, hi=0.95)
+    if imu_noise not in ("low", "default", "high", "consumer"):
+        raise LioError(f"--imu-noise must be low, default, high or consumer, got {validate.shown(imu_noise)}")
+    if profile == "corridor" and (vegetation or traffic):
+        given = ", ".join(n for n, v in (("--vegetation", vegetation), ("--traffic", traffic)) if v)
+        raise LioError(f"{given}: for the street profiles (walk, drive, tunnel) only; the corridor is a bare hallway")
     t0 = time.perf_counter()
     res = _simulate_staged(
         out,
@@ -336,6 +358,13 @@ def simulate(
         vfov_deg=tuple(vfov),
         spin=spin,
         imu_clock_offset_s=imu_clock_offset,
+        vegetation=vegetation,
+        traffic=traffic,
+        range_noise_m=range_noise,
+        dropout=dropout,
+        mixed_pixels=mixed_pixels,
+        imu_noise=imu_noise,
+        self_returns=self_returns,
     )
     typer.echo(
         f"simulated {res.duration_s:.1f} s, {res.length_m:.0f} m ({profile}) in {time.perf_counter() - t0:.1f} s\n"

@@ -5,11 +5,17 @@ through it (trajectory.py), renders a spinning LiDAR by ray casting (lidar.py), 
 IMU (imu.py) and GPS (gps.py) from the same smooth trajectory and writes a bag (bagout.py)
 together with ground truth (TUM), metadata.json and a config.yaml for ``lio run``.
 Run time t = 0 is header stamp EPOCH_NS; every stamp is an exact integer nanosecond.
+
+Harder worlds and sensors, each off by default (without them every file is byte-identical to
+what it was before they existed): vegetation (vegetation.py), traffic (traffic.py), the tunnel
+profile (world.build_tunnel), range noise, dropouts and mixed pixels (lidar.SensorEffects),
+IMU noise levels (imu.IMU_NOISE_LEVELS) and returns from the ego vehicle (selfbody.py).
 """
 
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -22,10 +28,32 @@ from lio.config import Config
 from lio.errors import LioError
 from lio.sim import bagout
 from lio.sim import gps as gps_mod
-from lio.sim.imu import GRAVITY_MPS2, ROTATED_EXTRINSIC_ROT, ROTATED_EXTRINSIC_TRANS, ImuModel, simulate_imu
-from lio.sim.lidar import FRAME_IDS, LAYOUTS, SENSOR_TYPES, LidarModel, pack_points, point_fields, render_scan
+from lio.sim.imu import (
+    GRAVITY_MPS2,
+    IMU_NOISE_LEVELS,
+    ROTATED_EXTRINSIC_ROT,
+    ROTATED_EXTRINSIC_TRANS,
+    ImuModel,
+    simulate_imu,
+)
+from lio.sim.imu import imu_model as make_imu_model
+from lio.sim.lidar import (
+    DARK_PATCH_SHARE,
+    FRAME_IDS,
+    LAYOUTS,
+    MIXED_JUMP_M,
+    MIXED_JUMP_REL,
+    MIXED_SHARE,
+    SENSOR_TYPES,
+    LidarModel,
+    SensorEffects,
+    pack_points,
+    point_fields,
+    render_scan,
+)
+from lio.sim.selfbody import FOOTPRINT_HALF_M, SelfBody
 from lio.sim.trajectory import PROFILES, REST_S, Trajectory
-from lio.sim.world import CLASSES, build_corridor, build_world
+from lio.sim.world import ALL_CLASSES, build_corridor, build_tunnel, build_world, in_tunnel
 
 __all__ = ["simulate", "SimResult", "EPOCH_NS"]
 
@@ -76,7 +104,9 @@ def _config(layout: str, lidar: LidarModel, imu: ImuModel, gps: bool, antenna_li
     cfg.sensor.vertical_fov_deg = tuple(float(v) for v in lidar.vfov_deg)
     cfg.sensor.beam_angles_deg = [round(float(v), 9) for v in np.rad2deg(lidar.elevations_rad)]
     cfg.sensor.scan_period_s = lidar.period_s
-    cfg.sensor.spin = "cw"  # the Velodyne default a user's config has; a ccw sensor is detected
+    cfg.sensor.spin = lidar.spin
+    if layout == "xyzi":  # no per-point time field: the sweep is stored in firing order, so azimuth gives the times
+        cfg.sensor.deskew = "azimuth"
     cfg.sensor.max_range_m = lidar.max_range_m
     cfg.imu.acc_noise, cfg.imu.gyr_noise = imu.acc_noise, imu.gyr_noise
     cfg.imu.acc_bias_n, cfg.imu.gyr_bias_n = imu.acc_bias_n, imu.gyr_bias_n
@@ -112,6 +142,13 @@ def simulate(
     imu: bool = True,
     imu_clock_offset_s: float = 0.0,
     spin: str = "cw",
+    vegetation: bool = False,
+    traffic: int = 0,
+    range_noise_m: float | None = None,
+    dropout: float = 0.0,
+    mixed_pixels: bool = False,
+    imu_noise: str = "default",
+    self_returns: bool = False,
 ) -> SimResult:
     """Simulate a run and write bag, ground truth, metadata and config into out_dir.
 
@@ -121,7 +158,16 @@ def simulate(
     ``lidar_rate_hz`` (2 Hz scans far apart), ``imu=False`` (LiDAR only), ``imu_clock_offset_s``
     (IMU header stamps on a clock that many seconds ahead of the LiDAR's), ``spin="ccw"``
     (counter-clockwise sensor; the config still says cw), profile "corridor" (a featureless
-    hallway, degenerate along its axis).
+    hallway, degenerate along its axis), profile "tunnel" (a drive through a 250 m road tunnel,
+    degenerate along it, no GPS inside).
+
+    Harder conditions: ``vegetation`` (leafy crowns rays pass through, bushes, hedges, clutter),
+    ``traffic`` (that many moving cars and pedestrians, and more parked cars; their
+    trajectories go to metadata.json), ``range_noise_m`` (range noise sigma instead of the
+    model's 2 cm), ``dropout`` (that share of the returns lost, partly clustered),
+    ``mixed_pixels`` (returns between foreground and background at edges), ``imu_noise`` (one
+    of imu.IMU_NOISE_LEVELS), ``self_returns`` (the car's roof or the operator in view). The
+    LiDAR artefacts apply even with ``noise=False``, which only switches off the default models.
     """
     if profile not in PROFILES:
         raise ValueError(f"profile must be one of {sorted(PROFILES)}, got {profile!r}")
@@ -133,16 +179,31 @@ def simulate(
         raise ValueError(f"lidar_rate_hz must be within 1-20 Hz, got {lidar_rate_hz}")
     if spin not in ("cw", "ccw"):
         raise ValueError(f"spin must be 'cw' or 'ccw', got {spin!r}")
+    _check_extras(profile, vegetation, traffic, range_noise_m, dropout, imu_noise)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if laps is None and duration_s is None:
         laps = 1
-    world = build_corridor(seed) if profile == "corridor" else build_world(seed)
+    if profile == "corridor":
+        world = build_corridor(seed)
+    else:
+        world = (build_tunnel if profile == "tunnel" else build_world)(
+            seed, vegetation=vegetation, more_parked=traffic > 0
+        )
     traj = Trajectory(profile, world.terrain, seed, laps, duration_s)
+    carrier = "person" if profile in ("walk", "corridor") else "car"
+    self_body = SelfBody(carrier) if self_returns else None
+    if traffic:
+        from lio.sim.traffic import build_traffic  # open3d scenes of its own, only when asked for
+
+        world.traffic = build_traffic(world, traj, traffic, seed, FOOTPRINT_HALF_M[carrier])
+    effects = SensorEffects(range_noise_m, float(dropout), bool(mixed_pixels))
+    effects = effects if effects.active else None
     lidar = LidarModel(
         n_scan=n_scan, horizon_scan=horizon_scan, vfov_deg=tuple(vfov_deg), period_s=1.0 / lidar_rate_hz, spin=spin
     )
-    imu_model = ImuModel(
+    imu_model = make_imu_model(
+        imu_noise,
         rate_hz=imu_rate_hz,
         noise=noise,
         R_lidar_imu=ROTATED_EXTRINSIC_ROT if imu_rotated else np.eye(3),
@@ -151,8 +212,11 @@ def simulate(
     imu_data = simulate_imu(traj, imu_model, np.random.default_rng([seed, 4]))
     with_imu, imu = imu, imu_data
     antenna = np.asarray(gps_antenna_lidar_m, dtype=float).reshape(3)
+    covered = in_tunnel if profile == "tunnel" else None
     fix = (
-        gps_mod.simulate_gps(traj, gps_rate_hz, np.random.default_rng([seed, 5]), gps_sigma_m, antenna) if gps else None
+        gps_mod.simulate_gps(traj, gps_rate_hz, np.random.default_rng([seed, 5]), gps_sigma_m, antenna, covered)
+        if gps
+        else None
     )
 
     # Scans whose whole sweep lies within the run (the IMU covers every scan's end).
@@ -187,6 +251,9 @@ def simulate(
         np.random.default_rng([seed, 3]),
         progress,
         imu_stamp_offset_ns,
+        effects,
+        self_body,
+        seed,
     )
 
     R_l, p_l = traj.pose((scan_ns - EPOCH_NS) * 1e-9)
@@ -212,7 +279,7 @@ def simulate(
             "frame": "ENU, z up, metres",
             "origin_lat_lon_alt": list(gps_mod.ORIGIN_LAT_LON_ALT),
             "bounds_xy_m": list(world.bounds_xy),
-            "classes": list(CLASSES),
+            "classes": list(ALL_CLASSES if traffic or self_returns else world.classes),
             "max_grade": world.terrain.max_grade(),
         },
         "lidar": {
@@ -225,7 +292,7 @@ def simulate(
             "scan_period_s": lidar.period_s,
             "spin": spin,
             "max_range_m": lidar.max_range_m,
-            "range_sigma_m": lidar.range_sigma_m if noise else 0.0,
+            "range_sigma_m": range_noise_m if range_noise_m is not None else (lidar.range_sigma_m if noise else 0.0),
             "n_scans": n_scans,
             "no_return": "dropped (unorganised cloud, height 1)",
             "ring0": "lowest beam",
@@ -261,8 +328,72 @@ def simulate(
             "n_fixes": len(fix.t_s),
         },
     }
-    meta_path.write_text(json.dumps(meta, indent=2))
+    _extras_metadata(meta, world, profile, imu_noise, imu_model, effects, self_body, lidar, scan_ns)
+    meta_path.write_text(_dumps(meta))
     return SimResult(path, gt_lidar, gt_imu, meta_path, cfg_path, traj.duration_s, traj.length_m, n_scans)
+
+
+def _check_extras(profile, vegetation, traffic, range_noise_m, dropout, imu_noise) -> None:
+    if profile == "corridor" and (vegetation or traffic):
+        raise ValueError("vegetation and traffic need a street: profile drive, walk or tunnel")
+    if isinstance(traffic, bool) or not isinstance(traffic, (int, np.integer)) or not 0 <= traffic <= 200:
+        raise ValueError(f"traffic must be a whole number of agents within 0-200, got {traffic!r}")
+    if range_noise_m is not None and not 0.0 <= range_noise_m <= 1.0:
+        raise ValueError(f"range_noise_m must be within 0-1 m, got {range_noise_m}")
+    if not 0.0 <= dropout <= 0.95:
+        raise ValueError(f"dropout must be within 0-0.95, got {dropout}")
+    if imu_noise not in IMU_NOISE_LEVELS:
+        raise ValueError(f"imu_noise must be one of {list(IMU_NOISE_LEVELS)}, got {imu_noise!r}")
+
+
+def _extras_metadata(meta, world, profile, imu_noise, imu_model, effects, self_body, lidar, scan_ns) -> None:
+    """What the options added; nothing at all without them (metadata.json stays as it was)."""
+    meta["world"].update(world.info)
+    if profile == "tunnel" and meta["gps"] is not None:
+        meta["gps"]["no_fix_in_tunnel"] = True
+    if effects is not None and effects.dropout > 0.0:
+        meta["lidar"]["dropout"] = {
+            "share": effects.dropout,
+            "model": "the highest-scoring share of returns is lost; score = white + clustered (Gaussian over "
+            f"~6 columns, 1 ring) + dark patch (a fixed {DARK_PATCH_SHARE:.0%} of the surface triangles)",
+        }
+    if effects is not None and effects.mixed_pixels:
+        meta["lidar"]["mixed_pixels"] = {
+            "edge": f"range jump between adjacent columns of a ring > max({MIXED_JUMP_M} m, {MIXED_JUMP_REL} x range)",
+            "share_of_edges": MIXED_SHARE,
+            "range": "near + U(0.1, 0.9) x (far - near), on one of the two returns",
+        }
+    if self_body is not None:
+        t_self, _ = self_body.ranges(lidar)
+        seen = (t_self >= lidar.min_range_m) & (t_self <= lidar.max_range_m)
+        meta["lidar"]["self_returns"] = {
+            "body": self_body.kind,
+            "class": "ego",
+            "share_of_rays": round(float(np.mean(seen)), 6),
+            "range_m": [round(float(t_self[seen].min()), 3), round(float(t_self[seen].max()), 3)] if seen.any() else [],
+        }
+    if imu_noise != "default":
+        meta["imu"]["noise_level"] = imu_noise
+        meta["imu"]["turn_on_bias_sigma"] = {"acc": imu_model.acc_bias0_sigma, "gyr": imu_model.gyr_bias0_sigma}
+        meta["imu"]["orientation_error_deg"] = float(np.rad2deg(imu_model.orientation_error_rad))
+    if world.traffic is not None:
+        meta["traffic"] = world.traffic.metadata((scan_ns - EPOCH_NS) * 1e-9, scan_ns)
+
+
+def _dumps(meta: dict) -> str:
+    """json.dumps(meta, indent=2), but an agent's trajectory one row per line (not one number)."""
+    if "traffic" not in meta:
+        return json.dumps(meta, indent=2)
+    rows = {}
+    for k, agent in enumerate(meta["traffic"]["agents"]):
+        rows[k], agent["trajectory"] = agent["trajectory"], f"@@trajectory {k}@@"
+    text = json.dumps(meta, indent=2)
+    pad = " " * 10
+
+    def table(m: re.Match) -> str:
+        return "[\n" + ",\n".join(pad + json.dumps(r) for r in rows[int(m.group(1))]) + "\n" + pad[:-2] + "]"
+
+    return re.sub(r'"@@trajectory (\d+)@@"', table, text)
 
 
 def _write_bag(
@@ -283,13 +414,16 @@ def _write_bag(
     rng,
     progress,
     imu_stamp_offset_ns: int = 0,
+    effects: SensorEffects | None = None,
+    self_body: SelfBody | None = None,
+    seed: int = 0,
 ) -> None:
     """Stream all messages in record-time order; scans are rendered one at a time."""
     fields, _ = point_fields(layout)
     frame_id = FRAME_IDS[layout]
     var_acc = (imu_model.acc_noise**2) * imu_model.rate_hz
     var_gyr = (imu_model.gyr_noise**2) * imu_model.rate_hz
-    var_ori = None if six_axis else float(np.deg2rad(0.5) ** 2)
+    var_ori = None if six_axis else float(imu_model.orientation_error_rad**2)
     gps_ns = np.zeros(0, np.int64) if fix is None else EPOCH_NS + np.round(fix.t_s * 1e9).astype(np.int64)
     if imu is None:  # LiDAR only: no IMU topic in the bag
         imu_ns = np.zeros(0, np.int64)
@@ -325,7 +459,8 @@ def _write_bag(
                     gps_mod.STATUS_FIX,
                 )
             else:
-                pts = render_scan(world, traj, (int(scan_ns[i]) - EPOCH_NS) * 1e-9, lidar, rng, noise=noise)
+                t0 = (int(scan_ns[i]) - EPOCH_NS) * 1e-9
+                pts = render_scan(world, traj, t0, lidar, rng, noise, effects, self_body, seed)
                 data, step = pack_points(layout, pts, int(scan_ns[i]))
                 bag.points(int(scan_ns[i]), r, frame_id, fields, step, data)
                 if progress is not None:

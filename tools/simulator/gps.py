@@ -47,9 +47,11 @@ def simulate_gps(
     rng: np.random.Generator,
     horizontal_sigma_m: float = HORIZONTAL_SIGMA_M,
     antenna_lidar_m=(0.0, 0.0, 0.0),
+    covered=None,
 ) -> GpsData:
     """Fixes at ``rate_hz`` of the antenna at ``antenna_lidar_m`` (LiDAR frame), horizontal noise
-    ``horizontal_sigma_m`` (vertical twice that)."""
+    ``horizontal_sigma_m`` (vertical twice that). ``covered(xy) -> bool array``: no fix where it
+    is true (in a tunnel), besides the outage."""
     if not 1.0 <= rate_hz <= 10.0:
         raise ValueError(f"gps_rate_hz must be within 1-10 Hz, got {rate_hz}")
     if not 0.0 < horizontal_sigma_m <= 10.0:
@@ -62,6 +64,8 @@ def simulate_gps(
     p = p + R @ np.asarray(antenna_lidar_m, dtype=float)
     noisy = p + rng.normal(0.0, 1.0, p.shape) * sigma  # drawn for all, then the outage is cut
     keep = (t < outage[0]) | (t >= outage[1])
+    if covered is not None:
+        keep &= ~covered(p[:, :2])
     lat0, lon0, alt0 = ORIGIN_LAT_LON_ALT
     lat, lon, alt = pymap3d.enu2geodetic(noisy[:, 0], noisy[:, 1], noisy[:, 2], lat0, lon0, alt0)
     cov = np.diag(sigma**2).ravel()

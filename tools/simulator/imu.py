@@ -35,6 +35,41 @@ class ImuModel:
     R_lidar_imu: np.ndarray = field(default_factory=lambda: np.eye(3))  # extrinsicRot (also used as extrinsicRPY)
     t_lidar_imu: np.ndarray = field(default_factory=lambda: np.zeros(3))  # extrinsicTrans, m, LiDAR frame
     noise: bool = True
+    acc_bias0_sigma: float = 0.01  # m/s^2, constant turn-on bias (per axis)
+    gyr_bias0_sigma: float = 3e-4  # rad/s
+    orientation_error_rad: float = ORIENTATION_ERROR_RAD  # 9-axis attitude error scale
+
+
+# Noise levels of ``simulate(imu_noise=...)``: factors on (white noise, bias random walk,
+# turn-on bias) of the defaults (LIO-SAM's figures, already generous for its MicroStrain), and the
+# 9-axis attitude error. "consumer" is a cheap MEMS part (MPU-6050/BMI088 class in a vibrating
+# mount): noisier, and above all with large, quickly wandering biases and a poor AHRS attitude.
+IMU_NOISE_LEVELS = {
+    "low": (0.3, 0.3, 0.5, np.deg2rad(0.2)),
+    "default": (1.0, 1.0, 1.0, ORIENTATION_ERROR_RAD),
+    "high": (3.0, 5.0, 3.0, np.deg2rad(1.0)),
+    "consumer": (4.0, 20.0, 8.0, np.deg2rad(2.0)),
+}
+
+
+def imu_model(level: str = "default", **kwargs) -> ImuModel:
+    """An ImuModel at one of IMU_NOISE_LEVELS; kwargs set the other fields (rate_hz, noise, extrinsics)."""
+    if level not in IMU_NOISE_LEVELS:
+        raise ValueError(f"imu_noise must be one of {list(IMU_NOISE_LEVELS)}, got {level!r}")
+    if level == "default":  # exactly the dataclass defaults
+        return ImuModel(**kwargs)
+    white, walk, turn_on, ori = IMU_NOISE_LEVELS[level]
+    d = ImuModel()
+    return ImuModel(
+        acc_noise=d.acc_noise * white,
+        gyr_noise=d.gyr_noise * white,
+        acc_bias_n=d.acc_bias_n * walk,
+        gyr_bias_n=d.gyr_bias_n * walk,
+        acc_bias0_sigma=d.acc_bias0_sigma * turn_on,
+        gyr_bias0_sigma=d.gyr_bias0_sigma * turn_on,
+        orientation_error_rad=float(ori),
+        **kwargs,
+    )
 
 
 @dataclass
@@ -66,14 +101,20 @@ def simulate_imu(traj: Trajectory, model: ImuModel, rng: np.random.Generator) ->
     n, dt = len(t), 1.0 / model.rate_hz
     if model.noise:
         # A small constant turn-on bias, then a random walk at LIO-SAM's bias densities.
-        acc_b = rng.normal(0.0, 0.01, 3) + np.cumsum(rng.normal(0.0, model.acc_bias_n * np.sqrt(dt), (n, 3)), axis=0)
-        gyr_b = rng.normal(0.0, 3e-4, 3) + np.cumsum(rng.normal(0.0, model.gyr_bias_n * np.sqrt(dt), (n, 3)), axis=0)
+        acc_b = rng.normal(0.0, model.acc_bias0_sigma, 3) + np.cumsum(
+            rng.normal(0.0, model.acc_bias_n * np.sqrt(dt), (n, 3)), axis=0
+        )
+        gyr_b = rng.normal(0.0, model.gyr_bias0_sigma, 3) + np.cumsum(
+            rng.normal(0.0, model.gyr_bias_n * np.sqrt(dt), (n, 3)), axis=0
+        )
         acc = acc_true + acc_b + rng.normal(0.0, model.acc_noise * np.sqrt(model.rate_hz), (n, 3))
         gyr = gyr_true + gyr_b + rng.normal(0.0, model.gyr_noise * np.sqrt(model.rate_hz), (n, 3))
         # Slowly wandering attitude error of a few tenths of a degree (periods of tens of seconds).
         freq = rng.uniform(0.01, 0.05, (3, 2))
         phase = rng.uniform(0.0, 2 * np.pi, (3, 2))
-        err = ORIENTATION_ERROR_RAD * 0.5 * np.sin(2 * np.pi * freq[None] * t[:, None, None] + phase[None]).sum(-1)
+        err = (
+            model.orientation_error_rad * 0.5 * np.sin(2 * np.pi * freq[None] * t[:, None, None] + phase[None]).sum(-1)
+        )
         R_rep = Rotation.from_rotvec(err).as_matrix() @ R_wi
     else:
         acc_b, gyr_b = np.zeros((n, 3)), np.zeros((n, 3))

@@ -87,7 +87,20 @@ CORRIDOR = Profile(
     start_s=2.5,
     sensor_height_m=1.5,
 )
-PROFILES = {"drive": DRIVE, "walk": WALK, "corridor": CORRIDOR}
+# Round the tunnel world's loop (world.TUNNEL_LOOP_M): from x = 0 east along y = 0 through the
+# 250 m tunnel (x 80-330; entered ~13 s, left ~31 s into the run), north, and back west on
+# the street y = 140 m over open ground. Lap ~ 1.7 km.
+TUNNEL = Profile(
+    "tunnel",
+    ((0.0, 0.0), (5.5, 0.0), (5.5, 2.0), (-1.5, 2.0), (-1.5, 0.0)),
+    smooth_sigma_m=6.0,
+    cruise_mps=14.0,
+    lat_acc_mps2=3.0,
+    long_acc_mps2=2.0,
+    start_s=8.0,
+    sensor_height_m=1.8,
+)
+PROFILES = {"drive": DRIVE, "walk": WALK, "corridor": CORRIDOR, "tunnel": TUNNEL}
 
 # Handheld rig: step rate, bobbing and sway amplitudes, yaw sweeps (the operator looking around).
 STEP_HZ = 1.9
