@@ -92,7 +92,9 @@ class MapOptimizer:
     def local_map(self, stamp_s: float) -> LocalMap:
         return self.store.local_map(stamp_s)
 
-    def register(self, info: CloudInfo, local_map: LocalMap, T_guess: np.ndarray) -> RegistrationResult:
+    def register(
+        self, info: CloudInfo, local_map: LocalMap, T_guess: np.ndarray, robust: bool = True
+    ) -> RegistrationResult:
         m, f = self.cfg.mapping, self.cfg.features
         return register_scan(
             info.corner_xyz,
@@ -103,6 +105,7 @@ class MapOptimizer:
             edge_min_valid=f.edge_min_valid,
             surf_min_valid=f.surf_min_valid,
             degeneracy_eigen_threshold=m.degeneracy_eigen_threshold,
+            robust=robust,
         )
 
     def transform_update(self, res: RegistrationResult, imu_roll_pitch: tuple[float, float] | None) -> np.ndarray:

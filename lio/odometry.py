@@ -43,6 +43,7 @@ BOOTSTRAP_REST_SPEED_M_S = 0.2
 BOOTSTRAP_TRIES = 3  # scans held in turn while the next one's alignment to it fails
 BOOTSTRAP_PASSES = 2  # alignments: from rest, then with both sweeps deskewed at the velocity found
 DESKEW_SAMPLES = 11  # gyro rotations across a sweep, for the bootstrap's deskew
+RECOVERY_S = 3.0  # after an IMU reset or an implausible guess, registrations are plain LIO-SAM's this long
 
 
 class ConstantVelocityOdometry:
@@ -107,6 +108,10 @@ class ConstantVelocityOdometry:
         self.prev_T, self.prev_t = self.last_T, self.last_t
         self.last_T, self.last_t = T_map_lidar, t_s
 
+    def recovering(self, t_s: float) -> bool:
+        """The motion prior failed lately (an IMU reset, an implausible guess): no (only the IMU's)."""
+        return False
+
     def last_step_m(self) -> float:
         """How far the LiDAR moved between the last two mapped scans (0 before two)."""
         if self.prev_T is None or self.last_T is None:
@@ -139,6 +144,9 @@ class ImuOdometry:
         self._startup: list[ImuSample] = []
         self._recent_quats: deque[tuple[float, np.ndarray]] = deque(maxlen=400)
         self._blend = True  # imuRPYWeight may use the orientation
+        self._trouble_s = (
+            -np.inf
+        )  # the last IMU reset or implausible guess (lio.registration's robust refinement waits)
         self._boot: tuple[float, np.ndarray] | None = None  # the first scan, held for the velocity
         self._boot_tries = 0
         self.nine_axis: bool | None = None
@@ -256,6 +264,7 @@ class ImuOdometry:
             1.0, 0.5 * IMU_GUESS_MAX_ACC_MPS2 * dt_s**2
         ):
             self._count("implausible_predictions")
+            self._trouble_s = t0
             return self.cv.sweep(t0, times_rel), None
         return SweepMotion(T_guess, times_rel, T_ref), None
 
@@ -353,6 +362,11 @@ class ImuOdometry:
             xyz = voxel_downsample(full, scan.intensity, BOOTSTRAP_LEAF_M)[0]
         return geometry.transform(T0, xyz)
 
+    def recovering(self, t_s: float) -> bool:
+        """Within RECOVERY_S of an IMU reset or an implausible guess: a keyframe may have been
+        misplaced meanwhile, and the registration must be free to move away from it."""
+        return t_s - self._trouble_s < RECOVERY_S
+
     # -- correction ------------------------------------------------------------------------
     def correct(self, t_s: float, T_map_lidar: np.ndarray, registration=None) -> None:
         """Fuse a mapped pose (map frame): the filter sees it in its own odometry frame. A
@@ -363,6 +377,7 @@ class ImuOdometry:
         weak = registration.weak_directions if degenerate else None
         ok = self.preint.correct(t_s, geometry.inv(self.T_map_odom) @ T_map_lidar, degenerate, weak)
         if not ok:
+            self._trouble_s = t_s
             reason = self.preint.resets[-1][1] if self.preint.resets else "reset"
             self._report["resets"].append({"t_s": t_s, "reason": reason})
             log.warning("IMU preintegration reset at t = %.2f s: %s", t_s, reason)

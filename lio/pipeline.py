@@ -54,6 +54,7 @@ log = logging.getLogger("lio")
 
 IMU_LEAD_S = 0.5  # IMU read before --start, so the first scan's sweep is covered
 DESKEW_POSE_SAMPLES = 11  # poses predicted across a sweep for deskew interpolation
+ROBUST_MIN_KEYFRAMES = 5
 
 
 class Pipeline:
@@ -445,7 +446,10 @@ class _Run:
 
     def register(self, info, local_map, guess):
         with self.timers.clock("registration"):
-            return self.mapper.register(info, local_map, guess)
+            # Outlying matches are judged against a map of a few keyframes, and not while the run
+            # recovers from a bad motion guess (lio.registration's robust refinement).
+            robust = len(self.mapper.store) >= ROBUST_MIN_KEYFRAMES and not self.odometry.recovering(self.bag_t_s)
+            return self.mapper.register(info, local_map, guess, robust=robust)
 
     def _close_loop(self, force: bool) -> None:
         with self.timers.clock("loop"):

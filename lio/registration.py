@@ -39,6 +39,12 @@ PLANE_MAX_DEVIATION_M = 0.2
 WEIGHT_SLOPE = 0.9  # s = 1 - 0.9 |d| (planes: |d| / sqrt(range))
 MIN_WEIGHT = 0.1
 MIN_CORRESPONDENCES = 50
+# Outliers among the matches (points on things that moved): once the registration has
+# converged, matches farther than ROBUST_GATE_K robust sigmas of all matches' distances are
+# left out and the pose refined (up to ROBUST_ITERATIONS more).
+ROBUST_GATE_K = 3.0
+ROBUST_GATE_M = (0.1, 1.0)
+ROBUST_ITERATIONS = 5  # gated iterations after LIO-SAM's have converged
 CONVERGED_ROT_DEG = 0.05
 CONVERGED_TRANS_CM = 0.05
 # Query the map again once a far scan point (90th percentile of range) may have moved
@@ -130,14 +136,15 @@ def _match(
 
 
 @njit(cache=True, nogil=True)
-def _accumulate(points, index, centre, axis, R, t, scale, line, H, g):  # pragma: no cover - compiled
+def _accumulate(points, index, centre, axis, R, t, scale, line, H, g, max_d, dist):  # pragma: no cover - compiled
     """Add the weighted point-to-line (``line``) or point-to-plane rows of the matches to the
     normal equations H (6,6) and g (6,); returns how many rows were kept.
 
     Row: residual s*d, Jacobian s*[(R p) x n, n] (LIO-SAM's la, lb, lc and coeff.intensity),
     with n the unit normal from the line to the point, or the plane's normal, and
     s = 1 - 0.9 d (lines) or 1 - 0.9 |d| / scale[i] (planes: scale = sqrt of the point's
-    range, far points tolerate more). Rows with s <= 0.1 are dropped. One pass, no temporaries.
+    range, far points tolerate more). Rows with s <= 0.1, or a distance beyond ``max_d``, are
+    dropped. ``dist[m]`` gets each match's distance |d|. One pass, no temporaries.
     """
     kept = 0
     J = np.empty(6)
@@ -153,14 +160,16 @@ def _accumulate(points, index, centre, axis, R, t, scale, line, H, g):  # pragma
             along = ox * ax + oy * ay + oz * az
             nx, ny, nz = ox - along * ax, oy - along * ay, oz - along * az
             d = np.sqrt(nx * nx + ny * ny + nz * nz)
+            dist[m] = d
             s = 1.0 - WEIGHT_SLOPE * d
-            if not (s > MIN_WEIGHT and d > 1e-12):
+            if not (s > MIN_WEIGHT and d > 1e-12 and d <= max_d):
                 continue
             nx, ny, nz = nx / d, ny / d, nz / d
         else:
             d = ox * ax + oy * ay + oz * az
+            dist[m] = abs(d)
             s = 1.0 - WEIGHT_SLOPE * abs(d) / scale[i]
-            if not s > MIN_WEIGHT:
+            if not (s > MIN_WEIGHT and abs(d) <= max_d):
                 continue
             nx, ny, nz = ax, ay, az
         J[0] = s * (ry * nz - rz * ny)
@@ -176,16 +185,35 @@ def _accumulate(points, index, centre, axis, R, t, scale, line, H, g):  # pragma
     return kept
 
 
-def _normal_equations(corner, surf, sqrt_range, R, t, lines, planes) -> tuple[np.ndarray, np.ndarray, int, int]:
-    """(H, g, corner rows, surface rows) of the current pose's weighted residuals."""
+def _normal_equations(
+    corner, surf, sqrt_range, R, t, lines, planes, gate=(np.inf, np.inf)
+) -> tuple[np.ndarray, np.ndarray, int, int, np.ndarray, np.ndarray]:
+    """(H, g, corner rows, surface rows, corner distances, surface distances) of the current
+    pose's weighted residuals; matches farther than ``gate`` (lines, planes) are left out."""
     H, g = np.zeros((6, 6)), np.zeros(6)
     n_corner = n_surf = 0
+    d_corner = np.full(0 if lines is None else len(lines.index), np.nan)
+    d_surf = np.full(0 if planes is None else len(planes.index), np.nan)
     if lines is not None:
-        n_corner = _accumulate(corner, lines.index, lines.centre, lines.axis, R, t, sqrt_range, True, H, g)
+        n_corner = _accumulate(
+            corner, lines.index, lines.centre, lines.axis, R, t, sqrt_range, True, H, g, gate[0], d_corner
+        )
     if planes is not None:
-        n_surf = _accumulate(surf, planes.index, planes.centre, planes.axis, R, t, sqrt_range, False, H, g)
+        n_surf = _accumulate(
+            surf, planes.index, planes.centre, planes.axis, R, t, sqrt_range, False, H, g, gate[1], d_surf
+        )
     H = np.triu(H) + np.triu(H, 1).T
-    return H, g, n_corner, n_surf
+    return H, g, n_corner, n_surf, d_corner, d_surf
+
+
+def robust_gate(distances: np.ndarray) -> float:
+    """The distance beyond which a match is taken for an outlier (a moving car, a passer-by):
+    ROBUST_GATE_K robust standard deviations of the matches' distances (1.4826 x their
+    median), within ROBUST_GATE_M. inf when the gate is off (K = 0) or there is nothing to judge."""
+    d = distances[np.isfinite(distances)]
+    if ROBUST_GATE_K <= 0 or len(d) < MIN_CORRESPONDENCES:
+        return np.inf
+    return float(np.clip(ROBUST_GATE_K * 1.4826 * np.median(d), *ROBUST_GATE_M))
 
 
 # --- Gauss-Newton -------------------------------------------------------------------------
@@ -201,11 +229,14 @@ def register_scan(
     edge_min_valid: int = 10,
     surf_min_valid: int = 100,
     degeneracy_eigen_threshold: float = 100.0,
+    robust: bool = True,
 ) -> RegistrationResult:
     """Refine ``T_init`` (map <- LiDAR) by matching the scan's features to ``local_map``.
 
     ``corner_lidar`` (n,3) and ``surf_lidar`` (m,3) are the downsampled features in the LiDAR
-    frame.
+    frame. ``robust``: refine without the outlying matches once converged (ROBUST_GATE_K);
+    off while the run recovers from a bad guess, when the map itself may hold a misplaced
+    keyframe and the outliers are the truth.
     """
     T_init = np.asarray(T_init, dtype=np.float64)
     corner = np.ascontiguousarray(np.asarray(corner_lidar, dtype=np.float64).reshape(-1, 3))
@@ -233,12 +264,20 @@ def register_scan(
     converged = False
     num_corner = num_surf = 0
     iteration = 0
-    for iteration in range(1, max_iterations + 1):
+    gate = (np.inf, np.inf)
+    d_corner = d_surf = np.zeros(0)
+    gated = False  # LIO-SAM's iterations first; then, from where they converged, the gated ones
+    limit = max_iterations
+    for iteration in range(1, max_iterations + ROBUST_ITERATIONS + 1):
+        if iteration > limit:
+            break
         moved_m = np.linalg.norm(t - t_assoc) + geometry.rotation_angle(R @ R_assoc.T) * far_range
         if iteration == 1 or moved_m > REASSOCIATE_DISPLACEMENT_M:
             lines, planes = _match(corner @ R.T + t, local_map.corner, surf @ R.T + t, local_map.surf)
             R_assoc, t_assoc = R, t
-        H, g, num_corner, num_surf = _normal_equations(corner, surf, sqrt_range, R, t, lines, planes)
+        H, g, num_corner, num_surf, d_corner, d_surf = _normal_equations(
+            corner, surf, sqrt_range, R, t, lines, planes, gate
+        )
         if num_corner + num_surf < MIN_CORRESPONDENCES:
             return fail(
                 f"too few correspondences: {num_corner} corner + {num_surf} surface "
@@ -261,10 +300,20 @@ def register_scan(
         R = geometry.exp_so3(delta[:3]) @ R
         t = t + delta[3:]
 
-        if (
+        done = (
             np.linalg.norm(np.rad2deg(delta[:3])) < CONVERGED_ROT_DEG
             and np.linalg.norm(delta[3:] * 100.0) < CONVERGED_TRANS_CM
-        ):
+        )
+        if (done or iteration == limit) and not gated and robust and ROBUST_GATE_K > 0:
+            # Converged as LIO-SAM does (or out of iterations): the matches farther than the
+            # gate are taken for points on things that moved, and the pose is refined without
+            # them. From a guess metres off the first distances are the guess's error, so the
+            # gate waits for this point.
+            gate = (robust_gate(d_corner), robust_gate(d_surf))
+            gated, limit = True, iteration + ROBUST_ITERATIONS
+            if np.isfinite(gate).any():
+                continue
+        if done:
             converged = True
             break
 

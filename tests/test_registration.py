@@ -522,3 +522,31 @@ def test_pose_changes_is_pose_change_of_each_pair():
     np.testing.assert_allclose(moved_m, one_by_one[:, 0], rtol=1e-10, atol=0.0)
     np.testing.assert_allclose(moved_rad, one_by_one[:, 1], rtol=1e-10, atol=0.0)
     assert moved_m.min() > 0 and moved_rad.min() > 0
+
+
+def test_points_on_something_that_moved_do_not_pull_the_pose(yard, monkeypatch):
+    """A car that was in the map has driven off; the scan sees where it is now, beside the
+    old place: half a metre off the map's surfaces, many points, all on one side. Matches
+    beyond ROBUST_GATE_K robust sigmas are left out, so the pose stays where the scene says."""
+    from lio import registration
+
+    local_map, T_true, corner_scan, surf_scan = yard
+    rng = np.random.default_rng(11)
+    # The old car's top and side, in the map; the scan sees the same shape 0.45 m higher up
+    # (a van now where a car was): ~15 % of the scan's surface points.
+    car_map = np.concatenate(
+        [_rect(rng, (4, -3, 1.5), (4, 0, 0), (0, 2, 0), 4000), _rect(rng, (4, -3, 0.3), (4, 0, 0), (0, 0, 1.2), 3000)]
+    )
+    moved = car_map + (0.0, 0.0, 0.45)
+    T_lidar_map = np.linalg.inv(T_true)
+    moved_lidar = (moved @ T_lidar_map[:3, :3].T + T_lidar_map[:3, 3]).astype(np.float32)
+    with_car = LocalMap.from_points(local_map.corner_xyz, np.concatenate([local_map.surf_xyz, car_map]))
+    surf = np.concatenate([surf_scan, moved_lidar[rng.permutation(len(moved_lidar))[:900]]])
+    T_init = T_true @ make_pose(0.05, -0.04, 0.03, yaw=np.deg2rad(0.5))
+    errors = {}
+    for k in (0.0, registration.ROBUST_GATE_K):
+        monkeypatch.setattr(registration, "ROBUST_GATE_K", k)
+        result = register_scan(corner_scan, surf, with_car, T_init)
+        assert result.ok, result.reason
+        errors[k] = pose_error(T_true, result.T_map_lidar)[0]
+    assert errors[registration.ROBUST_GATE_K] < 0.02 < errors[0.0], errors
