@@ -60,6 +60,7 @@ class Case:
     imu: bool = True
     sensor: str = "vlp16"  # a key of SENSORS
     duration_s: float | None = None  # seconds instead of --laps (a 64-beam bag of two laps is 4 GB)
+    world: tuple[str, ...] = ()  # more `lio simulate` options: the harder worlds and sensors
 
 
 # ``lio simulate`` options per simulated LiDAR. hdl64: an HDL-64E-like sensor whose driver
@@ -85,23 +86,45 @@ CASES = {
     "drive_gps_loops": Case("drive_gps_loops", "drive", loops=True, gps=True),
     "walk_loops": Case("walk_loops", "walk", loops=True, gps=False),
     "hdl64": Case("hdl64", "drive", loops=False, gps=False, imu=False, sensor="hdl64", duration_s=20.0),
+    # The harder worlds (lio simulate's options): compare each with "drive" on the same seed.
+    "traffic": Case("traffic", "drive", loops=False, gps=False, world=("--traffic", "80")),
+    "vegetation": Case("vegetation", "drive", loops=False, gps=False, world=("--vegetation",)),
+    "tunnel": Case("tunnel", "tunnel", loops=False, gps=False),
+    "noisy": Case(
+        "noisy", "drive", loops=False, gps=False, world=("--range-noise", "0.03", "--dropout", "0.1", "--mixed-pixels")
+    ),
+    "walk_consumer_imu": Case("walk_consumer_imu", "walk", loops=False, gps=False, world=("--imu-noise", "consumer")),
+    "car_2hz": Case(
+        "car_2hz",
+        "drive",
+        loops=False,
+        gps=False,
+        imu=False,
+        world=("--rate-hz", "2", "--n-scan", "32", "--vfov", "-25", "15", "--self-returns", "--no-imu"),
+    ),  # fmt: skip
 }
 DEFAULT_CASES = "drive,walk,drive_lidar_only,drive_loops,drive_gps_loops"
-SCORE_CASES = ("drive", "walk", "drive_lidar_only", "drive_gps_loops", "hdl64")
+SCORE_CASES = (
+    "drive", "walk", "drive_lidar_only", "drive_gps_loops", "hdl64", "traffic", "vegetation", "tunnel", "noisy",
+    "walk_consumer_imu", "car_2hz",
+)  # fmt: skip
 SCORE_SEEDS = "1,2,3"
 SCORE_DURATION_S = 60.0
 SCORE_TOLERANCE = 0.03
 CASE_TOLERANCE = 0.15
 
 
-def _simulate(work: Path, profile: str, laps: int, seed: int, duration_s: float | None, sensor: str = "vlp16") -> Path:
+def _simulate(
+    work: Path, profile: str, laps: int, seed: int, duration_s: float | None, sensor: str = "vlp16", world=()
+) -> Path:
     tag = f"{profile}_laps{laps}_seed{seed}" + (f"_{duration_s:.0f}s" if duration_s else "")
     tag += f"_{sensor}" if sensor != "vlp16" else ""
+    tag += ("_" + "".join(w.strip("-").replace(".", "p") for w in world)) if world else ""
     data = work / tag
     if not (data / "config.yaml").is_file():
         cmd = [sys.executable, "-m", "lio", "simulate", str(data), "--profile", profile, "--seed", str(seed)]
         cmd += ["--duration", str(duration_s)] if duration_s else ["--laps", str(laps)]
-        cmd += list(SENSORS[sensor])
+        cmd += list(SENSORS[sensor]) + list(world)
         print(f"simulating {tag} ...", flush=True)
         subprocess.run(cmd, check=True)
     return data
@@ -128,7 +151,7 @@ _PEAK_WRAPPER = (
 
 
 def run_case(case: Case, work: Path, laps: int, seed: int, duration_s: float | None, plots: bool = True) -> dict:
-    data = _simulate(work, case.profile, laps, seed, duration_s, case.sensor)
+    data = _simulate(work, case.profile, laps, seed, duration_s, case.sensor, case.world)
     meta = json.loads((data / "metadata.json").read_text())
     out = work / "runs" / f"{data.name}_{case.name}"
     cfg_path = _case_config(data, case, work / "runs")
@@ -161,6 +184,7 @@ def run_case(case: Case, work: Path, laps: int, seed: int, duration_s: float | N
     m = evaluate(data / "gt_lidar.tum", out / "poses.tum")
     report = json.loads((out / "report.json").read_text())
     timing = json.loads((out / "timing.json").read_text())
+    z_err_m = _height_error_m(data / "gt_lidar.tum", out / "poses.tum")
     duration = float(meta.get("duration_s", 0.0))
     rpe = next((r for r in m.get("rpe", []) if r.get("segment_m") == 100.0), {})
     return {
@@ -175,6 +199,8 @@ def run_case(case: Case, work: Path, laps: int, seed: int, duration_s: float | N
         "end_to_end_m": m["end_to_end_aligned_m"],
         "loops": report.get("loops_accepted", 0),
         "gps_factors": report.get("gps", {}).get("factors_added", 0),
+        "z_err_max_m": z_err_m,
+        "imu_resets": len(report.get("imu", {}).get("resets", [])),
         "peak_rss_mb": timing.get("peak_rss_mb"),
         "peak_rss_whole_mb": peak_whole_mb,
         "startup_s": (timing.get("startup") or {}).get("process_start_to_first_scan_mapped_s"),
@@ -184,6 +210,17 @@ def run_case(case: Case, work: Path, laps: int, seed: int, duration_s: float | N
             k: 1e3 * v / max(report["scans"]["mapped"], 1) for k, v in timing.get("time_per_stage_s", {}).items()
         },
     }
+
+
+def _height_error_m(gt: Path, est: Path) -> float:
+    """The largest height error with the first poses aligned (not SE(3)-fitted, which would
+    tilt a climbing estimate level): how far the estimate drifts up or down."""
+    import numpy as np
+
+    from lio.evaluation import associate
+
+    g, e = associate(gt, est, align="origin")
+    return float(np.abs(e.positions_xyz[:, 2] - g.positions_xyz[:, 2]).max())
 
 
 def real_data(work: Path, source: Path | None) -> Path | None:
@@ -264,14 +301,24 @@ def score(rows: list[dict]) -> dict:
 def verdict(now: dict, before: dict) -> list[str]:
     """The acceptance rule against a baseline score: the score up at most 3 %, no case's
     geometric mean up more than 15 %, no case lost."""
+    import math
+
     lines = []
     ok = True
     if now["score_m"] is None or before.get("score_m") is None:
         return ["no score to compare"]
-    change = now["score_m"] / before["score_m"] - 1.0
+    common = sorted(set(now["cases"]) & set(before["cases"]))
+
+    def common_score(result: dict) -> float:  # over the cases both runs have: new cases would move it
+        ate = [v for c in common for v in result["cases"][c]["ate_m"]]
+        return math.exp(sum(math.log(v) for v in ate) / len(ate))
+
+    b, n = common_score(before), common_score(now)
+    change = n / b - 1.0
     ok &= change <= SCORE_TOLERANCE
     lines.append(
-        f"score {before['score_m']:.4f} -> {now['score_m']:.4f} m ({change:+.1%}; at most +{SCORE_TOLERANCE:.0%})"
+        f"score over the {len(common)} cases both have: {b:.4f} -> {n:.4f} m ({change:+.1%}; at most "
+        f"+{SCORE_TOLERANCE:.0%})"
     )
     for case, c in sorted(now["cases"].items()):
         b = before["cases"].get(case)
@@ -385,7 +432,19 @@ def format_rows(rows: list[dict]) -> str:
                     f"{r['rss_at_first_scan_mb']:.0f} MB held at the first scan"
                 )
             lines.append(f"{'':<18} ms per mapped scan: {stages}")
+            if r.get("z_err_max_m") is not None:
+                lines.append(
+                    f"{'':<18} height error at most {r['z_err_max_m']:.2f} m (first poses aligned), "
+                    f"{r.get('imu_resets', 0)} IMU resets"
+                )
     return "\n".join(lines)
+
+
+def compare(now_json: Path, before_json: Path) -> None:
+    """The verdict of one --json against another, without running anything."""
+    now = json.loads(Path(now_json).read_text())["score"]
+    before = json.loads(Path(before_json).read_text())["score"]
+    print("\n".join(verdict(now, before)))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -405,7 +464,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="also write the rows (and the score) here")
     ap.add_argument("--no-plots", action="store_true", help="run without the PNG plots")
     ap.add_argument("--no-kiss", action="store_true", help="do not run KISS-ICP beside (when it is installed)")
+    ap.add_argument("--compare", type=Path, default=None, help="with --baseline: the verdict of this --json, no runs")
     args = ap.parse_args(argv)
+    if args.compare is not None:
+        compare(args.compare, args.baseline)
+        return 0
     if args.score:
         names = [*SCORE_CASES, *REAL_CASES]
         seeds = [int(v) for v in (args.seeds or SCORE_SEEDS).split(",")]
