@@ -168,6 +168,8 @@ def open_source(path: str | Path):
         storage = str(meta["storage_identifier"])
     except UnicodeDecodeError:
         raise BagError(f"{meta_path}: not a text file, so not a rosbag2 metadata file; {EXPECTED}") from None
+    except RecursionError:
+        raise BagError(f"{meta_path}: nested too deeply to be a rosbag2 metadata file; {EXPECTED}") from None
     except (yaml.YAMLError, KeyError, TypeError) as err:
         why = " ".join(str(err).split())[:160]  # the parser's message spans lines, with a caret
         raise BagError(f"{meta_path}: not a rosbag2 metadata file ({type(err).__name__}: {why}); {EXPECTED}") from None

@@ -15,6 +15,7 @@ were), the finished ones stay in place, and summary.csv lists every bag with its
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
@@ -69,6 +70,32 @@ def _complete(out: Path) -> bool:
         return False
     files = report.get("files") or []
     return not report.get("interrupted") and not report.get("error") and all((out / f).exists() for f in files)
+
+
+def _same_inputs(out: Path, bag: Path, cfg: Config, gt: Path | None) -> None:
+    """A complete run in ``out`` is kept only when it was made from this bag, config and
+    ground truth; one of anything else is refused (it would be listed as this bag's)."""
+    report = json.loads((out / export.REPORT_FILE).read_text())
+    made = report.get("input")
+    now = outputs.run_inputs(bag, cfg, gt)
+    hint = "pass --overwrite to map this bag into it again, or choose another --out"
+    if not isinstance(made, dict):  # written before runs recorded their inputs: the bag's path is all there is
+        was = Path(str(report.get("bag", "")))
+        if was.is_absolute() and str(was) != now["bag"]:
+            raise ConfigError(f"{out} holds a complete run of another bag ({was}), not of {bag}; {hint}")
+        return
+    if (made.get("bag"), made.get("bag_bytes")) != (now["bag"], now["bag_bytes"]):
+        raise ConfigError(
+            f"{out} holds a complete run of another bag ({made.get('bag')}, {made.get('bag_bytes')} bytes), not of "
+            f"{bag} ({now['bag_bytes']} bytes); {hint}"
+        )
+    if made.get("start_s") is not None or made.get("duration_s") is not None:
+        raise ConfigError(f"{out} holds a run of part of {bag} (--start/--duration), not of the whole bag; {hint}")
+    if made.get("config_sha256") != now["config_sha256"]:
+        raise ConfigError(f"{out} holds a complete run of {bag} made with another config; {hint}")
+    if gt is not None and (made.get("gt"), made.get("gt_sha256")) != (now["gt"], now["gt_sha256"]):
+        given = f"with --gt {made['gt']}" if made.get("gt") else "without --gt"
+        raise ConfigError(f"{out} holds a complete run of {bag} scored {given}, not with this call's; {hint}")
 
 
 def _row(task: BagTask, report: dict, timing: dict) -> dict:
@@ -170,6 +197,8 @@ def plan(bags, out_dir: Path, gts=None, cfg: Config | None = None, overwrite: bo
             )
         validate.not_an_output(inputs, task_out, export.RUN_FAMILY)
         kind = bag_kind(bag, cfg.topics, cfg.sensor) if cfg is not None else "3d"  # a bag that cannot be read fails now
+        if cfg is not None and not overwrite and _complete(task_out):
+            _same_inputs(task_out, bag, cfg, gts[k] if gts else None)
         if cfg is not None and (overwrite or not _complete(task_out)):
             names_written = export.run_names(cfg) if kind == "3d" else export.RESULT_FILES_2D
             outputs.check_folder(task_out, names_written, overwrite)
@@ -214,18 +243,21 @@ def batch(
         client, dask_cluster = dask_client(jobs, scheduler)  # before anything is written: a bad scheduler is refused
     stage = outputs.ResultStage(out_dir, (SUMMARY_FILE,), overwrite, kind="batch", resume=True)
     stage.open()
-    for k in sorted(rows):
+    for done, k in enumerate(sorted(rows), 1):
         if on_done is not None:
-            on_done(rows[k], len(rows), len(tasks))
+            on_done(rows[k], done, len(tasks))
     stopped_by = None
+    seen = len(signals.received)
+    tail = contextlib.ExitStack()  # signals deferred from the end of the try on: none is lost between
     try:
         if todo:
             threads = cluster.task_threads(jobs, scheduler)
             stopped_by = _run_tasks(client, tasks, todo, rows, cfg, config_path, overwrite, on_done, threads)
+        tail.enter_context(signals.deferred())
     except KeyboardInterrupt:  # between the last bag and here: the rows are complete
         stopped_by = signals.received[-1] if signals.received else signal.SIGINT
     finally:
-        with signals.deferred():  # what finished is kept and listed, whatever signal comes now
+        with tail, signals.deferred():  # what finished is kept and listed, whatever signal comes now
             if client is not None:
                 cluster.close(client, dask_cluster)
             for k in todo:
@@ -235,6 +267,8 @@ def batch(
             ordered = [rows[k] for k in range(len(tasks))]
             write_summary(stage.path / SUMMARY_FILE, ordered)
             stage.commit()
+    if stopped_by is None and len(signals.received) > seen:  # came while the results were put in place
+        stopped_by = signals.received[-1]
     if stopped_by is not None:
         done = sum(r["status"] == "ok" for r in ordered)
         raise Interrupted(

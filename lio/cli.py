@@ -69,8 +69,12 @@ class _Progress:
 
     def _start(self) -> None:
         # Started on the first update, so an error while opening the bag leaves no empty bar behind.
+        from rich.console import Console
         from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
+        console = Console()
+        if not console.is_terminal:  # a log file: rich's 80 columns would cut the time left off
+            console = Console(width=132)
         self.bar = Progress(
             TextColumn("[bold]mapping"),
             BarColumn(),
@@ -78,6 +82,7 @@ class _Progress:
             TextColumn("{task.fields[info]}"),
             TimeRemainingColumn(),
             transient=False,
+            console=console,
         )
         self.bar.__enter__()
         self.task = self.bar.add_task("run", total=1.0, info="")
@@ -219,7 +224,6 @@ def info(
     typer.echo(format_info(bag_info(bag, cfg.topics if config else None, cfg.sensor, cfg.slam2d.method)))
 
 
-SIM_NAMES = ("sim.bag", "sim_ros2", "gt_lidar.tum", "gt_imu.tum", "config.yaml", "metadata.json")
 SIM_MAX_DURATION_S = 3600.0
 SIM_MAX_LAPS = 50
 SIM_MAX_RINGS = 128
@@ -229,10 +233,11 @@ SIM_MAX_COLUMNS = 4096
 def _simulate_staged(out: Path, overwrite: bool, **kwargs):
     """Simulate into a staging folder inside ``out`` and move the set into place once complete:
     an interrupted simulation leaves nothing, an earlier one is replaced only with --overwrite."""
+    from lio import export
     from lio.outputs import ResultStage
     from lio.sim import simulate as sim
 
-    stage = ResultStage(out, SIM_NAMES, overwrite, kind="simulate")
+    stage = ResultStage(out, export.SIM_FILES, overwrite, kind="simulate", family=export.SIM_FAMILY)
     stage.open()
     try:
         res = sim(stage.path, **kwargs)
@@ -574,7 +579,7 @@ def tune(
     ),
     validate_top: int = typer.Option(3, help="how many leading trials are validated"),
     space: Path | None = typer.Option(
-        None, help="YAML of config keys, each with [low, high] or {low, high, log}; default: the README's list"
+        None, help="YAML of config keys, each with \\[low, high] or {low, high, log}; default: the README's list"
     ),
     trials: int = typer.Option(50, help="trials to run in this call (a resumed study adds them)"),
     jobs: int = typer.Option(2, help="worker processes of the local Dask cluster; trials run this many at a time"),

@@ -70,11 +70,13 @@ def quiet_dask_logging() -> None:
 
 @contextlib.contextmanager
 def _spawning():
-    """While the cluster's processes start: SIGINT is held (blocked) in this thread, so the
-    event-loop thread Dask starts here, and every worker process it spawns, inherit it blocked
-    (a signal mask survives fork and exec): a terminal's Ctrl-C reaches the whole process group,
-    and only the command is to act on it. SIGTERM is recorded meanwhile. Afterwards a held
-    Ctrl-C, or a recorded SIGTERM, raises KeyboardInterrupt here: neither is lost."""
+    """While the cluster's processes start: SIGINT is held (blocked) in this thread, and the
+    event-loop thread Dask starts here inherits that: a terminal's Ctrl-C reaches the whole
+    process group, and only the command is to act on it. (A spawned worker starts with an empty
+    signal mask, though: one that is still importing when the Ctrl-C comes prints a traceback
+    before its preload, ``dask_setup``, ignores SIGINT; the command's exit is unaffected.)
+    SIGTERM is recorded meanwhile. Afterwards a held Ctrl-C, or a recorded SIGTERM, raises
+    KeyboardInterrupt here: neither is lost."""
     from lio import signals
 
     if threading.current_thread() is not threading.main_thread():

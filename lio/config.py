@@ -646,6 +646,10 @@ def load_config(path: str | Path | None) -> tuple[Config, list[str]]:
     if path is None:
         return Config(), []
     p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"config file {p} is a folder; give --config a YAML file (see configs/)")
+    if p.exists() and not p.is_file():
+        raise ConfigError(f"config file {p} is not a regular file; give --config a YAML file (see configs/)")
     if not p.is_file():
         raise ConfigError(f"config file {p} does not exist (give --config with a YAML file, or see configs/)")
     try:

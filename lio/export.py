@@ -89,6 +89,19 @@ RESULT_FILES_2D: tuple[str, ...] = (
 )
 PLOT_FILES_2D = ("trajectory.png", "map.png")
 RUN_FAMILY: tuple[str, ...] = tuple(dict.fromkeys(RESULT_FILES + RESULT_FILES_2D))
+# What ``lio simulate`` writes, 3D and 2D profiles: a set of either kind replaces the other's whole.
+SIM_FILES: tuple[str, ...] = ("sim.bag", "sim_ros2", "gt_lidar.tum", "gt_imu.tum", "config.yaml", "metadata.json")
+SIM_FILES_2D: tuple[str, ...] = (
+    "sim.bag",
+    "gt_base.tum",
+    "true_map.pgm",
+    "true_map.yaml",
+    "world_map.pgm",
+    "world_map.yaml",
+    "metadata.json",
+    "config.yaml",
+)
+SIM_FAMILY: tuple[str, ...] = tuple(dict.fromkeys(SIM_FILES + SIM_FILES_2D))
 
 
 def run_names(cfg, write_plots: bool = True) -> tuple[str, ...]:

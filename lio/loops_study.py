@@ -115,6 +115,7 @@ def compare_loop_methods(
     # Everything checked before the first run: a folder that would be refused after an hour of
     # mapping is refused now.
     gt = read_tum(gt_path, "--gt", min_poses=2) if gt_path is not None else None
+    validate.out_not_in_bag(out, Path(bag))
     outputs.check_folder(out, SUMMARY_NAMES, overwrite, kind="loops")
     for method in methods:
         outputs.check_folder(out / method, export.RESULT_FILES, overwrite)
@@ -124,45 +125,51 @@ def compare_loop_methods(
     validate.not_an_output({"--gt": gt_path, "--config": config_path}, out, SUMMARY_NAMES)
     rows, edges = [], []
     positions = None
-    for method in methods:
-        c = cfg.model_copy(deep=True)
-        c.loop.enable = method != "none"
-        if method != "none":
-            c.loop.method = method
-        res = Pipeline(c).run(
-            bag,
-            out / method,
-            overwrite=overwrite,
-            gt_path=gt_path,
-            write_plots=False,
-            config_path=f"config with loop.method={method}",
-        )
-        rep = res.report
-        rec_times = res.timing.get("loop_verify_times_s", [])
-        query_times = res.timing.get("loop_query_times_s", [])
-        row = {
-            "method": method,
-            "keyframes": rep["keyframes"],
-            "queries": len(set(rep.get("loop_queries", []))),
-            "accepted": sum(1 for r in rep.get("loops", []) if r["accepted"]),
-            "candidates_verified": len(rep.get("loops", [])),
-            "query_ms": 1e3 * float(np.mean(query_times)) if query_times else float("nan"),
-            "verify_ms": 1e3 * float(np.mean(rec_times)) if rec_times else float("nan"),
-        }
-        if gt is not None:
-            row.update(score_loops(rep, res.keyframe_stamps_ns, gt[0], gt[1], c.loop.time_diff_s, true_distance_m))
-            ev = evaluate(gt_path, out / method / "poses.tum")
-            row["ate_rmse_m"] = ev["ate_rmse_m"]
-        write_report(out / method / "report.json", rep)
-        outputs.claim(out / method, "run", {"report.json"})  # rewritten with the loop scores: still the run's
-        rows.append(row)
-        if positions is None or len(res.keyframe_poses) > len(positions):
-            positions = res.keyframe_poses[:, :3, 3]
-        edges.extend(
-            {"query": r["query"], "match": r["match"], "method": r["method"], "accepted": r["accepted"]}
-            for r in rep.get("loops", [])
-            if method != "both"
-        )
+    created_out = not out.exists()
+    try:
+        for method in methods:
+            c = cfg.model_copy(deep=True)
+            c.loop.enable = method != "none"
+            if method != "none":
+                c.loop.method = method
+            res = Pipeline(c).run(
+                bag,
+                out / method,
+                overwrite=overwrite,
+                gt_path=gt_path,
+                write_plots=False,
+                config_path=f"config with loop.method={method}",
+            )
+            rep = res.report
+            rec_times = res.timing.get("loop_verify_times_s", [])
+            query_times = res.timing.get("loop_query_times_s", [])
+            row = {
+                "method": method,
+                "keyframes": rep["keyframes"],
+                "queries": len(set(rep.get("loop_queries", []))),
+                "accepted": sum(1 for r in rep.get("loops", []) if r["accepted"]),
+                "candidates_verified": len(rep.get("loops", [])),
+                "query_ms": 1e3 * float(np.mean(query_times)) if query_times else float("nan"),
+                "verify_ms": 1e3 * float(np.mean(rec_times)) if rec_times else float("nan"),
+            }
+            if gt is not None:
+                row.update(score_loops(rep, res.keyframe_stamps_ns, gt[0], gt[1], c.loop.time_diff_s, true_distance_m))
+                ev = evaluate(gt_path, out / method / "poses.tum")
+                row["ate_rmse_m"] = ev["ate_rmse_m"]
+            write_report(out / method / "report.json", rep)
+            outputs.claim(out / method, "run", {"report.json"})  # rewritten with the loop scores: still the run's
+            rows.append(row)
+            if positions is None or len(res.keyframe_poses) > len(positions):
+                positions = res.keyframe_poses[:, :3, 3]
+            edges.extend(
+                {"query": r["query"], "match": r["match"], "method": r["method"], "accepted": r["accepted"]}
+                for r in rep.get("loops", [])
+                if method != "both"
+            )
+    except BaseException:
+        if created_out and out.is_dir() and not any(out.iterdir()):  # nothing mapped: no empty folder left
+            out.rmdir()
+        raise
     stage = outputs.ResultStage(out, SUMMARY_NAMES, overwrite, kind="loops")
     path = stage.open()
     try:

@@ -44,19 +44,30 @@ def manifest_path(out_dir: Path, kind: str) -> Path:
     return Path(out_dir) / f"{MANIFEST_PREFIX}{kind}.json"
 
 
+MAX_MANIFEST_BYTES = 64 << 20
+
+
+class _Damaged(dict):
+    """A manifest that is there but cannot be read: nothing in the folder counts as ours."""
+
+
 def _read_manifest(out_dir: Path, kind: str) -> dict[str, dict | None] | None:
     """{relative path (posix): what it was when written, or None} an earlier command of
-    ``kind`` wrote into ``out_dir``; None when there is no readable manifest."""
-    try:
-        data = json.loads(manifest_path(out_dir, kind).read_text(encoding="utf-8"))
-        files = data["files"]
-    except (OSError, ValueError, KeyError, TypeError):
+    ``kind`` wrote into ``out_dir``; None when there is no manifest, an empty ``_Damaged``
+    when there is one that cannot be read (it was edited or cut: no file is taken for ours)."""
+    path = manifest_path(out_dir, kind)
+    if not os.path.lexists(path):
         return None
-    if isinstance(files, list) and all(isinstance(f, str) for f in files):
-        return dict.fromkeys(files)
+    try:
+        if not path.is_file() or path.stat().st_size > MAX_MANIFEST_BYTES:
+            return _Damaged()
+        data = json.loads(path.read_text(encoding="utf-8"))
+        files = data["files"]
+    except (OSError, ValueError, KeyError, TypeError, RecursionError):
+        return _Damaged()
     if isinstance(files, dict) and all(isinstance(f, str) for f in files):
         return {f: m if isinstance(m, dict) else None for f, m in files.items()}
-    return None
+    return _Damaged()
 
 
 # Small files (plots, YAML, JSON, short trajectories) are recognised by their content as well:
@@ -70,11 +81,12 @@ MEASURED_FILES = frozenset({"run.log", "timing.json", "timing.png"})
 
 def _fingerprint(path: Path) -> dict | None:
     """What identifies the file at ``path`` as the one written: its size and, for small files,
-    the SHA-256 of its content; {"dir": true} for a folder; None when absent or measured."""
+    the SHA-256 of its content; {"dir": true} for a folder; {"measured": true} for a file that
+    records an execution (known by its look: see ``_looks_measured``); None when absent."""
     import hashlib
 
     if path.name in MEASURED_FILES:
-        return None
+        return {"measured": True} if os.path.lexists(path) else None
     try:
         st = os.lstat(path)
     except OSError:
@@ -88,9 +100,59 @@ def _fingerprint(path: Path) -> dict | None:
     return meta
 
 
+def _looks_measured(path: Path) -> bool:
+    """run.log, timing.json and timing.png as lio writes them (their content changes from run
+    to run, so they are recognised by their form: a file of the user's at such a name is not)."""
+    import re
+
+    try:
+        if path.is_symlink() or not path.is_file():
+            return False
+        with open(path, "rb") as f:
+            head = f.read(4096)
+    except OSError:
+        return False
+    if path.name == "run.log":
+        return not head or re.match(rb"\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3} (INFO|WARNING|ERROR) ", head) is not None
+    if path.name == "timing.png":
+        return head.startswith(b"\x89PNG") and b"Matplotlib" in head
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError, TypeError, RecursionError):
+        return False
+    # A run's timing.json, or the per-method one of lio compare2d and lio loops.
+    tables = [data] + (list(data.values()) if isinstance(data, dict) else [])
+    return any(isinstance(t, dict) and TIMING_KEYS & set(t) for t in tables)
+
+
+TIMING_KEYS = frozenset({"wall_time_s", "run_time_s", "real_time_factor", "query_ms", "verify_ms"})
+
+
+def _looks_like_study(path: Path) -> bool:
+    """An SQLite file holding Optuna's tables: the study database lio tune keeps."""
+    import sqlite3
+
+    try:
+        if path.is_symlink() or not path.is_file():
+            return False
+        with open(path, "rb") as f:
+            if f.read(16) != b"SQLite format 3\x00":
+                return False
+        with contextlib.closing(sqlite3.connect(f"file:{path}?mode=ro", uri=True)) as db:
+            return (
+                db.execute("SELECT 1 FROM sqlite_master WHERE type='table' AND name='studies'").fetchone() is not None
+            )
+    except (OSError, sqlite3.Error):
+        return False
+
+
 def _unchanged(path: Path, meta: dict | None) -> bool:
     """The file at ``path`` is still the one the manifest recorded."""
-    if meta is None or meta.get("dir") or meta.get("live"):
+    if meta is not None and meta.get("measured"):
+        return not os.path.lexists(path) or _looks_measured(path)
+    if meta is not None and meta.get("live"):
+        return not os.path.lexists(path) or _looks_like_study(path)
+    if meta is None or meta.get("dir"):
         return True
     try:
         st = os.lstat(path)
@@ -116,7 +178,7 @@ def _legacy_run_files(out_dir: Path) -> set[str]:
         names = report.get("files") if isinstance(report, dict) else None
     except (OSError, ValueError):
         return set()
-    if not isinstance(names, list):
+    if not isinstance(names, list) or report.get("manifest"):  # it had a manifest, since gone: nothing is ours
         return set()
     found = {n for n in names if isinstance(n, str) and "/" not in n}
     scans = Path(out_dir) / "Scans"
@@ -135,8 +197,18 @@ def _legacy_tune_files(out_dir: Path) -> set[str]:
                 return set()
     except OSError:
         return set()
-    names = ("trials.csv", "best.yaml", "best_params.yaml", "history.png", "importances.png", "pareto.png")
-    return {"study.db", "trials", "trials/**", *(n for n in names if (Path(out_dir) / n).is_file())}
+    if not _looks_like_study(study):
+        return set()
+    found = {"study.db", "trials", "trials/**"}
+    csv_path = Path(out_dir) / "trials.csv"
+    with contextlib.suppress(OSError, UnicodeDecodeError):
+        if csv_path.is_file() and csv_path.read_text(encoding="utf-8")[:20].startswith("number,state,"):
+            found.add("trials.csv")
+    for name, key in (("best.yaml", "mapping:"), ("best_params.yaml", "lio_sam:")):  # the config files it wrote
+        with contextlib.suppress(OSError, UnicodeDecodeError):
+            if (Path(out_dir) / name).is_file() and (Path(out_dir) / name).read_text(encoding="utf-8").find(key) >= 0:
+                found.add(name)
+    return found  # its plots cannot be told from a user's: move them before resuming
 
 
 def owned_files(out_dir: Path, kind: str) -> set[str]:
@@ -147,7 +219,7 @@ def owned_files(out_dir: Path, kind: str) -> set[str]:
         return _legacy_run_files(out_dir)
     if found is None and kind == "tune":
         return _legacy_tune_files(out_dir)
-    if not found:
+    if not found:  # none, or damaged: nothing in the folder is taken for ours
         return set()
     return {rel for rel, meta in found.items() if rel.endswith("/**") or _unchanged(Path(out_dir) / rel, meta)}
 
@@ -195,7 +267,12 @@ def check_path(out_dir: Path, option: str = "--out") -> None:
 
 
 def check_folder(
-    out_dir: Path, names: tuple[str, ...], overwrite: bool, kind: str = "run", resume: bool = False
+    out_dir: Path,
+    names: tuple[str, ...],
+    overwrite: bool,
+    kind: str = "run",
+    resume: bool = False,
+    remedy: str = "move them away or choose another --out",
 ) -> None:
     """``out_dir`` can take the results of a command of ``kind``; see the module docstring.
 
@@ -231,7 +308,7 @@ def check_folder(
     if foreign:
         raise OutputError(
             f"output folder {out_dir} holds {_shown(foreign)}, which lio {kind} did not write; lio never "
-            "replaces your files, also not with --overwrite: move them away or choose another --out"
+            f"replaces your files, also not with --overwrite: {remedy}"
         )
     if earlier and not overwrite and not resume:
         raise OutputError(
@@ -367,7 +444,14 @@ class ResultStage:
                     os.replace(self.out_dir / name, replaced / name)  # moves a symlink, not its target
             for name in staged:
                 os.replace(self.path / name, self.out_dir / name)
-            write_manifest(self.out_dir, self.kind, new_files | adopted | kept)
+            # A folder claimed whole while workers wrote into it now lists what they wrote: a file
+            # put there later is the user's.
+            final = new_files | adopted | kept
+            whole = {p for p in final if p.endswith("/**")}
+            final = (final - whole) | {
+                q for p in whole if (self.out_dir / p[:-3]).is_dir() for q in _tree(self.out_dir / p[:-3], p[:-3])
+            }
+            write_manifest(self.out_dir, self.kind, final)
         except OSError as exc:
             raise OutputError(
                 f"moving the results into {self.out_dir} failed ({exc.strerror or exc}); "
@@ -412,3 +496,40 @@ def remove_owned(out_dir: Path, kind: str, names: tuple[str, ...]) -> list[str]:
 def remove_tree(path: Path) -> None:
     """Delete a folder this module made; links inside are removed as links, never followed."""
     shutil.rmtree(path, ignore_errors=True)
+
+
+def _file_sha256(path: Path) -> str | None:
+    import hashlib
+
+    try:
+        with open(path, "rb") as f:
+            return hashlib.file_digest(f, "sha256").hexdigest()
+    except OSError:
+        return None
+
+
+def config_sha256(cfg) -> str:
+    """The SHA-256 of a config's settings, but for the cores it may use (mapping.threads, LIO-SAM's
+    numberOfCores), on which no result depends."""
+    import hashlib
+
+    settings = cfg.model_dump(mode="json")
+    settings.get("mapping", {}).pop("threads", None)
+    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode("utf-8")).hexdigest()
+
+
+def run_inputs(bag, cfg, gt=None, start_s: float | None = None, duration_s: float | None = None) -> dict:
+    """What a run was made from, as report.json's "input": the bag (absolute path and size),
+    the config as given (``config_sha256``), the ground truth and the window. ``lio batch`` keeps a
+    complete run only when all of them are the same as the call's."""
+    bag = Path(bag).absolute()
+    parts = [bag] if bag.is_file() else sorted(p for p in bag.rglob("*") if p.is_file()) if bag.is_dir() else []
+    return {
+        "bag": str(bag),
+        "bag_bytes": int(sum(p.stat().st_size for p in parts)),
+        "config_sha256": config_sha256(cfg),
+        "gt": str(Path(gt).absolute()) if gt is not None else None,
+        "gt_sha256": _file_sha256(Path(gt)) if gt is not None else None,
+        "start_s": start_s,
+        "duration_s": duration_s,
+    }

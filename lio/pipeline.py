@@ -101,6 +101,7 @@ class Pipeline:
         out = Path(out_dir) if out_dir is not None else None
         names = export.run_names(self.config, write_plots)
         if out is not None:
+            validate.out_not_in_bag(out, Path(bag_path))
             outputs.check_folder(out, names, overwrite)
             validate.not_an_output(
                 {"--gt": gt_path, "--config": config_path, "the bag": bag_path}, out, export.RESULT_FILES
@@ -159,6 +160,7 @@ class Pipeline:
                 result = build_result(
                     run, reader, bag_path, config_path, time.perf_counter() - wall0, interrupted, error
                 )
+                result.report["input"] = outputs.run_inputs(bag_path, self.config, gt_path, start_s, duration_s)
                 log.info(
                     "mapped %d of %d scans into %d keyframes, %d loops closed, in %.1f s (%.1fx real time)",
                     run.scans.mapped,

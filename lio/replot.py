@@ -15,7 +15,7 @@ from lio.errors import LioError
 def _read_json(path: Path) -> dict:
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
         raise LioError(
             f"{path} is not readable JSON ({type(exc).__name__}: {str(exc)[:80]}); rerun `lio run` to write it again"
         ) from None
@@ -37,6 +37,9 @@ def read_map_xyz(path: Path) -> np.ndarray:
         ) from None
 
 
+REMEDY = "move them out of the folder, then run lio plot again"
+
+
 def replot(out_dir: Path) -> list[str]:
     from lio import plots
     from lio.trajfile import read_tum
@@ -49,7 +52,7 @@ def replot(out_dir: Path) -> list[str]:
         if not os.access(out_dir, os.W_OK | os.X_OK):
             raise LioError(f"{out_dir} is not writable: the plots cannot be redrawn there")
         # A PNG of the user's at a plot's name is never replaced (the run's manifest says whose it is).
-        outputs.check_folder(out_dir, export.PLOT_FILES_2D, overwrite=True)
+        outputs.check_folder(out_dir, export.PLOT_FILES_2D, overwrite=True, remedy=REMEDY)
         written = replot_2d(out_dir, _read_json(report_path))
         outputs.claim(out_dir, "run", {Path(p).name for p in written})
         return written
@@ -57,7 +60,7 @@ def replot(out_dir: Path) -> list[str]:
         raise LioError(f"{out_dir} is not a folder written by `lio run` (no keyframes.tum / report.json)")
     if not os.access(out_dir, os.W_OK | os.X_OK):
         raise LioError(f"{out_dir} is not writable: the plots cannot be redrawn there")
-    outputs.check_folder(out_dir, export.PLOT_FILES, overwrite=True)
+    outputs.check_folder(out_dir, export.PLOT_FILES, overwrite=True, remedy=REMEDY)
     report = _read_json(report_path)
     timing = _read_json(out_dir / export.TIMING_FILE) if (out_dir / export.TIMING_FILE).is_file() else {}
     title = f"{Path(str(report.get('bag', ''))).name} — config {Path(str(report.get('config', 'defaults'))).name}"

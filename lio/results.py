@@ -135,6 +135,7 @@ def save_run(
         if (out / export.RUN_LOG_FILE).exists():
             names.add(export.RUN_LOG_FILE)
         report["files"] = sorted(names)
+        report["manifest"] = ".lio-run.json"  # where the folder records what the run wrote (lio.outputs)
         export.write_report(out / export.REPORT_FILE, report)
         files["report"] = str(out / export.REPORT_FILE)
     return files

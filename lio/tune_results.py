@@ -116,17 +116,20 @@ def _plots(study, folder: Path, names: list[str]) -> dict[str, Path]:
         plt.close(fig)
         files[name] = folder / name
 
-    save(_history(study, names, plt), "history.png")
-    if len(names) > 1 and best_by_training(study) is not None:
-        from optuna.exceptions import ExperimentalWarning
-        from optuna.visualization import matplotlib as ovm
+    # Optuna's plots switch the process to its "ggplot" style (plt.style.use): contained here, or
+    # every figure drawn after them in this process (the next trial's, lio plot's) would change.
+    with matplotlib.rc_context():
+        save(_history(study, names, plt), "history.png")
+        if len(names) > 1 and best_by_training(study) is not None:
+            from optuna.exceptions import ExperimentalWarning
+            from optuna.visualization import matplotlib as ovm
 
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", ExperimentalWarning)
-            ax = ovm.plot_pareto_front(study, target_names=[LABELS.get(n, n) for n in names])
-        ax = ax if not isinstance(ax, np.ndarray) else ax.flat[0]
-        save(ax.figure, "pareto.png")
-    save(_importances(study, names, plt), "importances.png")
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", ExperimentalWarning)
+                ax = ovm.plot_pareto_front(study, target_names=[LABELS.get(n, n) for n in names])
+            ax = ax if not isinstance(ax, np.ndarray) else ax.flat[0]
+            save(ax.figure, "pareto.png")
+        save(_importances(study, names, plt), "importances.png")
     return files
 
 

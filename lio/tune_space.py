@@ -104,6 +104,8 @@ def load_space(path: Path | None) -> list[Param]:
         return parse_space(DEFAULT_SPACE)
     path = Path(path)
     try:
+        if path.exists() and not path.is_file() and not path.is_dir():
+            raise ConfigError(f"--space {path} is not a regular file; give a YAML file")
         if path.is_dir():
             raise ConfigError(f"--space {path} is a folder; give a YAML file of config keys with [low, high]")
         if path.stat().st_size > MAX_SPACE_BYTES:
@@ -114,7 +116,7 @@ def load_space(path: Path | None) -> list[Param]:
         return parse_space(yaml.safe_load(text))
     except UnicodeDecodeError:
         raise ConfigError(f"--space {path} is not a text file (not UTF-8): give a YAML file") from None
-    except (OSError, yaml.YAMLError) as exc:
+    except (OSError, yaml.YAMLError, RecursionError) as exc:
         why = exc.strerror if isinstance(exc, OSError) and exc.strerror else type(exc).__name__
         raise ConfigError(f"--space {path}: not readable as YAML ({why})") from None
 

@@ -54,7 +54,12 @@ def check_storage(url: str | None, out_dir: Path) -> str:
     try:
         dialect = parsed.get_dialect()
         (dialect.import_dbapi if hasattr(dialect, "import_dbapi") else dialect.dbapi)()
-    except (NoSuchModuleError, ImportError):
+    except NoSuchModuleError:
+        raise ConfigError(
+            f"--storage {validate.shown(url)}: '{parsed.drivername}' is no database SQLAlchemy knows; give "
+            "sqlite:///FILE, journal:FILE, or a postgresql:// or mysql:// URL"
+        ) from None
+    except ImportError:
         hint = DRIVER_HINTS.get(backend)
         raise ConfigError(
             f"--storage {validate.shown(url)}: the database driver for '{parsed.drivername}' is not installed"
@@ -70,7 +75,30 @@ def check_storage(url: str | None, out_dir: Path) -> str:
 
 def _folder_exists(path: Path, option: str) -> None:
     if not path.parent.is_dir():
-        raise ConfigError(f"{option} {path}: folder {path.parent} does not exist; create it or choose another path")
+        raise ConfigError(f"{option}{path}: folder {path.parent} does not exist; create it or choose another path")
+    if path.exists() and not path.is_file():  # /dev/zero, a FIFO: read forever or block
+        raise ConfigError(f"{option}{path} is not a regular file; name a file for the study")
+    if not _can_write_in(path.parent):
+        raise ConfigError(f"{option}{path}: folder {path.parent} is not writable; the study needs to write beside it")
+    if path.exists():
+        try:
+            with path.open("ab"):  # opened, never written: /proc files and read-only files refuse
+                pass
+        except OSError as exc:
+            raise ConfigError(f"{option}{path} cannot be written ({exc.strerror}); name a file for the study") from None
+
+
+def _can_write_in(folder: Path) -> bool:
+    """A file can be made in ``folder`` (tried, then removed): root passes os.access even on /proc."""
+    import tempfile
+
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".lio-probe-", dir=folder)
+    except OSError:
+        return False
+    os.close(fd)
+    os.unlink(probe)
+    return True
 
 
 def _sqlite_file(path: Path) -> Path:
@@ -98,9 +126,9 @@ def _journal_file(path: Path) -> Path:
     if path.exists() and path.stat().st_size:
         try:
             with path.open("rb") as f:
-                first = json.loads(f.readline().decode("utf-8"))
+                first = json.loads(f.readline(1 << 20).decode("utf-8"))
             ok = isinstance(first, dict) and "op_code" in first
-        except (OSError, ValueError):
+        except (OSError, ValueError, RecursionError):
             ok = False
         if not ok:
             raise ConfigError(
@@ -131,8 +159,10 @@ def open_storage(url: str):
     try:
         return RDBStorage(url)
     except Exception as exc:  # noqa: BLE001 - sqlalchemy's OperationalError and others: the database did not open
+        why = " ".join(str(getattr(exc, "orig", None) or exc).split()).split(" [SQL:")[0][:160]
         raise ConfigError(
-            f"--storage {validate.shown(url)} could not be opened ({type(exc).__name__}: {' '.join(str(exc).split())[:120]})"
+            f"the study's storage {validate.shown(url)} could not be opened as an Optuna study ({type(exc).__name__}: "
+            f"{why}); name another --storage, or --out"
         ) from None
 
 

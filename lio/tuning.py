@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import signal
 import time
 from dataclasses import dataclass, field
@@ -289,6 +290,13 @@ def check_inputs(
                 f"two bags would share a trial's result folder '{name}': {seen[name]} and {bag}; rename or link one"
             )
         seen[name] = bag
+    for v in val_paths:
+        for b in bag_paths:
+            if v.exists() and b.exists() and (v.resolve() == b.resolve() or os.path.samefile(v, b)):
+                raise ConfigError(
+                    f"--validate {v} is also a bag the search tunes on ({b}): validation measures a config on bags "
+                    "the search never scores; give another --validate bag"
+                )
     val_names = [b.stem if b.is_file() else b.name for b in val_paths]
     if len(set(val_names)) != len(val_names):
         raise ConfigError(
@@ -394,8 +402,9 @@ def tune(
         overwrite=overwrite,
         input_files={"--config": config_path, "--space": space_path},
     )
-    validate.number("validate_top", validate_top, lo=1, hi=1000, integer=True)
-    _check_study(study_name, inp, overwrite)
+    validate.number("--validate-top", validate_top, lo=1, hi=1000, integer=True)
+    setup = _setup(inp, base)
+    _check_study(study_name, inp, overwrite, setup)
     client, dask_cluster = (cluster.check_scheduler(scheduler), None) if scheduler else (None, None)
     out = inp.out_dir
     created = not out.exists()
@@ -415,7 +424,7 @@ def tune(
             optuna.logging.set_verbosity(optuna.logging.WARNING)
             if inp.default_storage:
                 outputs.claim(out, "tune", {STUDY_FILE}, live=True)
-            study = _open_study(study_name, inp.storage, inp.objectives)
+            study = _open_study(study_name, inp.storage, inp.objectives, setup)
             take_over_running(study)
             if not study.trials:
                 # Trial 0 is the base config itself: what the search has to beat.
@@ -436,13 +445,18 @@ def tune(
                     lock.path.unlink()
             raise
         interrupted = None
+        seen = len(signals.received)
+        tail = contextlib.ExitStack()  # signals deferred from the end of the search on: none is lost between
         try:
             threads = cluster.task_threads(jobs, scheduler)
             interrupted = _search(
                 study, base, inp, trials, jobs, trial_timeout_s, validate_top, client, stop, on_trial, threads
             )
+            tail.enter_context(signals.deferred())
+        except KeyboardInterrupt:  # just after the search: what it finished is written all the same
+            interrupted = signals.received[-1] if signals.received else signal.SIGINT
         finally:
-            with signals.deferred():
+            with tail, signals.deferred():
                 stop.set()
                 _fail_own_running(study, "interrupted" if interrupted else "its call ended before it finished")
                 cluster.close(client, dask_cluster)
@@ -451,6 +465,8 @@ def tune(
                 stage.commit()
     finally:
         lock.release()
+    if interrupted is None and len(signals.received) > seen:  # came while the results were written
+        interrupted = signals.received[-1]
     if interrupted is not None:
         finished = sum(t.state == optuna.trial.TrialState.COMPLETE for t in study.trials)
         error = Interrupted(
@@ -463,9 +479,49 @@ def tune(
     return study
 
 
-def _check_study(name: str, inp: Inputs, overwrite: bool) -> None:
-    """An existing study of that name optimises the same objectives (checked before --out is
-    touched; a new default study.db is not made for it)."""
+def _setup(inp: Inputs, base: Config) -> dict:
+    """What a study's trials were scored on: the bags and ground truth (tuning and validation),
+    the base config and the search space. A study continues only with the same, or its trials
+    would be ranked against scores of another problem."""
+    from lio.outputs import run_inputs
+
+    def bags(paths, gts):
+        return [
+            {
+                k: v
+                for k, v in run_inputs(b, base, gts[i] if gts else None).items()
+                if k not in ("start_s", "duration_s")
+            }
+            for i, b in enumerate(paths)
+        ]
+
+    ident = bags(inp.bags, inp.gts)
+    return {
+        "bags": [{k: v for k, v in b.items() if k != "config_sha256"} for b in ident],
+        "validate_bags": [
+            {k: v for k, v in b.items() if k != "config_sha256"} for b in bags(inp.validate_bags, inp.validate_gts)
+        ],
+        "config_sha256": run_inputs(inp.bags[0], base)["config_sha256"],
+        "space": [[p.key, float(p.low), float(p.high), bool(p.log), bool(p.integer)] for p in inp.params],
+    }
+
+
+def _differs(was: dict, now: dict) -> str | None:
+    """What of a study's setup (``_setup``) this call changes, in words; None when nothing."""
+    if was.get("bags") != now["bags"]:
+        return "other bags or another --gt"
+    if was.get("config_sha256") != now["config_sha256"]:
+        return "another config"
+    if was.get("space") != now["space"]:
+        return "another --space"
+    if was.get("validate_bags") != now["validate_bags"]:
+        return "other --validate bags or --validate-gt"
+    return None
+
+
+def _check_study(name: str, inp: Inputs, overwrite: bool, setup: dict) -> None:
+    """An existing study of that name optimises the same objectives on the same bags, config
+    and space (checked before --out is touched; a new default study.db is not made for it)."""
     import optuna
 
     if inp.default_storage and (overwrite or not (inp.out_dir / STUDY_FILE).is_file()):
@@ -480,6 +536,18 @@ def _check_study(name: str, inp: Inputs, overwrite: bool) -> None:
         raise ConfigError(
             f"study '{name}' in {inp.storage} optimises {','.join(was)}, not {','.join(inp.objectives)}: give the "
             "same --objective to continue it, or another --study"
+        )
+    _refuse_other_setup(name, inp.storage, existing, setup)
+
+
+def _refuse_other_setup(name: str, storage: str, study, setup: dict) -> None:
+    was = study.user_attrs.get("setup")
+    why = _differs(was, setup) if isinstance(was, dict) else None
+    if why is not None:
+        raise ConfigError(
+            f"study '{name}' in {storage} was tuned on different inputs: this call gives {why}, so its scores could "
+            "not be ranked with the study's; give the study's bags, config and --space to continue it, or another "
+            "--study (--overwrite starts afresh in --out)"
         )
 
 
@@ -615,7 +683,7 @@ def _validate_leaders(study, base, inp: Inputs, top: int, timeout_s, client, sto
         study.set_user_attr("validation", validation)
 
 
-def _open_study(name: str, storage_url: str, objectives: list[str]):
+def _open_study(name: str, storage_url: str, objectives: list[str], setup: dict | None = None):
     """The study ``name`` in ``storage_url``, created for ``objectives`` or continued when it
     was created for the same ones."""
     import optuna
@@ -632,6 +700,8 @@ def _open_study(name: str, storage_url: str, objectives: list[str]):
                 f"study '{name}' in {storage_url} optimises {','.join(was)}, not {','.join(objectives)}: "
                 "give the same --objective to continue it, or another --study"
             )
+        if setup is not None:
+            _refuse_other_setup(name, storage_url, existing, setup)
     study = optuna.create_study(
         study_name=name,
         storage=storage,
@@ -641,6 +711,8 @@ def _open_study(name: str, storage_url: str, objectives: list[str]):
         load_if_exists=True,
     )
     study.set_user_attr("objectives", objectives)
+    if setup is not None and "setup" not in study.user_attrs:
+        study.set_user_attr("setup", setup)
     return study
 
 

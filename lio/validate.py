@@ -11,7 +11,7 @@ import math
 import os
 from pathlib import Path
 
-from lio.errors import LioError, OutputError
+from lio.errors import ConfigError, LioError, OutputError
 
 MAX_ECHO_CHARS = 60
 
@@ -88,9 +88,10 @@ def not_an_output(inputs: dict[str, Path | None], out_dir: Path, written: tuple[
                 continue
             inside = target.is_dir() and not target.is_symlink() and _is_within(path, target)
             if inside or _same_file(path, target):
+                label = option if str(path) in option else f"{option} {path}"
+                where = f"lies in {target}, this command's own output" if inside else "is this command's own output"
                 raise LioError(
-                    f"{option} {path} is the run's own output {target}: --overwrite would replace it; "
-                    f"copy it out of {out_dir} or choose another --out"
+                    f"{label} {where}: --overwrite would replace it; copy it out of {out_dir} or choose another --out"
                 )
 
 
@@ -117,6 +118,11 @@ def output_file(option: str, path: Path | None, overwrite: bool = False, image: 
     check_path(path, option)
     if image and path.suffix.lower() not in IMAGE_SUFFIXES:
         raise OutputError(f"{option} {path}: give an image file name ending in one of {' '.join(IMAGE_SUFFIXES)}")
+    if path.is_symlink():  # writing would go to the file it points to, or create one elsewhere
+        raise OutputError(
+            f"{option} {path} is a link to {os.readlink(path)}; a file is never written through a link, also not "
+            "with --overwrite; give a plain file name"
+        )
     if path.is_dir():
         raise OutputError(f"{option} {path} is a folder; give a file name")
     if path.exists() and not overwrite:
@@ -176,6 +182,16 @@ def gt_overlaps(gt_stamps_ns, span_s: tuple[float, float], option: str = "--gt",
 def same_or_within(path: Path, folder: Path) -> bool:
     """``path`` is ``folder`` or lies inside it (resolved, links followed)."""
     return _is_within(Path(path), Path(folder))
+
+
+def out_not_in_bag(out: Path | None, bag: Path, option: str = "--out") -> None:
+    """A result folder is never a ROS2 bag folder or inside one: the results would mix with the
+    bag's files (and a later --overwrite could take them for the run's)."""
+    if out is not None and Path(bag).is_dir() and same_or_within(Path(out), Path(bag)):
+        raise ConfigError(
+            f"{option} {out} is the bag folder {bag} or lies inside it; results never go into a bag; choose another "
+            f"{option}"
+        )
 
 
 def has_score(report: dict) -> bool:

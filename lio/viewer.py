@@ -68,8 +68,8 @@ def render_image(pcd, image: Path, width: int = 1280, height: int = 960, offset=
 
 
 def view_map(out_dir: Path, map_name: str = "GlobalMap.pcd", image: Path | None = None, overwrite: bool = False) -> str:
-    """Show the map in a window, or render it to ``image`` (by default ``<map>_view.png`` in the
-    run folder, refused when it exists unless ``overwrite``)."""
+    """Show the map in a window, or render it to ``image`` (by default ``<map>_view.png`` beside
+    the map, refused when it exists unless ``overwrite``)."""
     from lio import validate
 
     path = Path(out_dir) / map_name
@@ -84,7 +84,7 @@ def view_map(out_dir: Path, map_name: str = "GlobalMap.pcd", image: Path | None 
         )
     has_display = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
     if image is None and not has_display:
-        image = Path(out_dir) / (Path(map_name).stem + "_view.png")
+        image = path.parent / (path.stem + "_view.png")  # beside the map, wherever --map points
         validate.output_file("the image (no display)", image, overwrite)
     try:
         pcd, offset = _load_colored(path)

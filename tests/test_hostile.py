@@ -242,10 +242,34 @@ def test_overwrite_replaces_a_run_written_before_manifests(capsys, tmp_path, goo
     """A folder from an earlier version has no .lio-run.json: its report.json lists the run's files."""
     out = copy_run(good_run, tmp_path)
     (out / ".lio-run.json").unlink()
+    report = json.loads((out / "report.json").read_text())
+    del report["manifest"]  # as earlier versions wrote it
+    (out / "report.json").write_text(json.dumps(report))
     rc, _, err = lio(capsys, "run", cut_bag, "-c", config, "-o", out, "--overwrite", "--no-plots", "-q")
     assert rc == 0, err
     assert not (out / "Scans").exists() and not (out / "map.png").exists()
     assert (out / "my_notes.txt").read_text() == "keep me\n"
+
+
+@pytest.mark.parametrize("damage", ["deleted", "not json", "a list", "nested too deep"])
+def test_a_run_folder_whose_manifest_was_lost_is_nobodys_to_replace(
+    capsys, tmp_path, good_run, cut_bag, config, damage
+):
+    """Without its record, lio cannot tell its files from the user's: it replaces none."""
+    out = copy_run(good_run, tmp_path)
+    (out / "map.png").write_bytes(b"the user's own")
+    manifest = out / ".lio-run.json"
+    text = {"deleted": None, "not json": "{ no", "a list": "[1, 2]", "nested too deep": "[" * 100_000}[damage]
+    manifest.unlink()
+    if text is not None:
+        manifest.write_text(text)
+    before = snapshot(out)
+    for extra in ((), ("--overwrite",)):
+        rc, _, err = lio(capsys, "run", cut_bag, "-c", config, "-o", out, *extra, "-q")
+        assert_user_error(rc, err, "did not write")
+    rc, _, err = lio(capsys, "plot", out)
+    assert_user_error(rc, err, "did not write")
+    assert snapshot(out) == before
 
 
 def test_simulate_refuses_an_earlier_simulation_unless_overwrite(capsys, tmp_path):
@@ -935,3 +959,23 @@ def test_info_on_a_truncated_db3_counts_what_is_readable(capsys, tmp_path, cut):
     line = next(ln for ln in out.splitlines() if "/points_raw" in ln and " msgs " in ln)
     readable = int(re.search(r"(\d+) msgs ", line).group(1))
     assert 0 < readable < full
+
+
+def test_results_never_go_into_the_ros2_bag_folder(capsys, tmp_path, walk_bag):
+    bag = tmp_path / "walk_ros2"
+    shutil.copytree(walk_bag.bag_path, bag)
+    before = sorted(p.name for p in bag.iterdir())
+    for out in (bag, bag / "results"):
+        rc, _, err = lio(capsys, "run", bag, "-c", walk_bag.config_yaml, "-o", out, "-q")
+        assert_user_error(rc, err, "--out", "bag folder")
+    assert sorted(p.name for p in bag.iterdir()) == before
+
+
+def test_a_2d_simulation_over_a_3d_one_leaves_none_of_the_3d_files(capsys, tmp_path):
+    out = tmp_path / "sim"
+    assert lio(capsys, "simulate", out, "--profile", "drive", "--duration", "2")[0] == 0
+    (out / "notes.txt").write_text("mine\n")
+    assert lio(capsys, "simulate", out, "--profile", "turtlebot-house", "--duration", "2", "--overwrite")[0] == 0
+    names = {p.name for p in out.iterdir() if not p.name.startswith(".")}
+    assert "gt_lidar.tum" not in names and "gt_imu.tum" not in names  # no stale set beside the new bag
+    assert {"gt_base.tum", "true_map.yaml", "notes.txt"} <= names

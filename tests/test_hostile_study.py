@@ -710,3 +710,92 @@ def test_a_signal_just_after_the_last_bag_keeps_the_summary(tmp_path, short_bag,
     with open(out / "summary.csv", newline="") as f:
         assert [r["status"] for r in csv.DictReader(f)] == ["ok", "ok"]
     assert not list(out.glob(".lio-staging-*")) and (out / "a" / "poses.tum").is_file()
+
+
+# --- the fourth hostile pass's findings --------------------------------------------------------
+
+
+def test_storage_on_special_files_is_refused(capsys, tmp_path, short_bag, drive_bag, config, space):
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    out = tmp_path / "study"
+    for storage in (
+        "journal:/dev/null",
+        "journal:/dev/zero",
+        "journal:/proc/version",
+        f"journal:{fifo}",
+        f"sqlite:///{fifo}",
+    ):
+        rc, _, err = lio(
+            capsys, *tune_args(short_bag, config, drive_bag.gt_lidar_tum, space, out, "--storage", storage)
+        )
+        assert_user_error(rc, err, "--storage")
+        assert not out.exists()
+
+
+def test_images_are_not_written_through_links(capsys, tmp_path, drive_bag):
+    gt = drive_bag.gt_lidar_tum
+    (tmp_path / "other.png").write_bytes(b"another run's figure")
+    (tmp_path / "link.png").symlink_to(tmp_path / "other.png")
+    (tmp_path / "dangling.png").symlink_to(tmp_path / "nowhere.png")
+    for target in ("link.png", "dangling.png"):
+        rc, stdout, err = lio(capsys, "eval", gt, gt, "--plot", tmp_path / target, "--overwrite")
+        assert_user_error(rc, err, "--plot", "link")
+        assert stdout == ""
+    assert (tmp_path / "other.png").read_bytes() == b"another run's figure"
+
+
+def test_batch_does_not_take_another_bags_or_configs_results_for_complete(
+    capsys, tmp_path, short_bag, drive_bag, config
+):
+    out = tmp_path / "maps"
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    shutil.copy(short_bag, tmp_path / "a" / "d.bag")
+    shutil.copy(short_bag, tmp_path / "b" / "d.bag")
+    assert lio(capsys, "batch", tmp_path / "a" / "d.bag", "-c", config, "-o", out, "--jobs", "1", "-q")[0] == 0
+    rc, _, err = lio(capsys, "batch", tmp_path / "b" / "d.bag", "-c", config, "-o", out, "--jobs", "1", "-q")
+    assert_user_error(rc, err, "another bag", "--overwrite")
+    other = tmp_path / "other.yaml"
+    other.write_text(config.read_text().replace("keyframe_dist_m: 1.0", "keyframe_dist_m: 1.5"))
+    rc, _, err = lio(capsys, "batch", tmp_path / "a" / "d.bag", "-c", other, "-o", out, "--jobs", "1", "-q")
+    assert_user_error(rc, err, "another config", "--overwrite")
+    rc, _, err = lio(capsys, "batch", tmp_path / "a" / "d.bag", "-c", config, "-o", out, "--jobs", "1",
+                     "--gt", drive_bag.gt_lidar_tum, "-q")  # fmt: skip
+    assert_user_error(rc, err, "without --gt", "--overwrite")  # not "skipped (complete)" with no score
+    assert lio(capsys, "batch", tmp_path / "a" / "d.bag", "-c", config, "-o", out, "--jobs", "1", "-q")[0] == 0
+
+
+def test_a_study_continued_on_other_bags_or_another_config_is_refused(
+    capsys, tmp_path, short_bag, drive_bag, config, space
+):
+    out = tmp_path / "study"
+    gt = drive_bag.gt_lidar_tum
+    assert lio(capsys, *tune_args(short_bag, config, gt, space, out, "--trials", "1", "-q"))[0] == 0
+    other_bag = tmp_path / "other.bag"
+    shutil.copy(short_bag, other_bag)
+    other_cfg = tmp_path / "other.yaml"
+    other_cfg.write_text(config.read_text().replace("keyframe_angle_rad: 0.2", "keyframe_angle_rad: 0.3"))
+    for args in (tune_args(other_bag, config, gt, space, out), tune_args(short_bag, other_cfg, gt, space, out)):
+        rc, _, err = lio(capsys, *args, "--trials", "1", "-q")
+        assert_user_error(rc, err, "study 'lio-tune'", "another --study")
+
+
+def test_a_validation_bag_must_not_be_a_tuning_bag(capsys, tmp_path, short_bag, drive_bag, config, space):
+    out = tmp_path / "study"
+    gt = drive_bag.gt_lidar_tum
+    rc, _, err = lio(
+        capsys, *tune_args(short_bag, config, gt, space, out, "--validate", short_bag, "--validate-gt", gt)
+    )
+    assert_user_error(rc, err, "--validate", "also a bag the search tunes on")
+
+
+def test_messages_name_the_options(capsys, tmp_path, short_bag, drive_bag, config, space):
+    rc, _, err = lio(
+        capsys, *tune_args(short_bag, config, drive_bag.gt_lidar_tum, space, tmp_path / "s", "--validate-top", "0")
+    )
+    assert_user_error(rc, err, "--validate-top")
+    rc, stdout, _ = lio(capsys, "tune", "--help")
+    assert "[low, high]" in " ".join(stdout.split())
+    rc, _, err = lio(capsys, "config", "convert", "/dev/zero")
+    assert_user_error(rc, err, "not a regular file")

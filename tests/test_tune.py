@@ -131,11 +131,15 @@ def test_a_worker_killed_mid_study_is_retried_and_every_trial_accounted_for(driv
 @pytest.mark.slow
 def test_multi_objective_map_scores_and_pareto_front(drive_bag, bad_config, tmp_path):
     """Error and wall time together: a Pareto front, plotted; every score is kept per trial."""
+    import matplotlib
+
     from lio.tuning import summary
 
     out = tmp_path / "tune"
+    style_before = dict(matplotlib.rcParams)
     study = tune([drive_bag.bag_path], bad_config, out, gts=[drive_bag.gt_lidar_tum], space=parse_space(SPACE),
                  trials=3, jobs=2, objective="ate,time")  # fmt: skip
+    assert dict(matplotlib.rcParams) == style_before  # Optuna's plot style stays in its plots
     assert len(study.directions) == 2 and all(len(t.values) == 2 for t in study.trials)
     assert (out / "pareto.png").stat().st_size > 5000
     with open(out / "trials.csv", newline="") as f:

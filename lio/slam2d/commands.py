@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import logging
+import signal
 import time
 from pathlib import Path
 
@@ -14,23 +15,14 @@ import typer
 
 from lio import export, outputs, validate
 from lio.config import Config, load_config
-from lio.errors import LioError
+from lio.errors import Interrupted, LioError
 from lio.slam2d.run2d import RESULT_FILES_2D, run_2d
 
 log = logging.getLogger("lio")
 
 METHODS = ("graphslam", "gmapping")
 COMPARE_FILES = ("comparison.png", "comparison.json", "timing.json")
-SIM2D_NAMES = (
-    "sim.bag",
-    "gt_base.tum",
-    "true_map.pgm",
-    "true_map.yaml",
-    "world_map.pgm",
-    "world_map.yaml",
-    "metadata.json",
-    "config.yaml",
-)
+SIM2D_NAMES = export.SIM_FILES_2D
 
 
 class ScanProgress:
@@ -121,6 +113,7 @@ def compare(bag, cfg: Config, out: Path, gt, true_map, methods: str, overwrite: 
     for path, what in ((gt, "--gt"), (true_map, "--true-map")):
         if path is not None and not Path(path).is_file():
             raise LioError(f"{what} {path}: no such file")
+    validate.out_not_in_bag(out, Path(bag))
     outputs.check_folder(out, COMPARE_FILES, overwrite, kind="compare2d")
     for m in chosen:
         outputs.check_folder(out / m, RESULT_FILES_2D, overwrite)
@@ -145,6 +138,15 @@ def compare(bag, cfg: Config, out: Path, gt, true_map, methods: str, overwrite: 
                 )  # fmt: skip
             finally:
                 progress.close()
+    except Interrupted as exc:  # stopped by the user: what was mapped is kept, as lio run keeps it
+        done = [f"{out / m}/" for m in results]
+        raise Interrupted(f"{exc}" + (f"; finished before it: {', '.join(done)}" if done else ""), exc.signum) from None
+    except KeyboardInterrupt:  # between two methods
+        from lio import signals
+
+        signum = signals.received[-1] if signals.received else 2
+        done = ", ".join(f"{out / m}/" for m in results) or "none"
+        raise Interrupted(f"interrupted by {signal.Signals(signum).name}; methods finished: {done}", signum) from None
     except BaseException:
         # A comparison that failed half-way leaves no half: the methods this call mapped go.
         for m in results:
@@ -264,7 +266,7 @@ def simulate_staged(out: Path, overwrite: bool, **kwargs):
     """Simulate into a staging folder and move the set into place once complete."""
     from lio.sim.turtlebot import simulate_2d
 
-    stage = outputs.ResultStage(out, SIM2D_NAMES, overwrite, kind="simulate")
+    stage = outputs.ResultStage(out, SIM2D_NAMES, overwrite, kind="simulate", family=export.SIM_FAMILY)
     stage.open()
     try:
         res = simulate_2d(stage.path, **kwargs)

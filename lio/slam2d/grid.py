@@ -217,7 +217,7 @@ def read_map(yaml_path: Path) -> tuple[np.ndarray, GridSpec]:
     yaml_path = Path(yaml_path)
     try:
         meta = yaml.safe_load(yaml_path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+    except (OSError, UnicodeDecodeError, yaml.YAMLError, RecursionError) as exc:
         raise ValueError(f"{yaml_path}: not a readable YAML file ({type(exc).__name__})") from None
     if not isinstance(meta, dict) or not isinstance(meta.get("image"), str):
         raise ValueError(f"{yaml_path}: no 'image' entry (a map_server map.yaml names its image)")

@@ -114,6 +114,7 @@ def run_2d(
     true_map = Path(true_map) if true_map is not None else None
     names = tuple(n for n in RESULT_FILES_2D if write_plots or n not in export.PLOT_FILES_2D)
     if out_dir is not None:
+        validate.out_not_in_bag(out_dir, bag_path)
         outputs.check_folder(out_dir, names, overwrite)
         validate.not_an_output(
             {"--gt": gt_path, "--true-map": true_map, "--config": config_path, "the bag": bag_path},
@@ -150,7 +151,8 @@ def run_2d(
         est = runner.run(inputs, stopped)
         method_s = time.perf_counter() - t_method
         if len(est.T_map_base) == 0:
-            raise Interrupted(f"interrupted by {signal.Signals(stop.signal or 2).name} before the first scan", 2)
+            signum = stop.signal or signal.SIGINT
+            raise Interrupted(f"interrupted by {signal.Signals(signum).name} before the first scan", signum)
         t_map = time.perf_counter()
         grid, spec = estimate_map(inputs, est, cfg, max_range_m)
         map_s = time.perf_counter() - t_map
@@ -162,6 +164,7 @@ def run_2d(
                 "range_min/range_max of the scans and slam2d.maxUrange"
             )
         result = _result(inputs, est, grid, spec, cfg, method, gt_path, true_map, notes, config_path)
+        result.report["input"] = outputs.run_inputs(bag_path, cfg, gt_path, start_s, duration_s)
         wall_s = time.perf_counter() - wall0
         processed_s = (int(inputs.stamps_ns[len(est.T_map_base) - 1]) - int(inputs.stamps_ns[0])) * 1e-9
         result.timing = {
@@ -302,6 +305,7 @@ def _save(result: Run2DResult, out_dir: Path, cfg: Config, overwrite: bool, writ
                 plots2d.plot_trajectory(path / "trajectory.png", result, gt)
                 plots2d.plot_map(path / "map.png", result, gt)
             export.write_report(path / export.TIMING_FILE, result.timing)  # wall-clock times: not in report.json
+            result.report["manifest"] = ".lio-run.json"  # where the folder records what the run wrote (lio.outputs)
             export.write_report(path / "report.json", result.report)
         result.files = stage.commit()
     except BaseException:
