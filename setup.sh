@@ -30,6 +30,6 @@ echo "setup: installing the project${extras:+ with $extras} (first time takes a 
 # PYTHONDONTWRITEBYTECODE is set (CI images, containers) every run and helper process would
 # compile them again: about 0.2 s of each start-up.
 .venv/bin/python -m compileall -q lio features factors loop >/dev/null
-echo "setup: compiling the numba kernels once, on two short simulated bags (about a minute)"
+echo "setup: compiling the numba kernels once, on two short simulated bags (2-3 minutes on 2 cores)"
 .venv/bin/python -m lio.warmup || echo "setup: warm-up failed; the first run compiles its kernels instead"
-echo "setup: done. Run: .venv/bin/lio --help"
+echo "setup: done in ${SECONDS} s ($(du -sh .venv 2>/dev/null | cut -f1) in .venv). Run: .venv/bin/lio --help, or activate it: source .venv/bin/activate"

@@ -20,6 +20,23 @@ import typer
 from lio import signals, validate
 from lio.errors import BagError, Interrupted, LioError, OutputError
 
+
+def _flags_without_type() -> None:
+    """Typer 0.29 prints ``<bool>`` beside every flag (--overwrite, --help), as if it took a
+    value; a flag takes none, so its help shows none."""
+    option = getattr(getattr(typer, "core", None), "TyperOption", None)
+    shown_type = getattr(option, "display_type_rich", None)
+    if shown_type is None or getattr(shown_type, "lio_flags", False):
+        return
+
+    def display_type_rich(self, ctx):
+        return None if getattr(self, "is_flag", False) else shown_type(self, ctx)
+
+    display_type_rich.lio_flags = True
+    option.display_type_rich = display_type_rich
+
+
+_flags_without_type()
 app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
@@ -113,12 +130,14 @@ def run(
     bag: Path = typer.Argument(..., help="ROS1 .bag file or ROS2 bag folder (.db3 or .mcap)"),
     config: Path | None = typer.Option(None, "--config", "-c", help="our YAML or LIO-SAM's params.yaml"),
     out: Path = typer.Option(Path("lio_out"), "--out", "-o", help="output folder"),
-    overwrite: bool = typer.Option(False, help="replace our results in --out (never deletes other files)"),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="replace our results in --out (never deletes other files)"
+    ),
     start: float | None = typer.Option(None, help="seconds into the bag to start at"),
     duration: float | None = typer.Option(None, help="seconds of bag to process"),
     gt: Path | None = typer.Option(None, "--gt", help="ground truth TUM file: score the run at the end"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar, errors only"),
-    no_plots: bool = typer.Option(False, help="skip the PNG plots"),
+    no_plots: bool = typer.Option(False, "--no-plots", help="skip the PNG plots"),
     true_map: Path | None = typer.Option(
         None, "--true-map", help="2D bags: the true grid's map.yaml; the report scores the map against it"
     ),
@@ -261,22 +280,26 @@ def simulate(
     layout: str = typer.Option("velodyne", help="velodyne | ouster | hesai | xyzi"),
     n_scan: int = typer.Option(16, help="LiDAR rings"),
     horizon_scan: int = typer.Option(1800, help="LiDAR columns"),
-    six_axis: bool = typer.Option(False, help="IMU without orientation"),
-    imu_rotated: bool = typer.Option(False, help="IMU mounted rotated relative to the LiDAR"),
-    no_gps: bool = typer.Option(False, help="no GPS topic"),
-    no_imu: bool = typer.Option(False, help="no IMU topic (LiDAR only)"),
+    six_axis: bool = typer.Option(False, "--six-axis", help="IMU without orientation"),
+    imu_rotated: bool = typer.Option(False, "--imu-rotated", help="IMU mounted rotated relative to the LiDAR"),
+    no_gps: bool = typer.Option(False, "--no-gps", help="no GPS topic"),
+    no_imu: bool = typer.Option(False, "--no-imu", help="no IMU topic (LiDAR only)"),
     rate_hz: float = typer.Option(10.0, "--rate-hz", help="LiDAR scans per second"),
     vfov: tuple[float, float] = typer.Option((-15.0, 15.0), help="vertical field of view, degrees"),
     spin: str = typer.Option("cw", help="cw | ccw, seen from above"),
     imu_clock_offset: float = typer.Option(0.0, help="IMU header stamps this many seconds ahead"),
-    vegetation: bool = typer.Option(False, help="leafy trees rays pass through, bushes, hedges, street clutter"),
+    vegetation: bool = typer.Option(
+        False, "--vegetation", help="leafy trees rays pass through, bushes, hedges, street clutter"
+    ),
     traffic: int = typer.Option(0, help="moving cars and pedestrians (and more parked cars)"),
     range_noise: float | None = typer.Option(None, help="range noise sigma, m (default model: 0.02)"),
     dropout: float = typer.Option(0.0, help="share of the returns lost, partly in clusters"),
-    mixed_pixels: bool = typer.Option(False, help="returns between foreground and background at edges"),
+    mixed_pixels: bool = typer.Option(
+        False, "--mixed-pixels", help="returns between foreground and background at edges"
+    ),
     imu_noise: str = typer.Option("default", help="low | default | high | consumer"),
-    self_returns: bool = typer.Option(False, help="the sensor sees its own car (or operator)"),
-    overwrite: bool = typer.Option(False, help="replace an earlier simulation in OUT"),
+    self_returns: bool = typer.Option(False, "--self-returns", help="the sensor sees its own car (or operator)"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace an earlier simulation in OUT"),
 ) -> None:
     """Write a simulated bag with ground truth and a matching config."""
     if profile.startswith("turtlebot"):
@@ -414,7 +437,7 @@ def _demo_data(out: Path, duration_s: float):
 def demo(
     out: Path = typer.Option(Path("demo"), "--out", "-o", help="folder for the demo bag and results"),
     duration: float | None = typer.Option(None, help="seconds of simulated drive (default 40; 2D: the whole route)"),
-    quiet: bool = typer.Option(False, "--quiet", "-q"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar, errors only"),
     two_d: bool = typer.Option(False, "--2d", help="a TurtleBot3 in a house, mapped by graphslam and gmapping"),
 ) -> None:
     """Simulate a short drive, map it, and show the error against ground truth."""
@@ -457,9 +480,9 @@ def compare2d(
     gt: Path | None = typer.Option(None, "--gt", help="ground truth TUM of the base frame"),
     true_map: Path | None = typer.Option(None, "--true-map", help="the true grid's map.yaml"),
     out: Path = typer.Option(Path("lio_compare2d"), "--out", "-o", help="one folder per method, and the comparison"),
-    overwrite: bool = typer.Option(False),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace this command's earlier results in --out"),
     methods: str = typer.Option("graphslam,gmapping", help="comma-separated 2D methods"),
-    quiet: bool = typer.Option(False, "--quiet", "-q"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar, errors only"),
 ) -> None:
     """Run the 2D methods on one bag: ATE, loops, map agreement and run time, maps side by side."""
     from lio.slam2d import commands
@@ -471,14 +494,14 @@ def compare2d(
 
 @app.command()
 def loops(
-    bag: Path = typer.Argument(...),
-    config: Path | None = typer.Option(None, "--config", "-c"),
+    bag: Path = typer.Argument(..., help="a 3D bag (ROS1 .bag file or ROS2 folder)"),
+    config: Path | None = typer.Option(None, "--config", "-c", help="our YAML or LIO-SAM's params.yaml"),
     gt: Path | None = typer.Option(None, "--gt", help="ground truth TUM of the LiDAR poses"),
-    out: Path = typer.Option(Path("lio_loops"), "--out", "-o"),
-    overwrite: bool = typer.Option(False),
+    out: Path = typer.Option(Path("lio_loops"), "--out", "-o", help="one run folder per method, and the summary"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace this command's earlier results in --out"),
     methods: str = typer.Option("radius,scancontext,both", help="comma-separated methods to compare"),
     true_distance: float = typer.Option(10.0, help="true loops join keyframes closer than this (m, ground truth)"),
-    quiet: bool = typer.Option(False, "--quiet", "-q"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar, errors only"),
 ) -> None:
     """Compare loop-closure methods on one bag: precision, recall, time per query, ATE."""
     from lio.loops_study import compare_loop_methods
@@ -516,8 +539,8 @@ def batch(
     jobs: int = typer.Option(2, help="worker processes of the local Dask cluster"),
     scheduler: str | None = typer.Option(None, help="an existing Dask scheduler, e.g. tcp://host:8786"),
     gt: list[Path] | None = typer.Option(None, "--gt", help="ground truth TUM per bag, in the bags' order"),
-    overwrite: bool = typer.Option(False, help="map again bags whose folder holds a complete run"),
-    quiet: bool = typer.Option(False, "--quiet", "-q"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="map again bags whose folder holds a complete run"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar, errors only"),
 ) -> None:
     """Map many bags with one config in parallel (Dask), one folder each, and summary.csv."""
     from lio.batching import SUMMARY_FILE
@@ -579,7 +602,7 @@ def tune(
     ),
     validate_top: int = typer.Option(3, help="how many leading trials are validated"),
     space: Path | None = typer.Option(
-        None, help="YAML of config keys, each with \\[low, high] or {low, high, log}; default: the README's list"
+        None, help="YAML of config keys, each with \\[low, high] or {low, high, log}; default: docs/TUNING.md's list"
     ),
     trials: int = typer.Option(50, help="trials to run in this call (a resumed study adds them)"),
     jobs: int = typer.Option(2, help="worker processes of the local Dask cluster; trials run this many at a time"),
@@ -594,7 +617,7 @@ def tune(
     ),
     scheduler: str | None = typer.Option(None, help="an existing Dask scheduler, e.g. tcp://host:8786"),
     trial_timeout: float | None = typer.Option(None, help="seconds a bag's run may take; past it the trial fails"),
-    overwrite: bool = typer.Option(False, help="start afresh: replace the study and results in --out"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="start afresh: replace the study and results in --out"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar, errors only"),
 ) -> None:
     """Search config values with Optuna (TPE); trials run as tasks on Dask."""
@@ -655,7 +678,7 @@ def eval_cmd(
     ),
     plot: Path | None = typer.Option(None, "--plot", help="PNG of the aligned trajectories"),
     json_out: Path | None = typer.Option(None, "--json", help="write the metrics as JSON"),
-    overwrite: bool = typer.Option(False, help="replace existing --plot / --json files"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace existing --plot / --json files"),
 ) -> None:
     """Score a trajectory against ground truth with evo: ATE and relative error."""
     from lio.evaluation import evaluate, format_metrics, load_tum
@@ -696,7 +719,7 @@ def view(
     out_dir: Path = typer.Argument(..., help="a folder written by lio run"),
     map_name: str = typer.Option("GlobalMap.pcd", "--map", help="which PCD to show"),
     image: Path | None = typer.Option(None, help="render to this PNG instead of opening a window"),
-    overwrite: bool = typer.Option(False, help="replace an existing --image file"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing --image file"),
 ) -> None:
     """Open the map in an Open3D window, or render an image when there is no display."""
     from lio.viewer import view_map
@@ -719,7 +742,7 @@ def config_show(config: Path | None = typer.Option(None, "--config", "-c")) -> N
 def config_convert(
     params: Path = typer.Argument(..., help="LIO-SAM params.yaml"),
     out: Path | None = typer.Option(None, "--out", "-o", help="write here instead of stdout"),
-    overwrite: bool = typer.Option(False, help="replace an existing --out file"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing --out file"),
 ) -> None:
     """Convert LIO-SAM's params.yaml into our native YAML."""
     validate.not_an_input({"--out": out}, {"the params file": params})

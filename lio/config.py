@@ -498,8 +498,10 @@ def _find_liosam_block(data: dict) -> dict | None:
     return None
 
 
-def from_liosam(params: dict, source: str = "params.yaml") -> tuple[Config, list[str]]:
-    """Config from the ``lio_sam:`` block of LIO-SAM's params.yaml, with notes on what was ignored."""
+def from_liosam(params: dict, source: str = "params.yaml", native: dict | None = None) -> tuple[Config, list[str]]:
+    """Config from the ``lio_sam:`` block of LIO-SAM's params.yaml, with notes on what was ignored.
+    ``native``: blocks of our own sections written beside it (``output: {frame: utm}``), applied
+    on top; a setting given both ways with two values is refused."""
     nested: dict[str, dict[str, Any]] = {}
     notes: list[str] = []
     for key, value in params.items():
@@ -525,6 +527,15 @@ def from_liosam(params: dict, source: str = "params.yaml") -> tuple[Config, list
     if "savePCDDirectory" in params:
         notes.append("savePCDDirectory is not used: results go to the folder given by --out")
     names = {t: f"lio_sam.{k}" for k, t in LIOSAM_KEYS.items() if t is not None}
+    for section, block in (native or {}).items():
+        for field_name, value in (block or {}).items():
+            was = nested.get(section, {}).get(field_name, value)
+            if was != value:
+                raise ConfigError(
+                    f"{source}: {names.get((section, field_name), section + '.' + field_name)} is {shown(was)} and "
+                    f"{section}.{field_name} beside it is {shown(value)}; keep one of the two"
+                )
+            nested.setdefault(section, {})[field_name] = value
     try:
         cfg = Config.model_validate(nested)
     except ValidationError as err:
@@ -550,7 +561,24 @@ def from_dict(data: Any, source: str = "<config>") -> tuple[Config, list[str]]:
         raise ConfigError(f"{source}: a config file must be a YAML mapping, got {type(data).__name__}")
     block = _find_liosam_block(data)
     if block is not None:
-        cfg, notes = from_liosam(block, source)
+        holder = next(
+            k for k, v in data.items() if v is block or (isinstance(v, dict) and v.get("ros__parameters") is block)
+        )
+        native = {k: v for k, v in data.items() if k in Config.model_fields and k != holder}
+        unknown = [str(k) for k in data if k != holder and k not in native and k not in LIOSAM_SIDE_BLOCKS]
+        for key in unknown:  # a near miss of one of our sections is a typo; another fork's block is read past
+            if difflib.get_close_matches(key.lower(), list(Config.model_fields), n=1, cutoff=0.75):
+                raise ConfigError(
+                    f"{source}: top-level key '{key}' beside the LIO-SAM parameters is no section of ours"
+                    f"{_closest(key, list(Config.model_fields))}"
+                )
+        native, _ = _without_retired_keys(native)
+        _check_keys(native, Config, "", source)
+        cfg, notes = from_liosam(block, source, native)
+        if native:
+            notes.append(f"{', '.join(native)} block(s) beside the LIO-SAM parameters applied")
+        if unknown:
+            notes.append(f"top-level {', '.join(unknown)} read past: neither LIO-SAM's nor a section of ours")
         side = [k for k in data if k in LIOSAM_SIDE_BLOCKS]
         if side:
             notes.append(

@@ -13,7 +13,7 @@ import yaml
 from lio.config import LIOSAM_KEYS, Config
 from lio.errors import ConfigError
 
-# The parameters the README calls worth tuning, with ranges around LIO-SAM's defaults.
+# The parameters README and docs/TUNING.md call worth tuning, with ranges around LIO-SAM's defaults.
 DEFAULT_SPACE: dict[str, dict] = {
     "mapping.keyframe_dist_m": {"low": 0.3, "high": 2.0},
     "mapping.keyframe_angle_rad": {"low": 0.1, "high": 0.5},

@@ -132,6 +132,32 @@ def test_subcommand_help(capsys, command, options):
         assert opt in out, (command, opt)
 
 
+def test_every_option_says_what_it_does_and_flags_are_flags():
+    """Through click's own model of the commands: no option without help text, no flag with a
+    --no- twin (--no-no-plots), and no flag shown as taking a value."""
+    import click
+    import typer
+
+    from lio.cli import app
+
+    def commands(group, path=()):
+        for name, cmd in group.commands.items():
+            if isinstance(cmd, click.Group):
+                yield from commands(cmd, (*path, name))
+            else:
+                yield (*path, name), cmd
+
+    root = typer.main.get_command(app)
+    for path, cmd in commands(root):
+        ctx = click.Context(cmd)
+        for param in cmd.get_params(ctx):
+            if isinstance(param, click.Option):
+                assert param.help, (path, param.opts)
+                assert not param.secondary_opts, (path, param.opts, param.secondary_opts)
+                if param.is_flag and hasattr(param, "display_type_rich"):
+                    assert param.display_type_rich(ctx) is None, (path, param.opts)
+
+
 @pytest.mark.parametrize(
     "args, expected",
     [

@@ -163,3 +163,20 @@ def test_extrinsic_rot_of_the_wrong_shape_or_type_is_a_config_error():
     for bad in ({}, "abc", [[1, 2], [3]], None):
         with pytest.raises(ConfigError, match="extrinsicRot"):
             from_dict({"lio_sam": {"extrinsicRot": bad}})
+
+
+def test_our_blocks_beside_liosam_params_are_applied(tmp_path):
+    """A LIO-SAM params.yaml with one of our sections added beside ``lio_sam:`` (users add our
+    options to the file they have): the section applies, a setting given twice with two values
+    is refused, and a near miss of a section name is a typo."""
+    path = tmp_path / "params.yaml"
+    path.write_text("lio_sam:\n  lidarMinRange: 2.0\noutput:\n  frame: utm\nmapping:\n  keyframe_dist_m: 0.5\n")
+    cfg, notes = load_config(path)
+    assert cfg.output.frame == "utm" and cfg.mapping.keyframe_dist_m == 0.5 and cfg.sensor.min_range_m == 2.0
+    assert any("applied" in n for n in notes)
+    path.write_text("lio_sam:\n  lidarMinRange: 2.0\nsensor:\n  min_range_m: 3.0\n")
+    with pytest.raises(ConfigError, match="lidarMinRange is 2.0 and sensor.min_range_m beside it is 3.0"):
+        load_config(path)
+    path.write_text("lio_sam:\n  lidarMinRange: 2.0\noutpt:\n  frame: utm\n")
+    with pytest.raises(ConfigError, match="did you mean 'output'"):
+        load_config(path)
