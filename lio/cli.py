@@ -141,6 +141,9 @@ def run(
     true_map: Path | None = typer.Option(
         None, "--true-map", help="2D bags: the true grid's map.yaml; the report scores the map against it"
     ),
+    frame: str | None = typer.Option(
+        None, "--frame", help="map | enu | utm: the frame of the results (output.frame); enu and utm need GPS"
+    ),
 ) -> None:
     """Map a bag: poses, maps (PCD; map.pgm/map.yaml for LaserScan bags), plots and report.json in --out."""
     from lio import bag_worker, loading
@@ -156,6 +159,10 @@ def run(
     if not bag.exists():
         raise BagError(f"{bag}: path does not exist; expected a ROS1 .bag file or a ROS2 bag folder")
     cfg, notes = _load(config)
+    if frame is not None:
+        if frame not in ("map", "enu", "utm"):
+            raise LioError(f"--frame {validate.shown(frame)}: give map, enu or utm")
+        cfg.output.frame = frame
     _setup_logging(quiet)
     if true_map is not None and not true_map.is_file():
         raise LioError(f"--true-map {true_map}: no such file; pass the true grid's map.yaml")
@@ -217,6 +224,16 @@ def _print_summary(result, quiet: bool) -> None:
         lines.append(f"vs ground truth: ATE RMSE {e['ate_rmse_m']:.3f} m, {drift}")
     for w in r.get("warnings", [])[:10]:
         lines.append(f"warning: {w}")
+    frame = r.get("output_frame", "map")
+    if frame != "map" and result.georef is not None:
+        epsg = f" (EPSG:{result.georef.epsg})" if frame == "utm" and result.georef.epsg else ""
+        placed = [
+            n for n in ("GlobalMap.las", "GlobalMap.laz", "georef.json", "trajectory.geojson") if n in result.files
+        ]
+        lines.append(
+            f"frame: {frame}{epsg}: the maps, poses and keyframes are in it ({', '.join(placed)}); "
+            "trajectory.png, map.png and elevation.png stay in the map frame, gps.png is in ENU"
+        )
     if result.out_dir is not None:
         shown = [
             n for n in ("GlobalMap.pcd", "poses.tum", "report.json", "trajectory.png", "map.png") if n in result.files

@@ -233,6 +233,8 @@ class Pipeline:
                         interrupted = stop.signal
                         break
             run.finish(flush=interrupted is None)
+            if self.progress is not None:  # the last counts, so the bar ends on what the summary says
+                self.progress(run.bag_t_s, run.bag_start_s, run.bag_end_s, run.progress_info(wall0))
         except (SensorError, ConfigError, Cancelled):  # the data contradicts the config, or the caller stopped us
             if stage is not None:
                 stage.discard()

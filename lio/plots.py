@@ -319,9 +319,11 @@ def plot_gps(
     ax.set_ylabel("north (m)")
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True, alpha=0.3)
+    compared = agreement.get("fixes_compared", 0)
+    of = f" of the {len(fixes_en)} accepted, those within the trajectory's time" if compared != len(fixes_en) else ""
     figures = (
         f"horizontal RMS {agreement.get('horizontal_rms_m', float('nan')):.2f} m, "
-        f"max {agreement.get('horizontal_max_m', float('nan')):.2f} m over {agreement.get('fixes_compared', 0)} fixes"
+        f"max {agreement.get('horizontal_max_m', float('nan')):.2f} m over {compared} fixes{of}"
     )
     ax.set_title(_title(f"Trajectory over GPS (ENU): {figures}", title_suffix))
     return _save(fig, path)

@@ -310,6 +310,9 @@ def test_run_prints_summary_and_progress(drive_run):
     # rich draws the bar once more on exit when stdout is not a terminal
     assert re.search(r"[\d.]+ scans/s", out) and re.search(r"[\d.]+x real time", out)
     assert "100%" in out and re.search(r"\d:\d\d:\d\d", out)  # time left
+    bar = re.findall(r"100% (\d+) scans, (\d+) keyframes", out)[-1]
+    summary = re.search(r"mapped (\d+) of \d+ scans into (\d+) keyframes", out).groups()
+    assert bar == summary  # the bar ends on the counts the summary gives
     assert "Traceback" not in drive_run["stderr"]
 
 

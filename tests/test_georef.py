@@ -323,3 +323,15 @@ def test_a_fit_that_fails_at_the_end_keeps_the_map_frame_results(drive_bag, tmp_
     report = json.loads((out / "report.json").read_text())
     assert report["output_frame"] == "map" and report["scans"]["mapped"] > 20
     assert (out / "poses.tum").is_file() and (out / "GlobalMap.pcd").is_file()
+
+
+def test_frame_option_and_the_summary_name_the_frame(drive_bag, tmp_path, capsys):
+    out = tmp_path / "out"
+    rc = main(["run", str(drive_bag.bag_path), "-c", str(drive_bag.config_yaml), "-o", str(out), "--frame", "utm",
+               "--no-plots"])  # fmt: skip
+    stdout = capsys.readouterr().out
+    assert rc == 0
+    assert json.loads((out / "georef.json").read_text())["frame"] == "utm"
+    assert "frame: utm (EPSG:32632)" in stdout and "GlobalMap.las" in stdout
+    assert main(["run", str(drive_bag.bag_path), "-o", str(tmp_path / "x"), "--frame", "wgs84"]) == 2
+    assert "give map, enu or utm" in capsys.readouterr().err and not (tmp_path / "x").exists()

@@ -796,6 +796,6 @@ def test_messages_name_the_options(capsys, tmp_path, short_bag, drive_bag, confi
     )
     assert_user_error(rc, err, "--validate-top")
     rc, stdout, _ = lio(capsys, "tune", "--help")
-    assert "[low, high]" in " ".join(stdout.split())
+    assert "[low, high]" in " ".join(stdout.replace("│", " ").split())  # not swallowed as Rich markup
     rc, _, err = lio(capsys, "config", "convert", "/dev/zero")
     assert_user_error(rc, err, "not a regular file")
