@@ -44,7 +44,10 @@ def manifest_path(out_dir: Path, kind: str) -> Path:
     return Path(out_dir) / f"{MANIFEST_PREFIX}{kind}.json"
 
 
-MAX_MANIFEST_BYTES = 64 << 20
+# A study of a thousand trials on five bags lists about 30 000 files (4-5 MB): anything far
+# beyond is not a manifest lio wrote, and checking each of its entries would take minutes.
+MAX_MANIFEST_BYTES = 16 << 20
+MAX_MANIFEST_ENTRIES = 200_000
 
 
 class _Damaged(dict):
@@ -65,7 +68,7 @@ def _read_manifest(out_dir: Path, kind: str) -> dict[str, dict | None] | None:
         files = data["files"]
     except (OSError, ValueError, KeyError, TypeError, RecursionError):
         return _Damaged()
-    if isinstance(files, dict) and all(isinstance(f, str) for f in files):
+    if isinstance(files, dict) and len(files) <= MAX_MANIFEST_ENTRIES and all(isinstance(f, str) for f in files):
         return {f: m if isinstance(m, dict) else None for f, m in files.items()}
     return _Damaged()
 

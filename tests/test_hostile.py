@@ -979,3 +979,15 @@ def test_a_2d_simulation_over_a_3d_one_leaves_none_of_the_3d_files(capsys, tmp_p
     names = {p.name for p in out.iterdir() if not p.name.startswith(".")}
     assert "gt_lidar.tum" not in names and "gt_imu.tum" not in names  # no stale set beside the new bag
     assert {"gt_base.tum", "true_map.yaml", "notes.txt"} <= names
+
+
+def test_a_manifest_far_larger_than_any_lio_writes_owns_nothing(tmp_path):
+    """2 million entries took 98 s and 1.5 GB to check one by one: such a file is not one lio
+    wrote, so nothing in the folder is taken for the command's."""
+    from lio import outputs
+
+    (tmp_path / "poses.tum").write_text("1 0 0 0 0 0 0 1\n")
+    entries = {f"junk{i}": {"size": 1} for i in range(outputs.MAX_MANIFEST_ENTRIES + 1)}
+    entries["poses.tum"] = None
+    outputs.manifest_path(tmp_path, "run").write_text(json.dumps({"files": entries}))
+    assert outputs.owned_files(tmp_path, "run") == set()  # poses.tum, listed, is not taken for the run's
