@@ -564,6 +564,11 @@ class GpsFactorizer:
         return np.array([m.stamp_s for m in self._accepted], dtype=float)
 
     @property
+    def outliers(self) -> list[GpsMeasurement]:
+        """The fixes the outlier filter rejected, in bag order."""
+        return list(self._outliers)
+
+    @property
     def outliers_enu(self) -> np.ndarray:
         """(N,3) fixes the outlier filter rejected, ENU metres."""
         return np.array([m.position_enu for m in self._outliers]).reshape(-1, 3)

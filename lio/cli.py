@@ -419,6 +419,9 @@ def simulate(
     )
 
 
+DEMO_DURATION_S = 60.0  # the town route comes back along its first street after about 50 s
+
+
 def _demo_data(out: Path, duration_s: float):
     """The demo's simulated drive: reused when an earlier demo made the same one (data, data_2, ...)."""
     from lio.sim import SimResult
@@ -453,7 +456,10 @@ def _demo_data(out: Path, duration_s: float):
 @app.command()
 def demo(
     out: Path = typer.Option(Path("demo"), "--out", "-o", help="folder for the demo bag and results"),
-    duration: float | None = typer.Option(None, help="seconds of simulated drive (default 40; 2D: the whole route)"),
+    duration: float | None = typer.Option(
+        None,
+        help="seconds of simulated drive (default 60: back along a street it drove, to close loops; 2D: the whole route)",
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar, errors only"),
     two_d: bool = typer.Option(False, "--2d", help="a TurtleBot3 in a house, mapped by graphslam and gmapping"),
 ) -> None:
@@ -463,7 +469,7 @@ def demo(
 
         commands.demo(out, duration, quiet)
         return
-    duration = 40.0 if duration is None else duration
+    duration = DEMO_DURATION_S if duration is None else duration
     from lio import export
     from lio.config import load_config
     from lio.pipeline import Pipeline
@@ -484,10 +490,19 @@ def demo(
             res.bag_path, run_dir, gt_path=res.gt_lidar_tum, notes=notes, config_path=res.config_yaml
         )
     _print_summary(result, quiet=False)
+    pngs = sorted(Path(p).name for p in result.files.values() if str(p).endswith(".png"))
     typer.echo(
         f"maps:  {run_dir}/GlobalMap.pcd, CornerMap.pcd, SurfMap.pcd (open with `lio view {run_dir}`)\n"
-        f"plots: {run_dir}/trajectory.png, map.png, elevation.png, timing.png"
+        f"plots: {run_dir}/{', '.join(pngs)}"
     )
+    closed = sum(r.accepted for r in result.loops)
+    if closed:
+        typer.echo(
+            f"loops: {closed} closed where the route drives back along a street it took before; "
+            f'red lines between keyframes in {run_dir}/trajectory.png, and report.json\'s "loops"'
+        )
+    else:
+        typer.echo("loops: none closed (a drive this short does not come back to a street it took)")
 
 
 @app.command()

@@ -150,6 +150,28 @@ def associate(
     return gt, est
 
 
+def reference_in_estimate_frame(
+    gt_path_or_traj, stamps_ns: np.ndarray, poses: np.ndarray, max_diff_s: float = 0.01
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The ground truth moved onto the estimate (T_map_lidar ``poses`` at ``stamps_ns``) by the
+    ATE's SE(3) alignment, the other way round, for drawing both in the map frame: (times_s
+    (M,), xyz (M,3)) of every ground-truth pose within the estimate's time span. None when
+    the two do not fit (no common time, too few poses)."""
+    try:
+        gt_full = _as_trajectory(gt_path_or_traj, "ground truth")
+        est = to_evo(np.asarray(stamps_ns, dtype=np.int64), np.asarray(poses, dtype=float))
+        est_synced, gt_synced = associate(est, gt_full, "none", max_diff_s)  # copies, the estimate as reference
+        gt_before = gt_synced.poses_se3[0].copy()
+        _align(gt_synced, est_synced, "se3")
+        T_map_gt = gt_synced.poses_se3[0] @ np.linalg.inv(gt_before)
+    except (LioError, ValueError, np.linalg.LinAlgError):
+        return None
+    t_s = gt_full.timestamps
+    keep = (t_s >= stamps_ns[0] * 1e-9 - max_diff_s) & (t_s <= stamps_ns[-1] * 1e-9 + max_diff_s)
+    xyz = gt_full.positions_xyz[keep] @ T_map_gt[:3, :3].T + T_map_gt[:3, 3]
+    return t_s[keep], xyz
+
+
 def evaluate(
     gt_path_or_traj,
     est_path_or_traj,

@@ -42,6 +42,7 @@ LOOPS_SUMMARY_FILE = "loops_summary.json"
 SCANS_DIR = "Scans"
 GEOREF_FILE = "georef.json"
 GEOJSON_FILE = "trajectory.geojson"
+GPS_FIXES_FILE = "gps_fixes.csv"  # every fix the run read: ENU and map frame, accepted or outlier
 LAS_FILE = "GlobalMap.las"
 LAZ_FILE = "GlobalMap.laz"
 PLOT_FILES = ("trajectory.png", "map.png", "elevation.png", "timing.png", "loops.png", "gps.png")
@@ -67,6 +68,7 @@ RESULT_FILES: tuple[str, ...] = (
     SCANS_DIR,
     GEOREF_FILE,
     GEOJSON_FILE,
+    GPS_FIXES_FILE,
     LAS_FILE,
     LAZ_FILE,
     *PLOT_FILES,
@@ -533,3 +535,35 @@ def write_report(path: str | os.PathLike, report: dict) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     _write_text_atomic(path, json.dumps(_json_safe(report), indent=2, allow_nan=False) + "\n")
     return path
+
+
+GPS_FIXES_HEADER = "stamp_s,east_m,north_m,up_m,x_map_m,y_map_m,z_map_m,status"
+
+
+def write_gps_fixes(path: Path, stamps_s, enu: np.ndarray, xyz_map: np.ndarray | None, status) -> None:
+    """The GPS fixes as CSV (GPS_FIXES_HEADER), in time order; the map columns are empty
+    when the run never aligned the GPS to the map."""
+    import csv
+
+    order = np.argsort(np.asarray(stamps_s, dtype=float), kind="stable")
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(GPS_FIXES_HEADER.split(","))
+        for k in order:
+            in_map = [f"{v:.4f}" for v in xyz_map[k]] if xyz_map is not None else ["", "", ""]
+            w.writerow([f"{stamps_s[k]:.9f}", *(f"{v:.4f}" for v in enu[k]), *in_map, status[k]])
+
+
+def read_gps_fixes(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """gps_fixes.csv as (enu (N,3), xyz_map (N,3) NaN where absent, accepted (N,) bool);
+    ValueError when it is not such a file."""
+    import csv
+
+    with open(path, newline="", encoding="utf-8") as f:
+        rows = list(csv.reader(f))
+    if not rows or ",".join(rows[0]) != GPS_FIXES_HEADER or any(len(r) != 8 for r in rows[1:]):
+        raise ValueError(f"not a {GPS_FIXES_FILE} written by lio run")
+    enu = np.array([[float(v) for v in r[1:4]] for r in rows[1:]]).reshape(-1, 3)
+    xyz = np.array([[float(v) if v else np.nan for v in r[4:7]] for r in rows[1:]]).reshape(-1, 3)
+    accepted = np.array([r[7] == "accepted" for r in rows[1:]], dtype=bool)
+    return enu, xyz, accepted

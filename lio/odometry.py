@@ -44,6 +44,75 @@ BOOTSTRAP_TRIES = 3  # scans held in turn while the next one's alignment to it f
 BOOTSTRAP_PASSES = 2  # alignments: from rest, then with both sweeps deskewed at the velocity found
 DESKEW_SAMPLES = 11  # gyro rotations across a sweep, for the bootstrap's deskew
 RECOVERY_S = 3.0  # after an IMU reset or an implausible guess, registrations are plain LIO-SAM's this long
+FORCE_WINDOW_S = 0.05  # the specific force is kept as one mean per window, for ``up_in_map``
+UP_EDGE_S = 1.0  # the velocity at each end of the run, for ``up_in_map``: the mean over this long
+UP_MIN_SPAN_S = 5.0  # a run shorter than this gives no gravity direction
+
+
+class SpecificForceLog:
+    """The accelerometer's mean reading (LiDAR frame) over each FORCE_WINDOW_S of the IMU
+    stream: with the run's attitudes it gives the direction of gravity in the map frame."""
+
+    def __init__(self) -> None:
+        self.windows: list[int] = []
+        self.sums: list[np.ndarray] = []
+        self.counts: list[int] = []
+
+    def add(self, stamp_s: float, acc_lidar: np.ndarray) -> None:
+        window = int(np.floor(stamp_s / FORCE_WINDOW_S))
+        if self.windows and self.windows[-1] == window:
+            self.sums[-1] = self.sums[-1] + acc_lidar
+            self.counts[-1] += 1
+        else:
+            self.windows.append(window)
+            self.sums.append(np.array(acc_lidar, dtype=float))
+            self.counts.append(1)
+
+    def add_batch(self, stamps_s, acc_lidar: np.ndarray) -> None:
+        windows = np.floor(np.asarray(stamps_s, dtype=float) / FORCE_WINDOW_S).astype(np.int64)
+        starts = np.flatnonzero(np.r_[True, windows[1:] != windows[:-1]])
+        sums = np.add.reduceat(np.asarray(acc_lidar, dtype=float), starts, axis=0)
+        counts = np.diff(np.r_[starts, len(windows)])
+        for window, total, n in zip(windows[starts].tolist(), sums, counts.tolist()):
+            if self.windows and self.windows[-1] == window:
+                self.sums[-1] = self.sums[-1] + total
+                self.counts[-1] += n
+            else:
+                self.windows.append(window)
+                self.sums.append(total)
+                self.counts.append(n)
+
+    def up_in_map(self, stamps_s: np.ndarray, poses: np.ndarray) -> np.ndarray | None:
+        """The unit vector opposite to gravity in the map frame, from the whole run: the
+        accelerometer rotated by the estimated attitudes (T_map_lidar ``poses`` at ``stamps_s``)
+        and averaged, less the change of velocity. The map frame starts gravity-aligned; an
+        attitude error after the start tilts it, and heights are measured along this instead.
+        None for a run shorter than UP_MIN_SPAN_S or with too few IMU windows."""
+        from scipy.spatial.transform import Rotation, Slerp
+
+        stamps_s = np.asarray(stamps_s, dtype=float)
+        if len(stamps_s) < 4 or not self.windows:
+            return None
+        t_a, t_b = stamps_s[0] + 0.5 * UP_EDGE_S, stamps_s[-1] - 0.5 * UP_EDGE_S
+        if t_b - t_a < UP_MIN_SPAN_S:
+            return None
+        centre_s = (np.asarray(self.windows, dtype=float) + 0.5) * FORCE_WINDOW_S
+        inside = (centre_s >= t_a) & (centre_s <= t_b)
+        if inside.sum() < 0.5 * (t_b - t_a) / FORCE_WINDOW_S:
+            return None
+        counts = np.asarray(self.counts, dtype=float)[inside]
+        mean_f = np.asarray(self.sums)[inside] / counts[:, None]
+        attitude = Slerp(stamps_s, Rotation.from_matrix(poses[:, :3, :3]))(centre_s[inside])
+        force_map = np.average(attitude.apply(mean_f), axis=0, weights=counts)
+
+        def position(t: float) -> np.ndarray:
+            return np.array([np.interp(t, stamps_s, poses[:, k, 3]) for k in range(3)])
+
+        v_a = (position(stamps_s[0] + UP_EDGE_S) - position(stamps_s[0])) / UP_EDGE_S
+        v_b = (position(stamps_s[-1]) - position(stamps_s[-1] - UP_EDGE_S)) / UP_EDGE_S
+        up = force_map - (v_b - v_a) / (t_b - t_a)
+        norm = float(np.linalg.norm(up))
+        return up / norm if norm > 0.5 * 9.8 else None
 
 
 class ConstantVelocityOdometry:
@@ -124,6 +193,9 @@ class ConstantVelocityOdometry:
     def roll_pitch(self, t_s: float) -> tuple[float, float] | None:
         return None
 
+    def up_in_map(self, stamps_s: np.ndarray, poses: np.ndarray) -> None:
+        return None  # no IMU: gravity is not seen
+
     def report(self) -> dict:
         return {"samples": 0, "mode": "lidar-only", "resets": []}
 
@@ -153,6 +225,7 @@ class ImuOdometry:
         self.attitude = None
         self.warnings: list[str] = []
         self._report = {"samples": 0, "mode": "imu", "resets": []}
+        self.force = SpecificForceLog()
 
     @property
     def started(self) -> bool:
@@ -172,6 +245,7 @@ class ImuOdometry:
         if imu.quat_xyzw is not None:
             self._recent_quats.append((imu.stamp_s, imu.quat_xyzw))
         self.last_imu_s = imu.stamp_s
+        self.force.add(imu.stamp_s, self.R_lidar_imu @ imu.acc_imu)
         if self.preint is None:
             self._startup.append(imu)
             if imu.stamp_s - self._startup[0].stamp_s >= STARTUP_IMU_S:
@@ -191,6 +265,7 @@ class ImuOdometry:
         R = self.R_lidar_imu
         acc = np.matmul(R, run.acc_imu[piece, :, None])[:, :, 0]
         gyr = np.matmul(R, run.gyr_imu[piece, :, None])[:, :, 0]
+        self.force.add_batch(stamps_s, acc)
         self.preint.add_imu_batch(stamps_s, acc, gyr)
 
     def start(self) -> None:
@@ -403,6 +478,10 @@ class ImuOdometry:
             return None
         roll, pitch, _ = geometry.rpy_from_rotation(orientation_from_imu(quat, self.cfg.R_rpy, keep_yaw=True))
         return roll, pitch
+
+    def up_in_map(self, stamps_s: np.ndarray, poses: np.ndarray) -> np.ndarray | None:
+        """Gravity's upward direction in the map frame over the run (``SpecificForceLog``)."""
+        return self.force.up_in_map(stamps_s, poses)
 
     def _count(self, key: str) -> None:
         self._report[key] = self._report.get(key, 0) + 1

@@ -501,7 +501,7 @@ def remove_tree(path: Path) -> None:
     shutil.rmtree(path, ignore_errors=True)
 
 
-def _file_sha256(path: Path) -> str | None:
+def file_sha256(path: Path) -> str | None:
     import hashlib
 
     try:
@@ -532,7 +532,7 @@ def run_inputs(bag, cfg, gt=None, start_s: float | None = None, duration_s: floa
         "bag_bytes": int(sum(p.stat().st_size for p in parts)),
         "config_sha256": config_sha256(cfg),
         "gt": str(Path(gt).absolute()) if gt is not None else None,
-        "gt_sha256": _file_sha256(Path(gt)) if gt is not None else None,
+        "gt_sha256": file_sha256(Path(gt)) if gt is not None else None,
         "start_s": start_s,
         "duration_s": duration_s,
     }

@@ -89,7 +89,7 @@ def _draw_loops(ax, xy: np.ndarray, edges: Sequence[tuple[int, int, str]], **sty
 
 
 def _trajectory_panel(
-    ax, xy: np.ndarray, times_s: np.ndarray, loop_edges, gps_xy, title: str, legend_outside: bool = False
+    ax, xy: np.ndarray, times_s: np.ndarray, loop_edges, gps_xy, title: str, legend_outside: bool = False, gt_xy=None
 ):
     ax.plot(xy[:, 0], xy[:, 1], color="0.6", lw=0.8, zorder=1)
     sc = ax.scatter(xy[:, 0], xy[:, 1], c=times_s, s=6, cmap="viridis", zorder=2)
@@ -99,6 +99,9 @@ def _trajectory_panel(
         )
     ]
     handles += _draw_loops(ax, xy, loop_edges)
+    if gt_xy is not None and len(gt_xy):
+        ax.plot(gt_xy[:, 0], gt_xy[:, 1], color="k", lw=0.9, ls="--", zorder=3)
+        handles.append(Line2D([], [], color="k", lw=0.9, ls="--", label="ground truth (aligned as for the ATE)"))
     if gps_xy is not None and len(gps_xy):
         gps_xy = np.asarray(gps_xy, dtype=float)
         # Under the track and faint: hundreds of fixes must not hide the trajectory.
@@ -123,18 +126,23 @@ def plot_trajectory(
     gps_xy: np.ndarray | None = None,
     odom_positions: np.ndarray | None = None,
     title_suffix: str = "",
+    gt_xy: np.ndarray | None = None,
 ) -> Path:
-    """Keyframe trajectory from above coloured by time, loop edges by method, GPS fixes as x.
+    """Keyframe trajectory from above coloured by time, loop edges by method, GPS fixes as x,
+    and ``gt_xy`` (a ground truth in the same frame) as a dashed line.
 
     With ``odom_positions`` (the same keyframes before any loop/GPS correction) the figure has
     two panels, "odometry only" and "optimised", on the same axes limits.
     """
     xy = np.asarray(positions, dtype=float)[:, :2]
+    gt_xy = np.asarray(gt_xy, dtype=float)[:, :2] if gt_xy is not None and len(gt_xy) else None
     times_s = np.asarray(times_s, dtype=float)
     t_rel_s = times_s - times_s[0] if len(times_s) else times_s
     if odom_positions is None:
         fig, ax = plt.subplots(figsize=(8, 7))
-        sc = _trajectory_panel(ax, xy, t_rel_s, loop_edges, gps_xy, _title("Trajectory from above", title_suffix))
+        sc = _trajectory_panel(
+            ax, xy, t_rel_s, loop_edges, gps_xy, _title("Trajectory from above", title_suffix), gt_xy=gt_xy
+        )
         fig.colorbar(sc, ax=ax, label="time since start (s)")
         return _save(fig, path)
 
@@ -149,13 +157,16 @@ def plot_trajectory(
     else:
         # Constrained layout places the colorbar shared by both panels without wasted margins.
         fig, (ax_odom, ax_opt) = plt.subplots(1, 2, figsize=(14, 6.5), layout="constrained")
-    _trajectory_panel(ax_odom, odom_xy, t_rel_s, (), gps_xy, "odometry only", legend_outside=wide)
-    sc = _trajectory_panel(ax_opt, xy, t_rel_s, loop_edges, gps_xy, "optimised (loops, GPS)", legend_outside=wide)
+    _trajectory_panel(ax_odom, odom_xy, t_rel_s, (), gps_xy, "odometry only", legend_outside=wide, gt_xy=gt_xy)
+    sc = _trajectory_panel(
+        ax_opt, xy, t_rel_s, loop_edges, gps_xy, "optimised (loops, GPS)", legend_outside=wide, gt_xy=gt_xy
+    )
     # The faint odometry track on the optimised panel shows what each correction moved.
     ax_opt.plot(odom_xy[:, 0], odom_xy[:, 1], color="tab:gray", lw=0.8, ls="--", alpha=0.6, zorder=0)
     # Same limits on both panels so they compare at a glance (shared axes cannot keep an
     # equal aspect with datalim, so the limits are set by hand).
     every_xy = [odom_xy, xy] + ([np.asarray(gps_xy, dtype=float)[:, :2]] if gps_xy is not None and len(gps_xy) else [])
+    every_xy += [gt_xy] if gt_xy is not None else []
     lo = np.min([a.min(axis=0) for a in every_xy], axis=0)
     hi = np.max([a.max(axis=0) for a in every_xy], axis=0)
     pad = 0.05 * max(float(np.max(hi - lo)), 1.0)
@@ -211,23 +222,31 @@ def plot_top_view(path: str | os.PathLike, view: TopView | None, title_suffix: s
 def plot_elevation(
     path: str | os.PathLike,
     times_s: np.ndarray,
-    z: np.ndarray,
+    height_m: np.ndarray,
     title_suffix: str = "",
     gt: tuple[np.ndarray, np.ndarray] | None = None,
+    tilt_deg: float | None = None,
 ) -> Path:
-    """Elevation z (m) over time; ``gt`` = (times_s, z) of a reference to compare with."""
+    """Height (m) over time, relative to the first keyframe; ``gt`` = (times_s, height_m) of a
+    reference on the same clock. ``tilt_deg``: the heights are along gravity, which is this far
+    from the map's z; None: they are the map's z (no IMU saw gravity)."""
     times_s = np.asarray(times_s, dtype=float)
     t0 = times_s[0] if len(times_s) else 0.0
     fig, ax = plt.subplots(figsize=(10, 4.5))
-    ax.plot(times_s - t0, z, color="tab:blue", lw=1.2, label="estimate")
+    ax.plot(times_s - t0, height_m, color="tab:blue", lw=1.2, label="estimate")
     if gt is not None:
-        gt_t, gt_z = (np.asarray(a, dtype=float) for a in gt)
-        ax.plot(gt_t - t0, gt_z, color="k", lw=1.0, ls="--", label="ground truth")
+        gt_t, gt_h = (np.asarray(a, dtype=float) for a in gt)
+        ax.plot(gt_t - t0, gt_h, color="k", lw=1.0, ls="--", label="ground truth (aligned as for the ATE)")
     ax.set_xlabel("time since start (s)")
-    ax.set_ylabel("elevation z (m)")
+    if tilt_deg is None:
+        ax.set_ylabel("z in the map frame (m)")
+        title = "Height: map z (no IMU, so not levelled by gravity)"
+    else:
+        ax.set_ylabel("height along gravity (m)")
+        title = f"Height along gravity (measured by the IMU, {tilt_deg:.2f}° from the map's z)"
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best")
-    ax.set_title(_title("Elevation profile", title_suffix))
+    ax.set_title(_title(title, title_suffix))
     return _save(fig, path)
 
 

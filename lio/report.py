@@ -179,6 +179,10 @@ def build_result(run, reader, bag_path, config_path, wall_s: float, interrupted,
     if "vertical_fov_deg" in measured:
         config.sensor.vertical_fov_deg = tuple(measured["vertical_fov_deg"])
     report["path_length_m"] = float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum())
+    up_map = run.odometry.up_in_map(stamps * 1e-9, poses) if len(poses) else None
+    if up_map is not None:  # heights in elevation.png are along it
+        report["imu"]["up_in_map"] = up_map.tolist()
+        report["imu"]["map_tilt_deg"] = float(np.degrees(np.arccos(np.clip(up_map[2], -1.0, 1.0))))
     georef = _georeference(run, stamps, poses, report)
     return RunResult(
         stamps_ns=stamps,
@@ -197,6 +201,7 @@ def build_result(run, reader, bag_path, config_path, wall_s: float, interrupted,
         loops=list(run.loops.records),
         georef=georef,
         gps=run.mapper.gps if run.mapper.gps_enabled else None,
+        up_map=up_map,
     )
 
 

@@ -21,7 +21,7 @@ from lio.export import MapParts
 from lio.factors.gps import GpsFactorizer
 from lio.georef import Georeference, antenna_positions, crs_for, geojson
 from lio.plot_worker import PlotJob, PlotWorker
-from lio.top_view import MAP_WIDTH_PX, top_view
+from lio.top_view import MAP_WIDTH_PX, elevation_args, top_view
 
 log = logging.getLogger("lio")
 
@@ -50,6 +50,7 @@ class RunResult:
     loops: list = field(default_factory=list)  # LoopRecord of every verified candidate
     georef: Georeference | None = None  # map -> ENU from the GPS (lio.georef); None without
     gps: GpsFactorizer | None = None  # the run's GPS fixes, for trajectory.geojson and gps.png
+    up_map: np.ndarray | None = None  # (3,) gravity's upward direction in the map frame; None without IMU
     out_dir: Path | None = None
     files: dict[str, str] = field(default_factory=dict)
 
@@ -101,12 +102,14 @@ def save_run(
     try:
         result.timing["timing_per_scan_ms"] = timing_per_scan(result.timing.pop("per_scan_ms", {}))
         if write_plots and len(result.keyframe_poses) and not skip_optional():
-            worker.submit(_plot_jobs(out, result))
+            worker.submit(_plot_jobs(out, result, gt_path))
         framed = _Framed.of(result)
         files.update(_save_poses(out, result, framed))
         files.update(_save_maps(out, result, framed))
         if result.georef is not None:
             files.update(_save_georef(out, result, framed))
+        if result.gps is not None and (result.gps.accepted or result.gps.outliers):
+            files[export.GPS_FIXES_FILE] = str(_save_gps_fixes(out / export.GPS_FIXES_FILE, result.gps))
         report["output_frame"] = result.frame
         (out / export.CONFIG_FILE).write_text(result.config.to_yaml(), encoding="utf-8")
         files["config"] = str(out / export.CONFIG_FILE)
@@ -226,11 +229,30 @@ def _save_georef(out: Path, result: RunResult, framed: _Framed) -> dict[str, str
     return files
 
 
-def _plot_jobs(out: Path, result: RunResult) -> list[PlotJob]:
+def _save_gps_fixes(path: Path, gps: GpsFactorizer) -> Path:
+    """gps_fixes.csv: what gps.png and the GPS marks of trajectory.png draw (`lio plot` reads it)."""
+    fixes = gps.accepted + gps.outliers
+    enu = np.array([m.position_enu for m in fixes], dtype=float).reshape(-1, 3)
+    xyz_map = gps.alignment.enu_to_map(enu) if gps.alignment.ready else None
+    status = ["accepted"] * len(gps.accepted) + ["outlier"] * len(gps.outliers)
+    export.write_gps_fixes(path, [m.stamp_s for m in fixes], enu, xyz_map, status)
+    return path
+
+
+def _plot_jobs(out: Path, result: RunResult, gt_path=None) -> list[PlotJob]:
     title = _title(result.report)
     kf_xyz = result.keyframe_poses[:, :3, 3]
     kf_t = result.keyframe_stamps_ns * 1e-9
     t_rel = kf_t - kf_t[0]
+    reference = None
+    if gt_path is not None and len(result.stamps_ns) >= 2:
+        from lio.evaluation import reference_in_estimate_frame
+
+        reference = reference_in_estimate_frame(gt_path, result.stamps_ns, result.poses)
+    gt_xy = reference[1][:, :2] if reference is not None else None
+    elevation, elevation_kw = elevation_args(
+        kf_t, kf_xyz, result.up_map, None if reference is None else (reference[0], reference[1])
+    )
     loop_edges = [(r.query, r.match, r.method) for r in result.loops if r.accepted]
     gps_xy = result.gps_fixes_map[:, :2] if result.gps_fixes_map is not None and len(result.gps_fixes_map) else None
     odom = result.odometry_keyframe_poses[:, :3, 3] if len(result.odometry_keyframe_poses) else None
@@ -240,14 +262,14 @@ def _plot_jobs(out: Path, result: RunResult) -> list[PlotJob]:
             str(out / "trajectory.png"),
             "plot_trajectory",
             (kf_xyz, t_rel),
-            {"loop_edges": loop_edges, "gps_xy": gps_xy, "odom_positions": odom, "title_suffix": title},
+            {"loop_edges": loop_edges, "gps_xy": gps_xy, "odom_positions": odom, "title_suffix": title, "gt_xy": gt_xy},
         ),
         PlotJob(
             "elevation.png",
             str(out / "elevation.png"),
             "plot_elevation",
-            (t_rel, kf_xyz[:, 2]),
-            {"title_suffix": title},
+            elevation,
+            elevation_kw | {"title_suffix": title},
         ),
     ]
     if len(result.corner_parts) + len(result.surf_parts):

@@ -1,6 +1,7 @@
-"""The map from above as an image: the highest point per pixel (for map.png).
+"""What the plots draw, computed in the run's process: the map from above as an image (the
+highest point per pixel, for map.png) and the heights of elevation.png.
 
-Computed in the run, in one compiled pass over the map's parts, so that the plot helper gets
+The image is computed in the run, in one compiled pass over the map's parts, so that the plot helper gets
 an image of at most ``width_px`` squared pixels instead of millions of points (pickling those
 doubled the run's memory while it saved its results).
 """
@@ -66,3 +67,18 @@ def top_view(parts, width_px: int) -> TopView | None:
     top[np.isneginf(top)] = np.nan
     extent = (float(lo[0]), float(lo[0] + columns * cell_m), float(lo[1]), float(lo[1] + rows * cell_m))
     return TopView(top, extent, n_points)
+
+
+def heights(xyz: np.ndarray, up: np.ndarray | None, origin: np.ndarray) -> np.ndarray:
+    """Height of each position (N,3) above ``origin`` along ``up`` (the map's z when None)."""
+    up = np.array([0.0, 0.0, 1.0]) if up is None else np.asarray(up, dtype=float)
+    return (np.asarray(xyz, dtype=float) - np.asarray(origin, dtype=float)) @ up
+
+
+def elevation_args(times_s, xyz, up, reference=None) -> tuple[tuple, dict]:
+    """``plot_elevation``'s arguments for keyframe positions at ``times_s``, heights along
+    ``up`` (None: the map's z), and ``reference`` = (times_s, xyz) of an aligned ground truth."""
+    xyz = np.asarray(xyz, dtype=float)
+    tilt = None if up is None else float(np.degrees(np.arccos(np.clip(float(up[2]), -1.0, 1.0))))
+    gt = None if reference is None else (reference[0], heights(reference[1], up, xyz[0]))
+    return (np.asarray(times_s, dtype=float), heights(xyz, up, xyz[0])), {"gt": gt, "tilt_deg": tilt}

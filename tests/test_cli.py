@@ -433,6 +433,25 @@ def test_plot_redraws_from_files(capsys, tmp_path, drive_run):
         assert str(copy / p) in out and _ink_fraction(copy / p) > 0.02, p
 
 
+def test_elevation_is_along_gravity_beside_the_ground_truth(drive_run, drive_bag):
+    """elevation.png's heights are along the gravity the IMU saw, and the ground truth, moved
+    onto the estimate as the ATE aligns them, is drawn beside them at the same heights."""
+    from lio.evaluation import reference_in_estimate_frame
+    from lio.top_view import elevation_args
+
+    out = drive_run["out"]
+    imu = json.loads((out / "report.json").read_text())["imu"]
+    up = np.asarray(imu["up_in_map"])
+    assert abs(np.linalg.norm(up) - 1.0) < 1e-9 and imu["map_tilt_deg"] < 3.0
+    kf_stamps, kf = read_tum(out / "keyframes.tum")
+    stamps, poses = read_tum(out / "poses.tum")
+    reference = reference_in_estimate_frame(drive_bag.gt_lidar_tum, stamps, poses)
+    (t_s, height_m), kw = elevation_args(kf_stamps * 1e-9, kf[:, :3, 3], up, reference)
+    gt_t, gt_h = kw["gt"]
+    assert len(gt_t) > 50 and kw["tilt_deg"] == pytest.approx(imu["map_tilt_deg"])
+    assert np.abs(np.interp(t_s, gt_t, gt_h) - height_m).max() < 0.2
+
+
 def test_view_renders_offscreen_without_display(capsys, tmp_path, drive_run, monkeypatch):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)

@@ -335,3 +335,30 @@ def test_frame_option_and_the_summary_name_the_frame(drive_bag, tmp_path, capsys
     assert "frame: utm (EPSG:32632)" in stdout and "GlobalMap.las" in stdout
     assert main(["run", str(drive_bag.bag_path), "-o", str(tmp_path / "x"), "--frame", "wgs84"]) == 2
     assert "give map, enu or utm" in capsys.readouterr().err and not (tmp_path / "x").exists()
+
+
+def test_plot_redraws_gps_png_and_the_trajectory_in_the_map_frame_of_a_utm_run(capsys, tmp_path, utm_run):
+    """`lio plot` on a UTM run: gps.png is redrawn with the run's fixes, and the poses go back
+    to the map frame the run drew in (they were UTM coordinates, some 10^6 m)."""
+    import shutil
+
+    from lio import replot
+
+    _, result, out = utm_run
+    copy = tmp_path / "run"
+    shutil.copytree(out, copy)
+    (copy / "gps.png").unlink()
+    assert main(["plot", str(copy)]) == 0
+    assert str(copy / "gps.png") in capsys.readouterr().out and (copy / "gps.png").stat().st_size > 10_000
+    report = json.loads((copy / "report.json").read_text())
+    to_map = replot._to_map_frame(copy, "utm")
+    _, kf_utm = read_tum(copy / "keyframes.tum")
+    assert np.abs(to_map(kf_utm)[:, :3, 3] - result.keyframe_poses[:, :3, 3]).max() < 0.01
+    antenna_en, fixes_en, outliers_en, agreement = replot._gps_plot(
+        copy, report, to_map, replot._gps_fixes(copy)
+    )
+    assert len(fixes_en) == len(result.gps.accepted) and len(outliers_en) == len(result.gps.outliers)
+    assert np.abs(fixes_en - result.gps.fixes_enu[:, :2]).max() < 1e-3
+    assert agreement == report["gps"]["agreement"]
+    fixes = replot._gps_fixes(copy)
+    assert np.abs(fixes[1][fixes[2]] - result.gps_fixes_map).max() < 1e-3  # the trajectory's GPS marks

@@ -381,3 +381,37 @@ def test_imu_runs_as_columns_give_the_state_of_one_sample_at_a_time():
     assert one.last_imu_s == cols.last_imu_s and one.report()["samples"] == cols.report()["samples"] == n
     assert [t for t, _ in one._recent_quats] == [t for t, _ in cols._recent_quats]
     assert one.roll_pitch(stamps_s[-1]) == cols.roll_pitch(stamps_s[-1])
+
+
+def test_gravity_is_found_in_a_map_frame_the_attitudes_tilted():
+    """The map frame leans 0.8 deg from gravity (attitudes that all lean alike): the
+    accelerometer, rotated by those attitudes and less the change of velocity, finds the lean,
+    so heights are measured along gravity and not along the map's z."""
+
+    from lio.odometry import SpecificForceLog
+
+    rng = np.random.default_rng(3)
+    R_map_world = Rotation.from_rotvec(np.deg2rad([0.6, -0.53, 0.0])).as_matrix()  # 0.8 deg
+    t_s = np.arange(0.0, 30.0, 0.002)
+    # A car accelerating from rest to 8 m/s on a winding road (world frame).
+    speed = np.clip(t_s / 4.0, 0.0, 1.0) * 8.0
+    yaw = 0.3 * np.sin(0.2 * t_s)
+    v_world = np.column_stack([speed * np.cos(yaw), speed * np.sin(yaw), np.zeros_like(t_s)])
+    a_world = np.gradient(v_world, t_s, axis=0)
+    p_world = np.cumsum(v_world, axis=0) * 0.002
+    R_world_lidar = Rotation.from_euler("z", yaw[:, None]).as_matrix()
+    f_lidar = np.einsum("nji,nj->ni", R_world_lidar, a_world + [0.0, 0.0, 9.80511])
+    f_lidar += rng.normal(0.0, 0.05, f_lidar.shape)
+    log = SpecificForceLog()
+    log.add_batch(t_s[:5000], f_lidar[:5000])
+    for k in range(5000, len(t_s)):  # sample by sample as well as in runs
+        log.add(t_s[k], f_lidar[k])
+    scans = slice(0, None, 50)  # 10 Hz poses
+    poses = np.tile(np.eye(4), (len(t_s[scans]), 1, 1))
+    poses[:, :3, :3] = R_map_world @ R_world_lidar[scans]
+    poses[:, :3, 3] = p_world[scans] @ R_map_world.T
+    up = log.up_in_map(t_s[scans], poses)
+    truth = R_map_world @ [0.0, 0.0, 1.0]
+    assert np.degrees(np.arccos(np.clip(up @ truth, -1, 1))) < 0.05, (up, truth)
+    assert np.degrees(np.arccos(up[2])) > 0.7  # the lean is seen, not the map's z
+    assert log.up_in_map(t_s[scans][:30], poses[:30]) is None  # 3 s: too short to tell
