@@ -354,9 +354,7 @@ def test_plot_redraws_gps_png_and_the_trajectory_in_the_map_frame_of_a_utm_run(c
     to_map = replot._to_map_frame(copy, "utm")
     _, kf_utm = read_tum(copy / "keyframes.tum")
     assert np.abs(to_map(kf_utm)[:, :3, 3] - result.keyframe_poses[:, :3, 3]).max() < 0.01
-    antenna_en, fixes_en, outliers_en, agreement = replot._gps_plot(
-        copy, report, to_map, replot._gps_fixes(copy)
-    )
+    antenna_en, fixes_en, outliers_en, agreement = replot._gps_plot(copy, report, to_map, replot._gps_fixes(copy))
     assert len(fixes_en) == len(result.gps.accepted) and len(outliers_en) == len(result.gps.outliers)
     assert np.abs(fixes_en - result.gps.fixes_enu[:, :2]).max() < 1e-3
     assert agreement == report["gps"]["agreement"]
