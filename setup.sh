@@ -31,5 +31,5 @@ echo "setup: installing the project${extras:+ with $extras} (first time takes a 
 # compile them again: about 0.2 s of each start-up.
 .venv/bin/python -m compileall -q lio features factors loop >/dev/null
 echo "setup: compiling the numba kernels once, on two short simulated bags (2-3 minutes on 2 cores)"
-.venv/bin/python -m lio.warmup || echo "setup: warm-up failed; the first run compiles its kernels instead"
+.venv/bin/python -m lio.runtime.warmup || echo "setup: warm-up failed; the first run compiles its kernels instead"
 echo "setup: done in ${SECONDS} s ($(du -sh .venv 2>/dev/null | cut -f1) in .venv). Run: .venv/bin/lio --help, or activate it: source .venv/bin/activate"

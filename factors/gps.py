@@ -27,7 +27,7 @@ from gtsam.symbol_shorthand import X
 
 from lio.config import Gps
 from lio.geometry import rot_z
-from lio.records import GpsFix, GpsOdom
+from lio.io.records import GpsFix, GpsOdom
 
 # A variance above this (100 m sigma) is a receiver saying "I do not know": skip the fix.
 MAX_VARIANCE_M2 = 1e4

@@ -132,7 +132,7 @@ class ImuWindow:
         params.relinearizeSkip = 1
         # LIO-SAM's loose priors (velocity 1e4, degenerate pose 1.0) next to tight IMU factors
         # make Cholesky report an indeterminate system on the first degenerate correction; QR
-        # solves it (the same choice as the keyframe graph in lio/graph.py).
+        # solves it (the same choice as the keyframe graph in lio/mapping/graph.py).
         params.setFactorization("QR")
         self.isam = gtsam.ISAM2(params)
         graph = gtsam.NonlinearFactorGraph()

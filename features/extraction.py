@@ -23,7 +23,7 @@ from numba import njit
 
 from lio.features.projection import OrganizedCloud
 from lio.features.voxel import voxel_downsample
-from lio.records import CloudInfo
+from lio.io.records import CloudInfo
 
 if TYPE_CHECKING:
     from lio.config import Features as FeaturesConfig

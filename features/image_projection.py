@@ -15,7 +15,7 @@ import numpy as np
 from lio.config import Sensor
 from lio.features.deskew import deskew_points
 from lio.features.projection import OrganizedCloud, project
-from lio.records import Scan, SweepMotion
+from lio.io.records import Scan, SweepMotion
 
 
 def project_scan(scan: Scan, sensor: Sensor) -> OrganizedCloud:
@@ -36,8 +36,3 @@ def deskew_cloud(raw: OrganizedCloud, scan: Scan, motion: SweepMotion) -> Organi
     """A copy of ``raw`` with its points deskewed by the sweep's motion (ranges stay raw)."""
     xyz = deskew_points(raw.xyz.astype(np.float64), scan.t_rel_s[raw.index], motion.times_rel_s, motion.T_ref_pose)
     return dataclasses.replace(raw, xyz=xyz.astype(np.float32))
-
-
-def image_projection(scan: Scan, motion: SweepMotion, sensor: Sensor) -> OrganizedCloud:
-    """As LIO-SAM: the range image is built from the raw ranges, then the kept points are deskewed."""
-    return deskew_cloud(project_scan(scan, sensor), scan, motion)

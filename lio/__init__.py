@@ -23,12 +23,12 @@ def __getattr__(name: str):
         from lio import config
 
         return getattr(config, name)
-    if name == "batch":  # lio batch; the module is lio.batching
-        from lio.batching import batch
+    if name == "batch":  # lio batch; the module is lio.commands.batch
+        from lio.commands.batch import batch
 
         return batch
-    if name == "tune":  # lio tune; the module is lio.tuning
-        from lio.tuning import tune
+    if name == "tune":  # lio tune; the module is lio.commands.tune
+        from lio.commands.tune import tune
 
         return tune
     if name == "LioError":

@@ -1,5 +1,5 @@
 """``python -m lio``: the ``lio`` command."""
 
-from lio.signals import entry
+from lio.runtime.signals import entry
 
 entry()

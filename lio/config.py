@@ -22,8 +22,8 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
+from lio.commands.validate import shown
 from lio.errors import ConfigError
-from lio.validate import shown
 
 # LIO-SAM's default gpsTopic, meant to switch GPS off by naming a topic no bag has.
 LIOSAM_GPS_OFF_TOPIC = "odometry/gpsz"

@@ -2,10 +2,9 @@
 that does not depend on the motion estimate: the range image (built from the raw points, as
 LIO-SAM does) and the LOAM feature choice (made on its raw ranges).
 
-With numberOfCores above 1 both run in a helper process (``lio.bag_worker``), beside the
-mapping; with 1, in the run's own thread. A worker thread was measured first and gave nothing
-on 2 cores: rosbags deserialises in Python and held the GIL against the main thread (the 60 s
-drive took 26.5 s with the bag read in a worker, 24.3 s without).
+With numberOfCores above 1 both run in a helper process (``lio.runtime.bag_worker``), beside the
+mapping; with 1, in the run's own thread. A worker thread gave nothing on 2 cores: rosbags
+deserialises in Python and holds the GIL against the main thread.
 """
 
 from __future__ import annotations
@@ -18,7 +17,7 @@ from lio.config import Config
 from lio.features.extraction import Selection, selection
 from lio.features.image_projection import project_scan
 from lio.features.projection import OrganizedCloud
-from lio.records import Scan
+from lio.io.records import Scan
 
 
 @dataclass

@@ -2,19 +2,19 @@
 
 ``Pipeline(config).run(bag, out_dir)`` is the whole job, used by ``lio run`` and from Python
 alike. Messages stream in bag order through LIO-SAM's stages, one module each, talking
-through the small records of ``lio.records``:
+through the small records of ``lio.io.records``:
 
 1. sensor sync (``lio.sync``): the process-interval gate and the wait for IMU coverage;
-2. odometry (``lio.odometry``): the sweep's motion and the pose guess, from the IMU or from
+2. odometry (``lio.imu.odometry``): the sweep's motion and the pose guess, from the IMU or from
    constant velocity (``SweepMotion``);
 3. image projection and deskew (``lio.features.image_projection``), then LOAM features
    (``lio.features.extraction``): ``CloudInfo``;
-4. map optimisation (``lio.mapping``): scan-to-map registration, keyframes, the iSAM2 graph
+4. map optimisation (``lio.mapping.optimization``): scan-to-map registration, keyframes, the iSAM2 graph
    with GPS factors;
 5. loop closure (``lio.loop.closure``): a ``LoopConstraint`` joins the graph.
 
 With numberOfCores above 1, the bag read, the gate and each scan's range image and feature
-choice run in a helper process (``lio.bag_worker``) and loop ICP in another
+choice run in a helper process (``lio.runtime.bag_worker``) and loop ICP in another
 (``lio.loop.worker``); the records and loop answers join the run at the same points as in one
 process, so the result is the same. This module wires them, owns the stop flag and the
 timers, and returns a ``RunResult``.
@@ -30,25 +30,29 @@ from pathlib import Path
 
 import numpy as np
 
-from lio import bag_worker, export, georef, outputs, parallel, results, self_returns, validate
-from lio.bag import BagReader
+from lio.commands import validate
 from lio.config import Config
 from lio.errors import Cancelled, ConfigError, Interrupted, NothingMapped, OutputError, SensorError
 from lio.features.extraction import cloud_info
 from lio.features.image_projection import deskew_cloud
 from lio.frontend import prepare_scan, timed
+from lio.imu.odometry import make_odometry
+from lio.io import self_returns
+from lio.io.bag import BagReader
+from lio.io.records import GpsFix, GpsOdom, ImuRun, ImuSample, Scan
+from lio.io.trajfile import read_tum
 from lio.loop.closure import LoopClosure
 from lio.loop.worker import LoopWorker
-from lio.mapping import MapOptimizer
-from lio.odometry import make_odometry
-from lio.plot_worker import PlotWorker
-from lio.records import GpsFix, GpsOdom, ImuRun, ImuSample, Scan
-from lio.report import ScanReport, build_result, nothing_mapped_reason
-from lio.results import RunResult
-from lio.run_control import RunLog, StopFlag, Timers
-from lio.scan_matching import refine_lidar_only
+from lio.mapping.large_motion import refine_lidar_only
+from lio.mapping.optimization import MapOptimizer
+from lio.output import folder, georef, results, writers
+from lio.output.report import ScanReport, build_result, nothing_mapped_reason
+from lio.output.results import RunResult
+from lio.runtime import bag_worker
+from lio.runtime import threads as parallel
+from lio.runtime.plot_worker import PlotWorker
+from lio.runtime.run_control import RunLog, StopFlag, Timers
 from lio.sync import SensorSync, preflight
-from lio.trajfile import read_tum
 
 log = logging.getLogger("lio")
 
@@ -92,23 +96,23 @@ class Pipeline:
 
         Everything is checked before ``out_dir`` is touched: the options, the ground truth, the
         bag and its topics, the first scan's fields. Results are staged inside ``out_dir`` and
-        moved into place as one set (``lio.outputs``). A run that maps nothing raises
+        moved into place as one set (``lio.output.folder``). A run that maps nothing raises
         ``NothingMapped`` and writes nothing; an interrupted one saves what it mapped, then
         raises ``Interrupted``.
         """
         validate.window(start_s, duration_s)
         parallel.use_threads(self.threads)
         out = Path(out_dir) if out_dir is not None else None
-        names = export.run_names(self.config, write_plots)
+        names = writers.run_names(self.config, write_plots)
         if out is not None:
             validate.out_not_in_bag(out, Path(bag_path))
-            outputs.check_folder(out, names, overwrite)
+            folder.check_folder(out, names, overwrite)
             validate.not_an_output(
-                {"--gt": gt_path, "--config": config_path, "the bag": bag_path}, out, export.RESULT_FILES
+                {"--gt": gt_path, "--config": config_path, "the bag": bag_path}, out, writers.RESULT_FILES
             )
         gt_stamps_ns = read_tum(gt_path, "--gt")[0] if gt_path is not None else None  # fails now, not after the run
         wall0 = time.perf_counter()
-        stage = outputs.ResultStage(out, names, overwrite, family=export.RUN_FAMILY) if out is not None else None
+        stage = folder.ResultStage(out, names, overwrite, family=writers.RUN_FAMILY) if out is not None else None
         with (
             StopFlag() as stop,
             BagReader(bag_path, self.config.topics, self.config.sensor) as reader,
@@ -145,10 +149,10 @@ class Pipeline:
             with (
                 plotter,
                 contextlib.closing(looper) if looper is not None else contextlib.nullcontext(),
-                RunLog(stage.path / export.RUN_LOG_FILE if stage is not None else None),
+                RunLog(stage.path / writers.RUN_LOG_FILE if stage is not None else None),
             ):
                 log.info("lio run %s --config %s --out %s", bag_path, config_path, out)
-                # Keyframe features wait on disk in the staging folder (lio.keyframes.FeatureArchive).
+                # Keyframe features wait on disk in the staging folder (lio.mapping.keyframes.FeatureArchive).
                 spill_dir = stage.path if stage is not None else None
                 run = _Run(cfg, reader, self.loop_detector, self.loop_verifier, looper, spill_dir)
                 run.vehicle_returns = vehicle
@@ -160,7 +164,7 @@ class Pipeline:
                 result = build_result(
                     run, reader, bag_path, config_path, time.perf_counter() - wall0, interrupted, error
                 )
-                result.report["input"] = outputs.run_inputs(bag_path, self.config, gt_path, start_s, duration_s)
+                result.report["input"] = folder.run_inputs(bag_path, self.config, gt_path, start_s, duration_s)
                 log.info(
                     "mapped %d of %d scans into %d keyframes, %d loops closed, in %.1f s (%.1fx real time)",
                     run.scans.mapped,
@@ -202,7 +206,7 @@ class Pipeline:
         return result
 
     def _bag_helper(self, reader: BagReader, start_s, duration_s) -> bag_worker.BagWorker | None:
-        """The bag read beside the mapping (lio.bag_worker), for numberOfCores above 1 and at
+        """The bag read beside the mapping (lio.runtime.bag_worker), for numberOfCores above 1 and at
         least MIN_READ_BYTES of bag to read: less would not repay the helper's start-up."""
         span_s = duration_s if duration_s is not None else reader.duration_s - (start_s or 0.0)
         fraction = min(max(span_s, 0.0) / reader.duration_s, 1.0) if reader.duration_s > 0 else 1.0
@@ -260,7 +264,7 @@ class Pipeline:
 
 
 def _save(
-    stage: outputs.ResultStage, result: RunResult, gt_path, write_plots: bool, stop: StopFlag, plotter: PlotWorker
+    stage: folder.ResultStage, result: RunResult, gt_path, write_plots: bool, stop: StopFlag, plotter: PlotWorker
 ) -> None:
     try:
         results.save_run(
@@ -306,7 +310,7 @@ class _Run:
         self._last_progress = 0.0
         self._heading_seeded = False
         self.after_first_scan: list = []  # called once the first scan is mapped
-        self.vehicle_returns: dict | None = None  # lio.self_returns' finding, for the report
+        self.vehicle_returns: dict | None = None  # lio.io.self_returns' finding, for the report
 
     # -- stream ------------------------------------------------------------------------------
     def on_message(self, msg) -> None:
@@ -439,7 +443,7 @@ class _Run:
     def cloud_info(self, scan: Scan, motion):
         """Feature extraction of one scan deskewed with its sweep's motion; the range image and
         the feature choice come from the front end (lio.frontend)."""
-        prepared = scan.prepared  # made once: the LiDAR-only re-deskew (lio.scan_matching) reuses it
+        prepared = scan.prepared  # made once: the LiDAR-only re-deskew (lio.mapping.large_motion) reuses it
         if prepared is None:
             prepared = scan.prepared = prepare_scan(scan, self.cfg)
             self.timers.add("projection", prepared.projection_s)
@@ -451,7 +455,7 @@ class _Run:
     def register(self, info, local_map, guess):
         with self.timers.clock("registration"):
             # Outlying matches are judged against a map of a few keyframes, and not while the run
-            # recovers from a bad motion guess (lio.registration's robust refinement).
+            # recovers from a bad motion guess (lio.mapping.registration's robust refinement).
             robust = len(self.mapper.store) >= ROBUST_MIN_KEYFRAMES and not self.odometry.recovering(self.bag_t_s)
             return self.mapper.register(info, local_map, guess, robust=robust)
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from lio.config import Config
 from lio.errors import ConfigError
-from lio.records import Scan
+from lio.io.records import Scan
 
 PREFLIGHT_MAX_RING_BEYOND = 0.05  # share of a first scan's points with ring >= N_SCAN that is a config error
 IMU_WAIT_S = 0.5  # a scan whose sweep the IMU has not covered after this long runs anyway

@@ -20,10 +20,10 @@ import numpy as np
 from lio import geometry
 from lio.config import Loop
 from lio.features.voxel import voxel_downsample
+from lio.io.records import LoopConstraint
 from lio.loop.detector import LoopCandidate, LoopDetector, LoopRecord
 from lio.loop.icp import LOOP_ICP_COARSE_GATE_M, loop_noise_sigmas, relative_loop_pose, verify_loop
 from lio.loop.worker import LoopWorker, verify_in_order
-from lio.records import LoopConstraint
 
 log = logging.getLogger("lio")
 
@@ -204,7 +204,7 @@ class LoopClosure:
 def _features(kf) -> tuple:
     """A keyframe's pose and features (LiDAR frame), as ``lio.loop.icp.loop_clouds`` takes them.
     From a keyframe store with a feature archive, the features are where they are in its file
-    (``lio.keyframes.ArchiveRef``): the loop helper reads them itself, so the run neither
+    (``lio.mapping.keyframes.ArchiveRef``): the loop helper reads them itself, so the run neither
     reads the candidate's ~50 keyframes nor sends them through the pipe."""
     refs = getattr(kf, "feature_refs", None)
     corner, surf = refs() if refs is not None else (kf.corner_lidar, kf.surf_lidar)

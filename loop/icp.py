@@ -6,7 +6,7 @@ accepts when PCL's fitness score (mean squared distance of the source points to 
 nearest target points, lower is better) ≤ historyKeyframeFitnessScore (0.3).
 
 A 30 m gate lets point-to-plane ICP pair points with unrelated surfaces, so the alignment is
-coarse to fine (lio.alignment: 5 m, then 1 m and 0.5 m). A loop is accepted only when all three hold:
+coarse to fine (lio.mapping.cloud_alignment: 5 m, then 1 m and 0.5 m). A loop is accepted only when all three hold:
   fitness_score (LIO-SAM's meaning, over correspondences within max_correspondence_m) ≤ 0.3,
   inlier RMSE at the finest gate ≤ max_rmse_m, and
   overlap (fraction of source points with a target point within the finest gate) ≥ min_overlap.
@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lio import geometry
-from lio.alignment import align, voxelise
+from lio.mapping.cloud_alignment import align, voxelise
 
 SIGMA_MIN, SIGMA_MAX = 0.01, 1.0  # clamp of loop-factor sigmas (rad, m)
 
@@ -46,7 +46,7 @@ class LoopVerification:
 
 
 # LIO-SAM gates loop ICP at 2 x historyKeyframeSearchRadius (30 m); point-to-plane ICP needs a
-# tighter start, then lio.alignment refines at 1 m and 0.5 m.
+# tighter start, then lio.mapping.cloud_alignment refines at 1 m and 0.5 m.
 LOOP_ICP_COARSE_GATE_M = 5.0
 LOOP_ICP_RANGE_M = 40.0  # points kept around the query and candidate keyframes for loop ICP
 
@@ -147,7 +147,7 @@ def verify_loop(
 
     ``T_map_source_est`` (the current keyframe's estimated pose) sets the frame of the
     information matrix, the frame of the loop factor's error; without it the source centroid
-    with map axes stands in. ``threads`` estimate the submap's normals (``lio.alignment.align``).
+    with map axes stands in. ``threads`` estimate the submap's normals (``lio.mapping.cloud_alignment.align``).
     """
     t0 = time.perf_counter()
     T_init = np.asarray(T_init_correction, dtype=np.float64)

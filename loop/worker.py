@@ -1,15 +1,14 @@
 """Loop ICP in a helper process, beside the odometry (LIO-SAM's loop thread).
 
-A thread would not overlap: small_gicp holds the GIL while it aligns (a pure-Python loop took
-1.0 s alone and 4.1 s beside an ICP thread). The helper runs ``verify_loop`` on the inputs the
+A thread would not overlap: small_gicp holds the GIL while it aligns. The helper runs ``verify_loop`` on the inputs the
 run hands it, in order, and stops at the first accepted candidate, as the run would. The run
 applies the answer at a fixed point in bag time (``lio.loop.closure``), so when the helper is
 missing or dies the run computes the same answer itself and nothing else changes.
 
 A job names its keyframes' features by where they are in the run's keyframe archive
-(``lio.keyframes.ArchiveRef``); the helper gets a copy of the archive's file descriptor once
-(SCM_RIGHTS over the socket pair) and reads them itself. Sending the arrays cost the run
-about 12 ms per query on a VLP-16 drive (a candidate's submap is ~50 keyframes).
+(``lio.mapping.keyframes.ArchiveRef``); the helper gets a copy of the archive's file descriptor once
+(SCM_RIGHTS over the socket pair) and reads them itself, so the run does not pay for sending
+a candidate's submap (~50 keyframes) with every query.
 """
 
 from __future__ import annotations
@@ -17,7 +16,7 @@ from __future__ import annotations
 import logging
 from multiprocessing import reduction
 
-from lio import helper_process
+from lio.runtime import helper_process
 
 log = logging.getLogger("lio")
 
@@ -25,7 +24,7 @@ log = logging.getLogger("lio")
 def verify_in_order(jobs: list[dict], verifier, archive_fd: int | None = None) -> list:
     """``verifier(source, target, T_init, **options)`` for each job (a dict of ``verify_loop``'s
     arguments; or, instead of the two clouds, ``clouds``: ``lio.loop.icp.loop_clouds``'s
-    arguments, whose feature arrays may be ``lio.keyframes.ArchiveRef``s into the keyframe
+    arguments, whose feature arrays may be ``lio.mapping.keyframes.ArchiveRef``s into the keyframe
     archive open as ``archive_fd``) until one is accepted; the verifications made."""
     from lio.loop.icp import loop_clouds
 
@@ -45,7 +44,7 @@ def verify_in_order(jobs: list[dict], verifier, archive_fd: int | None = None) -
 def _read_features(clouds: dict, archive_fd: int | None) -> dict:
     """``clouds`` with every keyframe's (T, corner, surf) read from the archive where they
     are ``ArchiveRef``s."""
-    from lio.keyframes import ArchiveRef
+    from lio.mapping.keyframes import ArchiveRef
 
     def read(kf: tuple) -> tuple:
         T, *arrays = kf

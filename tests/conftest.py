@@ -56,3 +56,22 @@ def drive_config(drive_bag):
 
     cfg, _ = load_config(drive_bag.config_yaml)
     return cfg
+
+
+# Test time by folder (tests/unit: fast, no simulated run; tests/e2e: runs on simulated bags),
+# summed over setup, call and teardown of every test, on every worker.
+_FOLDER_TIME_S: dict[str, list[float]] = {}
+
+
+def pytest_runtest_logreport(report):
+    parts = report.nodeid.split("/")
+    folder = parts[1] if len(parts) > 2 and parts[0] == "tests" else "other"
+    entry = _FOLDER_TIME_S.setdefault(folder, [0.0, 0])
+    entry[0] += report.duration
+    entry[1] += report.when == "call"
+
+
+def pytest_terminal_summary(terminalreporter):
+    if _FOLDER_TIME_S:
+        shown = ", ".join(f"{k} {v[0]:.0f} s over {v[1]} tests" for k, v in sorted(_FOLDER_TIME_S.items()))
+        terminalreporter.write_line(f"test time by folder (summed over the workers): {shown}")

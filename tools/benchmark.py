@@ -48,7 +48,7 @@ from pathlib import Path
 import yaml
 
 from lio.config import LIOSAM_GPS_OFF_TOPIC
-from lio.evaluation import evaluate
+from lio.output.evaluation import evaluate
 
 
 @dataclass(frozen=True)
@@ -217,7 +217,7 @@ def _height_error_m(gt: Path, est: Path) -> float:
     tilt a climbing estimate level): how far the estimate drifts up or down."""
     import numpy as np
 
-    from lio.evaluation import associate
+    from lio.output.evaluation import associate
 
     g, e = associate(gt, est, align="origin")
     return float(np.abs(e.positions_xyz[:, 2] - g.positions_xyz[:, 2]).max())
@@ -353,7 +353,7 @@ def run_kiss_icp(work: Path, laps: int, seed: int, duration_s: float | None, pro
 
 
 def _kiss_on(exe: str, data: Path, out: Path, label: str) -> dict:
-    from lio.export import read_tum, write_tum
+    from lio.output.writers import read_tum, write_tum
 
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()

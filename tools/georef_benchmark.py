@@ -25,7 +25,7 @@ import pymap3d
 import yaml
 from pyproj import Transformer
 
-from lio.trajfile import read_tum
+from lio.io.trajfile import read_tum
 
 
 def _simulate(work: Path, laps: float, seed: int, sigma: float) -> Path:

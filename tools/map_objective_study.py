@@ -57,9 +57,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=2)
     args = ap.parse_args(argv)
 
+    from lio.commands.tune import tune
     from lio.config import load_config
     from lio.sim import simulate
-    from lio.tuning import tune
 
     figures = []
     for profile in args.profiles.split(","):

@@ -6,4 +6,4 @@ particle filter) estimates the poses; ``grid`` builds the occupancy grid and wri
 map_server format; ``run2d`` checks the inputs, runs a method and writes the results.
 """
 
-from lio import parallel as _parallel  # noqa: F401 - the particle filter's threads
+from lio.runtime import threads as _parallel  # noqa: F401 - the particle filter's threads

@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from lio import validate
-from lio.bag import IMU, LASERSCAN, ODOMETRY, laser_topic, match_topic, open_source, ros_stamp_ns
+from lio.commands import validate
 from lio.config import Topics
 from lio.errors import NothingMapped, TopicError
+from lio.io.bag import IMU, LASERSCAN, ODOMETRY, laser_topic, match_topic, open_source, ros_stamp_ns
 
 MAX_BEAMS = 100_000
 

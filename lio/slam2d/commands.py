@@ -1,6 +1,6 @@
 """The 2D side of the ``lio`` command: run on a LaserScan bag, compare2d, simulate and demo --2d.
 
-Kept out of lio/cli.py so a 3D run never imports it; the CLI's typer functions call these.
+Kept out of lio/commands/cli.py so a 3D run never imports it; the CLI's typer functions call these.
 """
 
 from __future__ import annotations
@@ -13,16 +13,18 @@ from pathlib import Path
 
 import typer
 
-from lio import export, outputs, validate
+from lio.commands import validate
 from lio.config import Config, load_config
 from lio.errors import Interrupted, LioError
+from lio.output import folder as outputs
+from lio.output import writers
 from lio.slam2d.run2d import RESULT_FILES_2D, run_2d
 
 log = logging.getLogger("lio")
 
 METHODS = ("graphslam", "gmapping")
 COMPARE_FILES = ("comparison.png", "comparison.json", "timing.json")
-SIM2D_NAMES = export.SIM_FILES_2D
+SIM2D_NAMES = writers.SIM_FILES_2D
 
 
 class ScanProgress:
@@ -142,7 +144,7 @@ def compare(bag, cfg: Config, out: Path, gt, true_map, methods: str, overwrite: 
         done = [f"{out / m}/" for m in results]
         raise Interrupted(f"{exc}" + (f"; finished before it: {', '.join(done)}" if done else ""), exc.signum) from None
     except KeyboardInterrupt:  # between two methods
-        from lio import signals
+        from lio.runtime import signals
 
         signum = signals.received[-1] if signals.received else 2
         done = ", ".join(f"{out / m}/" for m in results) or "none"
@@ -150,7 +152,7 @@ def compare(bag, cfg: Config, out: Path, gt, true_map, methods: str, overwrite: 
     except BaseException:
         # A comparison that failed half-way leaves no half: the methods this call mapped go.
         for m in results:
-            outputs.remove_owned(out / m, "run", export.RUN_FAMILY)
+            outputs.remove_owned(out / m, "run", writers.RUN_FAMILY)
             for leftover in (out / m / outputs.manifest_path(out / m, "run").name,):
                 Path(leftover).unlink(missing_ok=True)
             if made[m] and (out / m).is_dir() and not any((out / m).iterdir()):
@@ -171,11 +173,11 @@ def compare(bag, cfg: Config, out: Path, gt, true_map, methods: str, overwrite: 
         plots2d.plot_comparison(path / "comparison.png", results, gt_map)
         # Wall-clock times go to timing.json, so that a rerun writes the same comparison.json.
         timed = ("run_time_s", "real_time_factor")
-        export.write_json(
+        writers.write_json(
             path / "comparison.json",
             {"bag": str(bag), "rows": [{k: v for k, v in r.items() if k not in timed} for r in rows]},
         )
-        export.write_json(path / "timing.json", {r["method"]: {k: r.get(k) for k in timed} for r in rows})
+        writers.write_json(path / "timing.json", {r["method"]: {k: r.get(k) for k in timed} for r in rows})
         stage.commit()
     except BaseException:
         stage.discard()
@@ -266,7 +268,7 @@ def simulate_staged(out: Path, overwrite: bool, **kwargs):
     """Simulate into a staging folder and move the set into place once complete."""
     from lio.sim.turtlebot import simulate_2d
 
-    stage = outputs.ResultStage(out, SIM2D_NAMES, overwrite, kind="simulate", family=export.SIM_FAMILY)
+    stage = outputs.ResultStage(out, SIM2D_NAMES, overwrite, kind="simulate", family=writers.SIM_FAMILY)
     stage.open()
     try:
         res = simulate_2d(stage.path, **kwargs)

@@ -113,7 +113,7 @@ def replot(out_dir: Path, report: dict) -> list[str]:
     from types import SimpleNamespace
 
     from lio.errors import LioError
-    from lio.trajfile import read_tum
+    from lio.io.trajfile import read_tum
 
     def planar(path: Path) -> np.ndarray:
         _, T = read_tum(path)
@@ -135,7 +135,7 @@ def replot(out_dir: Path, report: dict) -> list[str]:
         T_map_keyframe=keyframes,
         loops=[tuple(p) for p in pairs if isinstance(p, list) and len(p) == 2 and index(p[0]) and index(p[1])],
     )
-    from lio import validate
+    from lio.commands import validate
 
     # What the figures take from the report, as `lio run` writes it: a hand-edited field is left out.
     report = {

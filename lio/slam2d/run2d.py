@@ -18,20 +18,22 @@ from pathlib import Path
 
 import numpy as np
 
-from lio import export, outputs, parallel, validate
+from lio.commands import validate
 from lio.config import Config
 from lio.errors import Interrupted, LioError, NothingMapped
-from lio.run_control import RunLog, StopFlag
+from lio.io.trajfile import read_tum
+from lio.output import folder, writers
+from lio.runtime import threads
+from lio.runtime.run_control import RunLog, StopFlag
 from lio.slam2d import grid as grid_mod
 from lio.slam2d import pose2
 from lio.slam2d.bag2d import Inputs2D, read_inputs
 from lio.slam2d.graphslam import Estimate2D, GraphSlam2D
 from lio.slam2d.motion import coverage_warnings, deskew, odometry_at_scans, trim_to_odometry
-from lio.trajfile import read_tum
 
 log = logging.getLogger("lio")
 
-RESULT_FILES_2D = export.RESULT_FILES_2D
+RESULT_FILES_2D = writers.RESULT_FILES_2D
 MAP_AGREEMENT_TOLERANCE_M = 0.05
 
 
@@ -107,15 +109,15 @@ def run_2d(
     """Map a LaserScan bag; every input is checked before ``out_dir`` is touched."""
     wall0 = time.perf_counter()
     method = method or cfg.slam2d.method
-    parallel.use_threads(cfg.mapping.threads)
+    threads.use_threads(cfg.mapping.threads)
     bag_path = Path(bag_path)
     out_dir = Path(out_dir) if out_dir is not None else None
     gt_path = Path(gt_path) if gt_path is not None else None
     true_map = Path(true_map) if true_map is not None else None
-    names = tuple(n for n in RESULT_FILES_2D if write_plots or n not in export.PLOT_FILES_2D)
+    names = tuple(n for n in RESULT_FILES_2D if write_plots or n not in writers.PLOT_FILES_2D)
     if out_dir is not None:
         validate.out_not_in_bag(out_dir, bag_path)
-        outputs.check_folder(out_dir, names, overwrite)
+        folder.check_folder(out_dir, names, overwrite)
         validate.not_an_output(
             {"--gt": gt_path, "--true-map": true_map, "--config": config_path, "the bag": bag_path},
             out_dir,
@@ -164,7 +166,7 @@ def run_2d(
                 "range_min/range_max of the scans and slam2d.maxUrange"
             )
         result = _result(inputs, est, grid, spec, cfg, method, gt_path, true_map, notes, config_path)
-        result.report["input"] = outputs.run_inputs(bag_path, cfg, gt_path, start_s, duration_s)
+        result.report["input"] = folder.run_inputs(bag_path, cfg, gt_path, start_s, duration_s)
         wall_s = time.perf_counter() - wall0
         processed_s = (int(inputs.stamps_ns[len(est.T_map_base) - 1]) - int(inputs.stamps_ns[0])) * 1e-9
         result.timing = {
@@ -258,7 +260,7 @@ def _agreement(grid, spec, true_map: Path, T_world_map) -> dict:
 
 
 def _evaluate(result: Run2DResult, gt_path: Path, true_map: Path | None) -> None:
-    from lio.evaluation import evaluate
+    from lio.output.evaluation import evaluate
 
     gt_stamps, gt, T_world_map = _map_frame_gt(gt_path, result.stamps_ns)
     est_world = pose2.compose(T_world_map, result.estimate.T_map_base)
@@ -281,32 +283,34 @@ def _ate(evaluate, gt_path: Path, stamps_ns, poses_world) -> dict:
 
 
 def _save(result: Run2DResult, out_dir: Path, cfg: Config, overwrite: bool, write_plots: bool, gt_path, stop) -> None:
-    names = tuple(n for n in RESULT_FILES_2D if write_plots or n not in export.PLOT_FILES_2D)
-    stage = outputs.ResultStage(out_dir, names, overwrite, family=export.RUN_FAMILY)
+    names = tuple(n for n in RESULT_FILES_2D if write_plots or n not in writers.PLOT_FILES_2D)
+    stage = folder.ResultStage(out_dir, names, overwrite, family=writers.RUN_FAMILY)
     path = stage.open()
     try:
-        with RunLog(path / export.RUN_LOG_FILE):
+        with RunLog(path / writers.RUN_LOG_FILE):
             log.info("lio run (2d, %s) %s", result.report["method"], result.report["bag"])
             for w in result.report["warnings"]:
                 log.warning(w)
             est = result.estimate
             grid_mod.write_map(path / "map.yaml", result.grid, result.spec)
-            export.write_tum(path / "poses.tum", result.stamps_ns, pose2.to_matrix4(est.T_map_base))
-            export.write_tum(
+            writers.write_tum(path / "poses.tum", result.stamps_ns, pose2.to_matrix4(est.T_map_base))
+            writers.write_tum(
                 path / "keyframes.tum", result.stamps_ns[est.keyframe_scans], pose2.to_matrix4(est.T_map_keyframe)
             )
             if result.odometry is not None:
-                export.write_tum(path / "odometry.tum", result.stamps_ns, pose2.to_matrix4(result.odometry))
-            export.write_text(path / export.CONFIG_FILE, cfg.to_yaml())
+                writers.write_tum(path / "odometry.tum", result.stamps_ns, pose2.to_matrix4(result.odometry))
+            writers.write_text(path / writers.CONFIG_FILE, cfg.to_yaml())
             if write_plots and not stop.again:
                 from lio.slam2d import plots2d
 
                 gt = _gt_in_map(gt_path, result.stamps_ns) if gt_path is not None else None
                 plots2d.plot_trajectory(path / "trajectory.png", result, gt)
                 plots2d.plot_map(path / "map.png", result, gt)
-            export.write_report(path / export.TIMING_FILE, result.timing)  # wall-clock times: not in report.json
-            result.report["manifest"] = ".lio-run.json"  # where the folder records what the run wrote (lio.outputs)
-            export.write_report(path / "report.json", result.report)
+            writers.write_report(path / writers.TIMING_FILE, result.timing)  # wall-clock times: not in report.json
+            result.report["manifest"] = (
+                ".lio-run.json"  # where the folder records what the run wrote (lio.output.folder)
+            )
+            writers.write_report(path / "report.json", result.report)
         result.files = stage.commit()
     except BaseException:
         if stage.path is not None:

@@ -154,7 +154,7 @@ def simulate(
 
     progress(done_scans, total_scans) is called after every scan. noise=False gives perfect
     sensors (tests). An existing sim.bag / sim_ros2 in out_dir is an error unless ``overwrite``
-    (``lio simulate`` stages its files instead, see lio.cli). Degenerate but legal set-ups:
+    (``lio simulate`` stages its files instead, see lio.commands.cli). Degenerate but legal set-ups:
     ``lidar_rate_hz`` (2 Hz scans far apart), ``imu=False`` (LiDAR only), ``imu_clock_offset_s``
     (IMU header stamps on a clock that many seconds ahead of the LiDAR's), ``spin="ccw"``
     (counter-clockwise sensor; the config still says cw), profile "corridor" (a featureless

@@ -1,0 +1,367 @@
+"""Scan-to-map registration: LIO-SAM's scan2MapOptimization, batched with numpy.
+
+Corner points are matched to lines and surface points to planes of the local map (5 nearest
+neighbours, the 5th within 1 m), then the 6-DoF LiDAR pose is refined by Gauss-Newton with
+LIO-SAM's weights, degeneracy projection and convergence test.
+
+Two departures from LIO-SAM, both deliberate:
+- Perturbation: LIO-SAM adds an update to its (roll, pitch, yaw, x, y, z) Euler vector. We use
+  ``R <- Exp(w) R``, ``t <- t + v`` with ``(w, v)`` in the map frame. Like the Euler update it
+  rotates about the LiDAR's position and translates along map axes, so the eigen-directions
+  of JᵀJ (and the degeneracy threshold of 100) keep LIO-SAM's meaning: a corridor's free
+  direction is a pure map-frame translation.
+- Planes are fitted by the smallest eigenvector of the neighbours' covariance (total least
+  squares) instead of solving ``a x + b y + c z = -1``, which breaks down for planes through
+  the map origin. The 0.2 m flatness test is LIO-SAM's.
+
+Lines and planes are kept while the pose moves points less than ``REASSOCIATE_DISPLACEMENT_M``
+since they were found; only the residuals are recomputed each iteration (the neighbour
+queries and the neighbourhood fits are most of the cost). The neighbours come from a
+voxel-hashed map that grows with the keyframes (``lio.mapping.voxel_map``, which also fits the line
+or plane through them): the same 5 a KD-tree would find, without building a tree for every
+new keyframe.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from lio import geometry
+from lio.mapping.voxel_map import VoxelHashMap, fit_lines_and_planes
+
+NUM_NEIGHBOURS = 5
+MAX_NEIGHBOUR_DIST_M = 1.0  # LIO-SAM: 5th neighbour's squared distance < 1.0
+EDGE_EIGEN_RATIO = 3.0  # largest covariance eigenvalue > 3 x the second: a line
+PLANE_MAX_DEVIATION_M = 0.2
+WEIGHT_SLOPE = 0.9  # s = 1 - 0.9 |d| (planes: |d| / sqrt(range))
+MIN_WEIGHT = 0.1
+MIN_CORRESPONDENCES = 50
+# Outliers among the matches (points on things that moved): once the registration has
+# converged, matches farther than ROBUST_GATE_K robust sigmas of all matches' distances are
+# left out and the pose refined (up to ROBUST_ITERATIONS more).
+ROBUST_GATE_K = 3.0
+ROBUST_GATE_M = (0.1, 1.0)
+ROBUST_ITERATIONS = 5  # gated iterations after LIO-SAM's have converged
+CONVERGED_ROT_DEG = 0.05
+CONVERGED_TRANS_CM = 0.05
+# Query the map again once a far scan point (90th percentile of range) may have moved
+# more than this since the last query: an eighth of the 0.4 m surface leaf, so the 5
+# neighbours and the line/plane through them are still the same.
+REASSOCIATE_DISPLACEMENT_M = 0.05
+REASSOCIATE_RANGE_PERCENTILE = 90
+# LIO-SAM blends roll/pitch with the IMU's only when the IMU pitch is away from gimbal lock.
+MAX_IMU_PITCH_FOR_BLEND_RAD = 1.4
+
+
+# --- local map ----------------------------------------------------------------------------
+
+
+@dataclass
+class LocalMap:
+    """Corner and surface points of the surrounding keyframes, map frame, hashed for the
+    5-neighbour queries (``lio.mapping.voxel_map``).
+
+    ``lio.mapping.keyframes.KeyframeStore.local_map`` grows the same two maps in place from keyframe
+    to keyframe, so a LocalMap it returned is valid until it returns the next one.
+    """
+
+    corner: VoxelHashMap
+    surf: VoxelHashMap
+
+    @property
+    def corner_xyz(self) -> np.ndarray:
+        return self.corner.xyz
+
+    @property
+    def surf_xyz(self) -> np.ndarray:
+        return self.surf.xyz
+
+    @classmethod
+    def from_points(
+        cls, corner_xyz: np.ndarray, surf_xyz: np.ndarray, corner_leaf_m: float = 0.2, surf_leaf_m: float = 0.4
+    ) -> LocalMap:
+        """A map of these points, all kept (the leaves only matter to points added later)."""
+        corner, surf = new_map(corner_leaf_m), new_map(surf_leaf_m)
+        corner.add(corner_xyz, skip_known=False)
+        surf.add(surf_xyz, skip_known=False)
+        return cls(corner, surf)
+
+
+def new_map(leaf_m: float) -> VoxelHashMap:
+    """An empty map for the registration's queries (neighbours within 1 m), one point per leaf."""
+    return VoxelHashMap(MAX_NEIGHBOUR_DIST_M, leaf_m)
+
+
+@dataclass
+class RegistrationResult:
+    T_map_lidar: np.ndarray  # (4, 4); equals T_init when ok is False
+    degenerate: bool  # some direction was projected out of the update (LIO-SAM isDegenerate)
+    iterations: int
+    converged: bool
+    ok: bool  # False: too few features or correspondences; keep the prediction
+    num_corner: int  # corner correspondences used in the last iteration
+    num_surf: int  # surface correspondences used in the last iteration
+    reason: str
+    eigenvalues: np.ndarray | None = None  # (6,) of JᵀJ at the first iteration, ascending
+    weak_directions: np.ndarray | None = None  # (6,k) map-frame perturbations (w, v) projected out
+
+
+# --- neighbourhood fits -------------------------------------------------------------------
+
+
+@dataclass
+class _Matches:
+    """Scan points matched to map lines (direction) or planes (normal) through ``centre``."""
+
+    index: np.ndarray  # (M,) into the scan's points
+    centre: np.ndarray  # (M, 3) map frame
+    axis: np.ndarray  # (M, 3) unit line direction or plane normal
+
+
+def _match(
+    corner_map: np.ndarray, corners: VoxelHashMap, surf_map: np.ndarray, surfs: VoxelHashMap
+) -> tuple[_Matches | None, _Matches | None]:
+    """Lines through the corner map and planes through the surface map, per scan point (map
+    frame): through its 5 nearest map points, the 5th within 1 m (``lio.mapping.voxel_map``)."""
+    found = fit_lines_and_planes(
+        corners, corner_map, surfs, surf_map, NUM_NEIGHBOURS, EDGE_EIGEN_RATIO, PLANE_MAX_DEVIATION_M
+    )
+    return tuple(_Matches(*f) if len(f[0]) else None for f in found)
+
+
+# --- residuals and Jacobians --------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True)
+def _accumulate(points, index, centre, axis, R, t, scale, line, H, g, max_d, dist):  # pragma: no cover - compiled
+    """Add the weighted point-to-line (``line``) or point-to-plane rows of the matches to the
+    normal equations H (6,6) and g (6,); returns how many rows were kept.
+
+    Row: residual s*d, Jacobian s*[(R p) x n, n] (LIO-SAM's la, lb, lc and coeff.intensity),
+    with n the unit normal from the line to the point, or the plane's normal, and
+    s = 1 - 0.9 d (lines) or 1 - 0.9 |d| / scale[i] (planes: scale = sqrt of the point's
+    range, far points tolerate more). Rows with s <= 0.1, or a distance beyond ``max_d``, are
+    dropped. ``dist[m]`` gets each match's distance |d|. One pass, no temporaries.
+    """
+    kept = 0
+    J = np.empty(6)
+    for m in range(index.shape[0]):
+        i = index[m]
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+        rx = R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz
+        ry = R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz
+        rz = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz
+        ox, oy, oz = rx + t[0] - centre[m, 0], ry + t[1] - centre[m, 1], rz + t[2] - centre[m, 2]
+        ax, ay, az = axis[m, 0], axis[m, 1], axis[m, 2]
+        if line:
+            along = ox * ax + oy * ay + oz * az
+            nx, ny, nz = ox - along * ax, oy - along * ay, oz - along * az
+            d = np.sqrt(nx * nx + ny * ny + nz * nz)
+            dist[m] = d
+            s = 1.0 - WEIGHT_SLOPE * d
+            if not (s > MIN_WEIGHT and d > 1e-12 and d <= max_d):
+                continue
+            nx, ny, nz = nx / d, ny / d, nz / d
+        else:
+            d = ox * ax + oy * ay + oz * az
+            dist[m] = abs(d)
+            s = 1.0 - WEIGHT_SLOPE * abs(d) / scale[i]
+            if not (s > MIN_WEIGHT and abs(d) <= max_d):
+                continue
+            nx, ny, nz = ax, ay, az
+        J[0] = s * (ry * nz - rz * ny)
+        J[1] = s * (rz * nx - rx * nz)
+        J[2] = s * (rx * ny - ry * nx)
+        J[3], J[4], J[5] = s * nx, s * ny, s * nz
+        r = s * d
+        for a in range(6):
+            g[a] += J[a] * r
+            for b in range(a, 6):
+                H[a, b] += J[a] * J[b]
+        kept += 1
+    return kept
+
+
+def _normal_equations(
+    corner, surf, sqrt_range, R, t, lines, planes, gate=(np.inf, np.inf)
+) -> tuple[np.ndarray, np.ndarray, int, int, np.ndarray, np.ndarray]:
+    """(H, g, corner rows, surface rows, corner distances, surface distances) of the current
+    pose's weighted residuals; matches farther than ``gate`` (lines, planes) are left out."""
+    H, g = np.zeros((6, 6)), np.zeros(6)
+    n_corner = n_surf = 0
+    d_corner = np.full(0 if lines is None else len(lines.index), np.nan)
+    d_surf = np.full(0 if planes is None else len(planes.index), np.nan)
+    if lines is not None:
+        n_corner = _accumulate(
+            corner, lines.index, lines.centre, lines.axis, R, t, sqrt_range, True, H, g, gate[0], d_corner
+        )
+    if planes is not None:
+        n_surf = _accumulate(
+            surf, planes.index, planes.centre, planes.axis, R, t, sqrt_range, False, H, g, gate[1], d_surf
+        )
+    H = np.triu(H) + np.triu(H, 1).T
+    return H, g, n_corner, n_surf, d_corner, d_surf
+
+
+def robust_gate(distances: np.ndarray) -> float:
+    """The distance beyond which a match is taken for an outlier (a moving car, a passer-by):
+    ROBUST_GATE_K robust standard deviations of the matches' distances (1.4826 x their
+    median), within ROBUST_GATE_M. inf when the gate is off (K = 0) or there is nothing to judge."""
+    d = distances[np.isfinite(distances)]
+    if ROBUST_GATE_K <= 0 or len(d) < MIN_CORRESPONDENCES:
+        return np.inf
+    return float(np.clip(ROBUST_GATE_K * 1.4826 * np.median(d), *ROBUST_GATE_M))
+
+
+# --- Gauss-Newton -------------------------------------------------------------------------
+
+
+def register_scan(
+    corner_lidar: np.ndarray,
+    surf_lidar: np.ndarray,
+    local_map: LocalMap,
+    T_init: np.ndarray,
+    *,
+    max_iterations: int = 30,
+    edge_min_valid: int = 10,
+    surf_min_valid: int = 100,
+    degeneracy_eigen_threshold: float = 100.0,
+    robust: bool = True,
+) -> RegistrationResult:
+    """Refine ``T_init`` (map <- LiDAR) by matching the scan's features to ``local_map``.
+
+    ``corner_lidar`` (n,3) and ``surf_lidar`` (m,3) are the downsampled features in the LiDAR
+    frame. ``robust``: refine without the outlying matches once converged (ROBUST_GATE_K);
+    off while the run recovers from a bad guess, when the map itself may hold a misplaced
+    keyframe and the outliers are the truth.
+    """
+    T_init = np.asarray(T_init, dtype=np.float64)
+    corner = np.ascontiguousarray(np.asarray(corner_lidar, dtype=np.float64).reshape(-1, 3))
+    surf = np.ascontiguousarray(np.asarray(surf_lidar, dtype=np.float64).reshape(-1, 3))
+
+    def fail(reason: str, iterations: int = 0, n_corner: int = 0, n_surf: int = 0, eig=None) -> RegistrationResult:
+        return RegistrationResult(T_init.copy(), False, iterations, False, False, n_corner, n_surf, reason, eig)
+
+    # LIO-SAM requires strictly more than edgeFeatureMinValidNum / surfFeatureMinValidNum.
+    if len(corner) <= edge_min_valid or len(surf) <= surf_min_valid:
+        return fail(
+            f"too few features: {len(corner)} corner (need > {edge_min_valid}), "
+            f"{len(surf)} surface (need > {surf_min_valid})"
+        )
+
+    surf_range = np.linalg.norm(surf, axis=1)
+    sqrt_range = np.sqrt(np.maximum(surf_range, 1e-6))
+    far_range = float(np.percentile(surf_range, REASSOCIATE_RANGE_PERCENTILE))
+    R, t = T_init[:3, :3].copy(), T_init[:3, 3].copy()
+    R_assoc, t_assoc = R, t
+    lines = planes = None
+    projector = None  # LIO-SAM's matP, fixed at the first iteration
+    eigenvalues = None
+    degenerate = False
+    converged = False
+    num_corner = num_surf = 0
+    iteration = 0
+    gate = (np.inf, np.inf)
+    d_corner = d_surf = np.zeros(0)
+    gated = False  # LIO-SAM's iterations first; then, from where they converged, the gated ones
+    limit = max_iterations
+    for iteration in range(1, max_iterations + ROBUST_ITERATIONS + 1):
+        if iteration > limit:
+            break
+        moved_m = np.linalg.norm(t - t_assoc) + geometry.rotation_angle(R @ R_assoc.T) * far_range
+        if iteration == 1 or moved_m > REASSOCIATE_DISPLACEMENT_M:
+            lines, planes = _match(corner @ R.T + t, local_map.corner, surf @ R.T + t, local_map.surf)
+            R_assoc, t_assoc = R, t
+        H, g, num_corner, num_surf, d_corner, d_surf = _normal_equations(
+            corner, surf, sqrt_range, R, t, lines, planes, gate
+        )
+        if num_corner + num_surf < MIN_CORRESPONDENCES:
+            return fail(
+                f"too few correspondences: {num_corner} corner + {num_surf} surface "
+                f"(need {MIN_CORRESPONDENCES}) at iteration {iteration}",
+                iteration,
+                num_corner,
+                num_surf,
+                eigenvalues,
+            )
+
+        if projector is None:
+            eigenvalues, vectors = np.linalg.eigh(H)
+            strong = vectors[:, eigenvalues >= degeneracy_eigen_threshold]
+            weak = vectors[:, eigenvalues < degeneracy_eigen_threshold]
+            projector = strong @ strong.T
+            degenerate = strong.shape[1] < 6
+        delta = np.linalg.lstsq(H, -g, rcond=None)[0]
+        if degenerate:
+            delta = projector @ delta
+        R = geometry.exp_so3(delta[:3]) @ R
+        t = t + delta[3:]
+
+        done = (
+            np.linalg.norm(np.rad2deg(delta[:3])) < CONVERGED_ROT_DEG
+            and np.linalg.norm(delta[3:] * 100.0) < CONVERGED_TRANS_CM
+        )
+        if (done or iteration == limit) and not gated and robust and ROBUST_GATE_K > 0:
+            # Converged as LIO-SAM does (or out of iterations): the matches farther than the
+            # gate are taken for points on things that moved, and the pose is refined without
+            # them. From a guess metres off the first distances are the guess's error, so the
+            # gate waits for this point.
+            gate = (robust_gate(d_corner), robust_gate(d_surf))
+            gated, limit = True, iteration + ROBUST_ITERATIONS
+            if np.isfinite(gate).any():
+                continue
+        if done:
+            converged = True
+            break
+
+    T = geometry.make_pose(geometry.orthonormalised(R), t)  # against drift from repeated small updates
+    reason = "converged" if converged else f"not converged after {max_iterations} iterations"
+    return RegistrationResult(
+        T,
+        degenerate,
+        iteration,
+        converged,
+        True,
+        num_corner,
+        num_surf,
+        reason,
+        eigenvalues,
+        weak if degenerate else None,
+    )
+
+
+# --- LIO-SAM transformUpdate --------------------------------------------------------------
+
+
+def _slerp_angle(angle: float, target: float, weight: float) -> float:
+    """Slerp between two rotations about one axis: the shortest way round, by ``weight``."""
+    diff = (target - angle + np.pi) % (2.0 * np.pi) - np.pi
+    return float((angle + weight * diff + np.pi) % (2.0 * np.pi) - np.pi)
+
+
+def blend_with_imu(
+    T_map_lidar: np.ndarray,
+    imu_roll_pitch: tuple[float, float] | None,
+    rpy_weight: float,
+    z_tolerance_m: float,
+    rotation_tolerance_rad: float,
+) -> np.ndarray:
+    """LIO-SAM transformUpdate: pull roll and pitch toward the IMU's (gravity keeps them from
+    drifting), then clamp roll/pitch to +-rotation_tolerance and z to +-z_tolerance.
+
+    ``imu_roll_pitch`` (rad, the IMU's orientation of the LiDAR in the map frame) is None when
+    no IMU orientation is available; then only the clamps apply.
+    """
+    T = np.array(T_map_lidar, dtype=np.float64)
+    roll, pitch, yaw = geometry.rpy_from_rotation(T[:3, :3])
+    if imu_roll_pitch is not None and abs(imu_roll_pitch[1]) < MAX_IMU_PITCH_FOR_BLEND_RAD:
+        roll = _slerp_angle(roll, float(imu_roll_pitch[0]), rpy_weight)
+        pitch = _slerp_angle(pitch, float(imu_roll_pitch[1]), rpy_weight)
+    roll = float(np.clip(roll, -rotation_tolerance_rad, rotation_tolerance_rad))
+    pitch = float(np.clip(pitch, -rotation_tolerance_rad, rotation_tolerance_rad))
+    T[:3, :3] = geometry.rotation_from_rpy(roll, pitch, yaw)
+    T[2, 3] = float(np.clip(T[2, 3], -z_tolerance_m, z_tolerance_m))
+    return T
