@@ -248,16 +248,20 @@ def _print_summary(result, quiet: bool) -> None:
 
 @app.command()
 def info(
-    bag: Path = typer.Argument(..., help="ROS1 .bag file or ROS2 bag folder"),
+    bag: Path = typer.Argument(..., help="ROS1 .bag file, ROS2 bag folder, or CARMEN log (.clf, .log, .gz, .bz2)"),
     config: Path | None = typer.Option(None, "--config", "-c", help="config naming the topics"),
 ) -> None:
     """What is in a bag, and what that means for a run."""
-    from lio.commands.info import bag_info, format_info
+    from lio.commands.info import bag_info, carmen_info, format_info
+    from lio.io.carmen import is_carmen_log
 
     cfg, _ = _load(config) if config else (None, [])
     from lio.config import Config
 
     cfg = cfg or Config()
+    if is_carmen_log(bag):
+        typer.echo(carmen_info(bag, cfg))
+        return
     typer.echo(format_info(bag_info(bag, cfg.topics if config else None, cfg.sensor, cfg.slam2d.method)))
 
 
@@ -508,13 +512,16 @@ def demo(
 
 @app.command()
 def compare2d(
-    bag: Path = typer.Argument(..., help="a bag whose LiDAR topic is a sensor_msgs/LaserScan"),
+    bag: Path = typer.Argument(..., help="a bag whose LiDAR topic is a sensor_msgs/LaserScan, or a CARMEN log"),
     config: Path | None = typer.Option(None, "--config", "-c", help="our YAML (slam2d section)"),
     gt: Path | None = typer.Option(None, "--gt", help="ground truth TUM of the base frame"),
     true_map: Path | None = typer.Option(None, "--true-map", help="the true grid's map.yaml"),
     out: Path = typer.Option(Path("lio_compare2d"), "--out", "-o", help="one folder per method, and the comparison"),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace this command's earlier results in --out"),
     methods: str = typer.Option("graphslam,gmapping", help="comma-separated 2D methods"),
+    relations: Path | None = typer.Option(
+        None, "--relations", help="a relations file (Kümmerle et al. 2009): each method's relation errors in the table"
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar, errors only"),
 ) -> None:
     """Run the 2D methods on one bag: ATE, loops, map agreement and run time, maps side by side."""
@@ -522,7 +529,7 @@ def compare2d(
 
     cfg, notes = _load(config)
     _setup_logging(quiet)
-    commands.compare(bag, cfg, out, gt, true_map, methods, overwrite, quiet, notes, config)
+    commands.compare(bag, cfg, out, gt, true_map, methods, overwrite, quiet, notes, config, relations)
 
 
 @app.command()
@@ -703,8 +710,13 @@ def tune(
 
 @app.command("eval")
 def eval_cmd(
-    gt: Path = typer.Argument(..., help="ground truth TUM"),
-    est: Path = typer.Argument(..., help="estimate TUM"),
+    gt: Path | None = typer.Argument(
+        None, help="ground truth TUM (with --relations: the run folder or poses to score)"
+    ),
+    est: Path | None = typer.Argument(None, help="estimate TUM"),
+    relations: Path | None = typer.Option(
+        None, "--relations", help="a relations file (t1 t2 x y z roll pitch yaw, Kümmerle et al. 2009) to score against"
+    ),
     align: str = typer.Option("se3", help="se3 | sim3 | origin | none"),
     segment: list[float] | None = typer.Option(
         None, "--segment", help="RPE segment length in metres (repeat for several; default 100)"
@@ -713,9 +725,15 @@ def eval_cmd(
     json_out: Path | None = typer.Option(None, "--json", help="write the metrics as JSON"),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace existing --plot / --json files"),
 ) -> None:
-    """Score a trajectory against ground truth with evo: ATE and relative error."""
+    """Score a trajectory against ground truth with evo (ATE and relative error), or against
+    the relations of a classic 2D log with --relations."""
     from lio.output.evaluation import evaluate, format_metrics, load_tum
 
+    if relations is not None:
+        _eval_relations(relations, gt, est, plot, json_out, overwrite)
+        return
+    if gt is None or est is None:
+        raise LioError("lio eval GT EST: give the ground truth and the estimate (or --relations FILE RUN)")
     if align not in ("se3", "sim3", "origin", "none"):
         raise LioError(f"--align must be se3, sim3, origin or none, got {validate.shown(align)}")
     for s_m in segment or []:
@@ -731,6 +749,35 @@ def eval_cmd(
 
         plot_errors(plot, gt_traj, est_traj, metrics, title_suffix=f"{est.name} vs {gt.name}")
         typer.echo(f"plot: {plot}")
+    if json_out is not None:
+        from lio.output.writers import write_report
+
+        write_report(json_out, metrics)
+        typer.echo(f"metrics: {json_out}")
+
+
+def _eval_relations(relations: Path, run: Path | None, extra: Path | None, plot, json_out, overwrite) -> None:
+    from lio.io.trajfile import read_tum
+    from lio.output.relations import format_relations, read_relations, relation_errors
+
+    if run is None or extra is not None:
+        raise LioError("lio eval --relations FILE RUN: give one run folder (or its poses.tum), not two paths")
+    if plot is not None:
+        raise LioError("--plot is for ATE against a ground truth; --relations prints its table (and --json)")
+    poses_path = run / "poses.tum" if run.is_dir() else run
+    if not poses_path.is_file():
+        raise LioError(f"{run}: neither a poses file nor a run folder with poses.tum")
+    validate.not_an_input({"--json": json_out}, {"the relations": relations, "the estimate": poses_path})
+    validate.output_file("--json", json_out, overwrite)
+    rel = read_relations(relations)
+    stamps_ns, poses = read_tum(poses_path)
+    metrics = relation_errors(rel, stamps_ns, poses)
+    if metrics["used"] == 0:
+        raise LioError(
+            f"none of the {metrics['relations']} relations of {relations} has both its times in {poses_path} "
+            f"(within {metrics['max_diff_s'] * 1e3:g} ms): is it the same log, stamped by ipc_timestamp?"
+        )
+    typer.echo(format_relations(metrics))
     if json_out is not None:
         from lio.output.writers import write_report
 

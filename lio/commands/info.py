@@ -272,6 +272,50 @@ def _advice(info: dict, sensor: Sensor) -> list[str]:
     return advice
 
 
+def carmen_info(path, cfg) -> str:
+    """`lio info` of a CARMEN log (lio.io.carmen): its messages, the scans and odometry it gives."""
+    from lio.io.carmen import read_log
+
+    got = read_log(path)
+    scans = got.scans
+    span_s = max(got.end_ns - got.start_ns, 0) * 1e-9
+    messages = ", ".join(f"{k} {n}" for k, n in sorted(got.counts.items(), key=lambda kv: -kv[1]))
+    lines = [
+        f"CARMEN log: {got.path}, {span_s:.1f} s from ipc_timestamp {got.start_ns * 1e-9:.3f} s",
+        f"messages: {messages}",
+    ]
+    if scans:
+        line = scans[0][1]
+        beams = len(line.ranges)
+        last_deg = np.degrees(line.angle_min + (beams - 1) * line.angle_increment)
+        rate = (
+            (len(scans) - 1) / ((scans[-1][0] - scans[0][0]) * 1e-9)
+            if len(scans) > 1 and scans[-1][0] > scans[0][0]
+            else None
+        )
+        every = np.concatenate([s[1].ranges for s in scans])
+        no_return = int(np.count_nonzero(every >= line.range_max))
+        lines.append(
+            f"laser ({got.message}, {len(scans)} scans, {rate or 0:.1f} Hz): {beams} beams from "
+            f"{np.degrees(line.angle_min):.1f} to {last_deg:.1f} deg every {np.degrees(line.angle_increment):.3f} deg; "
+            f"readings of {line.range_max:g} m or more are 'no return' ({no_return} of {len(every)})"
+        )
+    lines.append(f"odometry: {got.odom_source or 'none'} ({len(got.odom)} poses)")
+    if got.base_T_laser is not None:
+        x, y, yaw = got.base_T_laser
+        lines.append(
+            f"laser on the robot (its pose against the odometry): x {x:.3f} m, y {y:.3f} m, yaw {np.degrees(yaw):.2f} deg"
+        )
+    lines += [f"note: {w}" for w in got.warnings]
+    if got.skipped:
+        lines.append("skipped: " + ", ".join(f"{k} {n}" for k, n in sorted(got.skipped.items())))
+    lines.append(
+        f"`lio run` maps it with the 2D pipeline ({cfg.slam2d.method}); scan stamps are ipc_timestamp, as relation "
+        "files use (`lio eval --relations FILE RUN`)"
+    )
+    return "\n".join(lines)
+
+
 def format_info(info: dict) -> str:
     """Human-readable report of bag_info."""
 

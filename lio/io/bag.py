@@ -151,6 +151,12 @@ def open_source(path: str | Path):
         with p.open("rb") as f:
             magic = f.read(len(ROS1_MAGIC))
         if magic != ROS1_MAGIC:
+            from lio.io.carmen import is_carmen_log
+
+            if is_carmen_log(p):
+                raise LaserScanBag(
+                    f"{p}: a CARMEN laser log (2D); `lio run` maps it with the 2D pipeline (slam2d)", "FLASER"
+                )
             raise BagError(f"{p}: not a ROS1 bag (no '#ROSBAG V2.0' header); {EXPECTED}")
         if p.suffix != ".bag":  # AnyReader tells ROS1 from ROS2 by the '.bag' suffix
             return Ros1Scan(p, "file name does not end in .bag (e.g. a .bag.active left by a crash)")

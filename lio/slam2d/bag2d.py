@@ -54,6 +54,7 @@ class Inputs2D:
     warnings: list = field(default_factory=list)
     bag_start_ns: int = 0
     bag_end_ns: int = 0
+    base_T_laser_log: np.ndarray | None = None  # (x, y, yaw) of the laser on the robot, as a CARMEN log gives it
 
     @property
     def has_odometry(self) -> bool:
@@ -86,8 +87,13 @@ def _optional_topic(topics: dict, wanted: str, msgtype: str, key: str) -> tuple[
 
 
 def read_inputs(path: str | Path, topics: Topics, start_s: float | None = None, duration_s: float | None = None):
-    """Every LaserScan, wheel odometry pose and IMU yaw rate in the window, checked."""
+    """Every LaserScan, wheel odometry pose and IMU yaw rate in the window, checked; a CARMEN
+    log (lio.io.carmen) gives the same inputs from its laser and odometry lines."""
     path = Path(path)
+    from lio.io import carmen
+
+    if carmen.is_carmen_log(path):
+        return _read_carmen(path, start_s, duration_s)
     src = open_source(path)
     try:
         scan_topic = laser_topic(src.topics, topics.pointcloud)
@@ -150,6 +156,36 @@ def read_inputs(path: str | Path, topics: Topics, start_s: float | None = None, 
     if imu_topic and len(imu) >= 2:
         _use_gyro(inputs, imu_topic, imu)
     return inputs
+
+
+def _read_carmen(path: Path, start_s: float | None, duration_s: float | None) -> Inputs2D:
+    from lio.io import carmen
+
+    whole = carmen.read_log(path)
+    validate.window(start_s, duration_s, max(whole.end_ns - whole.start_ns, 0) * 1e-9)
+    got = whole if start_s is None and duration_s is None else carmen.read_log(path, start_s, duration_s)
+    skipped = Counter(got.skipped)
+    inputs = _scan_arrays(path, got.message, "laser", got.scans, skipped, list(got.warnings), got.odom_source, got.odom)
+    inputs.bag_start_ns, inputs.bag_end_ns = got.start_ns, got.end_ns
+    inputs.base_T_laser_log = got.base_T_laser
+    return inputs
+
+
+def adopt_log_extrinsic(inputs: Inputs2D, cfg) -> None:
+    """A CARMEN log says where its laser sits on the robot: that becomes slam2d.base_T_laser
+    unless the config sets it (then a disagreement is a warning)."""
+    log_T = inputs.base_T_laser_log
+    if log_T is None:
+        return
+    shown = f"[{log_T[0]:.3f}, {log_T[1]:.3f}, {log_T[2]:.4f}]"
+    if "base_T_laser" not in cfg.slam2d.model_fields_set:
+        cfg.slam2d.base_T_laser = [float(v) for v in log_T]
+        if np.any(np.abs(log_T) > 1e-6):
+            inputs.warnings.append(f"slam2d.base_T_laser {shown} from the log (its laser pose against its odometry)")
+    elif np.hypot(*(np.asarray(cfg.slam2d.base_T_laser[:2]) - log_T[:2])) > 0.01:
+        inputs.warnings.append(
+            f"slam2d.base_T_laser {cfg.slam2d.base_T_laser} differs from the log's laser offset {shown}; the config's is used"
+        )
 
 
 UPSIDE_DOWN_ACC_Z = -5.0  # m/s^2: gravity's reaction along -z, an IMU mounted upside down

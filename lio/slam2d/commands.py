@@ -11,6 +11,7 @@ import signal
 import time
 from pathlib import Path
 
+import numpy as np
 import typer
 
 from lio.commands import validate
@@ -107,9 +108,18 @@ def _check_methods(methods: str) -> list[str]:
     return list(dict.fromkeys(chosen))
 
 
-def compare(bag, cfg: Config, out: Path, gt, true_map, methods: str, overwrite: bool, quiet: bool, notes, config_path):
-    """Every method on one bag, into out/<method>/, then a table and the maps side by side."""
+def compare(
+    bag, cfg: Config, out: Path, gt, true_map, methods: str, overwrite: bool, quiet: bool, notes, config_path,
+    relations=None,
+):  # fmt: skip
+    """Every method on one bag, into out/<method>/, then a table and the maps side by side;
+    with ``relations`` (a relations file), each method's relations metric in the table."""
     chosen = _check_methods(methods)
+    relation_rows = None
+    if relations is not None:
+        from lio.output.relations import read_relations
+
+        relation_rows = read_relations(relations)  # checked before anything runs
     if not Path(bag).exists():
         raise LioError(f"{bag}: path does not exist; expected a ROS1 .bag file or a ROS2 bag folder")
     for path, what in ((gt, "--gt"), (true_map, "--true-map")):
@@ -120,7 +130,9 @@ def compare(bag, cfg: Config, out: Path, gt, true_map, methods: str, overwrite: 
     for m in chosen:
         outputs.check_folder(out / m, RESULT_FILES_2D, overwrite)
         validate.not_an_output(
-            {"--gt": gt, "--true-map": true_map, "--config": config_path, "the bag": bag}, out / m, RESULT_FILES_2D
+            {"--gt": gt, "--true-map": true_map, "--config": config_path, "the bag": bag, "--relations": relations},
+            out / m,
+            RESULT_FILES_2D,
         )
     validate.not_an_output(
         {"--gt": gt, "--true-map": true_map, "--config": config_path, "the bag": bag}, out, COMPARE_FILES
@@ -161,6 +173,8 @@ def compare(bag, cfg: Config, out: Path, gt, true_map, methods: str, overwrite: 
             Path(out).rmdir()
         raise
     rows = comparison_rows(results)
+    if relation_rows is not None:
+        _add_relations(rows, results, relation_rows)
     table = format_table(rows)
     stage = outputs.ResultStage(out, COMPARE_FILES, overwrite, kind="compare2d")
     path = stage.open()
@@ -226,16 +240,56 @@ def comparison_rows(results: dict) -> list[dict]:
     return rows
 
 
+def _add_relations(rows: list[dict], results: dict, relations) -> None:
+    """Each row's relations metric (lio.output.relations): the methods' poses, and the wheel
+    odometry (a row of its own when there is no --gt row for it)."""
+    from lio.output.relations import relation_errors
+
+    first = next(iter(results.values()))
+    by_method = {
+        m: (res.stamps_ns[: len(res.estimate.T_map_base)], _as_T(res.estimate.T_map_base)) for m, res in results.items()
+    }
+    if first.odometry is not None and len(first.odometry):
+        by_method["wheel odometry"] = (first.stamps_ns[: len(first.odometry)], _as_T(first.odometry))
+        if not any(r["method"] == "wheel odometry" for r in rows):
+            rows.insert(0, {"method": "wheel odometry", "ate_rmse_m": None, "loops": None, "map_f1": None})
+    for r in rows:
+        if r["method"] in by_method:
+            stamps, T = by_method[r["method"]]
+            r["relations"] = relation_errors(relations, stamps, T)
+
+
+def _as_T(planar) -> np.ndarray:
+    planar = np.asarray(planar, dtype=float)
+    T = np.tile(np.eye(4), (len(planar), 1, 1))
+    c, s = np.cos(planar[:, 2]), np.sin(planar[:, 2])
+    T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = c, -s, s, c
+    T[:, 0, 3], T[:, 1, 3] = planar[:, 0], planar[:, 1]
+    return T
+
+
 def format_table(rows: list[dict]) -> str:
     def f(v, fmt):
         return "-" if v is None else format(v, fmt)
 
-    lines = [f"{'method':<16}{'ATE (m)':>10}{'loops':>7}{'map F1':>9}{'run (s)':>10}{'x real time':>13}"]
+    with_rel = any("relations" in r for r in rows)
+    head = f"{'method':<16}{'ATE (m)':>10}{'loops':>7}{'map F1':>9}{'run (s)':>10}{'x real time':>13}"
+    if with_rel:
+        head += f"{'relations: trans. (m)':>26}{'rot. (deg)':>16}{'used':>11}"
+    lines = [head]
     for r in rows:
-        lines.append(
+        line = (
             f"{r['method']:<16}{f(r['ate_rmse_m'], '.3f'):>10}{f(r['loops'], 'd'):>7}{f(r['map_f1'], '.3f'):>9}"
             f"{f(r.get('run_time_s'), '.1f'):>10}{f(r.get('real_time_factor'), '.1f'):>13}"
         )
+        rel = r.get("relations")
+        if with_rel and rel is not None and rel["used"]:
+            t, a = rel["translation_m"], rel["rotation_deg"]
+            line += f"{t['mean']:>17.3f} ± {t['std']:.3f}{a['mean']:>9.2f} ± {a['std']:.2f}"
+            line += f"{rel['used']:>6}/{rel['relations']}"
+        elif with_rel:
+            line += f"{'-':>26}{'-':>16}{'-':>11}"
+        lines.append(line)
     return "\n".join(lines)
 
 

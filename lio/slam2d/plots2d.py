@@ -22,26 +22,63 @@ def _figure(width_in: float = 8.0, height_in: float = 7.0, cols: int = 1):
     return plt, fig, axes[0]
 
 
-def grid_image(grid: np.ndarray) -> np.ndarray:
-    image = np.full(grid.shape, GRID_COLOURS[grid_mod.UNKNOWN])
-    image[grid == grid_mod.FREE] = GRID_COLOURS[grid_mod.FREE]
-    image[grid == grid_mod.OCCUPIED] = GRID_COLOURS[grid_mod.OCCUPIED]
-    return image
+DISPLAY_PX = 900  # a map is drawn at about this many pixels across (at the figures' dpi)
+CROP_MARGIN_M = 1.0
+WALL_QUANTILE = 0.5  # percent of the occupied cells on each side that the crop may leave out
+
+
+def display_grid(grid: np.ndarray, spec, path_xy: np.ndarray, display_px: int = DISPLAY_PX):
+    """The grid as drawn: cropped to what was seen (the walls and the path, with a margin, not
+    the free rays beyond the walls up to maxUrange), then pooled to about ``display_px``
+    pixels so that a wall stays a wall (a block with an occupied cell is drawn occupied, and
+    walls are drawn two pixels thick). Returns (image 0..1, extent); map.pgm is unchanged."""
+    r = spec.resolution_m
+    rows, cols = np.nonzero(grid == grid_mod.OCCUPIED)
+    lo_xy = np.array([spec.origin_xy[0], spec.origin_xy[1]], dtype=float)
+    if len(rows):  # the few hits far out through windows and doors are left out
+        q_lo, q_hi = (
+            np.percentile(cols, [WALL_QUANTILE, 100 - WALL_QUANTILE]),
+            np.percentile(rows, [WALL_QUANTILE, 100 - WALL_QUANTILE]),
+        )
+        walls_lo = lo_xy + r * np.array([q_lo[0], q_hi[0]])
+        walls_hi = lo_xy + r * np.array([q_lo[1] + 1, q_hi[1] + 1])
+    else:
+        walls_lo, walls_hi = lo_xy, lo_xy + r * np.array([grid.shape[1], grid.shape[0]])
+    if len(path_xy):
+        walls_lo = np.minimum(walls_lo, path_xy[:, :2].min(axis=0))
+        walls_hi = np.maximum(walls_hi, path_xy[:, :2].max(axis=0))
+    c0, r0 = np.floor((walls_lo - CROP_MARGIN_M - lo_xy) / r).astype(int)
+    c1, r1 = np.ceil((walls_hi + CROP_MARGIN_M - lo_xy) / r).astype(int)
+    c0, r0 = max(c0, 0), max(r0, 0)
+    c1, r1 = min(c1, grid.shape[1]), min(r1, grid.shape[0])
+    crop = grid[r0:r1, c0:c1]
+    k = max(1, int(np.ceil(max(crop.shape) / display_px)))
+    h, w = (crop.shape[0] + k - 1) // k, (crop.shape[1] + k - 1) // k
+    padded = np.full((h * k, w * k), grid_mod.UNKNOWN, dtype=crop.dtype)
+    padded[: crop.shape[0], : crop.shape[1]] = crop
+    blocks = padded.reshape(h, k, w, k)
+    occupied = (blocks == grid_mod.OCCUPIED).any(axis=(1, 3))
+    free = (blocks == grid_mod.FREE).any(axis=(1, 3))
+    thick = occupied.copy()  # walls two pixels thick: one pixel is lost at the figure's size
+    thick[1:, :] |= occupied[:-1, :]
+    thick[:, 1:] |= occupied[:, :-1]
+    image = np.full((h, w), GRID_COLOURS[grid_mod.UNKNOWN])
+    image[free] = GRID_COLOURS[grid_mod.FREE]
+    image[thick] = GRID_COLOURS[grid_mod.OCCUPIED]
+    x0, y0 = lo_xy + r * np.array([c0, r0])
+    extent = (x0, x0 + w * k * r, y0, y0 + h * k * r)
+    return image, extent
 
 
 def _draw_map(ax, grid, spec, path_xy, title: str, gt_xy=None) -> None:
-    r = spec.resolution_m
-    extent = (
-        spec.origin_xy[0],
-        spec.origin_xy[0] + grid.shape[1] * r,
-        spec.origin_xy[1],
-        spec.origin_xy[1] + grid.shape[0] * r,
-    )
-    ax.imshow(grid_image(grid), cmap="gray", vmin=0.0, vmax=1.0, origin="lower", extent=extent, interpolation="nearest")
+    image, extent = display_grid(grid, spec, np.asarray(path_xy))
+    ax.imshow(image, cmap="gray", vmin=0.0, vmax=1.0, origin="lower", extent=extent, interpolation="nearest")
     if gt_xy is not None:
         ax.plot(gt_xy[:, 0], gt_xy[:, 1], color="k", lw=0.8, ls=":", label="ground truth")
-    ax.plot(path_xy[:, 0], path_xy[:, 1], color="tab:blue", lw=1.0, label="estimate")
+    ax.plot(path_xy[:, 0], path_xy[:, 1], color="tab:blue", lw=0.8, alpha=0.7, label="estimate")
     ax.plot(path_xy[:1, 0], path_xy[:1, 1], "o", color="tab:green", ms=5, label="start")
+    ax.set_xlim(extent[0], extent[1])
+    ax.set_ylim(extent[2], extent[3])
     ax.set_aspect("equal")
     ax.set_xlabel("x (m, map)")
     ax.set_ylabel("y (m, map)")

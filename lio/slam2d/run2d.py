@@ -27,7 +27,7 @@ from lio.runtime import threads
 from lio.runtime.run_control import RunLog, StopFlag
 from lio.slam2d import grid as grid_mod
 from lio.slam2d import pose2
-from lio.slam2d.bag2d import Inputs2D, read_inputs
+from lio.slam2d.bag2d import Inputs2D, adopt_log_extrinsic, read_inputs
 from lio.slam2d.graphslam import Estimate2D, GraphSlam2D
 from lio.slam2d.motion import coverage_warnings, deskew, odometry_at_scans, trim_to_odometry
 
@@ -128,6 +128,7 @@ def run_2d(
         _read_true_map(true_map)
     with StopFlag() as stop:
         inputs = read_inputs(bag_path, cfg.topics, start_s, duration_s)
+        adopt_log_extrinsic(inputs, cfg)
         if gt_stamps_ns is not None and len(inputs.stamps_ns):
             span_s = (inputs.stamps_ns[0] * 1e-9, inputs.stamps_ns[-1] * 1e-9)
             validate.gt_overlaps(gt_stamps_ns, span_s, path=gt_path)
