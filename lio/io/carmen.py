@@ -215,6 +215,17 @@ def read_log(path, start_s: float | None = None, duration_s: float | None = None
             odom.append((stamp_ns, float(robot[0]), float(robot[1]), float(robot[2])))
             if laser is not None and np.all(np.isfinite(laser)):
                 offsets.append(_offset(robot, laser))
+    if scans:
+        fixed_ns, moved, worst_s = monotone_stamps(np.array([t for t, _ in scans], dtype=np.int64))
+        if moved:
+            warnings.append(
+                f"{moved} scan(s) carry an ipc_timestamp out of order with their neighbours (up to {worst_s:.2f} s; "
+                "the receive times of a busy logger): the scans are kept in the log's order and those stamps "
+                "placed between their neighbours'"
+            )
+            remap = {int(a): int(b) for (a, _), b in zip(scans, fixed_ns)}
+            scans = [(int(b), line) for (_, line), b in zip(scans, fixed_ns)]
+            odom = [(remap[t], x, y, th) for t, x, y, th in odom]
     source = f"{message} odometry pose" if message == "FLASER" else f"{message} robot pose"
     if len(odom) < 2:
         odom = [(int(round(t * 1e9)), x, y, th) for t, x, y, th in odom_lines if t_lo <= t <= t_hi]
@@ -244,6 +255,32 @@ def read_log(path, start_s: float | None = None, duration_s: float | None = None
         start_ns=int(round(first_ts * 1e9)),
         end_ns=int(round(last_ts * 1e9)),
     )
+
+
+def monotone_stamps(stamps_ns: np.ndarray) -> tuple[np.ndarray, int, float]:
+    """Strictly increasing stamps for scans in the log's order: a stamp out of order with its
+    neighbours (one scan stamped late, or early) is placed midway between them; any still not
+    increasing after that moves 1 µs past the previous one. Returns (stamps, how many moved,
+    the largest move in s)."""
+    t = np.asarray(stamps_ns, dtype=np.int64).copy()
+    original = t.copy()
+    for _ in range(3):
+        bad = np.flatnonzero(t[1:] <= t[:-1])
+        if not len(bad):
+            break
+        for k in bad:  # t[k] >= t[k + 1]
+            before = t[k - 1] if k > 0 else None
+            after = t[k + 2] if k + 2 < len(t) else None
+            if before is not None and before < t[k + 1]:
+                t[k] = (before + t[k + 1]) // 2  # t[k] was late
+            elif after is not None and t[k] < after:
+                t[k + 1] = (t[k] + after) // 2  # t[k + 1] was early
+    for k in range(1, len(t)):
+        if t[k] <= t[k - 1]:
+            t[k] = t[k - 1] + 1000
+    moved = t != original
+    worst = float(np.abs(t - original).max()) * 1e-9 if moved.any() else 0.0
+    return t, int(moved.sum()), worst
 
 
 def _offset(robot: np.ndarray, laser: np.ndarray) -> tuple[float, float, float]:

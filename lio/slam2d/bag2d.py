@@ -55,6 +55,7 @@ class Inputs2D:
     bag_start_ns: int = 0
     bag_end_ns: int = 0
     base_T_laser_log: np.ndarray | None = None  # (x, y, yaw) of the laser on the robot, as a CARMEN log gives it
+    odom_at_scans: bool = False  # the odometry comes with each scan (a CARMEN log): exact at the scan stamps
 
     @property
     def has_odometry(self) -> bool:
@@ -168,6 +169,7 @@ def _read_carmen(path: Path, start_s: float | None, duration_s: float | None) ->
     inputs = _scan_arrays(path, got.message, "laser", got.scans, skipped, list(got.warnings), got.odom_source, got.odom)
     inputs.bag_start_ns, inputs.bag_end_ns = got.start_ns, got.end_ns
     inputs.base_T_laser_log = got.base_T_laser
+    inputs.odom_at_scans = got.odom_source is not None and got.odom_source != "ODOM"
     return inputs
 
 
@@ -321,6 +323,9 @@ def _scan_arrays(path, scan_topic, frame_id, scans, skipped: Counter, warnings, 
 MAX_ODOM_SPEED_M_S = 30.0
 MAX_ODOM_YAW_RATE_RAD_S = 20.0
 MAX_ODOM_POSITION_M = 1e7
+# Odometry stamped by receive time bunches (Intel's log has scans 1 ms apart): a speed is judged
+# over at least this long.
+MIN_ODOM_DT_S = 0.05
 
 
 def _mend_odometry(inputs: Inputs2D) -> None:
@@ -340,7 +345,7 @@ def _mend_odometry(inputs: Inputs2D) -> None:
         inputs.odom_topic, inputs.odom_stamps_ns, inputs.T_odom_base = None, np.zeros(0, np.int64), np.zeros((0, 3))
         inputs.warnings.append("wheel odometry has fewer than 2 usable messages: not used")
         return
-    dt_s = np.diff(inputs.odom_stamps_ns) * 1e-9
+    dt_s = np.maximum(np.diff(inputs.odom_stamps_ns) * 1e-9, MIN_ODOM_DT_S)
     inc = pose2.between(T[:-1], T[1:])
     jumps = np.flatnonzero(
         (np.hypot(inc[:, 0], inc[:, 1]) > MAX_ODOM_SPEED_M_S * dt_s)

@@ -72,8 +72,8 @@ def coverage_warnings(inputs: Inputs2D) -> list[str]:
         ("wheel odometry", inputs.odom_stamps_ns, MAX_ODOM_GAP_S, "no translation guess there"),
         ("IMU", inputs.imu_stamps_ns, MAX_IMU_GAP_S, "rotation from the wheels there"),
     ):
-        if len(stamps) < 2:
-            continue
+        if len(stamps) < 2 or (name == "wheel odometry" and inputs.odom_at_scans):
+            continue  # odometry given with each scan leaves no interval uncovered
         missing = int(n - covered(inputs.stamps_ns, stamps, gap_s).sum())
         if missing:
             notes.append(

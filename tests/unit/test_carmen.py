@@ -127,3 +127,32 @@ def test_a_relations_file_that_is_not_one_names_the_line(tmp_path):
     bad.write_text("1 2 3 4 5 6 7 8\n1 2 3\n")
     with pytest.raises(LioError, match=r"r.txt:2: a relation is 8 numbers"):
         read_relations(bad)
+
+
+def test_scans_stamped_out_of_order_keep_the_logs_order():
+    """Intel's log stamps scans by receive time: now and then one comes late or early. Sorted
+    by stamp, such scans were mapped out of sequence and the map folded over itself."""
+    from lio.io.carmen import monotone_stamps
+
+    s = 1_000_000_000
+    late = np.array([10.0, 10.2, 11.3, 10.4, 10.6]) * s
+    fixed, moved, worst_s = monotone_stamps(late.astype(np.int64))
+    assert np.all(np.diff(fixed) > 0) and moved == 1 and fixed[2] == int(10.3 * s) and worst_s == pytest.approx(1.0)
+    early = (np.array([10.0, 10.2, 9.1, 10.6]) * s).astype(np.int64)
+    fixed, moved, _ = monotone_stamps(early)
+    assert fixed[2] == int(10.4 * s) and moved == 1
+    dup = np.array([5, 5, 5, 6], dtype=np.int64) * s
+    assert np.all(np.diff(monotone_stamps(dup)[0]) > 0)
+
+
+def test_a_log_with_a_late_stamp_is_read_in_its_order(tmp_path):
+    log = tmp_path / "late.clf"
+    rows = []
+    for k, t in enumerate([1.0, 1.2, 2.9, 1.6, 1.8]):  # the third scan's stamp is late
+        ranges = " ".join(["3.0"] * 180)
+        rows.append(f"FLASER 180 {ranges} {0.1 * k} 0 0 {0.1 * k} 0 0 {t:.6f} host {t:.6f}")
+    log.write_text("\n".join(rows) + "\n")
+    inputs = read_inputs(log, Topics())
+    assert len(inputs.stamps_ns) == 5 and np.all(np.diff(inputs.stamps_ns) > 0)
+    assert np.allclose(inputs.T_odom_base[:, 0], [0.0, 0.1, 0.2, 0.3, 0.4])  # the log's order, none dropped
+    assert any("out of order" in w for w in inputs.warnings)
