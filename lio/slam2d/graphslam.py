@@ -30,6 +30,8 @@ from lio.slam2d.motion import scan_increments
 PRIOR_SIGMAS = np.array([1e-3, 1e-3, 1e-4])
 LOOP_NEIGHBOURS = 3  # keyframes either side of a loop candidate in its reference map
 LOOP_EXTRA_UPDATES = 3  # iSAM2 relinearisation after a loop, as LIO-SAM does
+COARSE_FACTOR = 4.0  # a retried match first searches this many times match_max_dist_m
+RETRY_OVERLAP = 0.9  # a scan match that fits fewer of the scan's points is tried again coarse to fine
 MIN_SCAN_POINTS = 20
 
 
@@ -160,6 +162,14 @@ class GraphSlam2D:
                 self.counts["match_failed"] += 1
             else:
                 res = matching.match(points, local, self._laser(guess), cfg.match_max_dist_m)
+                if res.overlap < RETRY_OVERLAP:
+                    # The odometry's guess may be off by more than the correspondence distance (a
+                    # turn on worn wheels): coarse to fine from it, kept when it fits more points.
+                    coarse = matching.match(points, local, self._laser(guess), COARSE_FACTOR * cfg.match_max_dist_m)
+                    if np.isfinite(coarse.rmse_m):
+                        again = matching.match(points, local, coarse.T_map_laser, cfg.match_max_dist_m)
+                        if again.overlap > res.overlap and np.isfinite(again.rmse_m):
+                            res = again
                 if res.overlap >= cfg.match_min_overlap and np.isfinite(res.rmse_m):
                     T = pose2.compose(res.T_map_laser, pose2.inverse(self.T_base_laser))
                     self.counts["degenerate"] += int(res.degenerate)
