@@ -294,6 +294,16 @@ class Slam2d(_Section):
         le=1000.0,
         description="GMapping maxUrange: beams used up to this range, m; 0 = range_max, at most 80",
     )
+    maxRange: float = Field(
+        0.0,
+        ge=0.0,
+        le=1000.0,
+        description=(
+            "GMapping maxRange (gmapping): readings beyond it, and 'no return' taken as the laser's range_max, "
+            "are left out of the particles' maps, m; 0 = range_max - 0.01 as ROS GMapping, so 'no return' clears "
+            "nothing; set it above range_max to clear free space along such beams up to maxUrange"
+        ),
+    )
     occ_thresh: float = Field(
         0.25, gt=0.0, lt=1.0, description="GMapping occ_thresh: hit ratio above which a cell is occupied"
     )

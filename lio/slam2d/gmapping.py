@@ -9,9 +9,10 @@ Every scan moves each particle by the odometry with sampled noise (``srr``, ``sr
 normalised with ``ogain``, and the particles are resampled when the effective sample size
 falls below ``resampleThreshold``. Then every particle adds the scan to its map.
 
-The particles' maps are one (P, rows, cols) array per count, and the scan matcher and the map
-update are compiled loops over particles and beams. The result is the best particle's path
-(through its ancestors) and its map, as GMapping publishes.
+The particles' maps are patches shared until written (``lio.slam2d.particle_maps``), and the
+scan matcher and the map update are compiled loops over particles and beams. The result is the
+best particle's path (through its ancestors), as GMapping publishes, and the scans of its
+updates as the map.
 """
 
 from __future__ import annotations
@@ -28,21 +29,26 @@ from lio.slam2d import pose2
 from lio.slam2d.bag2d import Inputs2D
 from lio.slam2d.graphslam import Estimate2D
 from lio.slam2d.motion import chain, scan_increments
+from lio.slam2d.particle_maps import PATCH_SHIFT, ParticleMaps
 
 NULL_LIKELIHOOD = -0.5  # GMapping's nullLikelihood: a beam with no map cell near its endpoint adds it / lsigma
 FREE_CELL_RATIO = math.sqrt(2.0)  # GMapping's freeCellRatio: the free cell is this many cells back along the beam
 SXY_OF_SRR = 0.3  # GMapping's motion model: sideways noise sxy = 0.3 * srr per metre of the other axis
-MAX_MAP_BYTES = 3 << 30
-BYTES_PER_CELL = 24  # hits, visits (int32) and the hit sums (2 x float64), per particle
+MAX_MAP_BYTES = 3 << 30  # the particles' patches together
+# ROS GMapping's maxRange when slam2d.maxRange is not set: a reading beyond it (the laser's "no
+# return") is left out of the particles' maps.
+MAX_RANGE_BELOW_RANGE_MAX_M = 0.01
 
 
 @njit(cache=True, nogil=True)
-def _score(hits, visits, sum_x, sum_y, ox, oy, res, occ, px, py, yaw, angles, ranges, r_min, max_urange, kernel,
-           sigma, lsigma, step):  # fmt: skip
-    """GMapping's score and log-likelihood of a scan from laser pose (px, py, yaw) on one map.
-    For each endpoint the nearest cell mean within ``kernel`` cells counts, if its cell is
-    occupied and the cell before it along the beam is free."""
-    rows, cols = hits.shape
+def _score(tab, shift, hits, visits, sum_x, sum_y, rows, cols, ox, oy, res, occ, px, py, yaw, angles, ranges, r_min,
+           max_urange, kernel, sigma, lsigma, step):  # fmt: skip
+    """GMapping's score and log-likelihood of a scan from laser pose (px, py, yaw) on one
+    particle's map: its patch table ``tab`` into the pool, with patches 2**shift cells a side
+    (an argument, not a global, so that no cached kernel keeps an old size). For each endpoint
+    the nearest cell mean within ``kernel`` cells counts, if its cell is occupied and the cell
+    before it along the beam is free."""
+    mask = (1 << shift) - 1
     score, lik = 0.0, 0.0
     for b in range(0, ranges.shape[0], step):
         r = ranges[b]
@@ -61,14 +67,21 @@ def _score(hits, visits, sum_x, sum_y, ox, oy, res, occ, px, py, yaw, angles, ra
                 c2, rw2 = fc + dc, fr + dr
                 if c < 0 or rw < 0 or c >= cols or rw >= rows or c2 < 0 or rw2 < 0 or c2 >= cols or rw2 >= rows:
                     continue
-                v = visits[rw, c]
-                if v == 0 or hits[rw, c] <= occ * v:
+                t = tab[rw >> shift, c >> shift]
+                if t < 0:
                     continue
-                v2 = visits[rw2, c2]
-                if v2 == 0 or hits[rw2, c2] > occ * v2:
+                i, j = rw & mask, c & mask
+                v, h = visits[t, i, j], hits[t, i, j]
+                if v == 0 or h <= occ * v:
                     continue
-                h = hits[rw, c]
-                mx, my = sum_x[rw, c] / h, sum_y[rw, c] / h
+                t2 = tab[rw2 >> shift, c2 >> shift]
+                if t2 < 0:
+                    continue
+                i2, j2 = rw2 & mask, c2 & mask
+                v2 = visits[t2, i2, j2]
+                if v2 == 0 or hits[t2, i2, j2] > occ * v2:
+                    continue
+                mx, my = sum_x[t, i, j] / h, sum_y[t, i, j] / h
                 d2 = (ex - mx) ** 2 + (ey - my) ** 2
                 if d2 < best:
                     best = d2
@@ -81,8 +94,8 @@ def _score(hits, visits, sum_x, sum_y, ox, oy, res, occ, px, py, yaw, angles, ra
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _optimise(hits, visits, sum_x, sum_y, ox, oy, res, occ, T_map_base, T_base_laser, angles, ranges, r_min,
-              max_urange, kernel, sigma, lsigma, step, lstep, astep, iterations):  # fmt: skip
+def _optimise(table, shift, hits, visits, sum_x, sum_y, rows, cols, ox, oy, res, occ, T_map_base, T_base_laser, angles,
+              ranges, r_min, max_urange, kernel, sigma, lsigma, step, lstep, astep, iterations):  # fmt: skip
     """GMapping's ScanMatcher::optimize per particle: hill climbing over six moves, steps
     halved when no move improves, until ``iterations`` halvings. Returns poses, scores and
     the log-likelihood at the chosen pose."""
@@ -95,7 +108,7 @@ def _optimise(hits, visits, sum_x, sum_y, ox, oy, res, occ, T_map_base, T_base_l
         cy, sy = math.cos(cur[2]), math.sin(cur[2])
         lx = cur[0] + cy * T_base_laser[0] - sy * T_base_laser[1]
         ly = cur[1] + sy * T_base_laser[0] + cy * T_base_laser[1]
-        current, _ = _score(hits[p], visits[p], sum_x[p], sum_y[p], ox, oy, res, occ, lx, ly,
+        current, _ = _score(table[p], shift, hits, visits, sum_x, sum_y, rows, cols, ox, oy, res, occ, lx, ly,
                             cur[2] + T_base_laser[2], angles, ranges, r_min, max_urange, kernel, sigma, lsigma, step)  # fmt: skip
         ld, ad = lstep, astep
         refinement = 0
@@ -124,7 +137,7 @@ def _optimise(hits, visits, sum_x, sum_y, ox, oy, res, occ, T_map_base, T_base_l
                 cy, sy = math.cos(cand[2]), math.sin(cand[2])
                 lx = cand[0] + cy * T_base_laser[0] - sy * T_base_laser[1]
                 ly = cand[1] + sy * T_base_laser[0] + cy * T_base_laser[1]
-                s, _ = _score(hits[p], visits[p], sum_x[p], sum_y[p], ox, oy, res, occ, lx, ly,
+                s, _ = _score(table[p], shift, hits, visits, sum_x, sum_y, rows, cols, ox, oy, res, occ, lx, ly,
                               cand[2] + T_base_laser[2], angles, ranges, r_min, max_urange, kernel, sigma, lsigma,
                               step)  # fmt: skip
                 if s > current:
@@ -137,7 +150,7 @@ def _optimise(hits, visits, sum_x, sum_y, ox, oy, res, occ, T_map_base, T_base_l
         cy, sy = math.cos(cur[2]), math.sin(cur[2])
         lx = cur[0] + cy * T_base_laser[0] - sy * T_base_laser[1]
         ly = cur[1] + sy * T_base_laser[0] + cy * T_base_laser[1]
-        scores[p], liks[p] = _score(hits[p], visits[p], sum_x[p], sum_y[p], ox, oy, res, occ, lx, ly,
+        scores[p], liks[p] = _score(table[p], shift, hits, visits, sum_x, sum_y, rows, cols, ox, oy, res, occ, lx, ly,
                                     cur[2] + T_base_laser[2], angles, ranges, r_min, max_urange, kernel, sigma,
                                     lsigma, step)  # fmt: skip
     return out, scores, liks
@@ -170,18 +183,19 @@ def needs_odometry(bag_path) -> LioError:
 
 
 def map_spec(inputs: Inputs2D, odom: np.ndarray, cfg: Slam2d, max_range_m: float) -> grid_mod.GridSpec:
-    """A grid around the odometry path, with room for the range and for odometry drift."""
+    """A grid around the odometry path, with room for the range and for odometry drift. Only
+    the patches a beam crosses take memory."""
     path_m = float(np.sum(np.hypot(*np.diff(odom[:, :2], axis=0).T))) if len(odom) > 1 else 0.0
     margin = max_range_m + max(1.0, 0.15 * path_m) + 2 * cfg.delta
-    spec = grid_mod.GridSpec.around(odom[:, :2], margin, cfg.delta)
-    need = spec.cells * cfg.particles * BYTES_PER_CELL
-    if need > MAX_MAP_BYTES:
-        raise LioError(
-            f"gmapping would need {need / 2**30:.1f} GB for {cfg.particles} particle maps of "
-            f"{spec.shape[1]} x {spec.shape[0]} cells at delta {cfg.delta} m: raise slam2d.delta, lower "
-            "slam2d.particles, or use slam2d.method graphslam"
-        )
-    return spec
+    return grid_mod.GridSpec.around(odom[:, :2], margin, cfg.delta)
+
+
+def too_large(used_bytes: int, k: int, n: int, cfg: Slam2d) -> LioError:
+    return LioError(
+        f"gmapping's {cfg.particles} particle maps at delta {cfg.delta} m outgrew {MAX_MAP_BYTES / 2**30:.0f} GB "
+        f"(needed {used_bytes / 2**30:.1f} GB) at scan {k} of {n}: raise slam2d.delta, lower slam2d.particles or "
+        "slam2d.maxUrange, or use slam2d.method graphslam"
+    )
 
 
 class GMapping2D:
@@ -198,10 +212,7 @@ class GMapping2D:
         odom = chain(inc)
         spec = map_spec(inputs, odom, cfg, self.max_range_m)
         P, (rows, cols) = cfg.particles, spec.shape
-        hits = np.zeros((P, rows, cols), dtype=np.int32)
-        visits = np.zeros((P, rows, cols), dtype=np.int32)
-        sum_x = np.zeros((P, rows, cols))
-        sum_y = np.zeros((P, rows, cols))
+        maps = ParticleMaps(spec, P, MAX_MAP_BYTES)
         ox, oy = spec.origin_xy
         rng = np.random.default_rng(cfg.seed)
         poses = np.zeros((P, 3))
@@ -231,11 +242,11 @@ class GMapping2D:
             )
             if due:
                 if k > 0:
-                    matched, scores, liks = _optimise(hits, visits, sum_x, sum_y, ox, oy, spec.resolution_m,
-                                                      cfg.occ_thresh, poses, self.T_base_laser, angles, ranges,
-                                                      float(inputs.range_min[k]), self.max_range_m, cfg.kernelSize,
-                                                      cfg.sigma, cfg.lsigma, step, cfg.lstep, cfg.astep,
-                                                      cfg.iterations)  # fmt: skip
+                    matched, scores, liks = _optimise(maps.table, PATCH_SHIFT, maps.hits, maps.visits, maps.sum_x, maps.sum_y,
+                                                      rows, cols, ox, oy, spec.resolution_m, cfg.occ_thresh, poses,
+                                                      self.T_base_laser, angles, ranges, float(inputs.range_min[k]),
+                                                      self.max_range_m, cfg.kernelSize, cfg.sigma, cfg.lsigma, step,
+                                                      cfg.lstep, cfg.astep, cfg.iterations)  # fmt: skip
                     good = scores > cfg.minimumScore
                     poses[good] = matched[good]
                     log_w += liks
@@ -245,14 +256,17 @@ class GMapping2D:
                     if 1.0 / np.sum(w * w) < cfg.resampleThreshold * P:
                         idx = _systematic_resample(rng, w)
                         poses, log_w, weight_sum = poses[idx], np.zeros(P), weight_sum[idx]
-                        hits, visits, sum_x, sum_y = hits[idx], visits[idx], sum_x[idx], sum_y[idx]
+                        maps.resample(idx)
                         parent[k] = idx
                         resamples += 1
                 T_map_laser = pose2.compose(poses, self.T_base_laser)
-                grid_mod.integrate_particles(hits, visits, sum_x, sum_y, ox, oy, spec.resolution_m, T_map_laser,
-                                             angles,
-                                             np.ascontiguousarray(ranges), float(inputs.range_min[k]),
-                                             self.max_range_m)  # fmt: skip
+                try:
+                    r_max = float(inputs.range_max[k])
+                    as_read = np.where(np.isposinf(ranges) | (ranges >= r_max), np.float32(r_max), ranges)
+                    max_range = cfg.maxRange if cfg.maxRange > 0 else r_max - MAX_RANGE_BELOW_RANGE_MAX_M
+                    maps.add_scan(T_map_laser, angles, as_read, float(inputs.range_min[k]), max_range, self.max_range_m)
+                except MemoryError as e:
+                    raise too_large(e.args[0] if e.args else maps.used_bytes, k, n, cfg) from None
                 updates.append(k)
                 linear, angular, last_update_ns = 0.0, 0.0, inputs.stamps_ns[k]
             history[k] = poses
@@ -262,12 +276,18 @@ class GMapping2D:
         for k in range(n - 1, -1, -1):
             path[k] = history[k, p]
             p = parent[k, p]
-        count = grid_mod.CountGrid(spec)
-        count.hits, count.visits, count.sum_x, count.sum_y = hits[best], visits[best], sum_x[best], sum_y[best]
         upd = np.asarray(updates, dtype=np.int64)
         # GMapping's path has a node per update; between updates the base moves by the odometry
         # from the last node (map -> odom is corrected only at updates), not by sampled noise.
         last = upd[np.searchsorted(upd, np.arange(n), side="right") - 1]
         path = pose2.compose(path[last], pose2.between(odom[last], odom[:n]))
-        counts = {"updates": len(updates), "resamples": resamples, "particles": P, "best_particle": best}
-        return Estimate2D(path, upd, path[upd], [], counts, grid=count)
+        counts = {
+            "updates": len(updates),
+            "resamples": resamples,
+            "particles": P,
+            "best_particle": best,
+            "map_patches_peak": maps.peak_patches,
+            "map_mb": round(maps.used_bytes / 2**20, 1),
+        }
+        del maps  # the output map is the best particle's scans laid again with their free rays (run2d)
+        return Estimate2D(path, upd, path[upd], [], counts, map_scans=upd)

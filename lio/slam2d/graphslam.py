@@ -44,7 +44,7 @@ class Estimate2D:
     T_map_keyframe: np.ndarray  # (K, 3)
     loops: list = field(default_factory=list)  # (keyframe i, keyframe j) of each loop factor
     counts: dict = field(default_factory=dict)
-    grid: object = None  # a CountGrid when the method built its own map (gmapping)
+    map_scans: np.ndarray | None = None  # the scans the map is made of (gmapping: its updates); None: every scan
 
 
 class GraphSlam2D:

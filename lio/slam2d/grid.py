@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-from numba import njit, prange
+from numba import njit
 
 OCCUPIED, FREE, UNKNOWN = 100, 0, -1
 PGM_OCCUPIED, PGM_FREE, PGM_UNKNOWN = 0, 254, 205  # what map_saver writes
@@ -47,41 +47,61 @@ class GridSpec:
 
 
 @njit(cache=True, nogil=True)
+def beam_room(max_urange, res):
+    """How many cells the longest beam ``beam_cells`` traces can visit."""
+    return int(max_urange / res * 2.0) + 2
+
+
+@njit(cache=True, nogil=True)
+def beam_cells(px, py, a, r, range_min, max_urange, ox, oy, res, rows, cols, buf):
+    """The cells one beam from (px, py) at angle ``a`` with range ``r`` visits, in order, into
+    ``buf`` (2, n) as (row, col). Returns how many, and whether the last one is its hit cell.
+    Cells outside the grid are left out; a ray cut at ``max_urange`` leaves its end cell
+    alone, as GMapping's registerScan does."""
+    if not (r > range_min):  # NaN, -inf, dropouts (0) and returns closer than range_min
+        return 0, False
+    hit = r < max_urange  # +inf: no return within range, the whole ray is free
+    rr = r if hit else max_urange
+    fx0, fy0 = (px - ox) / res, (py - oy) / res
+    fx1, fy1 = (px + rr * math.cos(a) - ox) / res, (py + rr * math.sin(a) - oy) / res
+    end_c, end_r = int(math.floor(fx1)), int(math.floor(fy1))
+    n = int(rr / res * 2.0) + 1
+    m, last = 0, -1
+    for k in range(n):
+        t = k / n
+        c = int(math.floor(fx0 + t * (fx1 - fx0)))
+        rw = int(math.floor(fy0 + t * (fy1 - fy0)))
+        if c == end_c and rw == end_r:
+            break
+        if c < 0 or rw < 0 or c >= cols or rw >= rows:
+            continue
+        idx = rw * cols + c
+        if idx == last:
+            continue
+        last = idx
+        buf[0, m], buf[1, m] = rw, c
+        m += 1
+    if hit and 0 <= end_c < cols and 0 <= end_r < rows and end_r * cols + end_c != last:
+        buf[0, m], buf[1, m] = end_r, end_c
+        return m + 1, True
+    return m, False
+
+
+@njit(cache=True, nogil=True)
 def _cast(hits, visits, sum_x, sum_y, ox, oy, res, px, py, yaw, angles, ranges, range_min, max_urange):
     """One scan from the laser pose (px, py, yaw) into one grid's counts."""
     rows, cols = hits.shape
-    fx0, fy0 = (px - ox) / res, (py - oy) / res
+    buf = np.empty((2, beam_room(max_urange, res)), dtype=np.int64)
     for b in range(ranges.shape[0]):
-        r = ranges[b]
-        if not (r > range_min):  # NaN, -inf, dropouts (0) and returns closer than range_min
-            continue
-        hit = r < max_urange  # +inf: no return within range, the whole ray is free
-        rr = r if hit else max_urange
         a = yaw + angles[b]
-        ex, ey = px + rr * math.cos(a), py + rr * math.sin(a)
-        fx1, fy1 = (ex - ox) / res, (ey - oy) / res
-        end_c, end_r = int(math.floor(fx1)), int(math.floor(fy1))
-        n = int(rr / res * 2.0) + 1
-        last = -1
-        for k in range(n):
-            t = k / n
-            c = int(math.floor(fx0 + t * (fx1 - fx0)))
-            rw = int(math.floor(fy0 + t * (fy1 - fy0)))
-            if c == end_c and rw == end_r:
-                break
-            if c < 0 or rw < 0 or c >= cols or rw >= rows:
-                continue
-            idx = rw * cols + c
-            if idx == last:
-                continue
-            last = idx
-            visits[rw, c] += 1
-        # A ray cut at max_urange leaves its end cell alone, as GMapping's registerScan does.
-        if hit and 0 <= end_c < cols and 0 <= end_r < rows and end_r * cols + end_c != last:
-            visits[end_r, end_c] += 1
-            hits[end_r, end_c] += 1
-            sum_x[end_r, end_c] += ex
-            sum_y[end_r, end_c] += ey
+        m, hit = beam_cells(px, py, a, ranges[b], range_min, max_urange, ox, oy, res, rows, cols, buf)
+        for i in range(m):
+            visits[buf[0, i], buf[1, i]] += 1
+        if hit:
+            rw, c = buf[0, m - 1], buf[1, m - 1]
+            hits[rw, c] += 1
+            sum_x[rw, c] += px + ranges[b] * math.cos(a)
+            sum_y[rw, c] += py + ranges[b] * math.sin(a)
 
 
 @njit(cache=True, nogil=True)
@@ -102,28 +122,6 @@ def integrate_scans(hits, visits, sum_x, sum_y, ox, oy, res, T_map_laser, angles
             angles[s],
             ranges[s],
             range_min[s],
-            max_urange,
-        )
-
-
-@njit(cache=True, nogil=True, parallel=True)
-def integrate_particles(hits, visits, sum_x, sum_y, ox, oy, res, T_map_laser, angles, ranges, range_min, max_urange):
-    """One scan (B,) into each particle's grid (P, rows, cols), from each particle's laser pose (P, 3)."""
-    for p in prange(hits.shape[0]):  # one grid per particle: no two threads write one cell
-        _cast(
-            hits[p],
-            visits[p],
-            sum_x[p],
-            sum_y[p],
-            ox,
-            oy,
-            res,
-            T_map_laser[p, 0],
-            T_map_laser[p, 1],
-            T_map_laser[p, 2],
-            angles,
-            ranges,
-            range_min,
             max_urange,
         )
 

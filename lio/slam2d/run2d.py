@@ -69,15 +69,14 @@ def make_method(cfg: Config, max_range_m: float, method: str | None = None):
 
 
 def estimate_map(inputs: Inputs2D, est: Estimate2D, cfg: Config, max_range_m: float):
-    """The occupancy grid (cropped) and its spec: the method's own map (gmapping) or every scan
-    laid at its optimised pose (graphslam)."""
-    count = est.grid
-    T_map_laser = pose2.compose(est.T_map_base, np.asarray(cfg.slam2d.base_T_laser))
-    if count is None:
-        spec = grid_mod.GridSpec.around(T_map_laser[:, :2], max_range_m + 2 * cfg.slam2d.delta, cfg.slam2d.delta)
-        count = grid_mod.CountGrid(spec)
-        n = len(est.T_map_base)
-        count.add_scans(T_map_laser, inputs.angles[:n], inputs.ranges[:n], inputs.range_min[:n], max_range_m)
+    """The occupancy grid (cropped) and its spec: every scan of the method's map (graphslam: all
+    of them; gmapping: its updates, as its best particle's map) laid at its estimated pose."""
+    n = len(est.T_map_base)
+    idx = np.arange(n) if est.map_scans is None else np.asarray(est.map_scans)
+    T_map_laser = pose2.compose(est.T_map_base[idx], np.asarray(cfg.slam2d.base_T_laser))
+    spec = grid_mod.GridSpec.around(T_map_laser[:, :2], max_range_m + 2 * cfg.slam2d.delta, cfg.slam2d.delta)
+    count = grid_mod.CountGrid(spec)
+    count.add_scans(T_map_laser, inputs.angles[idx], inputs.ranges[idx], inputs.range_min[idx], max_range_m)
     return grid_mod.crop(count.occupancy(cfg.slam2d.occ_thresh), count.spec)
 
 
