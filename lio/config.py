@@ -313,6 +313,13 @@ class Slam2d(_Section):
     local_map_keyframes: int = Field(12, gt=0, le=1000, description="latest keyframes a scan is matched against")
     match_max_dist_m: float = Field(0.3, gt=0.0, le=10.0, description="largest point-to-line correspondence distance")
     match_min_overlap: float = Field(0.5, gt=0.0, le=1.0, description="scan points with a correspondence, fraction")
+    wheel_scale: bool = Field(
+        True,
+        description=(
+            "graphslam: learn the wheel odometry's scale from the scans the matcher constrains in every "
+            "direction, and scale the guess with it where it does not (a bare corridor); report.json counts.wheel_scale"
+        ),
+    )
     odom_sigmas: list[float] = Field(
         default_factory=lambda: [0.02, 0.02, 0.01], description="scan-match factor sigmas: x, y (m), yaw (rad)"
     )

@@ -294,7 +294,9 @@ def _simulate_staged(out: Path, overwrite: bool, **kwargs):
 @app.command()
 def simulate(
     out: Path = typer.Argument(..., help="output folder for the bag, ground truth and config"),
-    profile: str = typer.Option("drive", help="walk | drive | corridor | tunnel | turtlebot-house | turtlebot-world"),
+    profile: str = typer.Option(
+        "drive", help="walk | drive | corridor | tunnel | turtlebot-house | turtlebot-world | turtlebot-office"
+    ),
     seed: int = typer.Option(0, help="random seed (output is deterministic per seed)"),
     duration: float | None = typer.Option(None, help="seconds to simulate"),
     laps: int | None = typer.Option(None, help="laps of the closed route"),
@@ -360,7 +362,7 @@ def simulate(
         return
     if profile not in ("walk", "drive", "corridor", "tunnel"):
         raise LioError(
-            "--profile must be walk, drive, corridor, turtlebot-house or turtlebot-world (or tunnel), "
+            "--profile must be walk, drive, corridor, turtlebot-house, turtlebot-world or turtlebot-office (or tunnel), "
             f"got {validate.shown(profile)}"
         )
     if spin not in ("cw", "ccw"):

@@ -294,7 +294,7 @@ def format_table(rows: list[dict]) -> str:
 
 
 def simulate(out: Path, profile: str, seed: int, duration, laps, fmt: str, overwrite: bool):
-    """`lio simulate --profile turtlebot-house | turtlebot-world`."""
+    """`lio simulate --profile turtlebot-house | turtlebot-world | turtlebot-office`."""
     from lio.sim.turtlebot import PROFILES_2D
 
     if profile not in PROFILES_2D:

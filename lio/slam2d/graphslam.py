@@ -32,6 +32,8 @@ LOOP_NEIGHBOURS = 3  # keyframes either side of a loop candidate in its referenc
 LOOP_EXTRA_UPDATES = 3  # iSAM2 relinearisation after a loop, as LIO-SAM does
 COARSE_FACTOR = 4.0  # a retried match first searches this many times match_max_dist_m
 RETRY_OVERLAP = 0.9  # a scan match that fits fewer of the scan's points is tried again coarse to fine
+SCALE_MIN_TRAVEL_M = 2.0  # wheel travel, in scans the matcher fully constrained, before its scale is used
+SCALE_LIMITS = (0.8, 1.2)  # the wheel odometry's scale factor is trusted within these
 MIN_SCAN_POINTS = 20
 
 
@@ -130,6 +132,11 @@ class GraphSlam2D:
         ref = self._line_map(nbrs)
         guess = self._laser(self.kf_T[j])
         res = matching.match(self.kf_points[j], ref, guess, 2.0 * cfg.match_max_dist_m)
+        if res.overlap < RETRY_OVERLAP:  # drifted further than that: coarse to fine, as for a scan
+            coarse = matching.match(self.kf_points[j], ref, guess, COARSE_FACTOR * cfg.match_max_dist_m)
+            again = matching.match(self.kf_points[j], ref, coarse.T_map_laser, 2.0 * cfg.match_max_dist_m)
+            if again.overlap > res.overlap and np.isfinite(again.rmse_m):
+                res = again
         res = matching.match(self.kf_points[j], ref, res.T_map_laser, cfg.match_max_dist_m)
         if res.degenerate or res.overlap < cfg.loop_min_overlap or res.rmse_m > cfg.loop_max_rmse_m:
             self.counts["loops_rejected"] += 1
@@ -149,12 +156,19 @@ class GraphSlam2D:
         rel = np.zeros((n, 3))
         T_prev, velocity = np.zeros(3), np.zeros(3)
         local = None
+        # The wheels' scale (a worn tyre, a wrong radius) from the scans the matcher constrains in
+        # every direction; along a bare corridor it does not, and the guess it keeps is scaled.
+        wheel_m, matched_m, scale = 0.0, 0.0, 1.0
         for k in range(n):
             if progress is not None and progress(k, n):
                 n = k
                 break
             points = matching.scan_points(inputs.ranges[k], inputs.angles[k], inputs.range_min[k], self.max_range_m)
-            guess = pose2.compose(T_prev, inc[k] if inc is not None else velocity)
+            step = velocity
+            if inc is not None:
+                step = inc[k].copy()
+                step[:2] *= scale
+            guess = pose2.compose(T_prev, step)
             if k == 0:
                 T = np.zeros(3)
             elif len(points) < MIN_SCAN_POINTS or local is None:
@@ -173,6 +187,12 @@ class GraphSlam2D:
                 if res.overlap >= cfg.match_min_overlap and np.isfinite(res.rmse_m):
                     T = pose2.compose(res.T_map_laser, pose2.inverse(self.T_base_laser))
                     self.counts["degenerate"] += int(res.degenerate)
+                    wheel = np.hypot(inc[k, 0], inc[k, 1]) if inc is not None else 0.0
+                    if cfg.wheel_scale and not res.degenerate and wheel > 1e-4:
+                        wheel_m += wheel
+                        matched_m += float(pose2.between(T_prev, T)[:2] @ inc[k, :2]) / wheel
+                        if wheel_m >= SCALE_MIN_TRAVEL_M:
+                            scale = float(np.clip(matched_m / wheel_m, *SCALE_LIMITS))
                 else:
                     T = guess
                     self.counts["match_failed"] += 1
@@ -191,4 +211,5 @@ class GraphSlam2D:
             T_prev = T
         T_map_base = pose2.compose(self.kf_T[anchor[:n]], rel[:n])
         counts = {**self.counts, "keyframes": len(self.kf_scan), "loops": len(self.loops)}
+        counts["wheel_scale"] = round(scale, 4)
         return Estimate2D(T_map_base, np.asarray(self.kf_scan), self.kf_T.copy(), list(self.loops), counts)

@@ -163,7 +163,7 @@ def test_every_option_says_what_it_does_and_flags_are_flags():
     [
         (
             ["simulate", "{tmp}/s", "--profile", "bogus"],
-            "--profile must be walk, drive, corridor, turtlebot-house or turtlebot-world",
+            "--profile must be walk, drive, corridor, turtlebot-house, turtlebot-world or turtlebot-office",
         ),
         (["simulate", "{tmp}/s", "--format", "zip"], "--format must be"),
         (["run", "{tmp}/missing.bag", "--out", "{tmp}/o"], "does not exist"),

@@ -549,3 +549,36 @@ def test_batch_maps_a_2d_bag_beside_a_3d_one(capsys, tmp_path, house_bag):
         (row,) = list(csv.DictReader(f))
     assert row["status"] == "ok" and float(row["ate_rmse_m"]) < 0.5 and int(row["keyframes"]) > 5
     assert (out / "sim" / "map.pgm").is_file()
+
+
+@pytest.fixture(scope="session")
+def office_lap(tmp_path_factory):
+    """One lap of the office floor: a bare corridor, four identical offices."""
+    from lio.sim.turtlebot import simulate_2d
+
+    return simulate_2d(tmp_path_factory.mktemp("office") / "sim", "turtlebot-office", seed=1, laps=1)
+
+
+def test_a_bare_corridor_is_not_stretched_by_the_wheels_scale(capsys, tmp_path, office_lap):
+    """The simulated wheels read 1-2 % long; along the bare corridor the matcher keeps the guess.
+    graphslam learns the scale where it can match and uses it there; without it the corridor
+    stretches as the wheels do."""
+    meta = json.loads(office_lap.metadata_json.read_text())
+    ate = {}
+    for learn in (True, False):
+        cfg = tmp_path / f"cfg_{learn}.yaml"
+        cfg.write_text(office_lap.config_yaml.read_text() + f"  wheel_scale: {str(learn).lower()}\n")
+        out = tmp_path / f"out_{learn}"
+        rc, _, err = _lio(
+            capsys, "run", office_lap.bag_path, "--config", cfg, "--out", out, "--gt", office_lap.gt_tum, "--quiet",
+            "--no-plots",
+        )  # fmt: skip
+        assert rc == 0, err
+        report = json.loads((out / "report.json").read_text())
+        ate[learn] = report["evaluation"]["ate_rmse_m"]
+        if learn:
+            want = 1.0 / (1.0 + meta["odometry"]["scale_v"])
+            assert report["counts"]["wheel_scale"] == pytest.approx(want, abs=0.004)
+        else:
+            assert report["counts"]["wheel_scale"] == 1.0
+    assert ate[True] < 0.03 and ate[True] < 0.6 * ate[False], ate

@@ -104,14 +104,16 @@ def test_a_worker_killed_mid_study_is_retried_and_every_trial_accounted_for(driv
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster:
 
         def kill_a_worker(trial, study):
-            if trial.number == 1:  # the second round starts now; each trial maps for several seconds
+            if trial.number == 1:  # the second round starts now; each trial maps for a few seconds
                 pid = next(iter(cluster.workers.values())).process.pid
 
                 def kill():
                     os.kill(pid, signal.SIGKILL)
                     killed.append(pid)
 
-                threading.Timer(2.0, kill).start()
+                # Soon, while the next trials map: at 2 s a fast machine had finished them (the
+                # worker gone, nothing killed).
+                threading.Timer(0.3, kill).start()
 
         study = tune(
             [drive_bag.bag_path],

@@ -26,7 +26,7 @@ from lio.sim import EPOCH_NS, write_tum
 
 __all__ = ["PROFILES_2D", "Sim2DResult", "World2D", "cast_rays", "segment_distance", "simulate_2d", "world_2d"]
 
-PROFILES_2D = ("turtlebot-house", "turtlebot-world")
+PROFILES_2D = ("turtlebot-house", "turtlebot-world", "turtlebot-office")
 DEFAULT_LAPS = 3
 
 # Clocks: all stamps are integer nanoseconds after EPOCH_NS.
@@ -200,11 +200,36 @@ def _arena() -> tuple[list, list, list]:
     return walls, route, radii
 
 
+def _office() -> tuple[list, list, list]:
+    """A corridor 26 m x 1.8 m, its west 10 m bare, with four identical offices (4 m x 3.5 m,
+    the same door, desk and cabinet in each) along the east 16 m, joined by doors in a row.
+    Along the bare stretch the laser (3.5 m) sees two parallel walls and nothing that fixes the
+    position along them; the offices look alike to a scan matcher, 4 m apart."""
+    walls = []
+    walls += _box(-10.1, -0.1, 16.1, 0.0)  # corridor, south
+    walls += _box(-10.1, 0.0, -10.0, 1.8) + _box(16.0, 0.0, 16.1, 1.8)  # corridor ends
+    doors = [(x0 + 1.525, x0 + 2.475) for x0 in (0.0, 4.0, 8.0, 12.0)]  # each office's door, 0.95 m
+    edges = [-10.1] + [e for d in doors for e in d] + [16.1]
+    for xa, xb in zip(edges[0::2], edges[1::2]):
+        walls += _box(xa, 1.8, xb, 1.9)  # corridor, north: the offices' front wall
+    walls += _box(-0.1, 1.9, 0.0, 5.4) + _box(16.0, 1.9, 16.1, 5.4) + _box(-0.1, 5.4, 16.1, 5.5)
+    for x in (4.0, 8.0, 12.0):  # between offices: a door centred on y = 4.375
+        walls += _box(x - 0.05, 1.9, x + 0.05, 3.9) + _box(x - 0.05, 4.85, x + 0.05, 5.4)
+    for x0 in (0.0, 4.0, 8.0, 12.0):
+        walls += _box(x0 + 0.4, 2.4, x0 + 1.2, 3.2)  # desk
+        walls += _box(x0 + 2.7, 5.0, x0 + 3.5, 5.4)  # cabinet
+    # East along the bare corridor and the offices' doors, into the last office, west through
+    # the row of offices, out of the first, west along the corridor and back round.
+    route = [(-8.0, 0.6), (14.0, 0.6), (14.0, 4.375), (2.0, 4.375), (2.0, 1.2), (-9.3, 1.2), (-9.3, 0.6)]
+    radii = [0.0, 0.5, 0.5, 0.5, 0.5, 0.3, 0.3]
+    return walls, route, radii
+
+
 def world_2d(profile: str) -> World2D:
     """The profile's walls and route in the world frame (origin at the start, x along its heading)."""
     if profile not in PROFILES_2D:
         raise ValueError(f"profile must be one of {PROFILES_2D}, got {profile!r}")
-    walls, route, radii = _house() if profile == "turtlebot-house" else _arena()
+    walls, route, radii = {"turtlebot-house": _house, "turtlebot-world": _arena, "turtlebot-office": _office}[profile]()
     route_xy = np.asarray(route, dtype=float)
     start = route_xy[0]
     yaw0 = math.atan2(*(route_xy[1] - start)[::-1])
