@@ -46,33 +46,46 @@ BOOTSTRAP_PASSES = 2  # alignments: from rest, then with both sweeps deskewed at
 DESKEW_SAMPLES = 11  # gyro rotations across a sweep, for the bootstrap's deskew
 RECOVERY_S = 3.0  # after an IMU reset or an implausible guess, registrations are plain LIO-SAM's this long
 FORCE_WINDOW_S = 0.05  # the specific force is kept as one mean per window, for ``up_in_map``
+FORCE_UNITS = 1e9  # its sums are integers of this many per m/s^2: exact, in any order
 UP_EDGE_S = 1.0  # the velocity at each end of the run, for ``up_in_map``: the mean over this long
 UP_MIN_SPAN_S = 5.0  # a run shorter than this gives no gravity direction
 
 
 class SpecificForceLog:
     """The accelerometer's mean reading (LiDAR frame) over each FORCE_WINDOW_S of the IMU
-    stream: with the run's attitudes it gives the direction of gravity in the map frame."""
+    stream: with the run's attitudes it gives the direction of gravity in the map frame.
+
+    The sums are kept in integer nano-units (m/s^2 x 1e9), so that they do not depend on
+    whether the samples came one by one or in runs (the bag read in the run or in its helper)."""
 
     def __init__(self) -> None:
         self.windows: list[int] = []
-        self.sums: list[np.ndarray] = []
+        self.sums: list[np.ndarray] = []  # int64, FORCE_UNITS per m/s^2
         self.counts: list[int] = []
 
     def add(self, stamp_s: float, acc_lidar: np.ndarray) -> None:
+        acc = np.asarray(acc_lidar, dtype=float)
+        if not np.all(np.isfinite(acc)):
+            return
         window = int(np.floor(stamp_s / FORCE_WINDOW_S))
+        units = np.rint(acc * FORCE_UNITS).astype(np.int64)
         if self.windows and self.windows[-1] == window:
-            self.sums[-1] = self.sums[-1] + acc_lidar
+            self.sums[-1] = self.sums[-1] + units
             self.counts[-1] += 1
         else:
             self.windows.append(window)
-            self.sums.append(np.array(acc_lidar, dtype=float))
+            self.sums.append(units)
             self.counts.append(1)
 
     def add_batch(self, stamps_s, acc_lidar: np.ndarray) -> None:
-        windows = np.floor(np.asarray(stamps_s, dtype=float) / FORCE_WINDOW_S).astype(np.int64)
+        acc = np.asarray(acc_lidar, dtype=float).reshape(-1, 3)
+        finite = np.all(np.isfinite(acc), axis=1)
+        windows = np.floor(np.asarray(stamps_s, dtype=float)[finite] / FORCE_WINDOW_S).astype(np.int64)
+        if len(windows) == 0:
+            return
+        units = np.rint(acc[finite] * FORCE_UNITS).astype(np.int64)
         starts = np.flatnonzero(np.r_[True, windows[1:] != windows[:-1]])
-        sums = np.add.reduceat(np.asarray(acc_lidar, dtype=float), starts, axis=0)
+        sums = np.add.reduceat(units, starts, axis=0)
         counts = np.diff(np.r_[starts, len(windows)])
         for window, total, n in zip(windows[starts].tolist(), sums, counts.tolist()):
             if self.windows and self.windows[-1] == window:
@@ -102,7 +115,7 @@ class SpecificForceLog:
         if inside.sum() < 0.5 * (t_b - t_a) / FORCE_WINDOW_S:
             return None
         counts = np.asarray(self.counts, dtype=float)[inside]
-        mean_f = np.asarray(self.sums)[inside] / counts[:, None]
+        mean_f = np.asarray(self.sums, dtype=float)[inside] / FORCE_UNITS / counts[:, None]
         attitude = Slerp(stamps_s, Rotation.from_matrix(poses[:, :3, :3]))(centre_s[inside])
         force_map = np.average(attitude.apply(mean_f), axis=0, weights=counts)
 

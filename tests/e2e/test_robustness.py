@@ -730,3 +730,25 @@ def test_tuned_allocator_reuses_freed_arrays_instead_of_new_pages():
     # 5 x 40 MiB is 51200 pages of 4 KiB, or 100 huge pages where the kernel gives those.
     assert faults["plain"] >= 100
     assert faults["tuned"] < 0.1 * faults["plain"]
+
+
+@pytest.fixture(scope="module")
+def hdl64_bag(sim_root):
+    """6 s of a 64-beam drive (HDL-64E layout, 1024 columns), as the benchmark's real-KITTI-like case."""
+    from lio.sim import simulate
+
+    return simulate(sim_root / "hdl64", profile="drive", seed=7, duration_s=6.0, n_scan=64, horizon_scan=1024)
+
+
+@pytest.mark.parametrize("kind", ["drive", "walk", "hdl64"])
+def test_each_benchmark_kind_gives_the_same_files_on_one_and_two_cores(kind, request, tmp_path, capsys, monkeypatch):
+    """The benchmark's kinds of bag (a 16-beam drive with GPS and loops, a handheld Ouster walk
+    from a ROS2 bag, 64 beams): numberOfCores 1 and 2 write the same results."""
+    sim = request.getfixturevalue(f"{kind}_bag")
+
+    def loops_soon(cfg):
+        cfg.loop.time_diff_s = 1.0
+        cfg.loop.search_num = 2
+
+    rep = same_on_one_and_two_cores(tmp_path, capsys, sim.bag_path, sim, monkeypatch, loops_soon)
+    assert rep["scans"]["mapped"] > 10

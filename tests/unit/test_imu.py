@@ -415,3 +415,22 @@ def test_gravity_is_found_in_a_map_frame_the_attitudes_tilted():
     assert np.degrees(np.arccos(np.clip(up @ truth, -1, 1))) < 0.05, (up, truth)
     assert np.degrees(np.arccos(up[2])) > 0.7  # the lean is seen, not the map's z
     assert log.up_in_map(t_s[scans][:30], poses[:30]) is None  # 3 s: too short to tell
+
+
+def test_the_specific_force_sums_do_not_depend_on_how_the_samples_came():
+    """One by one (the bag read in the run) or in runs of any length (read by its helper): the
+    same sums to the bit, so 1 and 2 cores write the same report.json."""
+    from lio.imu.odometry import SpecificForceLog
+
+    rng = np.random.default_rng(5)
+    t_s = np.arange(0.0, 3.0, 0.005)
+    f = rng.normal([0.3, -0.2, 9.8], 0.7, (len(t_s), 3))
+    one = SpecificForceLog()
+    for t, a in zip(t_s, f):
+        one.add(t, a)
+    runs = SpecificForceLog()
+    cuts = np.sort(rng.choice(np.arange(1, len(t_s)), 40, replace=False))
+    for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(t_s)]):
+        runs.add_batch(t_s[a:b], f[a:b])
+    assert one.windows == runs.windows and one.counts == runs.counts
+    assert all(np.array_equal(x, y) for x, y in zip(one.sums, runs.sums))
