@@ -328,8 +328,8 @@ class Slam2d(_Section):
         2.0, gt=0.0, le=1000.0, description="loop candidates this close to the new keyframe"
     )
     loop_time_diff_s: float = Field(20.0, ge=0.0, description="candidates at least this much older")
-    loop_max_rmse_m: float = Field(0.05, gt=0.0, description="verification: largest point-to-line RMSE")
-    loop_min_overlap: float = Field(0.7, gt=0.0, le=1.0, description="verification: scan points matched, fraction")
+    loop_max_rmse_m: float = Field(0.08, gt=0.0, description="verification: largest point-to-line RMSE")
+    loop_min_overlap: float = Field(0.6, gt=0.0, le=1.0, description="verification: scan points matched, fraction")
     loop_sigmas: list[float] = Field(
         default_factory=lambda: [0.05, 0.05, 0.02], description="loop factor sigmas: x, y (m), yaw (rad)"
     )
