@@ -116,6 +116,20 @@ class GraphSlam2D:
         est = self.isam.calculateEstimate()
         self.kf_T = np.array([[p.x(), p.y(), p.theta()] for p in (est.atPose2(i) for i in range(j + 1))])
 
+    def _match(self, points, ref: matching.LineMap, T_guess, max_dist_m: float) -> matching.MatchResult:
+        """matching.match within ``max_dist_m``; one that fits less than RETRY_OVERLAP of the
+        points is tried again coarse to fine (the guess may be off by more than the
+        correspondence distance: a turn on worn wheels, drift before a loop), and the retry is
+        kept when it fits more."""
+        res = matching.match(points, ref, T_guess, max_dist_m)
+        if res.overlap < RETRY_OVERLAP:
+            coarse = matching.match(points, ref, T_guess, COARSE_FACTOR * self.cfg.match_max_dist_m)
+            if np.isfinite(coarse.rmse_m):
+                again = matching.match(points, ref, coarse.T_map_laser, max_dist_m)
+                if again.overlap > res.overlap and np.isfinite(again.rmse_m):
+                    res = again
+        return res
+
     def _loop_factor(self, j: int, stamps_ns):
         cfg = self.cfg
         t_j = stamps_ns[self.kf_scan[j]]
@@ -131,12 +145,7 @@ class GraphSlam2D:
         nbrs = [n for n in nbrs if stamps_ns[self.kf_scan[n]] <= t_j - cfg.loop_time_diff_s * 1e9]
         ref = self._line_map(nbrs)
         guess = self._laser(self.kf_T[j])
-        res = matching.match(self.kf_points[j], ref, guess, 2.0 * cfg.match_max_dist_m)
-        if res.overlap < RETRY_OVERLAP:  # drifted further than that: coarse to fine, as for a scan
-            coarse = matching.match(self.kf_points[j], ref, guess, COARSE_FACTOR * cfg.match_max_dist_m)
-            again = matching.match(self.kf_points[j], ref, coarse.T_map_laser, 2.0 * cfg.match_max_dist_m)
-            if again.overlap > res.overlap and np.isfinite(again.rmse_m):
-                res = again
+        res = self._match(self.kf_points[j], ref, guess, 2.0 * cfg.match_max_dist_m)
         res = matching.match(self.kf_points[j], ref, res.T_map_laser, cfg.match_max_dist_m)
         if res.degenerate or res.overlap < cfg.loop_min_overlap or res.rmse_m > cfg.loop_max_rmse_m:
             self.counts["loops_rejected"] += 1
@@ -175,15 +184,7 @@ class GraphSlam2D:
                 T = guess
                 self.counts["match_failed"] += 1
             else:
-                res = matching.match(points, local, self._laser(guess), cfg.match_max_dist_m)
-                if res.overlap < RETRY_OVERLAP:
-                    # The odometry's guess may be off by more than the correspondence distance (a
-                    # turn on worn wheels): coarse to fine from it, kept when it fits more points.
-                    coarse = matching.match(points, local, self._laser(guess), COARSE_FACTOR * cfg.match_max_dist_m)
-                    if np.isfinite(coarse.rmse_m):
-                        again = matching.match(points, local, coarse.T_map_laser, cfg.match_max_dist_m)
-                        if again.overlap > res.overlap and np.isfinite(again.rmse_m):
-                            res = again
+                res = self._match(points, local, self._laser(guess), cfg.match_max_dist_m)
                 if res.overlap >= cfg.match_min_overlap and np.isfinite(res.rmse_m):
                     T = pose2.compose(res.T_map_laser, pose2.inverse(self.T_base_laser))
                     self.counts["degenerate"] += int(res.degenerate)
