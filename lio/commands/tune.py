@@ -241,6 +241,12 @@ class Inputs:
     storage: str
     default_storage: bool
     names: list[str] = field(default_factory=list)  # each bag's folder in a trial
+    validate_names: list[str] = field(default_factory=list)  # each --validate bag's folder
+
+
+def _result_name(bag: Path) -> str:
+    """The folder a bag's results take in a trial: a ROS1 bag's stem, a ROS2 bag folder's name."""
+    return bag.stem if bag.is_file() else bag.name
 
 
 def _bag_list(bags, option: str) -> list[Path]:
@@ -301,7 +307,7 @@ def check_inputs(
     if not bag_paths:
         raise ConfigError("lio tune needs at least one bag")
     val_paths = _bag_list(validate_bags, "--validate bags")
-    names = [b.stem if b.is_file() else b.name for b in bag_paths]
+    names = [_result_name(b) for b in bag_paths]
     seen: dict[str, Path] = {}
     for name, bag in zip(names, bag_paths):
         if name in seen:
@@ -316,7 +322,7 @@ def check_inputs(
                     f"--validate {v} is also a bag the search tunes on ({b}): validation measures a config on bags "
                     "the search never scores; give another --validate bag"
                 )
-    val_names = [b.stem if b.is_file() else b.name for b in val_paths]
+    val_names = [_result_name(b) for b in val_paths]
     if len(set(val_names)) != len(val_names):
         raise ConfigError(
             f"two --validate bags share the name of their result folder ({', '.join(val_names)}); rename one"
@@ -370,6 +376,7 @@ def check_inputs(
         url,
         storage is None,
         names,
+        val_names,
     )
 
 
@@ -674,7 +681,7 @@ def _validate_leaders(study, base, inp: Inputs, top: int, timeout_s, client, sto
                 bag,
                 inp.validate_gts[k] if inp.validate_gts else None,
                 cfg,
-                str(where / (Path(bag).stem if Path(bag).is_file() else Path(bag).name)),
+                str(where / inp.validate_names[k]),
                 objective,
                 timeout_s,
                 stop.name,
