@@ -419,6 +419,8 @@ class _Run:
                 self.scans.skip(f"registration_failed:{res.reason}")
                 return
             T = self.mapper.transform_update(res, self.odometry.roll_pitch(t0))
+            # Points the robust gate took for things that moved stay out of the map.
+            info = info.without(res.outlier_corner, res.outlier_surf)
         self.scans.mapped += 1
         self.timers.first_scan_mapped()
         if self.after_first_scan:

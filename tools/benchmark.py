@@ -450,7 +450,12 @@ def compare(now_json: Path, before_json: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     known = ", ".join([*CASES, *REAL_CASES])
-    ap.add_argument("--cases", default=DEFAULT_CASES, help=f"comma-separated, or 'all' ({known})")
+    ap.add_argument(
+        "--cases",
+        default=None,
+        help=f"comma-separated, or 'all' ({known}); default {DEFAULT_CASES}, or with --score the score's cases "
+        "(a subset given with --score scores just those: a quick look, not the score)",
+    )
     ap.add_argument("--work", type=Path, default=Path("/tmp/lio_bench"))
     ap.add_argument("--laps", type=int, default=2)
     ap.add_argument("--walk-laps", type=int, default=1, help="laps of the walk route (385 m each)")
@@ -470,11 +475,12 @@ def main(argv: list[str] | None = None) -> int:
         compare(args.compare, args.baseline)
         return 0
     if args.score:
-        names = [*SCORE_CASES, *REAL_CASES]
+        names = [*SCORE_CASES, *REAL_CASES] if args.cases is None else [c.strip() for c in args.cases.split(",") if c]
         seeds = [int(v) for v in (args.seeds or SCORE_SEEDS).split(",")]
         duration = args.score_duration
     else:
-        names = [*CASES, *REAL_CASES] if args.cases == "all" else [c.strip() for c in args.cases.split(",") if c]
+        cases = args.cases or DEFAULT_CASES
+        names = [*CASES, *REAL_CASES] if cases == "all" else [c.strip() for c in cases.split(",") if c]
         seeds = [int(v) for v in args.seeds.split(",")] if args.seeds else [args.seed]
         duration = args.duration
     rows = []

@@ -7,6 +7,7 @@ Times are float64 seconds (ROS time) next to the exact integer nanoseconds.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, NamedTuple
 
@@ -134,6 +135,22 @@ class CloudInfo:
     @property
     def stamp_s(self) -> float:
         return self.stamp_ns * 1e-9
+
+    def without(self, corner_index: np.ndarray | None, surf_index: np.ndarray | None) -> CloudInfo:
+        """This scan with the given corner and surface points left out (None: none)."""
+        corner = np.ones(len(self.corner_xyz), dtype=bool)
+        surf = np.ones(len(self.surf_xyz), dtype=bool)
+        if corner_index is not None:
+            corner[corner_index] = False
+        if surf_index is not None:
+            surf[surf_index] = False
+        return dataclasses.replace(
+            self,
+            corner_xyz=self.corner_xyz[corner],
+            corner_intensity=self.corner_intensity[corner],
+            surf_xyz=self.surf_xyz[surf],
+            surf_intensity=self.surf_intensity[surf],
+        )
 
 
 @dataclass

@@ -107,6 +107,10 @@ class RegistrationResult:
     reason: str
     eigenvalues: np.ndarray | None = None  # (6,) of JᵀJ at the first iteration, ascending
     weak_directions: np.ndarray | None = None  # (6,k) map-frame perturbations (w, v) projected out
+    # Indices into the scan's corner and surface points whose match lay beyond the robust gate
+    # at the final pose: points on things that moved, kept out of the keyframe's map points.
+    outlier_corner: np.ndarray | None = None
+    outlier_surf: np.ndarray | None = None
 
 
 # --- neighbourhood fits -------------------------------------------------------------------
@@ -330,7 +334,16 @@ def register_scan(
         reason,
         eigenvalues,
         weak if degenerate else None,
+        _beyond(lines, d_corner, gate[0]),
+        _beyond(planes, d_surf, gate[1]),
     )
+
+
+def _beyond(matches: _Matches | None, distances: np.ndarray, gate_m: float) -> np.ndarray | None:
+    """The scan points of ``matches`` whose distance (the last iteration's) exceeds ``gate_m``."""
+    if matches is None or not np.isfinite(gate_m):
+        return None
+    return matches.index[distances > gate_m]
 
 
 # --- LIO-SAM transformUpdate --------------------------------------------------------------

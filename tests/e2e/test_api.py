@@ -124,3 +124,35 @@ def test_only_lio_is_installed_at_the_top_level(tmp_path):
     out = subprocess.run([sys.executable, "-c", probe], cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+def test_points_the_robust_gate_rejects_stay_out_of_the_keyframes(drive_bag, monkeypatch):
+    """Each mapped scan reaches the map without the points its registration took for things
+    that moved (RegistrationResult.outlier_*), and only without those."""
+    from lio import Pipeline, load_config
+    from lio.mapping.optimization import MapOptimizer
+
+    registered, added = {}, []
+    register, add_scan = MapOptimizer.register, MapOptimizer.add_scan
+
+    def spy_register(self, info, local_map, guess, robust=True):
+        res = register(self, info, local_map, guess, robust=robust)
+        registered[info.stamp_ns] = (info, res)  # the last registration of a scan is the one kept
+        return res
+
+    def spy_add_scan(self, info, T):
+        added.append(info)
+        return add_scan(self, info, T)
+
+    monkeypatch.setattr(MapOptimizer, "register", spy_register)
+    monkeypatch.setattr(MapOptimizer, "add_scan", spy_add_scan)
+    cfg, _ = load_config(drive_bag.config_yaml)
+    Pipeline(cfg).run(drive_bag.bag_path, duration_s=DURATION_S)
+    dropped = 0
+    for info in added[1:]:  # the first scan is not registered
+        before, res = registered[info.stamp_ns]
+        out = np.zeros(0, dtype=int) if res.outlier_surf is None else res.outlier_surf  # None: gate off
+        keep = np.setdiff1d(np.arange(len(before.surf_xyz)), out)
+        np.testing.assert_array_equal(info.surf_xyz, before.surf_xyz[keep])
+        dropped += len(out)
+    assert len(added) > 20 and dropped > 0

@@ -550,3 +550,21 @@ def test_points_on_something_that_moved_do_not_pull_the_pose(yard, monkeypatch):
         assert result.ok, result.reason
         errors[k] = pose_error(T_true, result.T_map_lidar)[0]
     assert errors[registration.ROBUST_GATE_K] < 0.02 < errors[0.0], errors
+    # The van's points are the outliers handed back, to be kept out of the keyframe's map points;
+    # the scene's own points are not.
+    outliers = result.outlier_surf
+    on_van = outliers >= len(surf_scan)
+    assert on_van.sum() > 0.6 * 900 and (~on_van).sum() < 0.01 * len(surf_scan), (on_van.sum(), (~on_van).sum())
+
+
+def test_a_scan_without_its_outliers_keeps_every_other_point_in_order():
+    from lio.io.records import CloudInfo
+
+    rng = np.random.default_rng(3)
+    corner, surf = rng.normal(size=(6, 3)).astype(np.float32), rng.normal(size=(9, 3)).astype(np.float32)
+    info = CloudInfo(5, None, corner, np.arange(6, dtype=np.float32), surf, np.arange(9, dtype=np.float32))
+    kept = info.without(np.array([1, 4]), None)
+    np.testing.assert_array_equal(kept.corner_xyz, corner[[0, 2, 3, 5]])
+    np.testing.assert_array_equal(kept.corner_intensity, [0, 2, 3, 5])
+    np.testing.assert_array_equal(kept.surf_xyz, surf)
+    assert kept.stamp_ns == 5 and len(info.corner_xyz) == 6  # the original is untouched
