@@ -162,7 +162,22 @@ class Pipeline:
                 run.warnings.extend(notes or [])
                 interrupted, error = self._read(run, reader, stop, stage, start_s, duration_s, wall0, bag_helper)
                 result = build_result(
-                    run, reader, bag_path, config_path, time.perf_counter() - wall0, interrupted, error
+                    cfg=run.cfg,
+                    mapper=run.mapper,
+                    odometry=run.odometry,
+                    loops=run.loops,
+                    scans=run.scans.to_dict(run.sync),
+                    mapped=run.scans.mapped,
+                    warnings=run.warnings,
+                    timers=run.timers,
+                    processed_s=run.processed_s(),
+                    vehicle_returns=run.vehicle_returns,
+                    reader=reader,
+                    bag_path=bag_path,
+                    config_path=config_path,
+                    wall_s=time.perf_counter() - wall0,
+                    interrupted=interrupted,
+                    error=error,
                 )
                 result.report["input"] = folder.run_inputs(bag_path, self.config, gt_path, start_s, duration_s)
                 log.info(
@@ -327,7 +342,7 @@ class _Run:
             self.timers.add("bag_read", msg.read_s)
             self.sync.add(msg)
         elif isinstance(msg, (GpsFix, GpsOdom)):
-            self.mapper.gps.add_measurement(msg)
+            self.mapper.add_gps(msg)
         self._run_ready(
             self.sync.ready(self.odometry.has_imu, self.odometry.started, self.odometry.last_imu_s, self.bag_t_s)
         )
@@ -380,6 +395,11 @@ class _Run:
             return True
         return False
 
+    def processed_s(self) -> float:
+        """Bag time from the first message read to the last."""
+        first_s = self.bag_first_s if self.bag_first_s is not None else self.bag_t_s
+        return max(self.bag_t_s - first_s, 0.0)
+
     def progress_info(self, wall0: float) -> dict:
         wall = max(time.perf_counter() - wall0, 1e-9)
         return {
@@ -414,7 +434,17 @@ class _Run:
                 local_map = self.mapper.local_map(t0)
             res = self.register(info, local_map, motion.T_map_lidar)
             if not self.odometry.has_imu:
-                res, info = refine_lidar_only(self, scan, motion, res, info, local_map)
+                res, info = refine_lidar_only(
+                    self.odometry,
+                    self.cloud_info,
+                    self.register,
+                    self.scans.lidar_only,
+                    scan,
+                    motion,
+                    res,
+                    info,
+                    local_map,
+                )
             if not res.ok:
                 self.scans.skip(f"registration_failed:{res.reason}")
                 return
@@ -430,7 +460,7 @@ class _Run:
         if not self._heading_seeded and getattr(self.odometry, "heading_from_imu", False):
             # The map frame has the IMU's (magnetic, ENU) heading: GPS alignment starts from yaw 0
             # and refines it once the track has spread.
-            self.mapper.gps.alignment.seed_yaw(0.0)
+            self.mapper.seed_gps_heading(0.0)
         self._heading_seeded = True
         with self.timers.clock("graph"):
             T, is_kf, correction = self.mapper.add_scan(info, T)

@@ -17,6 +17,8 @@ which is then wrong by metres:
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from lio import geometry
@@ -54,12 +56,20 @@ def sweep_difference_m(T_a: np.ndarray, T_b: np.ndarray, range_m: float = DESKEW
 
 
 def refine_lidar_only(
-    run, scan: Scan, motion: SweepMotion, res: RegistrationResult, info: CloudInfo, local_map: LocalMap
+    odometry,
+    featurize: Callable[[Scan, SweepMotion], CloudInfo],
+    register: Callable[[CloudInfo, LocalMap, np.ndarray], RegistrationResult],
+    counts: dict[str, int],
+    scan: Scan,
+    motion: SweepMotion,
+    res: RegistrationResult,
+    info: CloudInfo,
+    local_map: LocalMap,
 ) -> tuple[RegistrationResult, CloudInfo]:
-    """``res`` and ``info`` improved as the module docstring says. ``run`` (lio.pipeline) gives
-    the stages: ``odometry`` (constant velocity), ``cloud_info(scan, motion)``,
-    ``register(info, local_map, guess)``, and ``scans.lidar_only`` counts what was done."""
-    odometry, counts = run.odometry, run.scans.lidar_only
+    """``res`` and ``info`` improved as the module docstring says. ``odometry`` is the
+    constant-velocity motion (lio.imu.odometry's LiDAR-only one); ``featurize(scan, motion)``
+    deskews and extracts the features again, ``register(info, local_map, guess)`` registers;
+    ``counts`` gets what was done (the report's ``scans.lidar_only``)."""
     if odometry.last_T is None:
         return res, info
     xyz = target = None
@@ -69,7 +79,7 @@ def refine_lidar_only(
         best = start_alignment(xyz, target, motion.T_map_lidar)
         counts["start_alignments"] = counts.get("start_alignments", 0) + 1
         if best is not None:
-            again = run.register(info, local_map, best)
+            again = register(info, local_map, best)
             if again.ok and (not res.ok or _inliers(again, xyz, target) > _inliers(res, xyz, target)):
                 res = again
     moved_m, moved_rad = geometry.pose_change(motion.T_map_lidar, res.T_map_lidar) if res.ok else (np.inf, np.inf)
@@ -89,7 +99,7 @@ def refine_lidar_only(
         )
         counts["coarse_alignments"] = counts.get("coarse_alignments", 0) + 1
         if cloud_alignment.good_overlap(coarse):
-            again = run.register(info, local_map, coarse.T_correction @ motion.T_map_lidar)
+            again = register(info, local_map, coarse.T_correction @ motion.T_map_lidar)
             if again.ok:
                 res = again
     T_ref_pose = motion.T_ref_pose
@@ -100,8 +110,8 @@ def refine_lidar_only(
         if sweep_difference_m(T_ref_pose, refined.T_ref_pose) < DESKEW_REFINE_M:
             break
         T_ref_pose = refined.T_ref_pose
-        info = run.cloud_info(scan, SweepMotion(motion.T_map_lidar, motion.times_rel_s, T_ref_pose))
-        again = run.register(info, local_map, res.T_map_lidar)
+        info = featurize(scan, SweepMotion(motion.T_map_lidar, motion.times_rel_s, T_ref_pose))
+        again = register(info, local_map, res.T_map_lidar)
         counts["deskew_refinements"] = counts.get("deskew_refinements", 0) + 1
         if not again.ok:
             break

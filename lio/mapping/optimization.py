@@ -225,5 +225,34 @@ class MapOptimizer:
             )
         )
 
+    def add_gps(self, fix) -> None:
+        """A GPS message (lio.io.records' GpsFix or GpsOdom), kept until its keyframe comes."""
+        self.gps.add_measurement(fix)
+
+    def seed_gps_heading(self, yaw_rad: float) -> None:
+        """The map frame's heading is known (an IMU with an absolute heading): the GPS
+        alignment starts from ``yaw_rad`` and refines it once the track has spread."""
+        self.gps.alignment.seed_yaw(yaw_rad)
+
     def gps_report(self) -> dict:
         return dict(self.gps.counts) if self.gps_enabled else {"enabled": False}
+
+    @property
+    def gps_used(self) -> GpsFactorizer | None:
+        """The GPS factors' state (fixes, alignment), or None when the run has no GPS."""
+        return self.gps if self.gps_enabled else None
+
+    @property
+    def keyframe_stamps_ns(self) -> np.ndarray:
+        return self.store.stamps_ns
+
+    @property
+    def warnings(self) -> list[str]:
+        """What the map's keeping had to say (a feature archive that could not be written)."""
+        return self.store.archive.warnings
+
+    def degeneracy_report(self, mapped: int, has_imu: bool) -> tuple[dict | None, str | None]:
+        return self.degeneracy.report(mapped, has_imu)
+
+    def graph_edges(self) -> list:
+        return self.graph.export_edges()

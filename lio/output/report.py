@@ -138,79 +138,94 @@ def _deskew_report(cfg, decode) -> dict | None:
     return out
 
 
-def build_result(run, reader, bag_path, config_path, wall_s: float, interrupted, error) -> RunResult:
-    """A finished run (lio.pipeline) as its RunResult: the report from each stage's section,
-    the wall-clock figures apart, the effective config with what was measured filled in."""
-    kf_poses = run.mapper.keyframe_poses()
-    stamps, poses = run.mapper.scan_trajectory(kf_poses)
-    degeneracy, degeneracy_warning = run.mapper.degeneracy.report(run.scans.mapped, run.odometry.has_imu)
+def build_result(
+    *,
+    cfg,
+    mapper,
+    odometry,
+    loops,
+    scans: dict,
+    mapped: int,
+    warnings: list[str],
+    timers,
+    processed_s: float,
+    vehicle_returns: dict | None,
+    reader,
+    bag_path,
+    config_path,
+    wall_s: float,
+    interrupted,
+    error,
+) -> RunResult:
+    """A finished run (lio.pipeline) as its RunResult: the report from each stage's section
+    (``mapper``: lio.mapping.optimization's MapOptimizer, ``odometry``: lio.imu.odometry's,
+    ``loops``: lio.loop's LoopClosure, ``scans``: the scan counts), the wall-clock figures
+    apart, the effective config with what was measured filled in."""
+    kf_poses = mapper.keyframe_poses()
+    stamps, poses = mapper.scan_trajectory(kf_poses)
+    degeneracy, degeneracy_warning = mapper.degeneracy_report(mapped, odometry.has_imu)
     measured = reader.decode.measured()
     report = run_report(
         bag=bag_path,
         config_path=config_path,
-        scans=run.scans.to_dict(run.sync),
-        imu=run.odometry.report(),
+        scans=scans,
+        imu=odometry.report(),
         keyframes=len(kf_poses),
         bag_stats=reader.report(),
-        gps=run.mapper.gps_report(),
-        loops=run.loops.report(),
+        gps=mapper.gps_report(),
+        loops=loops.report(),
         warnings=[
-            *run.warnings,
-            *getattr(run.odometry, "warnings", []),
+            *warnings,
+            *getattr(odometry, "warnings", []),
             *reader.warnings,
-            *run.mapper.store.archive.warnings,
+            *mapper.warnings,
             *([degeneracy_warning] if degeneracy_warning else []),
         ],
         measured=measured,
         degeneracy=degeneracy,
         interrupted=interrupted,
         error=error,
-        deskew=_deskew_report(run.cfg, reader.decode),
+        deskew=_deskew_report(cfg, reader.decode),
     )
-    if getattr(run, "vehicle_returns", None):
-        report["vehicle_returns"] = {k: v for k, v in run.vehicle_returns.items() if k != "warning"}
+    if vehicle_returns:
+        report["vehicle_returns"] = {k: v for k, v in vehicle_returns.items() if k != "warning"}
     if reader.imu_clock_offset_ns:
         report["imu"]["clock_offset_s"] = reader.imu_clock_offset_ns * 1e-9
-    first_s = run.bag_first_s if run.bag_first_s is not None else run.bag_t_s
-    timing = timing_report(
-        wall_s=wall_s, processed_s=max(run.bag_t_s - first_s, 0.0), timers=run.timers, loops=run.loops
-    )
-    config = run.cfg.model_copy(deep=True)  # with what was measured from the data, to reproduce the run
+    timing = timing_report(wall_s=wall_s, processed_s=processed_s, timers=timers, loops=loops)
+    config = cfg.model_copy(deep=True)  # with what was measured from the data, to reproduce the run
     if "vertical_fov_deg" in measured:
         config.sensor.vertical_fov_deg = tuple(measured["vertical_fov_deg"])
     report["path_length_m"] = float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum())
-    up_map = run.odometry.up_in_map(stamps * 1e-9, poses) if len(poses) else None
+    up_map = odometry.up_in_map(stamps * 1e-9, poses) if len(poses) else None
     if up_map is not None:  # heights in elevation.png are along it
         report["imu"]["up_in_map"] = up_map.tolist()
         report["imu"]["map_tilt_deg"] = float(np.degrees(np.arccos(np.clip(up_map[2], -1.0, 1.0))))
-    georef = _georeference(run, stamps, poses, report)
+    gps = mapper.gps_used
+    georef = _georeference(cfg, gps, stamps, poses, report) if gps is not None else None
     return RunResult(
         stamps_ns=stamps,
         poses=poses,
-        keyframe_stamps_ns=run.mapper.store.stamps_ns,
+        keyframe_stamps_ns=mapper.keyframe_stamps_ns,
         keyframe_poses=kf_poses,
-        odometry_keyframe_poses=run.mapper.odometry_keyframe_poses(),
-        corner_parts=run.mapper.feature_map("corner", kf_poses),
-        surf_parts=run.mapper.feature_map("surf", kf_poses),
+        odometry_keyframe_poses=mapper.odometry_keyframe_poses(),
+        corner_parts=mapper.feature_map("corner", kf_poses),
+        surf_parts=mapper.feature_map("surf", kf_poses),
         report=report,
         timing=timing,
         config=config,
-        graph_edges=run.mapper.graph.export_edges(),
-        saved_scans=run.mapper.saved_scans,
-        gps_fixes_map=run.mapper.gps.fixes_map() if run.mapper.gps_enabled else None,
-        loops=list(run.loops.records),
+        graph_edges=mapper.graph_edges(),
+        saved_scans=mapper.saved_scans,
+        gps_fixes_map=gps.fixes_map() if gps is not None else None,
+        loops=list(loops.records),
         georef=georef,
-        gps=run.mapper.gps if run.mapper.gps_enabled else None,
+        gps=gps,
         up_map=up_map,
     )
 
 
-def _georeference(run, stamps_ns: np.ndarray, poses: np.ndarray, report: dict):
-    """Map -> ENU from the optimised trajectory and the accepted fixes (lio.output.georef), with the
-    GPS agreement and the rejected fixes in the report; None without GPS or a usable fit."""
-    if not run.mapper.gps_enabled:
-        return None
-    gps = run.mapper.gps
+def _georeference(cfg, gps, stamps_ns: np.ndarray, poses: np.ndarray, report: dict):
+    """Map -> ENU from the optimised trajectory and ``gps``'s accepted fixes (lio.output.georef),
+    with the GPS agreement and the rejected fixes in the report; None without a usable fit."""
     report["gps"]["rejected_fixes"] = georef.rejected_fixes(gps)
     try:
         geo = georef.fit_georeference(gps, stamps_ns, poses)
@@ -218,7 +233,7 @@ def _georeference(run, stamps_ns: np.ndarray, poses: np.ndarray, report: dict):
         report["gps"]["georeference_error"] = str(exc)
         report["warnings"].append(f"the map could not be georeferenced: {exc}")
         return None
-    out = run.cfg.output
+    out = cfg.output
     if out.utm_epsg is not None:
         geo.epsg = int(out.utm_epsg)
     elif geo.origin_lla is not None:
