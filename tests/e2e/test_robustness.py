@@ -639,19 +639,6 @@ def same_on_one_and_two_cores(tmp_path, capsys, bag, drive_bag, monkeypatch, edi
     return rep1
 
 
-def test_loop_icp_and_bag_read_beside_the_odometry_change_nothing(tmp_path, capsys, base_bag, drive_bag, monkeypatch):
-    """numberOfCores 2 reads the bag (lio.runtime.bag_worker) and verifies loops (lio.loop.worker) in
-    helper processes, 1 in the run; records and loop answers join at the same points either
-    way, so every result file is the same."""
-
-    def loops_soon(cfg):
-        cfg.loop.time_diff_s = 1.0
-        cfg.loop.search_num = 2
-
-    rep = same_on_one_and_two_cores(tmp_path, capsys, base_bag, drive_bag, monkeypatch, loops_soon)
-    assert rep["loops"], "no loop candidate was verified: the test no longer covers loop ICP"
-
-
 def test_imu_recorded_late_maps_the_same_with_the_bag_helper(tmp_path, capsys, base, drive_bag, monkeypatch):
     """IMU messages recorded 35 ms after their stamps, so each scan reaches the run before the
     samples that cover its sweep: it waits, and its turn comes in the middle of a run of IMU
@@ -743,7 +730,9 @@ def hdl64_bag(sim_root):
 @pytest.mark.parametrize("kind", ["drive", "walk", "hdl64"])
 def test_each_benchmark_kind_gives_the_same_files_on_one_and_two_cores(kind, request, tmp_path, capsys, monkeypatch):
     """The benchmark's kinds of bag (a 16-beam drive with GPS and loops, a handheld Ouster walk
-    from a ROS2 bag, 64 beams): numberOfCores 1 and 2 write the same results."""
+    from a ROS2 bag, 64 beams): numberOfCores 1 (everything in the run) and 2 (the bag read,
+    range images and feature choice in lio.runtime.bag_worker, loop ICP in lio.loop.worker,
+    plots in lio.runtime.plot_worker) write the same results."""
     sim = request.getfixturevalue(f"{kind}_bag")
 
     def loops_soon(cfg):
@@ -752,3 +741,5 @@ def test_each_benchmark_kind_gives_the_same_files_on_one_and_two_cores(kind, req
 
     rep = same_on_one_and_two_cores(tmp_path, capsys, sim.bag_path, sim, monkeypatch, loops_soon)
     assert rep["scans"]["mapped"] > 10
+    if kind == "drive":
+        assert rep["loops"], "no loop candidate was verified: the test no longer covers loop ICP"
