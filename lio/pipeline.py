@@ -13,11 +13,11 @@ through the small records of ``lio.io.records``:
    with GPS factors;
 5. loop closure (``lio.loop.closure``): a ``LoopConstraint`` joins the graph.
 
-With numberOfCores above 1, the bag read, the gate and each scan's range image and feature
-choice run in a helper process (``lio.runtime.bag_worker``) and loop ICP in another
-(``lio.loop.worker``); the records and loop answers join the run at the same points as in one
-process, so the result is the same. This module wires them, owns the stop flag and the
-timers, and returns a ``RunResult``.
+Where each piece runs is ``lio.runtime.processes``' choice, not the stages': with
+numberOfCores above 1, the bag read, the gate and each scan's range image and feature choice
+run in a helper process and loop ICP in another; the records and loop answers join the run
+at the same points as in one process, so the result is the same. This module wires the
+stages, owns the stop flag and the timers, and returns a ``RunResult``.
 """
 
 from __future__ import annotations
@@ -42,15 +42,14 @@ from lio.io.bag import BagReader
 from lio.io.records import GpsFix, GpsOdom, ImuRun, ImuSample, Scan
 from lio.io.trajfile import read_tum
 from lio.loop.closure import LoopClosure
-from lio.loop.worker import LoopWorker
 from lio.mapping.large_motion import refine_lidar_only
 from lio.mapping.optimization import MapOptimizer
 from lio.output import folder, georef, results, writers
 from lio.output.report import ScanReport, build_result, nothing_mapped_reason
 from lio.output.results import RunResult
-from lio.runtime import bag_worker
 from lio.runtime import threads as parallel
 from lio.runtime.plot_worker import PlotWorker
+from lio.runtime.processes import Processes
 from lio.runtime.run_control import RunLog, StopFlag, Timers
 from lio.sync import SensorSync, preflight
 
@@ -116,7 +115,7 @@ class Pipeline:
         with (
             StopFlag() as stop,
             BagReader(bag_path, self.config.topics, self.config.sensor) as reader,
-            contextlib.ExitStack() as helpers,
+            Processes(self.threads) as processes,
         ):
             validate.window(start_s, duration_s, reader.duration_s)
             if gt_stamps_ns is not None:
@@ -127,9 +126,7 @@ class Pipeline:
                     else min(lo_s + duration_s, reader.start_s + reader.duration_s)
                 )
                 validate.gt_overlaps(gt_stamps_ns, (lo_s, hi_s), path=gt_path)
-            bag_helper = self._bag_helper(reader, start_s, duration_s)  # started before the checks
-            if bag_helper is not None:
-                helpers.callback(bag_helper.close)
+            processes.read_bag_beside(reader, start_s, duration_s)  # started before the checks
             preflight(reader, self.config, start_s)
             cfg, vehicle = self_returns.adapt(reader, self.config, start_s, duration_s)
             georef.check_frame(cfg, reader.has_gps, reader.gps_type, cfg.topics.gps)
@@ -141,26 +138,20 @@ class Pipeline:
                 )
             if stage is not None:
                 stage.open()
-            # The plot helper (it loads matplotlib while we map) and the loop ICP helper start
-            # once the first scan is mapped: until then their imports would compete with the
-            # run's start on the cores. numberOfCores 1 keeps loop ICP in this process.
-            plotter = PlotWorker(start=stage is not None and write_plots, later=True)
-            looper = LoopWorker(later=True) if cfg.loop.enable and self.threads != 1 else None
             with (
-                plotter,
-                contextlib.closing(looper) if looper is not None else contextlib.nullcontext(),
+                processes.start_helpers(plots=stage is not None and write_plots, loops=cfg.loop.enable),
                 RunLog(stage.path / writers.RUN_LOG_FILE if stage is not None else None),
             ):
                 log.info("lio run %s --config %s --out %s", bag_path, config_path, out)
                 # Keyframe features wait on disk in the staging folder (lio.mapping.keyframes.FeatureArchive).
                 spill_dir = stage.path if stage is not None else None
-                run = _Run(cfg, reader, self.loop_detector, self.loop_verifier, looper, spill_dir)
+                run = _Run(cfg, reader, self.loop_detector, self.loop_verifier, processes.loop_worker, spill_dir)
                 run.vehicle_returns = vehicle
                 if vehicle is not None and vehicle.get("warning"):
                     run.warnings.append(vehicle["warning"])
-                run.after_first_scan = [plotter.launch] + ([looper.launch] if looper is not None else [])
+                run.after_first_scan = processes.launchers()
                 run.warnings.extend(notes or [])
-                interrupted, error = self._read(run, reader, stop, stage, start_s, duration_s, wall0, bag_helper)
+                interrupted, error = self._read(run, reader, stop, stage, start_s, duration_s, wall0, processes)
                 result = build_result(
                     cfg=run.cfg,
                     mapper=run.mapper,
@@ -191,7 +182,7 @@ class Pipeline:
                 )
                 if stage is not None:
                     result.out_dir = out
-                    _save(stage, result, gt_path, write_plots, stop, plotter)
+                    _save(stage, result, gt_path, write_plots, stop, processes.plotter)
             if stage is not None:
                 result.files = {name: str(out / name) for name in stage.commit()}
         if error is not None:
@@ -220,17 +211,7 @@ class Pipeline:
             )
         return result
 
-    def _bag_helper(self, reader: BagReader, start_s, duration_s) -> bag_worker.BagWorker | None:
-        """The bag read beside the mapping (lio.runtime.bag_worker), for numberOfCores above 1 and at
-        least MIN_READ_BYTES of bag to read: less would not repay the helper's start-up."""
-        span_s = duration_s if duration_s is not None else reader.duration_s - (start_s or 0.0)
-        fraction = min(max(span_s, 0.0) / reader.duration_s, 1.0) if reader.duration_s > 0 else 1.0
-        if self.threads == 1 or fraction * bag_worker.bag_bytes(reader.path) < bag_worker.MIN_READ_BYTES:
-            bag_worker.discard()
-            return None
-        return bag_worker.take()
-
-    def _read(self, run: _Run, reader: BagReader, stop: StopFlag, stage, start_s, duration_s, wall0: float, helper):
+    def _read(self, run: _Run, reader: BagReader, stop: StopFlag, stage, start_s, duration_s, wall0: float, processes):
         """Stream the bag through the run; returns (signal or None, error or None). A run that
         mapped nothing raises here, with the staging folder removed."""
         interrupted = error = None
@@ -240,9 +221,7 @@ class Pipeline:
             lead_s = min(IMU_LEAD_S, start_s) if start_s else 0.0  # IMU from before --start
             read_s = duration_s + lead_s if duration_s is not None else None
             start = (start_s - lead_s) if start_s else start_s
-            messages = helper.messages(reader, run.cfg, run.sync, start, read_s) if helper is not None else None
-            if messages is None:
-                messages = reader.messages(start_s=start, duration_s=read_s, scan_gate=run.sync.gate)
+            messages = processes.messages(reader, run.cfg, run.sync, start, read_s)
             with contextlib.closing(messages):  # a loop left early closes the bag's reader
                 for msg in timed(messages):
                     run.on_message(msg)

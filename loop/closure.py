@@ -1,6 +1,6 @@
 """The loop-closure stage (LIO-SAM's loop thread): at loopClosureFrequency, find candidates
 for the newest keyframe, verify the best of each method by ICP against the candidate's submap
-(in a helper process beside the odometry, lio.loop.worker), and hand the first accepted one
+(in a helper process beside the odometry, lio.runtime.loop_worker), and hand the first accepted one
 back as a ``LoopConstraint`` at the next check, one loop period later in bag time.
 
 The detector and the verifier are passed in, so a test (or a user) substitutes either
@@ -22,8 +22,8 @@ from lio.config import Loop
 from lio.features.voxel import voxel_downsample
 from lio.io.records import LoopConstraint
 from lio.loop.detector import LoopCandidate, LoopDetector, LoopRecord
-from lio.loop.icp import LOOP_ICP_COARSE_GATE_M, loop_noise_sigmas, relative_loop_pose, verify_loop
-from lio.loop.worker import LoopWorker, verify_in_order
+from lio.loop.icp import LOOP_ICP_COARSE_GATE_M, loop_noise_sigmas, relative_loop_pose, verify_in_order, verify_loop
+from lio.runtime.loop_worker import LoopWorker
 
 log = logging.getLogger("lio")
 
@@ -87,7 +87,7 @@ class LoopClosure:
         """Look for a loop of the newest keyframe, at most once per 1 / loopClosureFrequency of
         bag time (always when ``force``); as LIO-SAM, one loop per query.
 
-        A query's ICP runs beside the odometry (``worker``, lio.loop.worker) and its answer is
+        A query's ICP runs beside the odometry (``worker``, lio.runtime.loop_worker) and its answer is
         taken at the next check, a fixed point in bag time, with or without the worker: the
         same bag gives the same graph. An accepted loop is returned there; the check's own
         query then waits for the next keyframe, so that it sees the corrected poses.

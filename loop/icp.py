@@ -217,3 +217,35 @@ def loop_noise_sigmas(verification: LoopVerification) -> np.ndarray:
     sigmas = max(verification.plane_rmse_m, 1e-3) * np.sqrt(diag)
     sigmas = np.where(np.isfinite(sigmas), sigmas, SIGMA_MAX)
     return np.clip(sigmas, SIGMA_MIN, SIGMA_MAX)
+
+
+def verify_in_order(jobs: list[dict], verifier, archive_fd: int | None = None) -> list:
+    """``verifier(source, target, T_init, **options)`` for each job (a dict of ``verify_loop``'s
+    arguments; or, instead of the two clouds, ``clouds``: ``lio.loop.icp.loop_clouds``'s
+    arguments, whose feature arrays may be ``lio.mapping.keyframes.ArchiveRef``s into the keyframe
+    archive open as ``archive_fd``) until one is accepted; the verifications made."""
+    done = []
+    for job in jobs:
+        options = dict(job)
+        if "clouds" in options:
+            source, target = loop_clouds(**read_features(options.pop("clouds"), archive_fd))
+        else:
+            source, target = options.pop("source_xyz_map"), options.pop("target_xyz_map")
+        done.append(verifier(source, target, options.pop("T_init_correction"), **options))
+        if done[-1].accepted:
+            break
+    return done
+
+
+def read_features(clouds: dict, archive_fd: int | None) -> dict:
+    """``clouds`` with every keyframe's (T, corner, surf) read from the archive where they
+    are ``ArchiveRef``s."""
+    from lio.mapping.keyframes import ArchiveRef
+
+    def read(kf: tuple) -> tuple:
+        T, *arrays = kf
+        if any(isinstance(a, ArchiveRef) for a in arrays) and archive_fd is None:
+            raise ValueError("loop job refers to the keyframe archive, but no archive was given")
+        return (T, *(a.read(archive_fd) if isinstance(a, ArchiveRef) else a for a in arrays))
+
+    return {**clouds, "source": read(clouds["source"]), "targets": [read(t) for t in clouds["targets"]]}

@@ -226,13 +226,13 @@ def test_the_run_starts_the_plot_and_loop_helpers_once_the_first_scan_is_mapped(
     cfg.loop.enable, cfg.mapping.threads = True, 2
     Pipeline(cfg).run(drive_bag.bag_path, tmp_path / "out", duration_s=4.0)
     first = events.index("first scan mapped")
-    assert sorted(events[first + 1 :]) == ["lio.loop.worker", "lio.runtime.plot_worker"], events
-    assert not {"lio.loop.worker", "lio.runtime.plot_worker"} & set(events[:first]), events
+    assert sorted(events[first + 1 :]) == ["lio.runtime.loop_worker", "lio.runtime.plot_worker"], events
+    assert not {"lio.runtime.loop_worker", "lio.runtime.plot_worker"} & set(events[:first]), events
     assert (tmp_path / "out" / "trajectory.png").is_file()
 
 
 def test_a_helper_that_cannot_start_leaves_the_work_to_the_run(tmp_path, monkeypatch):
-    from lio.loop.worker import LoopWorker
+    from lio.runtime.loop_worker import LoopWorker
 
     def cannot(module, *args, **kwargs):
         raise OSError("no processes left")

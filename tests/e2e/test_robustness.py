@@ -731,7 +731,7 @@ def hdl64_bag(sim_root):
 def test_each_benchmark_kind_gives_the_same_files_on_one_and_two_cores(kind, request, tmp_path, capsys, monkeypatch):
     """The benchmark's kinds of bag (a 16-beam drive with GPS and loops, a handheld Ouster walk
     from a ROS2 bag, 64 beams): numberOfCores 1 (everything in the run) and 2 (the bag read,
-    range images and feature choice in lio.runtime.bag_worker, loop ICP in lio.loop.worker,
+    range images and feature choice in lio.runtime.bag_worker, loop ICP in lio.runtime.loop_worker,
     plots in lio.runtime.plot_worker) write the same results."""
     sim = request.getfixturevalue(f"{kind}_bag")
 

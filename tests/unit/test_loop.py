@@ -20,6 +20,7 @@ from lio.loop.icp import (
     loop_noise_sigmas,
     relative_loop_pose,
     scan_context_initial_correction,
+    verify_in_order,
     verify_loop,
 )
 from lio.loop.radius import radius_candidates
@@ -31,7 +32,7 @@ from lio.loop.scan_context import (
     sector_key,
     shift_to_yaw,
 )
-from lio.loop.worker import LoopWorker, verify_in_order
+from lio.runtime.loop_worker import LoopWorker
 
 SENSOR_HEIGHT_M = 2.0
 SECTOR_RAD = 2.0 * np.pi / 60

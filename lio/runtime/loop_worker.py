@@ -1,7 +1,8 @@
 """Loop ICP in a helper process, beside the odometry (LIO-SAM's loop thread).
 
-A thread would not overlap: small_gicp holds the GIL while it aligns. The helper runs ``verify_loop`` on the inputs the
-run hands it, in order, and stops at the first accepted candidate, as the run would. The run
+A thread would not overlap: small_gicp holds the GIL while it aligns. The helper runs the loop
+stage's own ``lio.loop.icp.verify_in_order`` on the jobs the run hands it: in order, stopping
+at the first accepted candidate, as the run would. The run
 applies the answer at a fixed point in bag time (``lio.loop.closure``), so when the helper is
 missing or dies the run computes the same answer itself and nothing else changes.
 
@@ -21,46 +22,12 @@ from lio.runtime import helper_process
 log = logging.getLogger("lio")
 
 
-def verify_in_order(jobs: list[dict], verifier, archive_fd: int | None = None) -> list:
-    """``verifier(source, target, T_init, **options)`` for each job (a dict of ``verify_loop``'s
-    arguments; or, instead of the two clouds, ``clouds``: ``lio.loop.icp.loop_clouds``'s
-    arguments, whose feature arrays may be ``lio.mapping.keyframes.ArchiveRef``s into the keyframe
-    archive open as ``archive_fd``) until one is accepted; the verifications made."""
-    from lio.loop.icp import loop_clouds
-
-    done = []
-    for job in jobs:
-        options = dict(job)
-        if "clouds" in options:
-            source, target = loop_clouds(**_read_features(options.pop("clouds"), archive_fd))
-        else:
-            source, target = options.pop("source_xyz_map"), options.pop("target_xyz_map")
-        done.append(verifier(source, target, options.pop("T_init_correction"), **options))
-        if done[-1].accepted:
-            break
-    return done
-
-
-def _read_features(clouds: dict, archive_fd: int | None) -> dict:
-    """``clouds`` with every keyframe's (T, corner, surf) read from the archive where they
-    are ``ArchiveRef``s."""
-    from lio.mapping.keyframes import ArchiveRef
-
-    def read(kf: tuple) -> tuple:
-        T, *arrays = kf
-        if any(isinstance(a, ArchiveRef) for a in arrays) and archive_fd is None:
-            raise ValueError("loop job refers to the keyframe archive, but no archive was given")
-        return (T, *(a.read(archive_fd) if isinstance(a, ArchiveRef) else a for a in arrays))
-
-    return {**clouds, "source": read(clouds["source"]), "targets": [read(t) for t in clouds["targets"]]}
-
-
 _ARCHIVE = "archive"  # the run's next message is the keyframe archive's file descriptor
 
 
 def _serve(conn) -> None:  # pragma: no cover - runs in the helper process
     try:
-        from lio.loop.icp import verify_loop
+        from lio.loop.icp import verify_in_order, verify_loop
 
         helper_process.serving(conn)
         archive_fd = None
@@ -83,7 +50,7 @@ class LoopWorker(helper_process.StartsOnce):
     """The helper process. ``submit(jobs)`` starts verifying; ``result()`` waits for the list of
     verifications, or returns None when the helper failed (the caller then verifies)."""
 
-    module, otherwise = "lio.loop.worker", "loops are verified in the run"
+    module, otherwise = "lio.runtime.loop_worker", "loops are verified in the run"
 
     def __init__(self, *, later: bool = False) -> None:
         """``later``: the helper starts at ``launch()`` (or at the first ``submit``), not now."""
