@@ -635,23 +635,27 @@ def tune(
     bags: list[Path] = typer.Argument(..., help="bags every trial maps"),
     config: Path | None = typer.Option(None, "--config", "-c", help="the base config (ours or LIO-SAM's)"),
     out: Path = typer.Option(Path("lio_tune"), "--out", "-o", help="the study folder; a second call continues it"),
-    gt: list[Path] | None = typer.Option(None, "--gt", help="ground truth TUM per bag, in the bags' order"),
+    gt: list[Path] | None = typer.Option(
+        None, "--gt", help="ground truth TUM per bag, in the bags' order (objective relations: a relations file)"
+    ),
     validate_bag: list[Path] | None = typer.Option(
         None, "--validate", help="a bag the search never scores, mapped with the leading trials (repeatable)"
     ),
     validate_gt: list[Path] | None = typer.Option(
-        None, "--validate-gt", help="ground truth TUM per --validate bag, in their order"
+        None, "--validate-gt", help="ground truth TUM (or relations file) per --validate bag, in their order"
     ),
     validate_top: int = typer.Option(3, help="how many leading trials are validated"),
     space: Path | None = typer.Option(
-        None, help="YAML of config keys, each with \\[low, high] or {low, high, log}; default: docs/TUNING.md's list"
+        None,
+        help="YAML of config keys, each with \\[low, high] or {low, high, log}; default: docs/TUNING.md's list "
+        "(for 2D bags, the 2D method's)",
     ),
     trials: int = typer.Option(50, help="trials to run in this call (a resumed study adds them)"),
     jobs: int = typer.Option(2, help="worker processes of the local Dask cluster; trials run this many at a time"),
     objective: str = typer.Option(
         "ate",
-        help="ate | rpe (need --gt) | gps (RMS to the fixes) | map (map sharpness, no reference); add ',time' "
-        "for a Pareto front of error and wall time",
+        help="ate | rpe (need --gt) | gps (RMS to the fixes) | map (map sharpness, no reference) | relations "
+        "(2D logs, --gt a relations file); add ',time' for a Pareto front of error and wall time",
     ),
     study: str = typer.Option("lio-tune", help="study name: the same name continues it"),
     storage: str | None = typer.Option(

@@ -10,8 +10,13 @@ A trial is one config: the base config with the sampled values set. It maps ever
   optimised poses (``lio.output.map_quality``), a map-sharpness score that feature and leaf
   settings do not move, only the poses. With ``--gt`` beside it, the summary gives how far
   it ranked the trials as ATE does (Spearman's rho);
+- ``relations``: 2D logs (CARMEN, LaserScan bags) against relations files (``--gt``, one per
+  bag; Kümmerle et al. 2009): the mean translational error of the relations, m;
 - ``time``, beside one of those (``ate,time``): the run's wall time (s). Two objectives make
   the study multi-objective: its answer is a Pareto front of error against time.
+
+2D bags (LaserScan, or CARMEN logs) are tuned alike, with ``ate`` or ``relations``; without
+``--space`` the search is over the 2D method's own keys (``tune_space.DEFAULT_SPACE_2D``).
 
 The trial's value is the mean over its bags (lower is better); every score that can be
 computed cheaply is kept with the trial (``trials.csv``). With several bags, a trial whose
@@ -54,6 +59,7 @@ from lio.commands.tune_space import (
     Param,
     apply,
     clip,
+    default_space,
     load_space,
     parse_space,
     suggest,
@@ -87,7 +93,8 @@ __all__ = [
 ]
 
 DEFAULT_STUDY = "lio-tune"
-OBJECTIVES = ("ate", "rpe", "gps", "map")
+OBJECTIVES = ("ate", "rpe", "gps", "map", "relations")
+OBJECTIVES_2D = ("ate", "relations")  # what a 2D run can be scored by
 TIME = "time"  # the run's wall time, only beside an error objective
 SEED = 0
 # Pruning (single objective, several bags): trials are compared once this many have finished.
@@ -111,6 +118,19 @@ def _deadline(timeout_s: float | None):
     def check(bag_t_s, bag_start_s, bag_end_s, info) -> None:
         if time.perf_counter() - t0 > timeout_s:
             raise TrialTimeout(f"passed --trial-timeout {timeout_s:g} s at bag time {bag_t_s - bag_start_s:.1f} s")
+
+    return check
+
+
+def _scan_deadline(timeout_s: float | None):
+    """A 2D run's progress callback (scan k of n) that stops it once it has taken ``timeout_s``."""
+    if timeout_s is None:
+        return None
+    t0 = time.perf_counter()
+
+    def check(k: int, n: int) -> None:
+        if time.perf_counter() - t0 > timeout_s:
+            raise TrialTimeout(f"passed --trial-timeout {timeout_s:g} s at scan {k} of {n}")
 
     return check
 
@@ -179,6 +199,7 @@ _MISSING = {
     "rpe": "objective rpe: the trajectory is shorter than one 100 m segment; use ate",
     "map": "objective map: no map point has enough neighbours to score the map",
     "ate": "objective ate: no ground truth",
+    "relations": "objective relations: no relation of the file falls within the run (check the --gt file and bag)",
 }
 
 
@@ -191,15 +212,19 @@ def score_bag(
     timeout_s: float | None = None,
     stop: str | None = None,
     threads: int | None = None,
+    kind: str = "3d",
 ) -> dict:
     """Map one bag with ``cfg`` and score it (runs on a Dask worker): {"values": [per
-    objective], "scores": {...}} or {"error": str}. The run's log goes to ``out/run.log``."""
+    objective], "scores": {...}} or {"error": str}. The run's log goes to ``out/run.log``.
+    ``kind`` "2d": a LaserScan bag or CARMEN log, mapped by lio.slam2d."""
     from lio.pipeline import Pipeline
     from lio.runtime.run_control import RunLog
 
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    if kind == "2d":
+        return _score_bag_2d(bag, gt, cfg, out_dir, objectives, timeout_s, stop, t0)
     cfg = cfg.model_copy(deep=True)
     # The map score is of the keyframes' whole scans, so that leaf sizes and feature thresholds
     # (which change the feature maps' density) do not move it; only the poses do.
@@ -226,6 +251,40 @@ def score_bag(
     return {"bag": bag, "values": values, "scores": scores, "wall_s": time.perf_counter() - t0}
 
 
+def _score_bag_2d(bag: str, gt: str | None, cfg: Config, out_dir: Path, objectives, timeout_s, stop, t0) -> dict:
+    """score_bag for a 2D bag: ``ate`` against a TUM ground truth, ``relations`` against a
+    relations file (``gt``), ``time``."""
+    from lio.runtime.run_control import RunLog
+    from lio.slam2d import pose2
+    from lio.slam2d.run2d import run_2d
+
+    check = cluster.stop_check(stop, _scan_deadline(timeout_s))
+    scores = {"time": None, "ate": None, "relations": None}
+    try:
+        with RunLog(out_dir / writers.RUN_LOG_FILE):
+            tum_gt = gt if "ate" in objectives else None
+            result = run_2d(Path(bag), None, cfg, gt_path=tum_gt, write_plots=False, progress=check)
+            T = pose2.to_matrix4(result.estimate.T_map_base)
+            writers.write_tum(out_dir / writers.TUM_FILE, result.stamps_ns, T)
+            writers.write_report(out_dir / writers.REPORT_FILE, result.report)
+        scores["time"] = float(result.timing["wall_time_s"])
+        if tum_gt is not None:
+            scores["ate"] = result.report["evaluation"]["ate_rmse_m"]
+        if "relations" in objectives:
+            from lio.output.relations import read_relations, relation_errors
+
+            scores["relations"] = relation_errors(read_relations(gt), result.stamps_ns, T)["translation_m"]["mean"]
+        missing = [o for o in objectives if scores.get(o) is None]
+        if missing:
+            raise LioError(_MISSING.get(missing[0], f"objective {missing[0]}: not scored"))
+    except Cancelled:
+        return {"bag": bag, "error": "interrupted", "cancelled": True, "wall_s": time.perf_counter() - t0}
+    except Exception as exc:  # noqa: BLE001 - a failed run is a failed trial, recorded with its reason
+        return {"bag": bag, "error": f"{type(exc).__name__}: {exc}", "wall_s": time.perf_counter() - t0}
+    values = [float(scores[o]) for o in objectives]
+    return {"bag": bag, "values": values, "scores": scores, "wall_s": time.perf_counter() - t0}
+
+
 # --- the inputs, checked before anything is written -------------------------------------------
 
 
@@ -242,6 +301,7 @@ class Inputs:
     default_storage: bool
     names: list[str] = field(default_factory=list)  # each bag's folder in a trial
     validate_names: list[str] = field(default_factory=list)  # each --validate bag's folder
+    kind: str = "3d"  # of every bag: "3d" (lio.pipeline) or "2d" (lio.slam2d)
 
 
 def _result_name(bag: Path) -> str:
@@ -257,17 +317,37 @@ def _bag_list(bags, option: str) -> list[Path]:
     return bags
 
 
-def _gt_list(gts, bags: list[Path], option: str, for_what: str) -> list[str] | None:
+def _gt_list(gts, bags: list[Path], option: str, for_what: str, relations: bool = False) -> list[str] | None:
     from lio.io.trajfile import read_tum
+    from lio.output.relations import read_relations
 
     if not gts:
         return None
     gts = [Path(g) for g in gts]
     if len(gts) != len(bags):
         raise ConfigError(f"give one {option} per {for_what} ({len(bags)}), got {len(gts)}")
-    for g in gts:
-        read_tum(g, option)  # a bad ground truth fails now, not after every trial
+    for g in gts:  # a bad ground truth fails now, not after every trial
+        if relations:
+            try:
+                read_relations(g)
+            except (OSError, LioError, ValueError) as exc:
+                raise ConfigError(f"{option} {g}: not a relations file ({exc})") from None
+        else:
+            read_tum(g, option)
     return [str(g.absolute()) for g in gts]
+
+
+def _kind(bags: list[Path], cfg: Config) -> str:
+    """ "3d" (PointCloud2 bags) or "2d" (LaserScan bags, CARMEN logs); one study tunes one kind."""
+    kinds = {b: bag_kind(b, cfg.topics, cfg.sensor) for b in bags}
+    if len(set(kinds.values())) > 1:
+        two_d = next(b for b, k in kinds.items() if k == "2d")
+        three_d = next(b for b, k in kinds.items() if k == "3d")
+        raise ConfigError(
+            f"{two_d} is a 2D bag (LaserScan or a CARMEN log) and {three_d} a 3D one: a study tunes one kind; "
+            "tune them apart"
+        )
+    return next(iter(kinds.values()))
 
 
 def check_space_fits(base: Config, params: list[Param]) -> None:
@@ -328,27 +408,31 @@ def check_inputs(
             f"two --validate bags share the name of their result folder ({', '.join(val_names)}); rename one"
         )
     objectives = parse_objectives(objective)
-    gt_list = _gt_list(gts, bag_paths, "--gt", "bag")
-    val_gts = _gt_list(validate_gts, val_paths, "--validate-gt", "--validate bag")
-    needs_gt = objectives[0] in ("ate", "rpe")
-    if needs_gt and gt_list is None:
+    kind = _kind(bag_paths + val_paths, base or Config())
+    if kind == "2d" and objectives[0] not in OBJECTIVES_2D:
         raise ConfigError(
-            f"objective {objectives[0]} needs one --gt per bag ({len(bag_paths)}); without one use map or gps"
+            f"objective {objectives[0]} scores 3D runs; the bags are 2D (LaserScan or CARMEN logs): use "
+            f"{' or '.join(OBJECTIVES_2D)}"
+        )
+    if kind == "3d" and objectives[0] == "relations":
+        raise ConfigError("objective relations scores 2D logs (LaserScan or CARMEN); for these 3D bags use ate")
+    relations = objectives[0] == "relations"
+    gt_list = _gt_list(gts, bag_paths, "--gt", "bag", relations)
+    val_gts = _gt_list(validate_gts, val_paths, "--validate-gt", "--validate bag", relations)
+    needs_gt = objectives[0] in ("ate", "rpe", "relations")
+    if needs_gt and gt_list is None:
+        what = "relations file" if relations else "ground truth"
+        raise ConfigError(
+            f"objective {objectives[0]} needs one --gt ({what}) per bag ({len(bag_paths)}); without one use map or gps"
         )
     if needs_gt and val_paths and val_gts is None:
         raise ConfigError(f"objective {objectives[0]} needs one --validate-gt per --validate bag ({len(val_paths)})")
     validate.number("--trials", trials, lo=1, hi=100_000, integer=True)
     validate.number("--jobs", jobs, lo=1, hi=1024, integer=True)
     validate.number("--trial-timeout", trial_timeout_s, lo=0.0, lo_open=True, unit="s")
-    params = space if space is not None else parse_space(DEFAULT_SPACE)
+    params = space if space is not None else default_space(kind, (base or Config()).slam2d.method)
     if base is not None:
         check_space_fits(base, params)
-        for b in bag_paths + val_paths:
-            if bag_kind(b, base.topics, base.sensor) != "3d":
-                raise ConfigError(
-                    f"{b} is a 2D LaserScan bag: lio tune maps 3D PointCloud2 bags; tune the 2D methods with "
-                    "lio compare2d, or give a 3D bag"
-                )
     out_dir = Path(out_dir).absolute()
     folder.check_path(out_dir)
     url = check_storage(storage, out_dir)
@@ -377,6 +461,7 @@ def check_inputs(
         storage is None,
         names,
         val_names,
+        kind,
     )
 
 
@@ -629,6 +714,7 @@ def _search(
                         timeout_s,
                         stop.name,
                         threads,
+                        inp.kind,
                         retries=1,
                         pure=False,
                     )  # fmt: skip
@@ -686,6 +772,7 @@ def _validate_leaders(study, base, inp: Inputs, top: int, timeout_s, client, sto
                 timeout_s,
                 stop.name,
                 threads,
+                inp.kind,
                 retries=1,
                 pure=False,
             )  # fmt: skip

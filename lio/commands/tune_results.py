@@ -18,12 +18,13 @@ from lio.config import Config
 from lio.output import writers
 
 SUMMARY_FILES = ("trials.csv", "best.yaml", "best_params.yaml", "history.png", "importances.png", "pareto.png")
-SCORE_COLUMNS = ("ate", "rpe", "gps", "map", "map_entropy", "time")
+SCORE_COLUMNS = ("ate", "rpe", "gps", "map", "map_entropy", "relations", "time")
 LABELS = {
     "ate": "ATE RMSE (m)",
     "rpe": "relative error (%)",
     "gps": "GPS horizontal RMS (m)",
     "map": "mean plane variance (m²)",
+    "relations": "relation error, mean (m)",
     "time": "wall time (s)",
 }
 MIN_TRIALS_TO_RANK = 4  # complete trials before parameter importances mean anything

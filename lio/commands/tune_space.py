@@ -28,7 +28,32 @@ DEFAULT_SPACE: dict[str, dict] = {
     "imu.acc_noise": {"low": 1e-3, "high": 1e-1, "log": True},
     "imu.gyr_noise": {"low": 1e-4, "high": 1e-2, "log": True},
 }
+# The same for the 2D methods (LaserScan bags and CARMEN logs), by slam2d.method.
+DEFAULT_SPACE_2D: dict[str, dict[str, dict]] = {
+    "graphslam": {
+        "slam2d.keyframe_dist_m": {"low": 0.15, "high": 0.6},
+        "slam2d.match_max_dist_m": {"low": 0.1, "high": 0.6},
+        "slam2d.local_map_keyframes": {"low": 4, "high": 30},
+        "slam2d.loop_search_radius_m": {"low": 1.0, "high": 6.0},
+        "slam2d.loop_max_rmse_m": {"low": 0.03, "high": 0.15},
+        "slam2d.loop_min_overlap": {"low": 0.4, "high": 0.9},
+    },
+    "gmapping": {
+        "slam2d.sigma": {"low": 0.02, "high": 0.2},
+        "slam2d.lsigma": {"low": 0.03, "high": 0.2},
+        "slam2d.srr": {"low": 0.01, "high": 0.3},
+        "slam2d.srt": {"low": 0.02, "high": 0.4},
+        "slam2d.str": {"low": 0.01, "high": 0.3},
+        "slam2d.stt": {"low": 0.02, "high": 0.4},
+        "slam2d.linearUpdate": {"low": 0.1, "high": 1.0},
+    },
+}
 MAX_SPACE_BYTES = 1 << 20
+
+
+def default_space(kind: str = "3d", method: str = "graphslam") -> list[Param]:
+    """The space searched without --space: DEFAULT_SPACE for 3D bags, DEFAULT_SPACE_2D[method] for 2D."""
+    return parse_space(DEFAULT_SPACE if kind == "3d" else DEFAULT_SPACE_2D[method])
 
 
 @dataclass(frozen=True)
@@ -99,9 +124,10 @@ def parse_space(space) -> list[Param]:
     return params
 
 
-def load_space(path: Path | None) -> list[Param]:
+def load_space(path: Path | None) -> list[Param] | None:
+    """The space of a --space file; None without one (the bags' kind then picks ``default_space``)."""
     if path is None:
-        return parse_space(DEFAULT_SPACE)
+        return None
     path = Path(path)
     try:
         if path.exists() and not path.is_file() and not path.is_dir():

@@ -49,7 +49,13 @@ def read_relations(path: str | os.PathLike) -> np.ndarray:
         rows.append(values)
     if not rows:
         raise LioError(f"{path}: no relation in the file")
-    return np.asarray(rows)
+    rows = np.asarray(rows)
+    if np.allclose(np.linalg.norm(rows[:, 4:], axis=1), 1.0, atol=1e-6):
+        raise LioError(
+            f"{path}: the last four numbers of every line form a unit quaternion: this is a TUM trajectory "
+            "('t x y z qx qy qz qw'), not relations ('t1 t2 x y z roll pitch yaw', Kümmerle et al. 2009)"
+        )
+    return rows
 
 
 def _planar(poses: np.ndarray) -> np.ndarray:

@@ -582,16 +582,27 @@ def test_batch_refuses_what_is_not_a_bag_before_anything(capsys, tmp_path, short
         assert not out.exists()
 
 
-def test_tune_refuses_a_laserscan_bag_to_tune_or_to_validate(
+def test_tune_refuses_a_study_of_2d_and_3d_bags_and_3d_objectives_on_2d_bags(
     capsys, tmp_path, short_bag, drive_bag, config, space, laser_bag
 ):
+    """A study tunes one kind of bag: a LaserScan bag beside a PointCloud2 one, to tune or to
+    validate, is refused; so are objectives a 2D run has no score for, and relations on 3D bags."""
     out = tmp_path / "study"
     gt = drive_bag.gt_lidar_tum
-    for extra in ((), ("--validate", laser_bag.bag_path, "--validate-gt", laser_bag.gt_tum)):
-        bags = (short_bag,) if extra else (laser_bag.bag_path,)
+    for bags, extra in (
+        ((short_bag, laser_bag.bag_path), ("--gt", gt)),
+        ((short_bag,), ("--validate", laser_bag.bag_path, "--validate-gt", laser_bag.gt_tum)),
+    ):
         rc, _, err = lio(capsys, "tune", *bags, "-c", config, "--gt", gt, "--space", space, "-o", out, *extra)
-        assert_user_error(rc, err, "2D LaserScan bag", "lio tune maps 3D")
+        assert_user_error(rc, err, "a 2D bag", "a study tunes one kind")
         assert not out.exists()
+    rc, _, err = lio(capsys, "tune", laser_bag.bag_path, "--objective", "map", "-o", out)
+    assert_user_error(rc, err, "objective map scores 3D runs", "ate or relations")
+    rc, _, err = lio(capsys, "tune", short_bag, "-c", config, "--gt", gt, "--objective", "relations", "-o", out)
+    assert_user_error(rc, err, "relations scores 2D logs")
+    rc, _, err = lio(capsys, "tune", laser_bag.bag_path, "--gt", gt, "--objective", "relations", "-o", out)
+    assert_user_error(rc, err, "not a relations file")
+    assert not out.exists()
 
 
 @pytest.mark.parametrize(

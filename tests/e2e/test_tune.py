@@ -10,6 +10,7 @@ import yaml
 
 from lio.commands.cli import main
 from lio.commands.tune import parse_space, to_liosam_params, tune
+from lio.commands.tune_space import DEFAULT_SPACE_2D
 from lio.config import load_config
 from lio.errors import ConfigError
 
@@ -238,3 +239,56 @@ def test_a_run_that_lost_the_map_counts_as_diverged():
     assert divergence(lost) == "diverged: scan-to-map registration failed on 49 of 199 scans"
     fine = {"scans": {"mapped": 190, "skipped": {"registration_failed:too few": 9, "few_features": 30}}}
     assert divergence(fine) is None
+
+
+@pytest.fixture(scope="module")
+def house_2d(tmp_path_factory):
+    """25 s of the simulated TurtleBot3 house: a LaserScan bag with wheel odometry and ground truth."""
+    from lio.sim.turtlebot import simulate_2d
+
+    return simulate_2d(tmp_path_factory.mktemp("house") / "sim", "turtlebot-house", seed=3, duration_s=25.0)
+
+
+@pytest.mark.slow
+def test_a_2d_bag_is_tuned_over_the_2d_methods_keys(house_2d, tmp_path):
+    """Without a space, a LaserScan bag's study searches the 2D method's keys (graphslam's, then
+    gmapping's), trial 0 is the base config, and best.yaml carries the best trial's values."""
+    cfg, _ = load_config(house_2d.config_yaml)
+    for method in ("graphslam", "gmapping"):
+        cfg.slam2d.method = method
+        out = tmp_path / method
+        study = tune([house_2d.bag_path], cfg, out, gts=[house_2d.gt_tum], trials=3, jobs=2, objective="ate")
+        assert [t.state.name for t in study.trials] == ["COMPLETE"] * 3
+        keys = set(study.trials[0].params)
+        assert keys == set(DEFAULT_SPACE_2D[method]), keys
+        assert study.trials[0].params == {k: getattr(cfg.slam2d, k.split(".")[1]) for k in keys}
+        assert all(0 < t.value < 0.1 for t in study.trials)  # an ATE of the house, in metres
+        best = yaml.safe_load((out / "best.yaml").read_text())["slam2d"]
+        assert {k: best[k.split(".")[1]] for k in keys} == pytest.approx(study.best_params)
+
+
+@pytest.mark.slow
+def test_a_carmen_log_is_tuned_on_its_relations(tmp_path, capsys):
+    """lio tune on the ACES slice with --objective relations: the trials' value is the mean
+    translational error of the log's relations, as lio eval --relations gives it."""
+    from lio.commands.cli import main as lio_main
+
+    data = __import__("pathlib").Path(__file__).resolve().parents[1] / "data"
+    log, relations = data / "aces_0-60s.clf.bz2", data / "aces_0-60s.relations"
+    out = tmp_path / "study"
+    rc = lio_main(
+        ["tune", str(log), "--gt", str(relations), "--objective", "relations", "--trials", "2", "-o", str(out), "-q"]
+    )
+    assert rc == 0, capsys.readouterr().err
+    with open(out / "trials.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["state"] for r in rows] == ["COMPLETE"] * 2
+    (trial0,) = (out / "trials" / "00000").iterdir()  # the log's folder
+    capsys.readouterr()
+    assert (
+        lio_main(["eval", "--relations", str(relations), str(trial0 / "poses.tum"), "--json", str(tmp_path / "e.json")])
+        == 0
+    )
+    mean_m = __import__("json").loads((tmp_path / "e.json").read_text())["translation_m"]["mean"]
+    assert float(rows[0]["value_relations"]) == pytest.approx(mean_m, rel=1e-9)
+    assert 0.005 < mean_m < 0.2
