@@ -70,6 +70,8 @@ SENSORS = {
     "hdl64": (
         "--layout", "xyzi", "--n-scan", "64", "--horizon-scan", "2083", "--vfov", "-24.9", "2.0", "--no-imu",
     ),
+    # An Ouster OS1-128-like sensor: 128 x 2048 at 10 Hz, ring and time fields, its own IMU.
+    "os128": ("--layout", "ouster", "--n-scan", "128", "--horizon-scan", "2048", "--vfov", "-22.5", "22.5"),
 }  # fmt: skip
 
 
@@ -86,6 +88,7 @@ CASES = {
     "drive_gps_loops": Case("drive_gps_loops", "drive", loops=True, gps=True),
     "walk_loops": Case("walk_loops", "walk", loops=True, gps=False),
     "hdl64": Case("hdl64", "drive", loops=False, gps=False, imu=False, sensor="hdl64", duration_s=20.0),
+    "os128": Case("os128", "drive", loops=False, gps=False, sensor="os128", duration_s=10.0),
     # The harder worlds (lio simulate's options): compare each with "drive" on the same seed.
     "traffic": Case("traffic", "drive", loops=False, gps=False, world=("--traffic", "80")),
     "vegetation": Case("vegetation", "drive", loops=False, gps=False, world=("--vegetation",)),
@@ -352,6 +355,15 @@ def run_kiss_icp(work: Path, laps: int, seed: int, duration_s: float | None, pro
     return _kiss_on(exe, data, work / "runs" / f"{data.name}_kiss_icp", f"{profile} (kiss-icp)")
 
 
+def run_kiss_icp_case(case: Case, work: Path, laps: int, seed: int, duration_s: float | None) -> dict | None:
+    """KISS-ICP on a case's own bag (another sensor than the VLP-16), when it is installed."""
+    exe = shutil.which("kiss_icp_pipeline") or os.environ.get("KISS_ICP_PIPELINE")
+    if exe is None:
+        return None
+    data = _simulate(work, case.profile, laps, seed, duration_s, case.sensor, case.world)
+    return _kiss_on(exe, data, work / "runs" / f"{data.name}_kiss_icp", f"{case.name} (kiss-icp)")
+
+
 def _kiss_on(exe: str, data: Path, out: Path, label: str) -> dict:
     from lio.output.writers import read_tum, write_tum
 
@@ -509,6 +521,12 @@ def main(argv: list[str] | None = None) -> int:
             row = run_kiss_icp(
                 args.work, args.laps if profile == "drive" else args.walk_laps, args.seed, args.duration, profile
             )
+            if row is not None:
+                rows.append(row)
+        for name in [n for n in names if n in CASES and CASES[n].sensor != "vlp16"]:  # 64 and 128 beams
+            case = CASES[name]
+            duration_s = args.duration if args.duration is not None else case.duration_s
+            row = run_kiss_icp_case(case, args.work, args.laps, args.seed, duration_s)
             if row is not None:
                 rows.append(row)
     print("\n" + format_rows(rows))
