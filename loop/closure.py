@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -23,7 +24,9 @@ from lio.features.voxel import voxel_downsample
 from lio.io.records import LoopConstraint
 from lio.loop.detector import LoopCandidate, LoopDetector, LoopRecord
 from lio.loop.icp import LOOP_ICP_COARSE_GATE_M, loop_noise_sigmas, relative_loop_pose, verify_in_order, verify_loop
-from lio.runtime.loop_worker import LoopWorker
+
+if TYPE_CHECKING:  # the helper is handed in (lio.runtime.processes); the stage never starts one
+    from lio.runtime.loop_worker import LoopWorker
 
 log = logging.getLogger("lio")
 
