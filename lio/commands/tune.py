@@ -217,30 +217,16 @@ def score_bag(
     """Map one bag with ``cfg`` and score it (runs on a Dask worker): {"values": [per
     objective], "scores": {...}} or {"error": str}. The run's log goes to ``out/run.log``.
     ``kind`` "2d": a LaserScan bag or CARMEN log, mapped by lio.slam2d."""
-    from lio.pipeline import Pipeline
     from lio.runtime.run_control import RunLog
 
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    if kind == "2d":
-        return _score_bag_2d(bag, gt, cfg, out_dir, objectives, timeout_s, stop, t0)
-    cfg = cfg.model_copy(deep=True)
-    # The map score is of the keyframes' whole scans, so that leaf sizes and feature thresholds
-    # (which change the feature maps' density) do not move it; only the poses do.
-    cfg.output.save_scans = "map" in objectives
     try:
         with RunLog(out_dir / writers.RUN_LOG_FILE):
-            result = Pipeline(cfg, progress=cluster.stop_check(stop, _deadline(timeout_s)), threads=threads).run(
-                bag, None, write_plots=False
-            )
-            writers.write_tum(out_dir / writers.TUM_FILE, result.stamps_ns, result.poses)
-            writers.write_report(out_dir / writers.REPORT_FILE, result.report)
-            diverged = divergence(result.report)
-            if diverged is not None:
-                raise LioError(diverged)
-            scores = score_run(result, gt, out_dir / writers.TUM_FILE, set(objectives))
-        missing = [o for o in objectives if scores[o] is None]
+            run = _scores_2d if kind == "2d" else _scores_3d
+            scores = run(bag, gt, cfg, out_dir, objectives, timeout_s, stop, threads)
+        missing = [o for o in objectives if scores.get(o) is None]
         if missing:
             raise LioError(_MISSING[missing[0]])
     except Cancelled:
@@ -251,38 +237,47 @@ def score_bag(
     return {"bag": bag, "values": values, "scores": scores, "wall_s": time.perf_counter() - t0}
 
 
-def _score_bag_2d(bag: str, gt: str | None, cfg: Config, out_dir: Path, objectives, timeout_s, stop, t0) -> dict:
-    """score_bag for a 2D bag: ``ate`` against a TUM ground truth, ``relations`` against a
-    relations file (``gt``), ``time``."""
-    from lio.runtime.run_control import RunLog
+def _scores_3d(bag: str, gt, cfg: Config, out_dir: Path, objectives, timeout_s, stop, threads) -> dict:
+    """score_bag's run and scores for a 3D bag (lio.pipeline); poses and report into ``out_dir``."""
+    from lio.pipeline import Pipeline
+
+    cfg = cfg.model_copy(deep=True)
+    # The map score is of the keyframes' whole scans, so that leaf sizes and feature thresholds
+    # (which change the feature maps' density) do not move it; only the poses do.
+    cfg.output.save_scans = "map" in objectives
+    progress = cluster.stop_check(stop, _deadline(timeout_s))
+    result = Pipeline(cfg, progress=progress, threads=threads).run(bag, None, write_plots=False)
+    writers.write_tum(out_dir / writers.TUM_FILE, result.stamps_ns, result.poses)
+    writers.write_report(out_dir / writers.REPORT_FILE, result.report)
+    diverged = divergence(result.report)
+    if diverged is not None:
+        raise LioError(diverged)
+    return score_run(result, gt, out_dir / writers.TUM_FILE, set(objectives))
+
+
+def _scores_2d(bag: str, gt, cfg: Config, out_dir: Path, objectives, timeout_s, stop, threads) -> dict:
+    """The same for a 2D bag (lio.slam2d): ``ate`` against a TUM ground truth, ``relations``
+    against a relations file (``gt``), ``time``."""
     from lio.slam2d import pose2
     from lio.slam2d.run2d import run_2d
 
-    check = cluster.stop_check(stop, _scan_deadline(timeout_s))
-    scores = {"time": None, "ate": None, "relations": None}
-    try:
-        with RunLog(out_dir / writers.RUN_LOG_FILE):
-            tum_gt = gt if "ate" in objectives else None
-            result = run_2d(Path(bag), None, cfg, gt_path=tum_gt, write_plots=False, progress=check)
-            T = pose2.to_matrix4(result.estimate.T_map_base)
-            writers.write_tum(out_dir / writers.TUM_FILE, result.stamps_ns, T)
-            writers.write_report(out_dir / writers.REPORT_FILE, result.report)
-        scores["time"] = float(result.timing["wall_time_s"])
-        if tum_gt is not None:
-            scores["ate"] = result.report["evaluation"]["ate_rmse_m"]
-        if "relations" in objectives:
-            from lio.output.relations import read_relations, relation_errors
+    if threads is not None:  # the machine's share of one of the study's jobs (results do not depend on it)
+        cfg = cfg.model_copy(deep=True)
+        cfg.mapping.threads = threads
+    tum_gt = gt if "ate" in objectives else None
+    progress = cluster.stop_check(stop, _scan_deadline(timeout_s))
+    result = run_2d(Path(bag), None, cfg, gt_path=tum_gt, write_plots=False, progress=progress)
+    T = pose2.to_matrix4(result.estimate.T_map_base)
+    writers.write_tum(out_dir / writers.TUM_FILE, result.stamps_ns, T)
+    writers.write_report(out_dir / writers.REPORT_FILE, result.report)
+    scores = {"time": float(result.timing["wall_time_s"]), "ate": None, "relations": None}
+    if tum_gt is not None:
+        scores["ate"] = result.report["evaluation"]["ate_rmse_m"]
+    if "relations" in objectives:
+        from lio.output.relations import read_relations, relation_errors
 
-            scores["relations"] = relation_errors(read_relations(gt), result.stamps_ns, T)["translation_m"]["mean"]
-        missing = [o for o in objectives if scores.get(o) is None]
-        if missing:
-            raise LioError(_MISSING.get(missing[0], f"objective {missing[0]}: not scored"))
-    except Cancelled:
-        return {"bag": bag, "error": "interrupted", "cancelled": True, "wall_s": time.perf_counter() - t0}
-    except Exception as exc:  # noqa: BLE001 - a failed run is a failed trial, recorded with its reason
-        return {"bag": bag, "error": f"{type(exc).__name__}: {exc}", "wall_s": time.perf_counter() - t0}
-    values = [float(scores[o]) for o in objectives]
-    return {"bag": bag, "values": values, "scores": scores, "wall_s": time.perf_counter() - t0}
+        scores["relations"] = relation_errors(read_relations(gt), result.stamps_ns, T)["translation_m"]["mean"]
+    return scores
 
 
 # --- the inputs, checked before anything is written -------------------------------------------
