@@ -35,6 +35,10 @@ RETRY_OVERLAP = 0.9  # a scan match that fits fewer of the scan's points is trie
 SCALE_MIN_TRAVEL_M = 2.0  # wheel travel, in scans the matcher fully constrained, before its scale is used
 SCALE_LIMITS = (0.8, 1.2)  # the wheel odometry's scale factor is trusted within these
 MIN_SCAN_POINTS = 20
+WIDE_WINDOW_M = 1.5  # a loop whose ICP match fails is searched again this far around its guess
+WIDE_WINDOW_RAD = np.deg2rad(6.0)
+WIDE_STEP_M = 0.1  # its grid; ICP then refines from the best cell
+WIDE_STEP_RAD = np.deg2rad(2.0)
 
 
 @dataclass
@@ -147,6 +151,22 @@ class GraphSlam2D:
         guess = self._laser(self.kf_T[j])
         res = self._match(self.kf_points[j], ref, guess, 2.0 * cfg.match_max_dist_m)
         res = matching.match(self.kf_points[j], ref, res.T_map_laser, cfg.match_max_dist_m)
+        if res.overlap < cfg.loop_min_overlap or res.rmse_m > cfg.loop_max_rmse_m:
+            # Drift before a loop can put the guess beyond ICP's basin: search the window.
+            wide = matching.correlative_search(
+                self.kf_points[j],
+                ref.points,
+                guess,
+                WIDE_WINDOW_M,
+                WIDE_WINDOW_RAD,
+                WIDE_STEP_M,
+                WIDE_STEP_RAD,
+                WIDE_STEP_M,
+            )
+            again = matching.match(self.kf_points[j], ref, wide, cfg.match_max_dist_m)
+            if again.overlap > res.overlap and np.isfinite(again.rmse_m):
+                self.counts["loops_wide"] = self.counts.get("loops_wide", 0) + 1
+                res = again
         if res.degenerate or res.overlap < cfg.loop_min_overlap or res.rmse_m > cfg.loop_max_rmse_m:
             self.counts["loops_rejected"] += 1
             return None

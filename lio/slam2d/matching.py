@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import distance_transform_edt
 from scipy.spatial import cKDTree
 
 from lio.slam2d import pose2
@@ -132,3 +133,44 @@ def thin_index(points_xy: np.ndarray, cell_m: float) -> np.ndarray:
     )
     _, first = np.unique(flat, return_index=True)
     return np.sort(first)
+
+
+def correlative_search(
+    scan_xy: np.ndarray,
+    ref_xy: np.ndarray,
+    T_guess: np.ndarray,
+    window_m: float,
+    window_rad: float,
+    step_m: float = 0.05,
+    step_rad: float = np.deg2rad(1.0),
+    sigma_m: float = 0.05,
+) -> np.ndarray:
+    """The laser pose within ``window_m`` and ``window_rad`` of ``T_guess`` at which ``scan_xy``
+    (laser frame) lies best on ``ref_xy`` (map frame), searched exhaustively on a grid (a
+    correlative matcher: its basin is the whole window, where ICP's is the correspondence
+    distance). Score: mean of exp(-d^2 / 2 sigma^2) over the points, d the distance to the
+    nearest reference point, from a distance field of ``step_m`` cells."""
+    margin = window_m + 1.0
+    lo = ref_xy.min(axis=0) - margin
+    shape = np.ceil((ref_xy.max(axis=0) + margin - lo) / step_m).astype(int) + 1
+    occupied = np.ones(shape, dtype=bool)
+    cells = np.floor((ref_xy - lo) / step_m).astype(int)
+    occupied[cells[:, 0], cells[:, 1]] = False
+    likelihood = np.exp(-0.5 * (distance_transform_edt(occupied) * step_m / sigma_m) ** 2)
+    offsets = np.arange(-window_m, window_m + 0.5 * step_m, step_m)
+    tx, ty = np.meshgrid(offsets, offsets, indexing="ij")
+    best, best_score = np.asarray(T_guess, dtype=np.float64).copy(), -1.0
+    for dyaw in np.arange(-window_rad, window_rad + 0.5 * step_rad, step_rad):
+        yaw = T_guess[2] + dyaw
+        c, s = np.cos(yaw), np.sin(yaw)
+        world = scan_xy @ np.array([[c, s], [-s, c]]) + T_guess[:2]  # rotated, at the guess's position
+        ix = np.floor((world[None, :, 0] + tx.reshape(-1, 1) - lo[0]) / step_m).astype(int)
+        iy = np.floor((world[None, :, 1] + ty.reshape(-1, 1) - lo[1]) / step_m).astype(int)
+        inside = (ix >= 0) & (ix < shape[0]) & (iy >= 0) & (iy < shape[1])
+        score = np.where(inside, likelihood[np.clip(ix, 0, shape[0] - 1), np.clip(iy, 0, shape[1] - 1)], 0.0)
+        score = score.mean(axis=1)
+        k = int(np.argmax(score))
+        if score[k] > best_score:
+            best_score = float(score[k])
+            best = np.array([T_guess[0] + tx.flat[k], T_guess[1] + ty.flat[k], float(pose2.wrap(yaw))])
+    return best

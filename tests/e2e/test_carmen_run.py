@@ -20,6 +20,8 @@ def test_run_info_eval_and_compare2d_on_a_carmen_log(tmp_path, capsys):
     assert main(["run", str(ACES), "-o", str(run), "-q", "--no-plots"]) == 0
     report = json.loads((run / "report.json").read_text())
     assert report["mode"] == "2d" and report["scans"]["used"] == 371
+    # Loop candidates whose ICP match failed were searched again over a window, and some closed.
+    assert report["counts"]["loops_wide"] >= 1 and report["counts"]["loops"] >= 3
     capsys.readouterr()
     assert main(["eval", "--relations", str(RELATIONS), str(run)]) == 0
     table = capsys.readouterr().out

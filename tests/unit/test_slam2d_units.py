@@ -75,6 +75,24 @@ def test_icp_recovers_an_offset_and_flags_a_corridor():
     assert abs(res.T_map_laser[1]) < 5e-3  # across it, matched
 
 
+def test_the_correlative_search_finds_a_pose_beyond_icps_basin():
+    """A loop's guess 1 m and 5 degrees off: ICP within the loop's correspondence distance fits
+    little of the scan, the windowed search lands within a cell of the truth, and ICP from
+    there recovers the pose."""
+    T_true = np.array([2.0, 2.0, 0.3])
+    scan = matching.scan_points(cast(T_true, ANGLES), ANGLES, 0.12, 3.5)
+    T_ref = np.array([2.2, 1.9, 0.25])
+    ref = _line_map(T_ref, matching.scan_points(cast(T_ref, ANGLES), ANGLES, 0.12, 3.5))
+    guess = T_true + [0.8, -0.6, np.deg2rad(5.0)]
+    stuck = matching.match(scan, ref, guess, 0.3)
+    assert stuck.overlap < 0.6 or stuck.rmse_m > 0.08  # a loop would be rejected from here
+    wide = matching.correlative_search(scan, ref.points, guess, 1.5, np.deg2rad(6.0), 0.1, np.deg2rad(2.0), 0.1)
+    assert np.hypot(*(wide[:2] - T_true[:2])) < 0.15 and abs(pose2.wrap(wide[2] - T_true[2])) < np.deg2rad(2.5)
+    res = matching.match(scan, ref, wide, 0.3)
+    np.testing.assert_allclose(res.T_map_laser, T_true, atol=5e-3)
+    assert res.overlap > 0.8 and res.rmse_m < 0.01
+
+
 def _line_map(T_map_laser, scan_xy):
     normals, on_line = matching.line_normals(scan_xy, np.zeros(2))
     c, s = np.cos(T_map_laser[2]), np.sin(T_map_laser[2])
