@@ -348,15 +348,11 @@ def run_kiss_icp(work: Path, laps: int, seed: int, duration_s: float | None, pro
     KISS-ICP stamps poses with the bag's record time (here 0.1 s after the header stamp) and
     4 decimals, so its poses are matched to the ground truth by order, one per scan.
     """
-    exe = shutil.which("kiss_icp_pipeline") or os.environ.get("KISS_ICP_PIPELINE")
-    if exe is None:
-        return None
-    data = _simulate(work, profile, laps, seed, duration_s)
-    return _kiss_on(exe, data, work / "runs" / f"{data.name}_kiss_icp", f"{profile} (kiss-icp)")
+    return run_kiss_icp_case(Case(profile, profile, loops=False, gps=False), work, laps, seed, duration_s)
 
 
 def run_kiss_icp_case(case: Case, work: Path, laps: int, seed: int, duration_s: float | None) -> dict | None:
-    """KISS-ICP on a case's own bag (another sensor than the VLP-16), when it is installed."""
+    """KISS-ICP on a case's own bag (its sensor and world), when it is installed."""
     exe = shutil.which("kiss_icp_pipeline") or os.environ.get("KISS_ICP_PIPELINE")
     if exe is None:
         return None

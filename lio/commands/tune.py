@@ -109,30 +109,27 @@ class TrialTimeout(LioError):
     """A trial's run passed --trial-timeout."""
 
 
-def _deadline(timeout_s: float | None):
-    """A Pipeline progress callback that stops the run once it has taken ``timeout_s``."""
+def _deadline(timeout_s: float | None, where):
+    """A progress callback that stops the run once it has taken ``timeout_s``; ``where(*args)``
+    says how far it got, from the callback's arguments (``_bag_position`` for lio.pipeline's,
+    ``_scan_position`` for lio.slam2d's)."""
     if timeout_s is None:
         return None
     t0 = time.perf_counter()
 
-    def check(bag_t_s, bag_start_s, bag_end_s, info) -> None:
+    def check(*args) -> None:
         if time.perf_counter() - t0 > timeout_s:
-            raise TrialTimeout(f"passed --trial-timeout {timeout_s:g} s at bag time {bag_t_s - bag_start_s:.1f} s")
+            raise TrialTimeout(f"passed --trial-timeout {timeout_s:g} s at {where(*args)}")
 
     return check
 
 
-def _scan_deadline(timeout_s: float | None):
-    """A 2D run's progress callback (scan k of n) that stops it once it has taken ``timeout_s``."""
-    if timeout_s is None:
-        return None
-    t0 = time.perf_counter()
+def _bag_position(bag_t_s, bag_start_s, bag_end_s, info) -> str:
+    return f"bag time {bag_t_s - bag_start_s:.1f} s"
 
-    def check(k: int, n: int) -> None:
-        if time.perf_counter() - t0 > timeout_s:
-            raise TrialTimeout(f"passed --trial-timeout {timeout_s:g} s at scan {k} of {n}")
 
-    return check
+def _scan_position(k: int, n: int) -> str:
+    return f"scan {k} of {n}"
 
 
 def parse_objectives(objective: str | list[str] | tuple[str, ...]) -> list[str]:
@@ -245,7 +242,7 @@ def _scores_3d(bag: str, gt, cfg: Config, out_dir: Path, objectives, timeout_s, 
     # The map score is of the keyframes' whole scans, so that leaf sizes and feature thresholds
     # (which change the feature maps' density) do not move it; only the poses do.
     cfg.output.save_scans = "map" in objectives
-    progress = cluster.stop_check(stop, _deadline(timeout_s))
+    progress = cluster.stop_check(stop, _deadline(timeout_s, _bag_position))
     result = Pipeline(cfg, progress=progress, threads=threads).run(bag, None, write_plots=False)
     writers.write_tum(out_dir / writers.TUM_FILE, result.stamps_ns, result.poses)
     writers.write_report(out_dir / writers.REPORT_FILE, result.report)
@@ -265,7 +262,7 @@ def _scores_2d(bag: str, gt, cfg: Config, out_dir: Path, objectives, timeout_s, 
         cfg = cfg.model_copy(deep=True)
         cfg.mapping.threads = threads
     tum_gt = gt if "ate" in objectives else None
-    progress = cluster.stop_check(stop, _scan_deadline(timeout_s))
+    progress = cluster.stop_check(stop, _deadline(timeout_s, _scan_position))
     result = run_2d(Path(bag), None, cfg, gt_path=tum_gt, write_plots=False, progress=progress)
     T = pose2.to_matrix4(result.estimate.T_map_base)
     writers.write_tum(out_dir / writers.TUM_FILE, result.stamps_ns, T)
@@ -403,7 +400,8 @@ def check_inputs(
             f"two --validate bags share the name of their result folder ({', '.join(val_names)}); rename one"
         )
     objectives = parse_objectives(objective)
-    kind = _kind(bag_paths + val_paths, base or Config())
+    known = base or Config()  # the topics and 2D method the bags are read with
+    kind = _kind(bag_paths + val_paths, known)
     if kind == "2d" and objectives[0] not in OBJECTIVES_2D:
         raise ConfigError(
             f"objective {objectives[0]} scores 3D runs; the bags are 2D (LaserScan or CARMEN logs): use "
@@ -425,7 +423,7 @@ def check_inputs(
     validate.number("--trials", trials, lo=1, hi=100_000, integer=True)
     validate.number("--jobs", jobs, lo=1, hi=1024, integer=True)
     validate.number("--trial-timeout", trial_timeout_s, lo=0.0, lo_open=True, unit="s")
-    params = space if space is not None else default_space(kind, (base or Config()).slam2d.method)
+    params = space if space is not None else default_space(kind, known.slam2d.method)
     if base is not None:
         check_space_fits(base, params)
     out_dir = Path(out_dir).absolute()

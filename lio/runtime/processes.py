@@ -33,7 +33,6 @@ class Processes:
         self._bag: bag_worker.BagWorker | None = None
         self.loop_worker: LoopWorker | None = None
         self.plotter: PlotWorker | None = None
-        self._stack = contextlib.ExitStack()
 
     def read_bag_beside(self, reader, start_s: float | None, duration_s: float | None) -> None:
         """The bag read in a helper, for numberOfCores above 1 and at least MIN_READ_BYTES of
@@ -45,7 +44,6 @@ class Processes:
             bag_worker.discard()  # a helper prestarted by lio run for this bag, not needed
             return
         self._bag = bag_worker.take()
-        self._stack.callback(self._bag.close)
 
     def start_helpers(self, *, plots: bool, loops: bool) -> contextlib.ExitStack:
         """The plot helper (when figures will be drawn) and the loop ICP helper (when loops are on
@@ -77,4 +75,5 @@ class Processes:
         return self
 
     def __exit__(self, *exc) -> None:
-        self._stack.close()
+        if self._bag is not None:
+            self._bag.close()
