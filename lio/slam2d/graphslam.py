@@ -30,6 +30,7 @@ from lio.slam2d.motion import scan_increments
 PRIOR_SIGMAS = np.array([1e-3, 1e-3, 1e-4])
 LOOP_NEIGHBOURS = 3  # keyframes either side of a loop candidate in its reference map
 LOOP_EXTRA_UPDATES = 3  # iSAM2 relinearisation after a loop, as LIO-SAM does
+LOOP_MAX_HEADING_RAD = np.pi / 2  # a loop candidate preferably faced within this of the new keyframe
 COARSE_FACTOR = 4.0  # a retried match first searches this many times match_max_dist_m
 RETRY_OVERLAP = 0.9  # a scan match that fits fewer of the scan's points is tried again coarse to fine
 SCALE_MIN_TRAVEL_M = 2.0  # wheel travel, in scans the matcher fully constrained, before its scale is used
@@ -51,6 +52,20 @@ class Estimate2D:
     loops: list = field(default_factory=list)  # (keyframe i, keyframe j) of each loop factor
     counts: dict = field(default_factory=dict)
     map_scans: np.ndarray | None = None  # the scans the map is made of (gmapping: its updates); None: every scan
+
+
+def loop_candidate(T_older: np.ndarray, T_new: np.ndarray, radius_m: float) -> int | None:
+    """Row of ``T_older`` (M, 3) to close a loop with the keyframe at ``T_new``: the nearest
+    within ``radius_m`` that faced within LOOP_MAX_HEADING_RAD of it, else the nearest within
+    the radius (None: none is). A laser of 180 degrees or less sees little of what it saw going
+    the other way: on ACES, 254 of the 290 candidates the nearest-only choice rejected had faced
+    away by 90 degrees or more."""
+    d = np.hypot(*(T_older[:, :2] - T_new[:2]).T)
+    near = d <= radius_m
+    if not near.any():
+        return None
+    facing = near & (np.abs(pose2.wrap(T_older[:, 2] - T_new[2])) < LOOP_MAX_HEADING_RAD)
+    return int(np.argmin(np.where(facing if facing.any() else near, d, np.inf)))
 
 
 class GraphSlam2D:
@@ -140,10 +155,10 @@ class GraphSlam2D:
         older = np.flatnonzero(stamps_ns[np.asarray(self.kf_scan[:j])] <= t_j - cfg.loop_time_diff_s * 1e9)
         if len(older) == 0:
             return None
-        d = np.hypot(*(self.kf_T[older, :2] - self.kf_T[j, :2]).T)
-        if d.min() > cfg.loop_search_radius_m:
+        pick = loop_candidate(self.kf_T[older], self.kf_T[j], cfg.loop_search_radius_m)
+        if pick is None:
             return None
-        i = int(older[np.argmin(d)])
+        i = int(older[pick])
         self.counts["loop_candidates"] += 1
         nbrs = range(max(i - LOOP_NEIGHBOURS, 0), min(i + LOOP_NEIGHBOURS + 1, j))
         nbrs = [n for n in nbrs if stamps_ns[self.kf_scan[n]] <= t_j - cfg.loop_time_diff_s * 1e9]

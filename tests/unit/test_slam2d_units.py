@@ -223,3 +223,19 @@ def test_deskew_moves_a_rotating_lasers_beams_to_the_first_beams_time():
     inputs.time_increment[:] = 0.0
     kept = inputs.ranges.copy()
     assert deskew(inputs, T_base_laser) == 0 and np.array_equal(inputs.ranges, kept)
+
+
+def test_a_loop_candidate_faces_the_way_the_new_keyframe_does():
+    from lio.slam2d.graphslam import loop_candidate
+
+    new = np.array([0.0, 0.0, 0.0])
+    older = np.array(
+        [
+            [0.3, 0.0, np.pi],  # nearest, but seen going the other way
+            [1.2, 0.0, 0.1],  # farther, facing the same way
+            [5.0, 0.0, 0.0],  # beyond the radius
+        ]
+    )
+    assert loop_candidate(older, new, 2.0) == 1
+    assert loop_candidate(older[[0, 2]], new, 2.0) == 0  # none faces the same way: the nearest
+    assert loop_candidate(older[[2]], new, 2.0) is None
