@@ -126,13 +126,14 @@ class _Matches:
 
 
 def _match(
-    corner_map: np.ndarray, corners: VoxelHashMap, surf_map: np.ndarray, surfs: VoxelHashMap
+    corner_points_map: np.ndarray, corner_map: VoxelHashMap, surf_points_map: np.ndarray, surf_map: VoxelHashMap
 ) -> tuple[_Matches | None, _Matches | None]:
     """Lines through the corner map and planes through the surface map, per scan point (map
     frame): through its 5 nearest map points, the 5th within 1 m (``lio.mapping.voxel_map``)."""
     found = fit_lines_and_planes(
-        corners, corner_map, surfs, surf_map, NUM_NEIGHBOURS, EDGE_EIGEN_RATIO, PLANE_MAX_DEVIATION_M
-    )
+        corner_map, corner_points_map, surf_map, surf_points_map, NUM_NEIGHBOURS, EDGE_EIGEN_RATIO,
+        PLANE_MAX_DEVIATION_M,
+    )  # fmt: skip
     return tuple(_Matches(*f) if len(f[0]) else None for f in found)
 
 
