@@ -313,6 +313,16 @@ class Slam2d(_Section):
     local_map_keyframes: int = Field(12, gt=0, le=1000, description="latest keyframes a scan is matched against")
     match_max_dist_m: float = Field(0.3, gt=0.0, le=10.0, description="largest point-to-line correspondence distance")
     match_min_overlap: float = Field(0.5, gt=0.0, le=1.0, description="scan points with a correspondence, fraction")
+    match_odom_sigma_m: float = Field(
+        0.0075,
+        ge=0.0,
+        le=10.0,
+        description=(
+            "graphslam: how far a scan's position may stray from where the wheels put it, weighed against the "
+            "scan match (along a bare corridor the wheels decide); 0 keeps the wheels' guess only where the scan "
+            "leaves a direction free"
+        ),
+    )
     wheel_scale: bool = Field(
         True,
         description=(

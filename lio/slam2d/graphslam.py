@@ -135,16 +135,16 @@ class GraphSlam2D:
         est = self.isam.calculateEstimate()
         self.kf_T = np.array([[p.x(), p.y(), p.theta()] for p in (est.atPose2(i) for i in range(j + 1))])
 
-    def _match(self, points, ref: matching.LineMap, T_guess, max_dist_m: float) -> matching.MatchResult:
+    def _match(self, points, ref: matching.LineMap, T_guess, max_dist_m: float, prior=None) -> matching.MatchResult:
         """matching.match within ``max_dist_m``; one that fits less than RETRY_OVERLAP of the
         points is tried again coarse to fine (the guess may be off by more than the
         correspondence distance: a turn on worn wheels, drift before a loop), and the retry is
         kept when it fits more."""
-        res = matching.match(points, ref, T_guess, max_dist_m)
+        res = matching.match(points, ref, T_guess, max_dist_m, prior=prior)
         if res.overlap < RETRY_OVERLAP:
             coarse = matching.match(points, ref, T_guess, COARSE_FACTOR * self.cfg.match_max_dist_m)
             if np.isfinite(coarse.rmse_m):
-                again = matching.match(points, ref, coarse.T_map_laser, max_dist_m)
+                again = matching.match(points, ref, coarse.T_map_laser, max_dist_m, prior=prior)
                 if again.overlap > res.overlap and np.isfinite(again.rmse_m):
                     res = again
         return res
@@ -219,7 +219,14 @@ class GraphSlam2D:
                 T = guess
                 self.counts["match_failed"] += 1
             else:
-                res = self._match(points, local, self._laser(guess), cfg.match_max_dist_m)
+                prior = None
+                if inc is not None and cfg.match_odom_sigma_m > 0:
+                    # The wheels' position, weighed against the scan (in units of one point's
+                    # residual, POINT_SIGMA_M); their heading is left to the scan, which is far
+                    # better at it.
+                    w = (matching.POINT_SIGMA_M / cfg.match_odom_sigma_m) ** 2
+                    prior = (self._laser(guess), np.array([w, w, 0.0]))
+                res = self._match(points, local, self._laser(guess), cfg.match_max_dist_m, prior=prior)
                 if res.overlap >= cfg.match_min_overlap and np.isfinite(res.rmse_m):
                     T = pose2.compose(res.T_map_laser, pose2.inverse(self.T_base_laser))
                     self.counts["degenerate"] += int(res.degenerate)

@@ -21,6 +21,7 @@ from lio.slam2d import pose2
 NORMAL_NEIGHBOURS = 6
 LINE_RATIO = 0.1  # smallest / largest eigenvalue of the neighbours' scatter: a line, not a blob
 HUBER_M = 0.02
+POINT_SIGMA_M = 0.02  # one scan point's residual, for weighing a prior against the scan (``match``)
 DEGENERACY_EIGEN = 10.0  # eigenvalue of J^T J (points * m^2 units) below which a direction is unconstrained
 
 
@@ -69,9 +70,19 @@ class LineMap:
 
 
 def match(
-    scan_xy: np.ndarray, ref: LineMap, T_guess: np.ndarray, max_dist_m: float, max_iterations: int = 30
+    scan_xy: np.ndarray,
+    ref: LineMap,
+    T_guess: np.ndarray,
+    max_dist_m: float,
+    max_iterations: int = 30,
+    prior: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> MatchResult:
-    """The laser pose in the map that lays ``scan_xy`` (laser frame, (N, 2)) onto ``ref``."""
+    """The laser pose in the map that lays ``scan_xy`` (laser frame, (N, 2)) onto ``ref``.
+
+    ``prior`` (T_prior (3,), information (3,)): the motion's own estimate of the pose (the
+    wheels), weighed against the scan in the normal equations (information in units of one
+    point's residual: (point sigma / prior sigma)^2 per axis) instead of keeping the guess
+    along the directions the scan leaves free."""
     T = np.asarray(T_guess, dtype=np.float64).copy()
     n = len(scan_xy)
     if ref.tree is None or n == 0:
@@ -94,6 +105,14 @@ def match(
         eigval, eigvec = np.linalg.eigh(H)
         keep = eigval > DEGENERACY_EIGEN
         degenerate = not keep.all()
+        if prior is not None:
+            # The prior's rows join the normal equations; a direction neither constrains keeps
+            # the current pose, as without one.
+            T_prior, information = prior
+            e = np.array([T[0] - T_prior[0], T[1] - T_prior[1], float(pose2.wrap(T[2] - T_prior[2]))])
+            H, g = H + np.diag(information), g + information * e
+            eigval, eigvec = np.linalg.eigh(H)
+            keep = eigval > DEGENERACY_EIGEN
         step = -(eigvec[:, keep] @ ((eigvec[:, keep].T @ g) / eigval[keep]))
         T = np.array([T[0] + step[0], T[1] + step[1], float(pose2.wrap(T[2] + step[2]))])
         if np.hypot(step[0], step[1]) < 1e-4 and abs(step[2]) < 1e-5:

@@ -290,5 +290,7 @@ def test_a_carmen_log_is_tuned_on_its_relations(tmp_path, capsys):
         == 0
     )
     mean_m = __import__("json").loads((tmp_path / "e.json").read_text())["translation_m"]["mean"]
-    assert float(rows[0]["value_relations"]) == pytest.approx(mean_m, rel=1e-9)
+    # The trial scores its poses in memory, lio eval reads poses.tum (9 decimals): the same
+    # figure to the file's rounding (about 1e-9 m per pose; a different metric is off by far more).
+    assert float(rows[0]["value_relations"]) == pytest.approx(mean_m, rel=1e-6)
     assert 0.005 < mean_m < 0.2

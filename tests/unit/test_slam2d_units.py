@@ -239,3 +239,21 @@ def test_a_loop_candidate_faces_the_way_the_new_keyframe_does():
     assert loop_candidate(older, new, 2.0) == 1
     assert loop_candidate(older[[0, 2]], new, 2.0) == 0  # none faces the same way: the nearest
     assert loop_candidate(older[[2]], new, 2.0) is None
+
+
+def test_the_wheels_prior_weighs_a_weak_direction_and_leaves_a_strong_one_to_the_scan():
+    """A corridor with a short end wall ahead: the scan constrains the position along the
+    corridor weakly (18 points on the end wall) and across it strongly (the side walls). Map and
+    scan agree at the origin; the wheels put the laser at x = y = 0.05 m. With the wheels as a
+    prior, the position along the corridor moves part of the way toward them, and across it the
+    scan still decides."""
+    walls = np.array([[-20, -1, 20, -1], [-20, 1, 20, 1], [3.2, -0.5, 3.2, 0.5]], float)
+    scan = matching.scan_points(cast(np.zeros(3), ANGLES, walls), ANGLES, 0.12, 3.5)
+    ref = _line_map(np.zeros(3), scan)
+    start, wheels = np.zeros(3), np.array([0.05, 0.05, 0.0])
+    alone = matching.match(scan, ref, start, 0.3)
+    assert not alone.degenerate and np.abs(alone.T_map_laser).max() < 1e-3
+    weight = (matching.POINT_SIGMA_M / 0.0075) ** 2
+    res = matching.match(scan, ref, start, 0.3, prior=(wheels, np.array([weight, weight, 0.0])))
+    assert 0.005 < res.T_map_laser[0] < 0.045  # along: between the scan and the wheels
+    assert abs(res.T_map_laser[1]) < 5e-3  # across: the scan
