@@ -3,11 +3,12 @@
 optimised poses.
 
 1. Each scan is matched (point-to-line ICP) against the latest keyframes, starting from the
-   odometry (wheels and gyro) or, without odometry, the last motion.
+   odometry (wheels and gyro) or, without odometry, the last motion; the wheels' position is
+   weighed against the scan (``match_odom_sigma_m``), so along a bare corridor they decide.
 2. A keyframe is added after ``keyframe_dist_m`` or ``keyframe_angle_rad``; its scan-matched
    motion from the previous keyframe is a BetweenFactor.
-3. The nearest older keyframe within ``loop_search_radius_m`` (and ``loop_time_diff_s``) is a
-   loop candidate; the new scan is matched against that keyframe's neighbourhood, and a match
+3. The nearest older keyframe within ``loop_search_radius_m`` (and ``loop_time_diff_s``) that
+   faced the same way (the nearest of any heading when none did) is a loop candidate; the new scan is matched against that keyframe's neighbourhood, and a match
    with enough overlap and a small RMSE becomes a robust BetweenFactor.
 4. Every scan's pose is kept relative to its keyframe, so the final poses follow the
    optimised graph.
