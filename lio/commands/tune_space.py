@@ -33,6 +33,7 @@ DEFAULT_SPACE_2D: dict[str, dict[str, dict]] = {
     "graphslam": {
         "slam2d.keyframe_dist_m": {"low": 0.15, "high": 0.6},
         "slam2d.match_max_dist_m": {"low": 0.1, "high": 0.6},
+        "slam2d.match_odom_sigma_m": {"low": 0.0025, "high": 0.03},
         "slam2d.local_map_keyframes": {"low": 4, "high": 30},
         "slam2d.loop_search_radius_m": {"low": 1.0, "high": 6.0},
         "slam2d.loop_max_rmse_m": {"low": 0.03, "high": 0.15},
