@@ -18,6 +18,7 @@ import socket
 import subprocess
 import sys
 from multiprocessing.connection import Connection
+from typing import Self
 
 log = logging.getLogger(__name__)
 START_TIMEOUT_S = 60.0  # a helper loads matplotlib or small_gicp; a machine that slow works in the run
@@ -60,6 +61,15 @@ class StartsOnce:
         self._to_launch = wanted
         if not later:
             self.launch()
+
+    def close(self) -> None:  # pragma: no cover - each worker stops its own helper
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def launch(self) -> None:
         """Start the helper, once; after ``close`` (``_to_launch`` False) never."""

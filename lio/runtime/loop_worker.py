@@ -110,12 +110,6 @@ class LoopWorker(helper_process.StartsOnce):
         self._proc = self._conn = None
         self._busy = False
 
-    def __enter__(self) -> LoopWorker:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
 
 if __name__ == "__main__":  # pragma: no cover - the helper, started by LoopWorker
     _serve(helper_process.connection_from_argv())

@@ -204,12 +204,6 @@ class PlotWorker(helper_process.StartsOnce):
         helper_process.close(self._proc, self._conn, (2.0 if self._sent else 0.2) if wait else 0.0)
         self._proc = self._conn = None
 
-    def __enter__(self) -> PlotWorker:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
 
 if __name__ == "__main__":  # pragma: no cover - the helper, started by PlotWorker
     _serve(helper_process.connection_from_argv())
