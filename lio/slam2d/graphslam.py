@@ -8,8 +8,9 @@ optimised poses.
 2. A keyframe is added after ``keyframe_dist_m`` or ``keyframe_angle_rad``; its scan-matched
    motion from the previous keyframe is a BetweenFactor.
 3. The nearest older keyframe within ``loop_search_radius_m`` (and ``loop_time_diff_s``) that
-   faced the same way (the nearest of any heading when none did) is a loop candidate; the new scan is matched against that keyframe's neighbourhood, and a match
-   with enough overlap and a small RMSE becomes a robust BetweenFactor.
+   faced the same way (the nearest of any heading when none did) is a loop candidate; the new
+   scan is matched against that keyframe's neighbourhood, and a match with enough overlap and
+   a small RMSE becomes a robust BetweenFactor.
 4. Every scan's pose is kept relative to its keyframe, so the final poses follow the
    optimised graph.
 """
@@ -204,6 +205,12 @@ class GraphSlam2D:
         # The wheels' scale (a worn tyre, a wrong radius) from the scans the matcher constrains in
         # every direction; along a bare corridor it does not, and the guess it keeps is scaled.
         wheel_m, matched_m, scale = 0.0, 0.0, 1.0
+        # The wheels' position as a prior of each match, in units of one point's residual
+        # (POINT_SIGMA_M); their heading is left to the scan, which is far better at it.
+        wheels_information = None
+        if inc is not None and cfg.match_odom_sigma_m > 0:
+            w = (matching.POINT_SIGMA_M / cfg.match_odom_sigma_m) ** 2
+            wheels_information = np.array([w, w, 0.0])
         for k in range(n):
             if progress is not None and progress(k, n):
                 n = k
@@ -220,13 +227,7 @@ class GraphSlam2D:
                 T = guess
                 self.counts["match_failed"] += 1
             else:
-                prior = None
-                if inc is not None and cfg.match_odom_sigma_m > 0:
-                    # The wheels' position, weighed against the scan (in units of one point's
-                    # residual, POINT_SIGMA_M); their heading is left to the scan, which is far
-                    # better at it.
-                    w = (matching.POINT_SIGMA_M / cfg.match_odom_sigma_m) ** 2
-                    prior = (self._laser(guess), np.array([w, w, 0.0]))
+                prior = (self._laser(guess), wheels_information) if wheels_information is not None else None
                 res = self._match(points, local, self._laser(guess), cfg.match_max_dist_m, prior=prior)
                 if res.overlap >= cfg.match_min_overlap and np.isfinite(res.rmse_m):
                     T = pose2.compose(res.T_map_laser, pose2.inverse(self.T_base_laser))
