@@ -71,11 +71,12 @@ def _between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.column_stack([c * dx + s * dy, -s * dx + c * dy, yaw])
 
 
-def relation_errors(
+def relation_error_vectors(
     relations: np.ndarray, stamps_ns: np.ndarray, poses: np.ndarray, max_diff_s: float = MAX_DIFF_S
-) -> dict:
-    """The metric for an estimate (T (N,4,4) at ``stamps_ns``, increasing): the figures, and
-    the per-relation errors of those used."""
+) -> tuple[np.ndarray, np.ndarray]:
+    """Which relations an estimate (T (N,4,4) at ``stamps_ns``, increasing) covers, (M,) bool,
+    and the error δ*⁻¹ δ of each covered one, (K, 3) x, y (m, in the frame of the pose at t2)
+    and yaw (rad)."""
     stamps_s = np.asarray(stamps_ns, dtype=np.int64) * 1e-9
     if len(stamps_s) == 0:
         raise LioError("the estimate has no pose")
@@ -92,7 +93,14 @@ def relation_errors(
     used = ok1 & ok2
     truth = relations[used][:, [2, 3, 7]]
     estimate = _between(planar[i1[used]], planar[i2[used]])
-    err = _between(truth, estimate)
+    return used, _between(truth, estimate)
+
+
+def relation_errors(
+    relations: np.ndarray, stamps_ns: np.ndarray, poses: np.ndarray, max_diff_s: float = MAX_DIFF_S
+) -> dict:
+    """The metric's figures for an estimate (T (N,4,4) at ``stamps_ns``, increasing)."""
+    used, err = relation_error_vectors(relations, stamps_ns, poses, max_diff_s)
     trans_m = np.hypot(err[:, 0], err[:, 1])
     rot_deg = np.degrees(np.abs(err[:, 2]))
 
