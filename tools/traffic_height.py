@@ -10,13 +10,16 @@ Per seed, three bags of one route (the benchmark's drive):
 - ``unseen``: the traffic bag again, with every return from a moving agent left out of the
   scan. The agents still block the rays behind them, so this is what a perfect moving-object
   filter would hand the run: the occlusion and the parked cars of the traffic world, and no
-  point on anything that moves.
+  point on anything that moves;
+- ``parked``: the traffic world's kerbs full of parked cars, and no moving agent at all (no
+  returns and no occlusion from them).
 
 Each runs through ``lio run`` with the benchmark's config (GPS and loops off). Printed per bag:
 ATE (SE(3) fit), RMS of the height error after that fit, the largest height error along
 gravity (``report.json`` imu.up_in_map) with the first poses aligned, and IMU resets.
 If ``traffic`` is close to ``unseen``, the points on moving things do not move the estimate,
-and what separates ``traffic`` from ``drive`` is what the traffic hides.
+and what separates ``traffic`` from ``drive`` is what the traffic hides; ``parked`` against
+``drive`` is the part the extra parked cars play.
 """
 
 from __future__ import annotations
@@ -34,12 +37,17 @@ from lio.config import LIOSAM_GPS_OFF_TOPIC
 from lio.output.evaluation import associate
 
 TRAFFIC = 80
+KINDS = (("drive", 0, False), ("parked", 0, False), ("traffic", TRAFFIC, False), ("unseen", TRAFFIC, True))
 
 
-def _simulate(out: Path, seed: int, duration_s: float, traffic: int, unseen: bool) -> Path:
+def _simulate(out: Path, seed: int, duration_s: float, traffic: int, unseen: bool, parked: bool = False) -> Path:
     if (out / "config.yaml").is_file():
         return out
     import lio.sim as sim
+
+    build_world = sim.build_world
+    if parked:
+        sim.build_world = lambda seed, vegetation=False, more_parked=False: build_world(seed, vegetation, True)
 
     if unseen:
         render = sim.render_scan
@@ -59,6 +67,7 @@ def _simulate(out: Path, seed: int, duration_s: float, traffic: int, unseen: boo
         print(f"simulating {out.name} ...", flush=True)
         sim.simulate(out, profile="drive", seed=seed, duration_s=duration_s, traffic=traffic)
     finally:
+        sim.build_world = build_world
         if unseen:
             sim.render_scan = render
     return out
@@ -97,8 +106,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     rows = []
     for seed in (int(s) for s in args.seeds.split(",")):
-        for kind, traffic, unseen in (("drive", 0, False), ("traffic", TRAFFIC, False), ("unseen", TRAFFIC, True)):
-            data = _simulate(args.work / f"seed{seed}_{kind}", seed, args.duration, traffic, unseen)
+        for kind, traffic, unseen in KINDS:
+            data = _simulate(args.work / f"seed{seed}_{kind}", seed, args.duration, traffic, unseen, kind == "parked")
             run = args.work / "runs" / f"seed{seed}_{kind}"
             _run(data, run)
             rows.append({"seed": seed, "bag": kind, **_figures(data, run)})
@@ -107,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"{r['seed']:>4} {r['bag']:8} {r['ate_m']:7.3f} {r['z_rms_m']:8.3f} {r['height_max_m']:12.2f} {r['imu_resets']:6d}"
         )
-    for kind in ("drive", "traffic", "unseen"):
+    for kind, *_ in KINDS:
         ate = [r["ate_m"] for r in rows if r["bag"] == kind]
         print(f"{kind:8} ATE geometric mean {float(np.exp(np.mean(np.log(ate)))):.4f} m over {len(ate)} seeds")
     return 0
