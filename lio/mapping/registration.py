@@ -12,7 +12,9 @@ Two departures from LIO-SAM, both deliberate:
   direction is a pure map-frame translation.
 - Planes are fitted by the smallest eigenvector of the neighbours' covariance (total least
   squares) instead of solving ``a x + b y + c z = -1``, which breaks down for planes through
-  the map origin. The 0.2 m flatness test is LIO-SAM's.
+  the map origin. The 0.2 m flatness test is LIO-SAM's; the neighbours must also spread both
+  ways (``voxel_map.PLANE_MIN_MID_RATIO``), which LIO-SAM does not ask: through points along
+  one ring any tilt fits, and the fit then leans towards the sensor that saw them.
 
 Lines and planes are kept while the pose moves points less than ``REASSOCIATE_DISPLACEMENT_M``
 since they were found; only the residuals are recomputed each iteration (the neighbour

@@ -29,6 +29,12 @@ _EMPTY = -1  # keys are >= 0
 _MIN_BITS = 10
 _MAX_LOAD = 0.5  # open addressing with linear probing: short probe chains
 _FIB = np.uint64(0x9E3779B97F4A7C15)  # Fibonacci hashing: the top bits of key * 2^64 / phi
+# A plane's neighbours must spread both ways: the middle eigenvalue of their covariance at least
+# this share of the largest (a patch at least ~1/3 as wide as it is long). Through points along
+# one line, such as one ring on the ground seen from one place, any tilt about the line fits, and
+# PCA takes the tilt of the range noise: a ground "plane" that leans towards the sensor that saw
+# it, and, queried from elsewhere, a pitch error (0.3-0.5 deg within the first 10 m of the simulated drive).
+PLANE_MIN_MID_RATIO = 0.1
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -146,8 +152,9 @@ def _knn(queries, k, radius, cell_m, cells, heads, shift, xyz, nxt, missing):  #
 @njit(cache=True, nogil=True, inline="always")
 def _fit(xyz, idx, m, line, limit):  # pragma: no cover - compiled
     """The mean and covariance of the points ``idx[m]``, fitted as a line (largest eigenvalue
-    > ``limit`` x the middle one; axis = its eigenvector) or as a plane (every point within
-    ``limit`` m of it; axis = smallest eigenvector, the normal): (good, centre, axis) as 7
+    > ``limit`` x the middle one; axis = its eigenvector) or as a plane (spread both ways,
+    PLANE_MIN_MID_RATIO, and every point within ``limit`` m of it; axis = smallest eigenvector,
+    the normal): (good, centre, axis) as 7
     scalars. Eigen solution in closed form (trigonometric roots of the characteristic
     polynomial, eigenvector from the longest cross product of two rows of A - lambda I): ~10x
     faster than np.linalg.eigh, without (M,5,3) temporaries."""
@@ -208,8 +215,10 @@ def _fit(xyz, idx, m, line, limit):  # pragma: no cover - compiled
     if line:
         good = lam_max > limit * lam_mid
     else:
-        good = True
+        good = lam_mid > PLANE_MIN_MID_RATIO * lam_max
         for k in range(k_count):
+            if not good:
+                break
             j = idx[m, k]
             dev = (xyz[j, 0] - c0) * v0 + (xyz[j, 1] - c1) * v1 + (xyz[j, 2] - c2) * v2
             if abs(dev) > limit:

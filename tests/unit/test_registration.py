@@ -376,7 +376,7 @@ def test_local_map_of_50_keyframes_is_cached_and_updated():
 
 def test_neighbourhood_fits_agree_with_eigh():
     """The compiled line/plane fits against numpy's eigh on the same 5-point neighbourhoods."""
-    from lio.mapping.voxel_map import fit_neighbourhoods
+    from lio.mapping.voxel_map import PLANE_MIN_MID_RATIO, fit_neighbourhoods
 
     rng = np.random.default_rng(3)
     n = 400
@@ -401,7 +401,8 @@ def test_neighbourhood_fits_agree_with_eigh():
     np.testing.assert_allclose(np.abs(np.einsum("mi,mi->m", normal, vec[:, :, 0])), 1.0, atol=1e-6)
     np.testing.assert_allclose(np.abs(np.einsum("mi,mi->m", direction, vec[:, :, 2])), 1.0, atol=1e-6)
     dev = np.abs(np.einsum("mki,mi->mk", nb - nb.mean(1, keepdims=True), vec[:, :, 0])).max(1)
-    np.testing.assert_array_equal(ok_p, dev <= 0.2)
+    np.testing.assert_array_equal(ok_p, (dev <= 0.2) & (lam[:, 1] > PLANE_MIN_MID_RATIO * lam[:, 2]))
+    assert not ok_p[1::2].any() and ok_p[0::2].mean() > 0.8  # lines fit no plane; most patches do
     np.testing.assert_array_equal(ok_l, lam[:, 2] > 3.0 * lam[:, 1])
     assert ok_l[1::2].all() and not ok_l[0::2].all()
 
@@ -551,10 +552,11 @@ def test_points_on_something_that_moved_do_not_pull_the_pose(yard, monkeypatch):
         errors[k] = pose_error(T_true, result.T_map_lidar)[0]
     assert errors[registration.ROBUST_GATE_K] < 0.02 < errors[0.0], errors
     # The van's points are the outliers handed back, to be kept out of the keyframe's map points;
-    # the scene's own points are not.
+    # the scene's own points are not. (About one in six van points finds no plane at all: near
+    # the van's edges their neighbours do not spread both ways.)
     outliers = result.outlier_surf
     on_van = outliers >= len(surf_scan)
-    assert on_van.sum() > 0.6 * 900 and (~on_van).sum() < 0.01 * len(surf_scan), (on_van.sum(), (~on_van).sum())
+    assert on_van.sum() > 0.5 * 900 and (~on_van).sum() < 0.01 * len(surf_scan), (on_van.sum(), (~on_van).sum())
 
 
 def test_a_scan_without_its_outliers_keeps_every_other_point_in_order():

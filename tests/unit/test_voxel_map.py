@@ -138,3 +138,19 @@ def test_queries_and_fits_are_the_same_on_one_thread_and_on_all():
     assert len(answers[0][2]) > 1000
     for one, many in zip(*answers):
         np.testing.assert_array_equal(one, many)
+
+
+def test_a_plane_needs_neighbours_spread_both_ways_not_one_ring():
+    """Five map points along one ring on flat ground (an arc 7 m from the sensor, each pushed
+    along its own ray by range noise) fit no plane: through a line any tilt fits, and PCA takes
+    the tilt of the noise, a plane leaning towards the sensor that once saw them. A patch of
+    the same ground spread both ways fits, with the vertical normal."""
+    rng = np.random.default_rng(3)
+    azimuth = np.linspace(-0.1, 0.1, 5)  # 1.4 m of arc
+    ray = np.column_stack([np.cos(azimuth) * np.cos(0.26), np.sin(azimuth) * np.cos(0.26), -np.full(5, np.sin(0.26))])
+    ring = 7.0 / np.cos(0.26) * ray + rng.normal(0.0, 0.03, (5, 1)) * ray  # 1.8 m below the sensor
+    patch = np.array([[7.0, -0.6, 0.0], [7.0, 0.6, 0.0], [7.6, 0.0, 0.0], [6.4, 0.0, 0.0], [7.0, 0.0, 0.0]])
+    patch[:, 2] = ring[:, 2].mean() + rng.normal(0.0, 0.005, 5)
+    ok, _, axis = fit_neighbourhoods(np.vstack([ring, patch]), np.array([[0, 1, 2, 3, 4], [5, 6, 7, 8, 9]]), False, 0.2)
+    assert not ok[0]
+    assert ok[1] and abs(axis[1, 2]) > 0.999
