@@ -74,6 +74,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  triangle closure: {t_m:.4f} m, {r_deg:.3f} deg (mean)")
         print(f"  one relation's own error, about: {t_m / math.sqrt(3):.4f} m, {r_deg / math.sqrt(3):.3f} deg")
     for run in args.runs:
+        if not (run / "poses.tum").is_file() or not (run / "odometry.tum").is_file():
+            print(f"{run}: needs poses.tum and odometry.tum (a 2D run with wheel odometry)")
+            continue
         used, est = _errors(relations, run / "poses.tum")
         used_w, wheels = _errors(relations, run / "odometry.tum")
         both = used & used_w

@@ -2,7 +2,7 @@
 
     python -m tools.traffic_height --work /tmp/lio_traffic [--seeds 1,2,3] [--duration 60]
 
-Per seed, three bags of one route (the benchmark's drive):
+Per seed, four bags of one route (the benchmark's drive):
 
 - ``drive``: the street without traffic;
 - ``traffic``: the same route with 80 moving cars and pedestrians (``lio simulate --traffic
