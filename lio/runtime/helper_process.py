@@ -10,6 +10,7 @@ user's Ctrl-C reaches the run alone. It exits when the run closes the connection
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import logging
 import os
@@ -48,7 +49,7 @@ def start(
     return proc, Connection(ours.detach())
 
 
-class StartsOnce:
+class StartsOnce(abc.ABC):
     """A run-side worker whose helper (``python -m <module>``) starts once: when made, or at
     ``launch()`` when made with ``later``. A helper that cannot start leaves ``_proc`` None;
     the worker then does the work in the run, as ``otherwise`` says."""
@@ -62,8 +63,9 @@ class StartsOnce:
         if not later:
             self.launch()
 
-    def close(self) -> None:  # pragma: no cover - each worker stops its own helper
-        raise NotImplementedError
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Stop the helper (each worker knows how its own finishes)."""
 
     def __enter__(self) -> Self:
         return self
