@@ -16,9 +16,10 @@ Two departures from LIO-SAM, both deliberate:
   ways (``voxel_map.PLANE_MIN_MID_RATIO``), which LIO-SAM does not ask: through points along
   one ring any tilt fits, and the fit then leans towards the sensor that saw them.
 
-Lines and planes are kept while the pose moves points less than ``REASSOCIATE_DISPLACEMENT_M``
-since they were found; only the residuals are recomputed each iteration (the neighbour
-queries and the neighbourhood fits are most of the cost). The neighbours come from a
+Each point keeps its line or plane until the pose has moved that point more than
+``REASSOCIATE_DISPLACEMENT_M`` since it was matched; then that point alone is matched again.
+Only the residuals are recomputed each iteration (the neighbour queries and the
+neighbourhood fits are most of the cost). The neighbours come from a
 voxel-hashed map that grows with the keyframes (``lio.mapping.voxel_map``, which also fits the line
 or plane through them): the same 5 a KD-tree would find, without building a tree for every
 new keyframe.
@@ -49,11 +50,11 @@ ROBUST_GATE_M = (0.1, 1.0)
 ROBUST_ITERATIONS = 5  # gated iterations after LIO-SAM's have converged
 CONVERGED_ROT_DEG = 0.05
 CONVERGED_TRANS_CM = 0.05
-# Query the map again once a far scan point (90th percentile of range) may have moved
-# more than this since the last query: an eighth of the 0.4 m surface leaf, so the 5
-# neighbours and the line/plane through them are still the same.
+# A scan point is matched again once the pose has moved it more than this since its match:
+# an eighth of the 0.4 m surface leaf, so its 5 neighbours and the line or plane through them
+# are still the same. At a re-association about one point in seven has moved that far (the
+# far ones, after a small turn), so the others keep their matches and cost nothing.
 REASSOCIATE_DISPLACEMENT_M = 0.05
-REASSOCIATE_RANGE_PERCENTILE = 90
 # LIO-SAM blends roll/pitch with the IMU's only when the IMU pitch is away from gimbal lock.
 MAX_IMU_PITCH_FOR_BLEND_RAD = 1.4
 
@@ -118,25 +119,76 @@ class RegistrationResult:
 # --- neighbourhood fits -------------------------------------------------------------------
 
 
-@dataclass
-class _Matches:
-    """Scan points matched to map lines (direction) or planes (normal) through ``centre``."""
+class _PointMatches:
+    """Each scan point's line (direction) or plane (normal) through ``centre``, map frame, kept
+    between iterations and replaced point by point (``match_moved``)."""
 
-    index: np.ndarray  # (M,) into the scan's points
-    centre: np.ndarray  # (M, 3) map frame
-    axis: np.ndarray  # (M, 3) unit line direction or plane normal
+    def __init__(self, points_lidar: np.ndarray) -> None:
+        n = len(points_lidar)
+        self.points_lidar = points_lidar
+        self.found = np.zeros(n, dtype=bool)
+        self.centre = np.zeros((n, 3))
+        self.axis = np.zeros((n, 3))
+        self.matched_at = np.zeros((n, 3))  # each point's map-frame position when it was matched
+        self.index = np.zeros(0, dtype=np.int64)  # the points with a line or plane, ascending
+
+    def update(self, which: np.ndarray, points_map: np.ndarray, fit) -> None:
+        """The points ``which`` (ascending), queried at ``points_map``, now have ``fit`` =
+        (indices into ``which``, centres, axes) and nothing else."""
+        self.found[which] = False
+        hit = which[fit[0]]
+        self.found[hit] = True
+        self.centre[hit] = fit[1]
+        self.axis[hit] = fit[2]
+        self.matched_at[which] = points_map
+        self.index = np.flatnonzero(self.found)
 
 
 def _match(
     corner_points_map: np.ndarray, corner_map: VoxelHashMap, surf_points_map: np.ndarray, surf_map: VoxelHashMap
-) -> tuple[_Matches | None, _Matches | None]:
+):
     """Lines through the corner map and planes through the surface map, per scan point (map
-    frame): through its 5 nearest map points, the 5th within 1 m (``lio.mapping.voxel_map``)."""
-    found = fit_lines_and_planes(
+    frame): through its 5 nearest map points, the 5th within 1 m (``lio.mapping.voxel_map``):
+    ((indices, centres, axes) of the points with a line, the same for planes)."""
+    return fit_lines_and_planes(
         corner_map, corner_points_map, surf_map, surf_points_map, NUM_NEIGHBOURS, EDGE_EIGEN_RATIO,
         PLANE_MAX_DEVIATION_M,
     )  # fmt: skip
-    return tuple(_Matches(*f) if len(f[0]) else None for f in found)
+
+
+@njit(cache=True, nogil=True)
+def _moved(points_lidar, R, t, matched_at, limit_m):  # pragma: no cover - compiled
+    """Indices (ascending) of the points that ``R``, ``t`` puts farther than ``limit_m`` from
+    where they were when matched (``matched_at``, map frame)."""
+    moved = np.empty(points_lidar.shape[0], dtype=np.int64)
+    n = 0
+    limit2 = limit_m * limit_m
+    for i in range(points_lidar.shape[0]):
+        px, py, pz = points_lidar[i, 0], points_lidar[i, 1], points_lidar[i, 2]
+        dx = R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz + t[0] - matched_at[i, 0]
+        dy = R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz + t[1] - matched_at[i, 1]
+        dz = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz + t[2] - matched_at[i, 2]
+        if dx * dx + dy * dy + dz * dz > limit2:
+            moved[n] = i
+            n += 1
+    return moved[:n]
+
+
+def match_moved(lines: _PointMatches, planes: _PointMatches, local_map: LocalMap, R, t, first: bool) -> None:
+    """Match again the points of ``lines`` and ``planes`` that the pose (``R``, ``t``) moved
+    more than REASSOCIATE_DISPLACEMENT_M since their match (every point when ``first``)."""
+    if first:
+        again_l, again_p = np.arange(len(lines.found)), np.arange(len(planes.found))
+    else:
+        again_l = _moved(lines.points_lidar, R, t, lines.matched_at, REASSOCIATE_DISPLACEMENT_M)
+        again_p = _moved(planes.points_lidar, R, t, planes.matched_at, REASSOCIATE_DISPLACEMENT_M)
+        if len(again_l) == 0 and len(again_p) == 0:
+            return
+    at_l = lines.points_lidar[again_l] @ R.T + t
+    at_p = planes.points_lidar[again_p] @ R.T + t
+    fit_l, fit_p = _match(at_l, local_map.corner, at_p, local_map.surf)
+    lines.update(again_l, at_l, fit_l)
+    planes.update(again_p, at_p, fit_p)
 
 
 # --- residuals and Jacobians --------------------------------------------------------------
@@ -144,8 +196,9 @@ def _match(
 
 @njit(cache=True, nogil=True)
 def _accumulate(points, index, centre, axis, R, t, scale, line, H, g, max_d, dist):  # pragma: no cover - compiled
-    """Add the weighted point-to-line (``line``) or point-to-plane rows of the matches to the
-    normal equations H (6,6) and g (6,); returns how many rows were kept.
+    """Add the weighted point-to-line (``line``) or point-to-plane rows of the matched points
+    ``index`` (their lines or planes in rows of ``centre`` and ``axis``, one per scan point) to
+    the normal equations H (6,6) and g (6,); returns how many rows were kept.
 
     Row: residual s*d, Jacobian s*[(R p) x n, n] (LIO-SAM's la, lb, lc and coeff.intensity),
     with n the unit normal from the line to the point, or the plane's normal, and
@@ -161,8 +214,8 @@ def _accumulate(points, index, centre, axis, R, t, scale, line, H, g, max_d, dis
         rx = R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz
         ry = R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz
         rz = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz
-        ox, oy, oz = rx + t[0] - centre[m, 0], ry + t[1] - centre[m, 1], rz + t[2] - centre[m, 2]
-        ax, ay, az = axis[m, 0], axis[m, 1], axis[m, 2]
+        ox, oy, oz = rx + t[0] - centre[i, 0], ry + t[1] - centre[i, 1], rz + t[2] - centre[i, 2]
+        ax, ay, az = axis[i, 0], axis[i, 1], axis[i, 2]
         if line:
             along = ox * ax + oy * ay + oz * az
             nx, ny, nz = ox - along * ax, oy - along * ay, oz - along * az
@@ -193,22 +246,17 @@ def _accumulate(points, index, centre, axis, R, t, scale, line, H, g, max_d, dis
 
 
 def _normal_equations(
-    corner, surf, sqrt_range, R, t, lines, planes, gate=(np.inf, np.inf)
+    corner, surf, sqrt_range, R, t, lines: _PointMatches, planes: _PointMatches, gate=(np.inf, np.inf)
 ) -> tuple[np.ndarray, np.ndarray, int, int, np.ndarray, np.ndarray]:
     """(H, g, corner rows, surface rows, corner distances, surface distances) of the current
     pose's weighted residuals; matches farther than ``gate`` (lines, planes) are left out."""
     H, g = np.zeros((6, 6)), np.zeros(6)
-    n_corner = n_surf = 0
-    d_corner = np.full(0 if lines is None else len(lines.index), np.nan)
-    d_surf = np.full(0 if planes is None else len(planes.index), np.nan)
-    if lines is not None:
-        n_corner = _accumulate(
-            corner, lines.index, lines.centre, lines.axis, R, t, sqrt_range, True, H, g, gate[0], d_corner
-        )
-    if planes is not None:
-        n_surf = _accumulate(
-            surf, planes.index, planes.centre, planes.axis, R, t, sqrt_range, False, H, g, gate[1], d_surf
-        )
+    d_corner = np.full(len(lines.index), np.nan)
+    d_surf = np.full(len(planes.index), np.nan)
+    n_corner = _accumulate(
+        corner, lines.index, lines.centre, lines.axis, R, t, sqrt_range, True, H, g, gate[0], d_corner
+    )
+    n_surf = _accumulate(surf, planes.index, planes.centre, planes.axis, R, t, sqrt_range, False, H, g, gate[1], d_surf)
     H = np.triu(H) + np.triu(H, 1).T
     return H, g, n_corner, n_surf, d_corner, d_surf
 
@@ -261,10 +309,8 @@ def register_scan(
 
     surf_range = np.linalg.norm(surf, axis=1)
     sqrt_range = np.sqrt(np.maximum(surf_range, 1e-6))
-    far_range = float(np.percentile(surf_range, REASSOCIATE_RANGE_PERCENTILE))
     R, t = T_init[:3, :3].copy(), T_init[:3, 3].copy()
-    R_assoc, t_assoc = R, t
-    lines = planes = None
+    lines, planes = _PointMatches(corner), _PointMatches(surf)
     projector = None  # LIO-SAM's matP, fixed at the first iteration
     eigenvalues = None
     degenerate = False
@@ -278,10 +324,7 @@ def register_scan(
     for iteration in range(1, max_iterations + ROBUST_ITERATIONS + 1):
         if iteration > limit:
             break
-        moved_m = np.linalg.norm(t - t_assoc) + geometry.rotation_angle(R @ R_assoc.T) * far_range
-        if iteration == 1 or moved_m > REASSOCIATE_DISPLACEMENT_M:
-            lines, planes = _match(corner @ R.T + t, local_map.corner, surf @ R.T + t, local_map.surf)
-            R_assoc, t_assoc = R, t
+        match_moved(lines, planes, local_map, R, t, first=iteration == 1)
         H, g, num_corner, num_surf, d_corner, d_surf = _normal_equations(
             corner, surf, sqrt_range, R, t, lines, planes, gate
         )
@@ -342,9 +385,9 @@ def register_scan(
     )
 
 
-def _beyond(matches: _Matches | None, distances: np.ndarray, gate_m: float) -> np.ndarray | None:
+def _beyond(matches: _PointMatches, distances: np.ndarray, gate_m: float) -> np.ndarray | None:
     """The scan points of ``matches`` whose distance (the last iteration's) exceeds ``gate_m``."""
-    if matches is None or not np.isfinite(gate_m):
+    if not np.isfinite(gate_m):
         return None
     return matches.index[distances > gate_m]
 

@@ -15,7 +15,14 @@ from scipy.spatial.transform import Rotation
 from lio.config import Mapping
 from lio.geometry import rotation_from_rpy, rpy_from_rotation
 from lio.mapping.keyframes import Keyframe, KeyframeStore
-from lio.mapping.registration import LocalMap, blend_with_imu, register_scan
+from lio.mapping.registration import (
+    REASSOCIATE_DISPLACEMENT_M,
+    LocalMap,
+    _PointMatches,
+    blend_with_imu,
+    match_moved,
+    register_scan,
+)
 
 NOISE_M = 0.01
 
@@ -202,6 +209,43 @@ def test_register_scan_is_repeatable_and_converges_from_a_small_offset(yard):
     assert first.ok and first.converged and pose_error(T_true, first.T_map_lidar)[0] < 0.02
     np.testing.assert_array_equal(first.T_map_lidar, again.T_map_lidar)  # deterministic
     assert first.iterations < 30
+
+
+def test_only_the_points_the_pose_moved_are_matched_again(yard):
+    """A small turn moves the far points more than REASSOCIATE_DISPLACEMENT_M and the near ones
+    less: exactly the far ones are queried again, the others keep their lines and planes."""
+    local_map, T_true, corner_scan, surf_scan = yard
+    corner, surf = corner_scan.astype(np.float64), surf_scan.astype(np.float64)
+    lines, planes = _PointMatches(corner), _PointMatches(surf)
+    R, t = T_true[:3, :3], T_true[:3, 3]
+    match_moved(lines, planes, local_map, R, t, first=True)
+    assert len(planes.index) > 1000 and len(lines.index) > 50
+    np.testing.assert_allclose(planes.matched_at, surf @ R.T + t)
+    before = {name: (m.matched_at.copy(), m.centre.copy(), m.found.copy()) for name, m in (("l", lines), ("p", planes))}
+
+    turn = rotation_from_rpy(0.0, 0.0, np.deg2rad(0.15))  # about the map's z, through the LiDAR
+    R2 = turn @ R
+    match_moved(lines, planes, local_map, R2, t, first=False)
+    for name, m, pts in (("l", lines, corner), ("p", planes, surf)):
+        at0, centre0, found0 = before[name]
+        moved = np.linalg.norm(pts @ R2.T + t - at0, axis=1) > REASSOCIATE_DISPLACEMENT_M
+        assert 0 < moved.sum() < len(pts), (name, moved.sum())
+        np.testing.assert_array_equal(m.matched_at[~moved], at0[~moved])  # kept where they were
+        np.testing.assert_allclose(m.matched_at[moved], (pts @ R2.T + t)[moved])  # queried again
+        np.testing.assert_array_equal(m.centre[~moved], centre0[~moved])
+        np.testing.assert_array_equal(m.found[~moved], found0[~moved])
+        assert np.array_equal(m.index, np.flatnonzero(m.found))
+    # The moved points' new matches are what a fresh query from the new pose gives them.
+    fresh_l, fresh_p = _PointMatches(corner), _PointMatches(surf)
+    match_moved(fresh_l, fresh_p, local_map, R2, t, first=True)
+    moved_p = np.linalg.norm(surf @ R2.T + t - before["p"][0], axis=1) > REASSOCIATE_DISPLACEMENT_M
+    np.testing.assert_array_equal(planes.found[moved_p], fresh_p.found[moved_p])
+    np.testing.assert_array_equal(planes.centre[moved_p & fresh_p.found], fresh_p.centre[moved_p & fresh_p.found])
+
+    # Nothing moved: nothing is queried (the answers stay the same objects' contents).
+    at_before = planes.matched_at.copy()
+    match_moved(lines, planes, local_map, R2, t, first=False)
+    np.testing.assert_array_equal(planes.matched_at, at_before)
 
 
 # --- blend_with_imu ---------------------------------------------------------------------
