@@ -358,10 +358,9 @@ class _Run:
         else:
             self.sync.drop_pending()
         if len(self.mapper.store):
-            pending = self.loops.pending
-            self._close_loop(force=True)
-            if pending:  # that took the pending query's answer: now the last keyframe's own query
+            while self.loops.pending:  # the answers still out, oldest first
                 self._close_loop(force=True)
+            self._close_loop(force=True)  # the last keyframe's own query
 
     def _run_ready(self, scans) -> None:
         for scan in scans:

@@ -1,7 +1,8 @@
 """The loop-closure stage (LIO-SAM's loop thread): at loopClosureFrequency, find candidates
 for the newest keyframe, verify the best of each method by ICP against the candidate's submap
 (in a helper process beside the odometry, lio.runtime.loop_worker), and hand the first accepted one
-back as a ``LoopConstraint`` at the next check, one loop period later in bag time.
+back as a ``LoopConstraint`` ANSWER_AFTER_CHECKS checks later (that many loop periods of bag
+time), while the queries of the checks between are verified.
 
 The detector and the verifier are passed in, so a test (or a user) substitutes either
 without reaching into the pipeline. The keyframes come from an object with LIO-SAM's
@@ -12,6 +13,7 @@ keyframe store interface: ``len``, ``[k]`` (``T_map_lidar``, ``corner_lidar``,
 from __future__ import annotations
 
 import logging
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -32,6 +34,10 @@ log = logging.getLogger("lio")
 
 SCAN_CONTEXT_LEAF_M = 0.5  # voxel of the deskewed scan a Scan Context is made from
 LOOP_ICP_ITERATIONS = 30  # per stage of the coarse-to-fine schedule
+# A query's answer is taken this many checks after it (1/loopClosureFrequency of bag time each):
+# the helper has that long for its ICPs (two candidates ~0.15 s) before the run waits. At one
+# check, a run 12x faster than real time gave the helper 0.08 s and waited for most answers.
+ANSWER_AFTER_CHECKS = 2
 
 
 @dataclass
@@ -64,7 +70,7 @@ class LoopClosure:
         self.detector = detector if detector is not None else LoopDetector(cfg)
         self.verifier = verifier
         self.worker = worker  # runs verify_loop beside the odometry; None: the run verifies
-        self._pending: _Pending | None = None
+        self._pending: deque[_Pending] = deque()  # oldest first
         self.records: list[LoopRecord] = []
         self.queries: list[int] = []
         self.query_times_s: list[float] = []
@@ -83,18 +89,20 @@ class LoopClosure:
 
     @property
     def pending(self) -> bool:
-        """A query's verification is under way; its answer joins at the next check."""
-        return self._pending is not None
+        """A query's verification is under way; its answer joins at a later check."""
+        return bool(self._pending)
 
     def check(self, keyframes, now_s: float, force: bool = False) -> LoopConstraint | None:
         """Look for a loop of the newest keyframe, at most once per 1 / loopClosureFrequency of
         bag time (always when ``force``); as LIO-SAM, one loop per query.
 
         A query's ICP runs beside the odometry (``worker``, lio.runtime.loop_worker) and its answer is
-        taken at the next check, a fixed point in bag time, with or without the worker: the
-        same bag gives the same graph. An accepted loop is returned there; the check's own
-        query then waits for the next keyframe, so that it sees the corrected poses.
-        ``force`` (the end of the bag) takes the pending answer, else queries and verifies now.
+        taken ANSWER_AFTER_CHECKS checks later, a fixed point in bag time, with or without the
+        worker: the same bag gives the same graph. An accepted loop is returned there; the
+        check's own query then waits for the next keyframe, so that it sees the corrected poses.
+        ``force`` (the end of the bag) takes the oldest pending answer, else, when nothing is
+        pending, queries and verifies now: called until ``pending`` is False and once more, it
+        takes every answer and then the last keyframe's own query.
         """
         cfg = self.cfg
         if not cfg.enable or len(keyframes) < 2:
@@ -105,9 +113,9 @@ class LoopClosure:
             self._pending_sc = None
         if not force and now_s - self._last_check_s < 1.0 / cfg.frequency_hz:
             return None
-        if self._pending is not None:
+        if self._pending and (force or len(self._pending) >= ANSWER_AFTER_CHECKS):
             constraint = self._join()
-            if constraint is not None:
+            if constraint is not None or force:
                 return constraint
         if force and self.queries and self.queries[-1] == i:
             return None  # this keyframe was queried already
@@ -136,7 +144,7 @@ class LoopClosure:
             and self.verifier is verify_loop
             and self.worker.submit(jobs, archive_fd)
         )
-        self._pending = _Pending(cands, jobs, poses, self.detector.last_query_time_s, handed, archive_fd)
+        self._pending.append(_Pending(cands, jobs, poses, self.detector.last_query_time_s, handed, archive_fd))
         return self._join() if force else None
 
     def _icp_inputs(self, cand: LoopCandidate, keyframes) -> dict:
@@ -168,9 +176,9 @@ class LoopClosure:
         }
 
     def _join(self) -> LoopConstraint | None:
-        """The pending query's answer: its records, and the constraint of the first accepted
-        candidate (made from the poses the query saw)."""
-        pending, self._pending = self._pending, None
+        """The oldest pending query's answer: its records, and the constraint of the first
+        accepted candidate (made from the poses the query saw)."""
+        pending = self._pending.popleft()
         done = self.worker.result() if pending.handed else None
         if done is None:  # no helper, or it failed: the same verifications, here
             done = verify_in_order(pending.jobs, self.verifier, pending.archive_fd)

@@ -47,15 +47,17 @@ def _serve(conn) -> None:  # pragma: no cover - runs in the helper process
 
 
 class LoopWorker(helper_process.StartsOnce):
-    """The helper process. ``submit(jobs)`` starts verifying; ``result()`` waits for the list of
-    verifications, or returns None when the helper failed (the caller then verifies)."""
+    """The helper process. ``submit(jobs)`` queues a query's verifications (up to
+    ``max_queued`` at once); ``result()`` waits for the oldest query's list of verifications,
+    or returns None when the helper failed (the caller then verifies)."""
 
     module, otherwise = "lio.runtime.loop_worker", "loops are verified in the run"
 
-    def __init__(self, *, later: bool = False) -> None:
+    def __init__(self, *, later: bool = False, max_queued: int = 1) -> None:
         """``later``: the helper starts at ``launch()`` (or at the first ``submit``), not now."""
         self._ready = False
-        self._busy = False
+        self._queued = 0  # queries handed over and not yet answered
+        self.max_queued = int(max_queued)
         self._archive_fd = None  # the run's archive descriptor the helper has a copy of
         self._start_now_or_later(True, later)
 
@@ -67,7 +69,7 @@ class LoopWorker(helper_process.StartsOnce):
         """True when the helper took the jobs. ``archive_fd``: the keyframe archive their
         ``ArchiveRef``s point into (its descriptor is passed to the helper once)."""
         self.launch()
-        if self._proc is None or self._busy:
+        if self._proc is None or self._queued >= self.max_queued:
             return False
         try:
             if not self._ready:
@@ -79,7 +81,7 @@ class LoopWorker(helper_process.StartsOnce):
                 reduction.send_handle(self._conn, archive_fd, self._proc.pid)
                 self._archive_fd = archive_fd
             self._conn.send(jobs)
-            self._busy = True
+            self._queued += 1
             return True
         except (EOFError, OSError, ValueError) as exc:
             log.debug("loop helper gone (%s): loops are verified in the run", exc)
@@ -87,14 +89,14 @@ class LoopWorker(helper_process.StartsOnce):
             return False
 
     def result(self) -> list | None:
-        if self._proc is None or not self._busy:
+        if self._proc is None or not self._queued:
             return None
         try:
             while not self._conn.poll(0.1):
                 if self._proc.poll() is not None:
                     raise EOFError("the helper exited")
             status, value = self._conn.recv()
-            self._busy = False
+            self._queued -= 1
         except (EOFError, OSError) as exc:
             log.debug("loop helper gone (%s): verifying in the run", exc)
             self.close()
@@ -108,7 +110,7 @@ class LoopWorker(helper_process.StartsOnce):
         self._to_launch = False
         helper_process.close(self._proc, self._conn, 0.5)
         self._proc = self._conn = None
-        self._busy = False
+        self._queued = 0
 
 
 if __name__ == "__main__":  # pragma: no cover - the helper, started by LoopWorker

@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Callable, Iterator
 
+from lio.loop.closure import ANSWER_AFTER_CHECKS
 from lio.runtime import bag_worker
 from lio.runtime.loop_worker import LoopWorker
 from lio.runtime.plot_worker import PlotWorker
@@ -51,7 +52,9 @@ class Processes:
         mapped their imports would compete with the run's start on the cores. Returns the
         context that stops them (the plot helper waits for its figures)."""
         self.plotter = PlotWorker(start=plots, later=True)
-        self.loop_worker = LoopWorker(later=True) if loops and self.threads != 1 else None
+        self.loop_worker = (
+            LoopWorker(later=True, max_queued=ANSWER_AFTER_CHECKS) if loops and self.threads != 1 else None
+        )
         stop = contextlib.ExitStack()
         stop.callback(self.plotter.close)
         if self.loop_worker is not None:

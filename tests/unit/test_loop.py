@@ -14,7 +14,7 @@ from gtsam.symbol_shorthand import X
 
 from lio.config import Loop, ScanContext
 from lio.factors.loop import loop_factor
-from lio.loop.detector import LoopDetector, LoopRecord
+from lio.loop.detector import LoopCandidate, LoopDetector, LoopRecord
 from lio.loop.icp import (
     build_submap,
     loop_noise_sigmas,
@@ -458,6 +458,21 @@ def test_the_helper_verifies_as_the_run_would(town, loop_scene):
         assert np.array_equal(a.T_correction, b.T_correction) and np.array_equal(a.information, b.information)
 
 
+def test_the_helper_takes_the_queries_the_run_has_out_and_answers_them_in_order(town, loop_scene):
+    """The run has up to ANSWER_AFTER_CHECKS queries out at once: the helper queues them and
+    answers oldest first."""
+    from lio.loop.closure import ANSWER_AFTER_CHECKS
+
+    jobs = _jobs(town, loop_scene)
+    first, second = jobs[:1], jobs[1:2]  # another place (rejected), the true loop (accepted)
+    with LoopWorker(max_queued=ANSWER_AFTER_CHECKS) as worker:
+        assert worker.submit(first) and worker.submit(second)
+        assert ANSWER_AFTER_CHECKS > 2 or not worker.submit(first)
+        answers = [worker.result(), worker.result()]
+    assert [[v.accepted for v in a] for a in answers] == [[False], [True]]
+    assert worker.result() is None  # nothing left out
+
+
 def test_the_helper_reads_the_keyframes_from_the_runs_archive(town, loop_scene, tmp_path):
     """Jobs that name their features by place in the keyframe archive (ArchiveRef): the helper,
     handed the archive's descriptor, verifies them as the run does with the arrays."""
@@ -510,3 +525,73 @@ def test_a_later_helper_starts_at_the_first_submit_and_not_after_close(town, loo
     closed.close()
     closed.launch()
     assert not closed.alive and not closed.submit(_jobs(town, loop_scene))
+
+
+# --- when an answer joins ---------------------------------------------------------------------
+
+
+class _Keyframes:
+    """A keyframe store's interface for LoopClosure: one keyframe a second along x."""
+
+    def __init__(self, n: int) -> None:
+        self.stamps_s = np.arange(float(n))
+        self._poses = [pose(float(k), 0.0, 0.0) for k in range(n)]
+
+    def __len__(self) -> int:
+        return len(self.stamps_s)
+
+    def __getitem__(self, k):
+        xyz = np.zeros((10, 3))
+        return type("Kf", (), {"T_map_lidar": self._poses[k], "corner_lidar": xyz, "surf_lidar": xyz})()
+
+    def positions(self) -> np.ndarray:
+        return np.array([T[:3, 3] for T in self._poses])
+
+
+class _EveryKeyframeDetector(LoopDetector):
+    """Proposes keyframe 0 for every query from keyframe 3 on."""
+
+    def find_candidates(self, keyframe_index, positions, stamps_s):
+        self.last_query_time_s = 0.0
+        if keyframe_index < 3:
+            return []
+        return [LoopCandidate(keyframe_index, 0, "radius", 1.0, 0.0, float(stamps_s[keyframe_index]))]
+
+
+def test_a_querys_answer_joins_checks_later_and_the_end_takes_every_answer():
+    """Queries every check; the one of keyframe 5 is accepted. Its loop comes back
+    ANSWER_AFTER_CHECKS checks later, while the queries between go on; at the end of the bag
+    (``force``) the answers still out are taken oldest first, then the last keyframe's own."""
+    from lio.io.records import LoopConstraint
+    from lio.loop.closure import ANSWER_AFTER_CHECKS, LoopClosure
+    from lio.loop.icp import LoopVerification
+
+    verified: list[int] = []
+
+    def verifier(source, target, T_init_correction, T_map_source_est, **_):
+        query = int(round(T_map_source_est[0, 3]))  # the query keyframe's x, which is its index
+        verified.append(query)
+        ok = query == 5
+        return LoopVerification(ok, np.eye(4), 0.01, 0.05, 0.9, "accepted" if ok else "fitness", np.eye(6) * 1e4)
+
+    cfg = Loop(method="radius", time_diff_s=0.0, search_num=0)
+    closure = LoopClosure(cfg, 0.4, detector=_EveryKeyframeDetector(cfg), verifier=verifier)
+    n = 12
+    store = _Keyframes(n)
+    returned = {}
+    for k in range(2, n):
+        store_k = _Keyframes(k + 1)
+        got = closure.check(store_k, now_s=float(k))
+        if got is not None:
+            returned[k] = got
+    assert list(returned) == [5 + ANSWER_AFTER_CHECKS]
+    loop = returned[5 + ANSWER_AFTER_CHECKS]
+    assert isinstance(loop, LoopConstraint) and (loop.query, loop.match) == (5, 0)
+    # The check that took the loop made no query of its own; the next keyframe's check did.
+    assert 5 + ANSWER_AFTER_CHECKS not in closure.queries and 5 + ANSWER_AFTER_CHECKS + 1 in closure.queries
+    assert len(closure._pending) == ANSWER_AFTER_CHECKS  # the last checks' queries are still out
+    while closure.pending:
+        assert closure.check(store, now_s=float(n - 1), force=True) is None
+    closure.check(store, now_s=float(n - 1), force=True)  # the last keyframe was queried already
+    assert sorted(verified) == sorted(set(verified)) and verified == sorted(verified)
+    assert verified[-1] == n - 1 and set(closure.queries) - {0, 1, 2} == set(verified)
