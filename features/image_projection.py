@@ -13,7 +13,6 @@ import dataclasses
 import numpy as np
 
 from lio.config import Sensor
-from lio.features.deskew import deskew_points
 from lio.features.projection import OrganizedCloud, project
 from lio.io.records import Scan, SweepMotion
 
@@ -34,5 +33,9 @@ def project_scan(scan: Scan, sensor: Sensor) -> OrganizedCloud:
 
 def deskew_cloud(raw: OrganizedCloud, scan: Scan, motion: SweepMotion) -> OrganizedCloud:
     """A copy of ``raw`` with its points deskewed by the sweep's motion (ranges stay raw)."""
+    # Imported here: the bag helper projects scans and never deskews, and the deskew's module
+    # loads scipy.spatial (0.11 s of the helper's start-up, beside the run's own imports).
+    from lio.features.deskew import deskew_points
+
     xyz = deskew_points(raw.xyz.astype(np.float64), scan.t_rel_s[raw.index], motion.times_rel_s, motion.T_ref_pose)
     return dataclasses.replace(raw, xyz=xyz.astype(np.float32))
