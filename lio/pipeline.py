@@ -295,7 +295,9 @@ class _Run:
             reader.start_s,
             loop_detector,
             worker=loop_worker,
-            icp_threads=parallel.threads(),
+            # Beside the run, the helper's normals take one core: on two, the run's own kernels
+            # and the bag helper need the other (the two-lap drive with loops: 16.8 -> 16.1 s).
+            icp_threads=1 if loop_worker is not None else parallel.threads(),
             **verifier,
         )
         self.bag_start_s, self.bag_end_s = reader.start_s, reader.start_s + reader.duration_s
