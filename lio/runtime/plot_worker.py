@@ -52,6 +52,8 @@ def draw_here(job: PlotJob) -> str | None:
         return str(exc) or type(exc).__name__
 
 
+PLOT_NICENESS = 15  # added to the helper's niceness (the run's is unchanged)
+
 # Relative drawing cost of the figures (elevation.png draws in about half the time of the
 # others), to share them between the helper and its forked copy.
 _COST = {"elevation.png": 0.5}
@@ -117,6 +119,12 @@ def _draw_shared(jobs: Sequence[PlotJob], conn) -> None:  # pragma: no cover - r
 def _serve(conn) -> None:  # pragma: no cover - runs in the helper process
     # Ctrl-C reaches the whole process group: the run decides what happens, the helper waits.
     try:
+        # Below the run in the scheduler: matplotlib's import (about 0.5 s of CPU) then takes
+        # what the run leaves of the cores instead of slowing its kernels; the figures are
+        # drawn at the end, when the run only writes files and waits (alternating runs: the
+        # 60 s drive 3.90 -> 3.72 s, real KITTI 10 s 2.06 -> 2.02 s, medians of three).
+        with contextlib.suppress(OSError):
+            os.nice(PLOT_NICENESS)
         from lio.output import plots  # noqa: F401 - loading matplotlib is the point of starting early
 
         helper_process.serving(conn)

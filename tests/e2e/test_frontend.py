@@ -4,6 +4,7 @@ figures to the run when it is gone."""
 
 from __future__ import annotations
 
+import os
 import pickle
 
 import numpy as np
@@ -99,6 +100,18 @@ def test_a_helper_that_dies_leaves_the_figures_to_the_run(tmp_path):
     worker.submit(_jobs(tmp_path, "dead"))
     done = worker.collect()
     assert done["map.png"] is None and (tmp_path / "dead" / "map.png").is_file()
+
+
+def test_the_helper_runs_below_the_run_in_the_scheduler(tmp_path):
+    """The plot helper loads matplotlib while the run maps: at a higher niceness, so that the
+    run's kernels get the cores first."""
+    with PlotWorker() as worker:
+        assert worker._ready()  # its imports are done, its niceness set
+        helper = os.getpriority(os.PRIO_PROCESS, worker._proc.pid)
+        assert helper >= min(os.getpriority(os.PRIO_PROCESS, 0) + plot_worker.PLOT_NICENESS, 19)
+        worker.submit(_jobs(tmp_path, "nice"))
+        assert worker.collect()["map.png"] is None
+    assert os.getpriority(os.PRIO_PROCESS, 0) < helper  # the run's own niceness is left alone
 
 
 def test_skip_stops_drawing(tmp_path):
