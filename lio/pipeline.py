@@ -360,7 +360,7 @@ class _Run:
         else:
             self.sync.drop_pending()
         if len(self.mapper.store):
-            while self.loops.pending:  # the answers still out, oldest first
+            for _ in range(self.loops.pending):  # the answers still out, oldest first
                 self._close_loop(force=True)
             self._close_loop(force=True)  # the last keyframe's own query
 

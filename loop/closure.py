@@ -88,9 +88,9 @@ class LoopClosure:
         self._pending_sc = (index, (xyz @ geometry.level(T_map_lidar[:3, :3]).T).astype(np.float32))
 
     @property
-    def pending(self) -> bool:
-        """A query's verification is under way; its answer joins at a later check."""
-        return bool(self._pending)
+    def pending(self) -> int:
+        """How many queries are being verified; their answers join at later checks."""
+        return len(self._pending)
 
     def check(self, keyframes, now_s: float, force: bool = False) -> LoopConstraint | None:
         """Look for a loop of the newest keyframe, at most once per 1 / loopClosureFrequency of
@@ -101,7 +101,7 @@ class LoopClosure:
         worker: the same bag gives the same graph. An accepted loop is returned there; the
         check's own query then waits for the next keyframe, so that it sees the corrected poses.
         ``force`` (the end of the bag) takes the oldest pending answer, else, when nothing is
-        pending, queries and verifies now: called until ``pending`` is False and once more, it
+        pending, queries and verifies now: called ``pending`` times and once more, it
         takes every answer and then the last keyframe's own query.
         """
         cfg = self.cfg

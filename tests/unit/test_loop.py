@@ -590,8 +590,9 @@ def test_a_querys_answer_joins_checks_later_and_the_end_takes_every_answer():
     # The check that took the loop made no query of its own; the next keyframe's check did.
     assert 5 + ANSWER_AFTER_CHECKS not in closure.queries and 5 + ANSWER_AFTER_CHECKS + 1 in closure.queries
     assert len(closure._pending) == ANSWER_AFTER_CHECKS  # the last checks' queries are still out
-    while closure.pending:
+    for _ in range(closure.pending):
         assert closure.check(store, now_s=float(n - 1), force=True) is None
+    assert not closure.pending
     closure.check(store, now_s=float(n - 1), force=True)  # the last keyframe was queried already
     assert sorted(verified) == sorted(set(verified)) and verified == sorted(verified)
     assert verified[-1] == n - 1 and set(closure.queries) - {0, 1, 2} == set(verified)
