@@ -296,7 +296,8 @@ class _Run:
             loop_detector,
             worker=loop_worker,
             # Beside the run, the helper's normals take one core: on two, the run's own kernels
-            # and the bag helper need the other (the two-lap drive with loops: 16.8 -> 16.1 s).
+            # and the bag helper need the other (the two-lap drive with loops, median of three
+            # alternating runs: 17.5 -> 16.5 s; the normals are the same on any number of threads).
             icp_threads=1 if loop_worker is not None else parallel.threads(),
             **verifier,
         )
