@@ -33,7 +33,7 @@ import numpy as np
 from numba import njit
 
 from lio import geometry
-from lio.mapping.voxel_map import VoxelHashMap, fit_lines_and_planes
+from lio.mapping.voxel_map import VoxelHashMap, match_in_place
 
 NUM_NEIGHBOURS = 5
 MAX_NEIGHBOUR_DIST_M = 1.0  # LIO-SAM: 5th neighbour's squared distance < 1.0
@@ -130,45 +130,32 @@ class _PointMatches:
         self.centre = np.zeros((n, 3))
         self.axis = np.zeros((n, 3))
         self.matched_at = np.zeros((n, 3))  # each point's map-frame position when it was matched
-        self.index = np.zeros(0, dtype=np.int64)  # the points with a line or plane, ascending
 
-    def update(self, which: np.ndarray, points_map: np.ndarray, fit) -> None:
-        """The points ``which`` (ascending), queried at ``points_map``, now have ``fit`` =
-        (indices into ``which``, centres, axes) and nothing else."""
-        self.found[which] = False
-        hit = which[fit[0]]
-        self.found[hit] = True
-        self.centre[hit] = fit[1]
-        self.axis[hit] = fit[2]
-        self.matched_at[which] = points_map
-        self.index = np.flatnonzero(self.found)
+    @property
+    def index(self) -> np.ndarray:
+        """The points with a line or plane, ascending."""
+        return np.flatnonzero(self.found)
 
-
-def _match(
-    corner_points_map: np.ndarray, corner_map: VoxelHashMap, surf_points_map: np.ndarray, surf_map: VoxelHashMap
-):
-    """Lines through the corner map and planes through the surface map, per scan point (map
-    frame): through its 5 nearest map points, the 5th within 1 m (``lio.mapping.voxel_map``):
-    ((indices, centres, axes) of the points with a line, the same for planes)."""
-    return fit_lines_and_planes(
-        corner_map, corner_points_map, surf_map, surf_points_map, NUM_NEIGHBOURS, EDGE_EIGEN_RATIO,
-        PLANE_MAX_DEVIATION_M,
-    )  # fmt: skip
+    def answers(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.found, self.centre, self.axis
 
 
 @njit(cache=True, nogil=True)
-def _moved(points_lidar, R, t, matched_at, limit_m):  # pragma: no cover - compiled
+def _moved(points_lidar, R, t, matched_at, limit_m, every):  # pragma: no cover - compiled
     """Indices (ascending) of the points that ``R``, ``t`` puts farther than ``limit_m`` from
-    where they were when matched (``matched_at``, map frame)."""
+    where they were when matched (``matched_at``, map frame), every point when ``every``;
+    their rows of ``matched_at`` become where the pose puts them now."""
     moved = np.empty(points_lidar.shape[0], dtype=np.int64)
     n = 0
     limit2 = limit_m * limit_m
     for i in range(points_lidar.shape[0]):
         px, py, pz = points_lidar[i, 0], points_lidar[i, 1], points_lidar[i, 2]
-        dx = R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz + t[0] - matched_at[i, 0]
-        dy = R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz + t[1] - matched_at[i, 1]
-        dz = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz + t[2] - matched_at[i, 2]
-        if dx * dx + dy * dy + dz * dz > limit2:
+        x = R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz + t[0]
+        y = R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz + t[1]
+        z = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz + t[2]
+        dx, dy, dz = x - matched_at[i, 0], y - matched_at[i, 1], z - matched_at[i, 2]
+        if every or dx * dx + dy * dy + dz * dz > limit2:
+            matched_at[i, 0], matched_at[i, 1], matched_at[i, 2] = x, y, z
             moved[n] = i
             n += 1
     return moved[:n]
@@ -176,19 +163,18 @@ def _moved(points_lidar, R, t, matched_at, limit_m):  # pragma: no cover - compi
 
 def match_moved(lines: _PointMatches, planes: _PointMatches, local_map: LocalMap, R, t, first: bool) -> None:
     """Match again the points of ``lines`` and ``planes`` that the pose (``R``, ``t``) moved
-    more than REASSOCIATE_DISPLACEMENT_M since their match (every point when ``first``)."""
-    if first:
-        again_l, again_p = np.arange(len(lines.found)), np.arange(len(planes.found))
-    else:
-        again_l = _moved(lines.points_lidar, R, t, lines.matched_at, REASSOCIATE_DISPLACEMENT_M)
-        again_p = _moved(planes.points_lidar, R, t, planes.matched_at, REASSOCIATE_DISPLACEMENT_M)
-        if len(again_l) == 0 and len(again_p) == 0:
-            return
-    at_l = lines.points_lidar[again_l] @ R.T + t
-    at_p = planes.points_lidar[again_p] @ R.T + t
-    fit_l, fit_p = _match(at_l, local_map.corner, at_p, local_map.surf)
-    lines.update(again_l, at_l, fit_l)
-    planes.update(again_p, at_p, fit_p)
+    more than REASSOCIATE_DISPLACEMENT_M since their match (every point when ``first``):
+    lines through the corner map and planes through the surface map, through each point's 5
+    nearest map points, the 5th within 1 m (``lio.mapping.voxel_map``)."""
+    again_l = _moved(lines.points_lidar, R, t, lines.matched_at, REASSOCIATE_DISPLACEMENT_M, first)
+    again_p = _moved(planes.points_lidar, R, t, planes.matched_at, REASSOCIATE_DISPLACEMENT_M, first)
+    if len(again_l) == 0 and len(again_p) == 0:
+        return
+    match_in_place(
+        local_map.corner, again_l, lines.matched_at, lines.answers(),
+        local_map.surf, again_p, planes.matched_at, planes.answers(),
+        NUM_NEIGHBOURS, EDGE_EIGEN_RATIO, PLANE_MAX_DEVIATION_M,
+    )  # fmt: skip
 
 
 # --- residuals and Jacobians --------------------------------------------------------------
@@ -245,20 +231,43 @@ def _accumulate(points, index, centre, axis, R, t, scale, line, H, g, max_d, dis
     return kept
 
 
+@njit(cache=True, nogil=True)
+def _both_sides(
+    corner, found_l, centre_l, axis_l, surf, found_p, centre_p, axis_p, sqrt_range, R, t, gate_l, gate_p
+):  # pragma: no cover - compiled
+    """``_normal_equations`` in one compiled call: corner rows, then surface rows."""
+    H, g = np.zeros((6, 6)), np.zeros(6)
+    index_l, index_p = np.flatnonzero(found_l), np.flatnonzero(found_p)
+    d_corner = np.full(index_l.shape[0], np.nan)
+    d_surf = np.full(index_p.shape[0], np.nan)
+    n_corner = _accumulate(corner, index_l, centre_l, axis_l, R, t, sqrt_range, True, H, g, gate_l, d_corner)
+    n_surf = _accumulate(surf, index_p, centre_p, axis_p, R, t, sqrt_range, False, H, g, gate_p, d_surf)
+    for a in range(6):  # the lower triangle from the upper
+        for b in range(a + 1, 6):
+            H[b, a] = H[a, b]
+    return H, g, n_corner, n_surf, d_corner, d_surf
+
+
 def _normal_equations(
     corner, surf, sqrt_range, R, t, lines: _PointMatches, planes: _PointMatches, gate=(np.inf, np.inf)
 ) -> tuple[np.ndarray, np.ndarray, int, int, np.ndarray, np.ndarray]:
     """(H, g, corner rows, surface rows, corner distances, surface distances) of the current
-    pose's weighted residuals; matches farther than ``gate`` (lines, planes) are left out."""
-    H, g = np.zeros((6, 6)), np.zeros(6)
-    d_corner = np.full(len(lines.index), np.nan)
-    d_surf = np.full(len(planes.index), np.nan)
-    n_corner = _accumulate(
-        corner, lines.index, lines.centre, lines.axis, R, t, sqrt_range, True, H, g, gate[0], d_corner
-    )
-    n_surf = _accumulate(surf, planes.index, planes.centre, planes.axis, R, t, sqrt_range, False, H, g, gate[1], d_surf)
-    H = np.triu(H) + np.triu(H, 1).T
-    return H, g, n_corner, n_surf, d_corner, d_surf
+    pose's weighted residuals; matches farther than ``gate`` (lines, planes) are left out.
+    The distances are per matched point, in the order of ``index``."""
+    return _both_sides(
+        corner, lines.found, lines.centre, lines.axis, surf, planes.found, planes.centre, planes.axis,
+        sqrt_range, R, t, float(gate[0]), float(gate[1]),
+    )  # fmt: skip
+
+
+@njit(cache=True, nogil=True)
+def _sqrt_ranges(xyz):  # pragma: no cover - compiled
+    """sqrt of each point's range (at least 1e-3): the surface rows' weight scale."""
+    out = np.empty(xyz.shape[0])
+    for i in range(xyz.shape[0]):
+        r = np.sqrt(xyz[i, 0] * xyz[i, 0] + xyz[i, 1] * xyz[i, 1] + xyz[i, 2] * xyz[i, 2])
+        out[i] = np.sqrt(max(r, 1e-6))
+    return out
 
 
 def robust_gate(distances: np.ndarray) -> float:
@@ -307,8 +316,7 @@ def register_scan(
             f"{len(surf)} surface (need > {surf_min_valid})"
         )
 
-    surf_range = np.linalg.norm(surf, axis=1)
-    sqrt_range = np.sqrt(np.maximum(surf_range, 1e-6))
+    sqrt_range = _sqrt_ranges(surf)
     R, t = T_init[:3, :3].copy(), T_init[:3, 3].copy()
     lines, planes = _PointMatches(corner), _PointMatches(surf)
     projector = None  # LIO-SAM's matP, fixed at the first iteration

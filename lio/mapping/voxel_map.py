@@ -10,10 +10,11 @@ Points are kept one per leaf voxel (the grid of ``features.voxel``: cells floor(
 a point whose leaf voxel the map already holds is dropped, as the voxelised local map's merge
 did. Everything is deterministic: the result depends on the points and their order only.
 
-``fit_lines_and_planes`` answers the registration's whole question in one compiled
-pass per scan point: its k nearest map points, and the line or plane through them (closed-form
-3x3 eigen solution). The points run on all threads (``lio.runtime.threads``); each is answered alone,
-so the answer is the same on any number.
+``match_in_place`` answers the registration's whole question in one compiled pass per scan
+point: its k nearest map points, and the line or plane through them (closed-form 3x3 eigen
+solution), written into that point's row of the registration's own arrays. Large batches run
+on all threads (``lio.runtime.threads``), small ones on the calling thread; each point is
+answered alone, so the answer is the same either way and on any number of threads.
 """
 
 from __future__ import annotations
@@ -242,48 +243,85 @@ def fit_neighbourhoods(xyz, idx, line, limit):  # pragma: no cover - compiled
     return ok, centre, axis
 
 
-@njit(cache=True, nogil=True, parallel=True)
-def _match_pair(
-    line_queries, line_tables, plane_queries, plane_tables, k, line_limit, plane_limit
+# Below this many queries the in-place matching runs on the calling thread: waking a second
+# thread costs more than it saves (measured on the drive's re-associations: 200-500 queries
+# 0.11 ms alone against 0.17 ms on two threads; 4000 and more 3.0 against 1.6 ms).
+SERIAL_BELOW = 500
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _match_row(
+    q, row, which, at, tables, k, line, limit, found, centre, axis, dist, idx
 ):  # pragma: no cover - compiled
-    """Corner queries fitted as lines in one map and surface queries as planes in another,
-    in one parallel loop over both (one thread launch per Gauss-Newton step instead of two):
-    per side, the queries whose k-th neighbour is closer than the radius and whose k
-    neighbours fit (``_fit``), as (indices, centres, axes) in query order. Each ``*_tables``
-    is (radius, cell_m, cells, heads, shift, xyz, nxt) of its map. Each query is answered
-    alone: the answer is the same on any number of threads."""
-    r_l, cell_l, cells_l, heads_l, shift_l, xyz_l, nxt_l = line_tables
-    r_p, cell_p, cells_p, heads_p, shift_p, xyz_p, nxt_p = plane_tables
-    m_line = line_queries.shape[0]
-    m = m_line + plane_queries.shape[0]
+    """Query ``q`` of ``which``, with scratch row ``row`` of ``dist`` (inf-filled) and ``idx``:
+    the line (``line``) or plane through the ``k`` nearest map points of ``at[which[q]]``,
+    written to row ``which[q]`` of ``found``, ``centre``, ``axis``."""
+    r, cell_m, cells, heads, shift, xyz, nxt = tables
+    i = which[q]
+    _nearest(at[i, 0], at[i, 1], at[i, 2], row, dist, idx, r * r, cell_m, cells, heads, shift, xyz, nxt)
+    found[i] = False
+    if np.sqrt(dist[row, k - 1]) < r:
+        ok, c0, c1, c2, v0, v1, v2 = _fit(xyz, idx, row, line, limit)
+        found[i] = ok
+        centre[i, 0], centre[i, 1], centre[i, 2] = c0, c1, c2
+        axis[i, 0], axis[i, 1], axis[i, 2] = v0, v1, v2
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _match_rows_threaded(
+    line_which, line_at, line_tables, line_out, plane_which, plane_at, plane_tables, plane_out, k, line_limit,
+    plane_limit,
+):  # pragma: no cover - compiled
+    """``match_in_place`` on all threads: one loop over both sides, each query alone."""
+    m_line = line_which.shape[0]
+    m = m_line + plane_which.shape[0]
     dist = np.full((m, k), np.inf)
     idx = np.zeros((m, k), dtype=np.int64)
-    good = np.zeros(m, dtype=np.bool_)
-    centre = np.empty((m, 3))
-    axis = np.empty((m, 3))
+    found_l, centre_l, axis_l = line_out
+    found_p, centre_p, axis_p = plane_out
     for q in prange(m):
         if q < m_line:
-            x, y, z = line_queries[q, 0], line_queries[q, 1], line_queries[q, 2]
-            _nearest(x, y, z, q, dist, idx, r_l * r_l, cell_l, cells_l, heads_l, shift_l, xyz_l, nxt_l)
-            found = np.sqrt(dist[q, k - 1]) < r_l
-            if found:
-                ok, c0, c1, c2, v0, v1, v2 = _fit(xyz_l, idx, q, True, line_limit)
+            _match_row(q, q, line_which, line_at, line_tables, k, True, line_limit, found_l, centre_l, axis_l, dist, idx)
         else:
-            j = q - m_line
-            x, y, z = plane_queries[j, 0], plane_queries[j, 1], plane_queries[j, 2]
-            _nearest(x, y, z, q, dist, idx, r_p * r_p, cell_p, cells_p, heads_p, shift_p, xyz_p, nxt_p)
-            found = np.sqrt(dist[q, k - 1]) < r_p
-            if found:
-                ok, c0, c1, c2, v0, v1, v2 = _fit(xyz_p, idx, q, False, plane_limit)
-        if found:
-            good[q] = ok
-            centre[q, 0], centre[q, 1], centre[q, 2] = c0, c1, c2
-            axis[q, 0], axis[q, 1], axis[q, 2] = v0, v1, v2
-    index_l = np.flatnonzero(good[:m_line])
-    index_p = np.flatnonzero(good[m_line:])
-    return (
-        index_l, centre[index_l], axis[index_l],
-        index_p, centre[m_line:][index_p], axis[m_line:][index_p],
+            _match_row(
+                q - m_line, q, plane_which, plane_at, plane_tables, k, False, plane_limit, found_p, centre_p, axis_p,
+                dist, idx,
+            )
+
+
+@njit(cache=True, nogil=True)
+def _match_rows_serial(
+    line_which, line_at, line_tables, line_out, plane_which, plane_at, plane_tables, plane_out, k, line_limit,
+    plane_limit,
+):  # pragma: no cover - compiled
+    """``match_in_place`` on the calling thread (the same answers)."""
+    dist = np.full((1, k), np.inf)
+    idx = np.zeros((1, k), dtype=np.int64)
+    found_l, centre_l, axis_l = line_out
+    found_p, centre_p, axis_p = plane_out
+    for q in range(line_which.shape[0]):
+        dist[0, :] = np.inf
+        _match_row(q, 0, line_which, line_at, line_tables, k, True, line_limit, found_l, centre_l, axis_l, dist, idx)
+    for q in range(plane_which.shape[0]):
+        dist[0, :] = np.inf
+        _match_row(
+            q, 0, plane_which, plane_at, plane_tables, k, False, plane_limit, found_p, centre_p, axis_p, dist, idx
+        )
+
+
+def match_in_place(
+    line_map: VoxelHashMap, line_which: np.ndarray, line_at: np.ndarray, line_out: tuple,
+    plane_map: VoxelHashMap, plane_which: np.ndarray, plane_at: np.ndarray, plane_out: tuple,
+    k: int, line_limit: float, plane_limit: float,
+) -> None:  # fmt: skip
+    """``fit_lines_and_planes`` of the points ``at[which]`` (rows of per-point arrays, map
+    frame), answered into the same rows of ``*_out`` = (found (N,) bool, centres (N,3), axes
+    (N,3)): a point without a line or plane gets found False. On all threads from
+    SERIAL_BELOW queries, else on this one (the same answers)."""
+    kernel = _match_rows_threaded if len(line_which) + len(plane_which) >= SERIAL_BELOW else _match_rows_serial
+    kernel(
+        line_which, line_at, line_map.tables(), line_out, plane_which, plane_at, plane_map.tables(), plane_out,
+        int(k), float(line_limit), float(plane_limit),
     )  # fmt: skip
 
 
@@ -292,18 +330,16 @@ def fit_lines_and_planes(
     k: int, line_limit: float, plane_limit: float,
 ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]:  # fmt: skip
     """Lines through ``line_map`` for ``line_points`` and planes through ``plane_map`` for
-    ``plane_points`` (``VoxelHashMap.fit_neighbourhoods`` of each), from one pass on all
-    threads."""
-    lines = np.ascontiguousarray(np.asarray(line_points, dtype=np.float64).reshape(-1, 3))
-    planes = np.ascontiguousarray(np.asarray(plane_points, dtype=np.float64).reshape(-1, 3))
-    if len(line_map) < k:  # no neighbourhood can be complete
-        lines = lines[:0]
-    if len(plane_map) < k:
-        planes = planes[:0]
-    out = _match_pair(
-        lines, line_map.tables(), planes, plane_map.tables(), int(k), float(line_limit), float(plane_limit)
-    )
-    return out[:3], out[3:]
+    ``plane_points`` (``match_in_place`` of every point): per side, (indices of the points
+    with a line or plane, their centres, their axes)."""
+    sides = []
+    for points in (line_points, plane_points):
+        xyz = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+        n = len(xyz)
+        sides.append((xyz, np.arange(n), (np.zeros(n, dtype=np.bool_), np.zeros((n, 3)), np.zeros((n, 3)))))
+    (lines, every_l, out_l), (planes, every_p, out_p) = sides
+    match_in_place(line_map, every_l, lines, out_l, plane_map, every_p, planes, out_p, k, line_limit, plane_limit)
+    return tuple((np.flatnonzero(found), centre[found], axis[found]) for found, centre, axis in (out_l, out_p))
 
 
 class VoxelHashMap:

@@ -90,7 +90,7 @@ def test_fitted_neighbourhoods_are_those_of_the_query():
 
 
 def test_lines_and_planes_in_one_pass_are_each_maps_own_answers():
-    """fit_lines_and_planes (both maps, one parallel loop) = fit_neighbourhoods on each map."""
+    """fit_lines_and_planes (both maps, one loop) = fit_neighbourhoods on each map."""
     rng = np.random.default_rng(12)
     corners, surfs = VoxelHashMap(1.0, 0.2), VoxelHashMap(1.0, 0.4)
     corners.add(_cloud(rng, 800, spread_m=10.0))
@@ -111,6 +111,39 @@ def test_lines_and_planes_in_one_pass_are_each_maps_own_answers():
     np.testing.assert_array_equal(planes[0], surfs.fit_neighbourhoods(surf_q, 5, False, 0.2)[0])
     lines, planes = fit_lines_and_planes(corners, np.zeros((0, 3)), surfs, surf_q[:0], 5, 3.0, 0.2)
     assert len(lines[0]) == len(planes[0]) == 0
+
+
+def test_small_batches_on_the_calling_thread_answer_as_large_ones_on_all(monkeypatch):
+    """match_in_place answers batches below SERIAL_BELOW on one thread and others on all: the
+    same answers either way, written only into the rows asked for."""
+    import lio.mapping.voxel_map as voxel_map
+
+    rng = np.random.default_rng(8)
+    corners, surfs = VoxelHashMap(1.0, 0.2), VoxelHashMap(1.0, 0.4)
+    corners.add(_cloud(rng, 800, spread_m=10.0))
+    surfs.add(_cloud(rng, 4000, spread_m=20.0))
+    corner_q = _cloud(rng, 200, spread_m=10.0) + rng.normal(0, 0.2, (400 + 50, 3))
+    surf_q = _cloud(rng, 1000, spread_m=20.0) + rng.normal(0, 0.2, (2000 + 250, 3))
+    which_l, which_p = np.arange(0, len(corner_q), 3), np.arange(1, len(surf_q), 2)
+    answers = []
+    for below in (0, 10**9):  # every batch threaded, then every batch on the calling thread
+        monkeypatch.setattr(voxel_map, "SERIAL_BELOW", below)
+        out_l = (np.ones(len(corner_q), dtype=bool), np.full((len(corner_q), 3), 7.0), np.full((len(corner_q), 3), 7.0))
+        out_p = (np.ones(len(surf_q), dtype=bool), np.full((len(surf_q), 3), 7.0), np.full((len(surf_q), 3), 7.0))
+        voxel_map.match_in_place(corners, which_l, corner_q, out_l, surfs, which_p, surf_q, out_p, 5, 3.0, 0.2)
+        answers.append(out_l + out_p)
+    for threaded, serial in zip(*answers):
+        np.testing.assert_array_equal(threaded, serial)
+    found_l, centre_l, _, found_p, centre_p, _ = answers[0]
+    assert 50 < found_p[which_p].sum() < len(which_p) and found_l[which_l].any()
+    # Rows not asked for are untouched.
+    rest_l, rest_p = np.setdiff1d(np.arange(len(corner_q)), which_l), np.setdiff1d(np.arange(len(surf_q)), which_p)
+    assert found_l[rest_l].all() and found_p[rest_p].all() and (centre_p[rest_p] == 7.0).all()
+    assert (centre_l[rest_l] == 7.0).all()
+    # The asked rows hold what a query of those points alone gives.
+    index, centre, _ = surfs.fit_neighbourhoods(surf_q[which_p], 5, False, 0.2)
+    np.testing.assert_array_equal(np.flatnonzero(found_p[which_p]), index)
+    np.testing.assert_array_equal(centre_p[which_p][found_p[which_p]], centre)
 
 
 def test_queries_and_fits_are_the_same_on_one_thread_and_on_all():
