@@ -112,15 +112,82 @@ def _suppress(ind, picked, column):
         picked[ind - k] = True
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _precedes(q, p, curv, ep):  # pragma: no cover - compiled
+    """q comes before p in a region's flat pass (ascending curvature, ties in cloud order; the
+    region's last point ``ep`` last of all)."""
+    if q == ep:
+        return False
+    if p == ep:
+        return True
+    return curv[q] < curv[p] or (curv[q] == curv[p] and q < p)
+
+
 @njit(cache=True, nogil=True)
-def _select(order, seg_offsets, curv, picked, column, edge_threshold, surf_threshold, max_edges):
-    """Sequential pick with suppression; label 1 = edge, -1 = flat, 0 = other."""
+def _becomes_flat(p, sp, ep, curv, picked, column, surf_threshold, state):  # pragma: no cover
+    """Whether region [sp, ep]'s flat pass (LIO-SAM's, ``_select``'s second loop) makes ``p``
+    a flat. A point becomes flat when it is below the threshold, not picked before the pass,
+    and no flat before it in the pass covers it (±HALF_WINDOW, no column gap): decided from the
+    flatter neighbours only, depth first. ``state`` (-1 unknown, 0 no, 1 yes) is the memo."""
+    stack = [p]
+    while len(stack) > 0:
+        x = stack[-1]
+        if state[x] >= 0:
+            stack.pop()
+            continue
+        if picked[x] or not curv[x] < surf_threshold:
+            state[x] = 0
+            stack.pop()
+            continue
+        result, pending = 1, False
+        for side in (1, -1):
+            for k in range(1, HALF_WINDOW + 1):
+                q = x + side * k
+                if q < sp or q > ep or abs(column[q] - column[q - side]) > SUPPRESS_MAX_COLUMN_GAP:
+                    break
+                if not _precedes(q, x, curv, ep):
+                    continue
+                if state[q] < 0:
+                    stack.append(q)
+                    pending = True
+                    break
+                if state[q] == 1:
+                    result = 0
+                    break
+            if pending or result == 0:
+                break
+        if not pending:
+            state[x] = result
+            stack.pop()
+    return state[p] == 1
+
+
+@njit(cache=True, nogil=True)
+def _select(sp, ep, curv, picked, column, edge_threshold, surf_threshold, max_edges):  # pragma: no cover
+    """LIO-SAM's pick, region after region; label 1 = edge, 0 = other.
+
+    Per region [sp, ep], in the order of LIO-SAM's sort (curvature ascending on [sp, ep), ties
+    in cloud order, ``ep`` last): up to ``max_edges`` unpicked points above
+    ``edge_threshold``, highest first, become edges and suppress their ±HALF_WINDOW
+    neighbours; then the flattest unpicked points below ``surf_threshold`` are picked and
+    suppress theirs. Every region point that is not an edge is a surface point, so the flat
+    pass matters only through what it suppresses in the next region (its edges): only the
+    flats within HALF_WINDOW of ``ep`` are worked out (``_becomes_flat``), and only the edge
+    candidates are sorted. The labels are those of the whole sort, point for point."""
     label = np.zeros(len(curv), dtype=np.int8)
-    for s in range(len(seg_offsets) - 1):
-        lo, hi = seg_offsets[s], seg_offsets[s + 1]
+    state = np.full(len(curv), -1, dtype=np.int8)
+    candidates = np.empty(len(curv), dtype=np.int64)
+    for s in range(len(sp)):
+        lo, hi = sp[s], ep[s]
         n_edges = 0
-        for k in range(hi - 1, lo - 1, -1):  # highest curvature first
-            ind = order[k]
+        n_cand = 0
+        for i in range(lo, hi):
+            if curv[i] > edge_threshold:
+                candidates[n_cand] = i
+                n_cand += 1
+        by_curv = np.argsort(curv[candidates[:n_cand]], kind="mergesort")
+        for k in range(n_cand, -1, -1):  # highest curvature first; ep leads (last in the sort)
+            ind = hi if k == n_cand else candidates[by_curv[k]]
             if not picked[ind] and curv[ind] > edge_threshold:
                 n_edges += 1
                 if n_edges > max_edges:
@@ -128,12 +195,14 @@ def _select(order, seg_offsets, curv, picked, column, edge_threshold, surf_thres
                 label[ind] = 1
                 picked[ind] = True
                 _suppress(ind, picked, column)
-        for k in range(lo, hi):  # flattest first
-            ind = order[k]
-            if not picked[ind] and curv[ind] < surf_threshold:
-                label[ind] = -1
-                picked[ind] = True
-                _suppress(ind, picked, column)
+        first = max(lo, hi - HALF_WINDOW + 1)
+        flat = np.zeros(hi - first + 1, dtype=np.bool_)
+        for p in range(first, hi + 1):
+            flat[p - first] = _becomes_flat(p, lo, hi, curv, picked, column, surf_threshold, state)
+        for p in range(first, hi + 1):
+            if flat[p - first]:
+                picked[p] = True
+                _suppress(p, picked, column)
     return label
 
 
@@ -206,11 +275,8 @@ def extract_features(
 
 @njit(cache=True, nogil=True)
 def _label_points(range_m, column, sp, ep, edge_threshold, surf_threshold, max_edges):  # pragma: no cover
-    """curvature, unreliable_mask and the per-region pick in one compiled pass; returns the
-    labels (1 edge, -1 flat, 0 other) and the region members, region after region.
-
-    Each region [sp, ep] is sorted by curvature on [sp, ep) only (stable: ties keep cloud
-    order), its last member ep kept last, as LIO-SAM's std::sort on [sp, ep) leaves it."""
+    """curvature, unreliable_mask and the per-region pick (``_select``) in one compiled pass;
+    returns the labels (1 edge, 0 other) and the region members, region after region."""
     n = range_m.shape[0]
     r = range_m.astype(np.float64)
     curv = np.zeros(n)
@@ -241,17 +307,10 @@ def _label_points(range_m, column, sp, ep, edge_threshold, surf_threshold, max_e
     for s in range(n_regions):
         seg_offsets[s + 1] = seg_offsets[s] + ep[s] - sp[s] + 1
     members = np.empty(seg_offsets[n_regions], dtype=np.int64)
-    order = np.empty(seg_offsets[n_regions], dtype=np.int64)
     for s in range(n_regions):
-        lo = seg_offsets[s]
-        length = ep[s] - sp[s]
-        by_curv = np.argsort(curv[sp[s] : ep[s]], kind="mergesort")
-        for k in range(length):
-            members[lo + k] = sp[s] + k
-            order[lo + k] = sp[s] + by_curv[k]
-        members[lo + length] = ep[s]
-        order[lo + length] = ep[s]
-    label = _select(order, seg_offsets, curv, picked, column, edge_threshold, surf_threshold, max_edges)
+        for k in range(ep[s] - sp[s] + 1):
+            members[seg_offsets[s] + k] = sp[s] + k
+    label = _select(sp, ep, curv, picked, column, edge_threshold, surf_threshold, max_edges)
     return label, members
 
 

@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from lio import geometry
 from lio.features.deskew import _check_pose_times, constant_velocity_poses, deskew_points
-from lio.features.extraction import curvature, extract_features, unreliable_mask
+from lio.features.extraction import _regions, curvature, extract_features, select_features, unreliable_mask
 from lio.features.projection import OrganizedCloud, project
 from lio.features.voxel import _radix_argsort, voxel_downsample
 
@@ -465,6 +465,74 @@ def test_edge_cap_and_suppression():
     assert picked.min() >= 5 and picked.max() <= n - 7
     # Every other point of the regions is a surface point (leaf 0: no voxelising).
     assert len(f.surf_xyz) == (n - 11) - len(picked)
+
+
+def _lio_sam_pick(cloud, edge_threshold, surf_threshold, max_edges=20, regions=6):
+    """LIO-SAM's extractFeatures loop as written: each region sorted whole, edges from the top,
+    then flats from the bottom, each pick suppressing its neighbours. (edges, surface points)."""
+    r = cloud.range_m.astype(np.float64)
+    column = cloud.column.astype(np.int64)
+    curv = curvature(r)
+    picked = unreliable_mask(r, column)
+    label = np.zeros(len(r), dtype=int)
+
+    def suppress(i):
+        for step in (1, -1):
+            for k in range(1, 6):
+                j = i + step * k
+                if not 0 <= j < len(r) or abs(column[j] - column[j - step]) > 10:
+                    break
+                picked[j] = True
+
+    surf = []
+    for sp, ep in zip(*_regions(cloud, regions)):
+        order = sorted(range(sp, ep), key=lambda i: (curv[i], i)) + [ep]  # std::sort on [sp, ep)
+        n_edges = 0
+        for i in reversed(order):
+            if not picked[i] and curv[i] > edge_threshold:
+                n_edges += 1
+                if n_edges > max_edges:
+                    break
+                label[i], picked[i] = 1, True
+                suppress(i)
+        for i in order:
+            if not picked[i] and curv[i] < surf_threshold:
+                label[i], picked[i] = -1, True
+                suppress(i)
+        surf += [i for i in range(sp, ep + 1) if label[i] <= 0]
+    return np.flatnonzero(label == 1), np.array(surf)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_the_pick_is_lio_sams_whole_sort_point_for_point(seed):
+    """The pick sorts only the edge candidates and works out only the flats next to a region's
+    end; the edges and surface points are still those of LIO-SAM's loop over the whole sort,
+    with ties in curvature (ranges on a 5 cm grid), column gaps and occlusions."""
+    rng = np.random.default_rng(seed)
+    rings, n = 8, 700
+    r = np.round(rng.uniform(4.0, 4.6, (rings, n)) + np.repeat(rng.uniform(0, 6, (rings, n // 50)), 50, axis=1), 1)
+    r[:, rng.integers(0, n, 60)] += 0.05 * rng.integers(-8, 8, 60)  # steps and spikes
+    r = np.round(r * 20) / 20
+    flat = np.repeat(rng.random((rings, n // 25)) < 0.3, 25, axis=1)  # stretches of one range: ties
+    r = np.where(flat, 7.0, r)
+    column = np.sort(rng.choice(np.arange(3 * n), n, replace=False))  # gaps of every size
+    az = np.radians(np.tile(column, rings) * 0.1)
+    cloud = OrganizedCloud(
+        xyz=np.column_stack([r.ravel() * np.cos(az), r.ravel() * np.sin(az), np.zeros(rings * n)]).astype(np.float32),
+        intensity=np.zeros(rings * n, np.float32),
+        ring=np.repeat(np.arange(rings), n).astype(np.int32),
+        column=np.tile(column, rings).astype(np.int32),
+        range_m=r.ravel().astype(np.float32),
+        ring_start=np.arange(rings) * n,
+        ring_end=np.arange(1, rings + 1) * n,
+        index=np.arange(rings * n),
+    )
+    for edge_threshold, surf_threshold in ((1.0, 0.1), (0.05, 0.5), (0.2, 0.2), (20.0, 1.0)):
+        chosen = select_features(cloud, edge_threshold=edge_threshold, surf_threshold=surf_threshold)
+        edges, surf = _lio_sam_pick(cloud, edge_threshold, surf_threshold)
+        assert len(edges) > 10 or edge_threshold == 20.0
+        np.testing.assert_array_equal(chosen.corner, edges)
+        np.testing.assert_array_equal(chosen.surf, surf)
 
 
 def test_features_on_simulated_scan(scene):
