@@ -441,7 +441,6 @@ class ImuOdometry:
         with the filter's prediction across the sweep from its current state. Stamps at the
         sweep's end (point times before the stamp) are posed without deskew: the filter does
         not predict backwards."""
-        xyz = voxel_downsample(scan.xyz.astype(np.float64), scan.intensity, BOOTSTRAP_LEAF_M)[0]
         T0 = self.T_init if T_at_t0 is None else T_at_t0
         full = scan.xyz.astype(np.float64)
         t_rel = np.asarray(scan.t_rel_s, dtype=np.float64)
@@ -450,7 +449,7 @@ class ImuOdometry:
             T, _ = self.preint.predict(t0 + sample_t)
             T_ref = np.einsum("ij,kjl->kil", geometry.inv(T[0]), T)
             full = deskew_points(full, t_rel, sample_t, T_ref)
-            xyz = voxel_downsample(full, scan.intensity, BOOTSTRAP_LEAF_M)[0]
+        xyz = voxel_downsample(full, scan.intensity, BOOTSTRAP_LEAF_M)[0]
         return geometry.transform(T0, xyz)
 
     def recovering(self, t_s: float) -> bool:

@@ -481,8 +481,10 @@ class BagReader:
                     points, _ = read_points(self._source.deserialize(data, msgtype))
                 except Exception:  # noqa: BLE001 - the run counts and reports undecodable messages
                     continue
-                xyz = np.column_stack([points["x"], points["y"], points["z"]]).astype(np.float64)
-                out.append(xyz[np.isfinite(xyz).all(axis=1) & (np.abs(xyz).sum(axis=1) > 0)])
+                # Column by column: a reduction along rows of three is slow in numpy.
+                x, y, z = (np.asarray(points[axis], dtype=np.float64) for axis in "xyz")
+                keep = np.isfinite(x) & np.isfinite(y) & np.isfinite(z) & ((x != 0.0) | (y != 0.0) | (z != 0.0))
+                out.append(np.column_stack([x[keep], y[keep], z[keep]]))
                 break
         self._source.read_error = None
         return out

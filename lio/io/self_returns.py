@@ -45,7 +45,8 @@ def detect(clouds) -> dict | None:
         return None
     near_keys, far_sets, near_pts = [], [], []
     for xyz in clouds:
-        r = np.linalg.norm(xyz, axis=1)
+        x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+        r = np.sqrt(x * x + y * y + z * z)  # np.linalg.norm's sum, column by column (faster)
         near = xyz[r < SELF_RANGE_M]
         keys = _keys(near, SELF_VOXEL_M)
         near_pts.append((near, keys, len(xyz)))
