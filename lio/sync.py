@@ -98,6 +98,11 @@ def _sweep_end_s(scan: Scan) -> float:
 
 
 CLOCK_SAMPLE_S = 3.0  # bag seconds whose stamps and record times tell the sensors' clocks apart
+# Enough samples, once both are in, to stop reading sooner: an offset worth correcting is
+# CLOCK_OFFSET_MAX_S or more, the medians' jitter milliseconds. A 128-beam bag's 3 s of scans
+# are 240 MB to read before the run (0.19 s); ten of them 80 MB.
+CLOCK_SAMPLE_SCANS = 10
+CLOCK_SAMPLE_IMU = 50
 # IMU and LiDAR header clocks further apart than this (against the bag's record times) are on
 # different clocks: PTP on one, the host's on the other. Latency differences are milliseconds.
 CLOCK_OFFSET_MAX_S = 0.5
@@ -107,13 +112,16 @@ def measure_imu_clock_offset(reader, first: Scan | None, start_s: float | None =
     """How far the IMU's header clock runs ahead of the LiDAR's, in seconds, from the bag's
     record times (one host clock): IMU samples are recorded as they come, a scan as its sweep
     ends. Beyond CLOCK_OFFSET_MAX_S the reader moves IMU stamps onto the LiDAR clock for the
-    whole run (and warns). None without both topics in the first CLOCK_SAMPLE_S."""
+    whole run (and warns). None without both topics in the first CLOCK_SAMPLE_S (read until
+    CLOCK_SAMPLE_SCANS scans and CLOCK_SAMPLE_IMU samples are in)."""
     if not reader.has_imu or first is None or len(first) == 0:
         return None
     sweep_ns = int(round(float(np.max(first.t_rel_s)) * 1e9))
     lag: dict[str, list[int]] = {"imu": [], "scan": []}
     for kind, record_ns, stamp_ns in reader.raw_stamps(("imu", "scan"), start_s, CLOCK_SAMPLE_S):
         lag[kind].append(record_ns - stamp_ns - (sweep_ns if kind == "scan" else 0))
+        if len(lag["scan"]) >= CLOCK_SAMPLE_SCANS and len(lag["imu"]) >= CLOCK_SAMPLE_IMU:
+            break
     if len(lag["imu"]) < 10 or len(lag["scan"]) < 2:
         return None
     offset_ns = int(np.median(lag["scan"]) - np.median(lag["imu"]))

@@ -419,14 +419,16 @@ class BagReader:
         topics = [t for t, k in self._kind.items() if k in kinds]
         start_ns = self._source.start_ns + (int(round(start_s * 1e9)) if start_s else 0)
         cdr = self._source.storage != "ros1"
-        for topic, _, record_ns, data in self._source.raw(topics, start_ns, start_ns + int(window_s * 1e9)):
-            stamp = _peek_stamp_ns(data, record_ns, cdr)
-            if stamp is None and len(data) >= 12 and (not cdr or data[1] == 1):
-                sec, nsec = struct.unpack_from("<II", data, 4)  # far from the record time: still a stamp
-                stamp = sec * 1_000_000_000 + nsec if nsec < 1_000_000_000 and sec else None
-            if stamp:
-                yield self._kind[topic], record_ns, stamp
-        self._source.read_error = None
+        try:
+            for topic, _, record_ns, data in self._source.raw(topics, start_ns, start_ns + int(window_s * 1e9)):
+                stamp = _peek_stamp_ns(data, record_ns, cdr)
+                if stamp is None and len(data) >= 12 and (not cdr or data[1] == 1):
+                    sec, nsec = struct.unpack_from("<II", data, 4)  # far from the record time: still a stamp
+                    stamp = sec * 1_000_000_000 + nsec if nsec < 1_000_000_000 and sec else None
+                if stamp:
+                    yield self._kind[topic], record_ns, stamp
+        finally:  # also when the caller stops early
+            self._source.read_error = None
 
     def use_imu_clock_offset(self, offset_ns: int, message: str) -> None:
         """From now on IMU stamps are moved by ``-offset_ns`` onto the LiDAR clock."""
