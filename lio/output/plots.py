@@ -24,6 +24,10 @@ from lio.output.plot_data import MAP_WIDTH_PX, TopView, top_view  # noqa: E402
 LOOP_COLOURS = {"radius": "tab:red", "scancontext": "tab:purple", "scan_context": "tab:purple"}
 _OTHER_LOOP_COLOUR = "tab:orange"
 _DPI = 110
+# zlib level of the PNGs: the figures are drawn at the end of every run, while the user waits.
+# Level 1 instead of 6: the four figures of a KITTI run 0.45 -> 0.40 s of CPU, files 10-20 %
+# larger (the map 224 -> 249 KB).
+PNG_COMPRESS_LEVEL = 1
 
 
 def _title(text: str, suffix: str) -> str:
@@ -39,7 +43,7 @@ def _save(fig, path: str | os.PathLike, dpi: int = _DPI, tight: bool = True) -> 
         # then draws the whole figure once more before drawing it for the file. Without it the
         # file is the same, byte for byte, 15-20 % sooner.
         fig.set_layout_engine(None)
-    fig.savefig(path, dpi=dpi)
+    fig.savefig(path, dpi=dpi, pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
     plt.close(fig)
     return path
 

@@ -140,7 +140,7 @@ def test_saving_skips_the_extra_draw_and_writes_the_same_file(tmp_path, run, mon
 
     fig = figure()
     fig.tight_layout()
-    fig.savefig(tmp_path / "plain.png", dpi=plots._DPI)
+    fig.savefig(tmp_path / "plain.png", dpi=plots._DPI, pil_kwargs={"compress_level": plots.PNG_COMPRESS_LEVEL})
     plt.close(fig)
     draws = []
     real_draw = matplotlib.figure.Figure.draw
