@@ -120,11 +120,95 @@ def _radix_argsort(keys, max_key):  # pragma: no cover - compiled
     return order
 
 
+_FIB = np.uint64(0x9E3779B97F4A7C15)  # Fibonacci hashing: the top bits of key * 2^64 / phi
+# Points in scan order fill a cell in runs (a scan's surface points, ring by ring: the cell
+# changes at about one point in five); then a hash table, looked up once per run, beats the
+# sort of every point (128 beams 3.9 -> 2.8 ms, 16 beams 0.36 -> 0.22 ms). Points from many
+# voxelised clouds change cell at nearly every point (a local map: 95 %), and the sort is
+# quicker (1.7 against 1.9 ms on 131k points).
+_HASH_BELOW_CHANGES = 0.5
+
+
+@njit(cache=True, nogil=True)
+def _hashed_centroids(xyz, intensity, keys, most):  # pragma: no cover - compiled
+    """``_voxel_centroids`` for keys spread over many cells, at ``most`` cells (a new cell
+    needs a new key in the sequence): each point's cell found in a hash table (open
+    addressing) and summed there in input order, then only the occupied cells sorted by key
+    (``_radix_argsort``). The same sums in the same order as labelling every point by a sort:
+    the same bits, from a sort of the cells instead of the points."""
+    n = keys.shape[0]
+    bits = 1
+    while (1 << bits) < 2 * most:
+        bits += 1
+    mask = (1 << bits) - 1
+    shift = np.uint64(64 - bits)
+    table = np.full(1 << bits, -1, dtype=np.int64)  # slot -> voxel, in order of first point
+    cell_keys = np.empty(most, dtype=np.int64)
+    sums = np.zeros((most, 3))
+    sum_i = np.zeros(most)
+    counts = np.zeros(most)
+    n_voxels = 0
+    last_key, v = -1, -1
+    for i in range(n):
+        key = keys[i]
+        if key != last_key:  # neighbouring points often share a cell: no lookup then
+            h = np.int64((np.uint64(key) * _FIB) >> shift)
+            while table[h] >= 0 and cell_keys[table[h]] != key:
+                h = (h + 1) & mask
+            v = table[h]
+            if v < 0:
+                v = n_voxels
+                table[h] = v
+                cell_keys[v] = key
+                n_voxels += 1
+            last_key = key
+        sums[v, 0] += xyz[i, 0]
+        sums[v, 1] += xyz[i, 1]
+        sums[v, 2] += xyz[i, 2]
+        sum_i[v] += intensity[i]
+        counts[v] += 1.0
+    max_key = 0
+    for v in range(n_voxels):
+        max_key = max(max_key, cell_keys[v])
+    order = _radix_argsort(cell_keys[:n_voxels], max_key)
+    centroids = np.empty((n_voxels, 3))
+    mean_i = np.empty(n_voxels)
+    for r in range(n_voxels):
+        v = order[r]
+        centroids[r, 0] = sums[v, 0] / counts[v]
+        centroids[r, 1] = sums[v, 1] / counts[v]
+        centroids[r, 2] = sums[v, 2] / counts[v]
+        mean_i[r] = sum_i[v] / counts[v]
+    return centroids, mean_i
+
+
 @njit(cache=True, nogil=True)
 def _voxel_centroids(xyz, intensity, inv_leaf, groups, has_groups):  # pragma: no cover - compiled
     """Centroids and mean intensity per occupied cell, ordered by cell key; None when the
     keys would pass 2^62 (the caller labels rows instead). Sums run in input order, as
     np.bincount's: the result is the numpy version's to the last bit."""
+    keys = _cell_keys(xyz, inv_leaf, groups, has_groups)
+    if keys is None:
+        return None
+    n = keys.shape[0]
+    n_cells = 0
+    for i in range(n):
+        n_cells = max(n_cells, keys[i] + 1)
+    if n_cells <= 2 * n + 65536:  # few cells: a dense occupancy table labels without a sort
+        return _labelled_centroids(xyz, intensity, _dense_labels(keys, n_cells))
+    changes = 0
+    for i in range(1, n):
+        if keys[i] != keys[i - 1]:
+            changes += 1
+    if changes < _HASH_BELOW_CHANGES * n:
+        return _hashed_centroids(xyz, intensity, keys, changes + 1)
+    return _labelled_centroids(xyz, intensity, _sorted_labels(keys, n_cells))
+
+
+@njit(cache=True, nogil=True)
+def _cell_keys(xyz, inv_leaf, groups, has_groups):  # pragma: no cover - compiled
+    """One int64 per (i, j, k[, group]) cell, from 0 (x fastest, the group slowest); None
+    when they would pass 2^62."""
     n = xyz.shape[0]
     n_axes = 4 if has_groups else 3
     cols = np.empty((n_axes, n), dtype=np.int64)
@@ -153,33 +237,48 @@ def _voxel_centroids(xyz, intensity, inv_leaf, groups, has_groups):  # pragma: n
         for i in range(n):
             keys[i] += cols[a, i] * stride
         stride *= sizes[a]
-    n_cells = 0
-    for i in range(n):
-        n_cells = max(n_cells, keys[i] + 1)
+    return keys
+
+
+@njit(cache=True, nogil=True)
+def _dense_labels(keys, n_cells):  # pragma: no cover - compiled
+    """(each point's voxel, ranked by key; the number of voxels) from an occupancy table."""
+    rank = np.zeros(n_cells, dtype=np.int64)
+    for i in range(keys.shape[0]):
+        rank[keys[i]] = 1
+    n_voxels = 0
+    for c in range(n_cells):
+        if rank[c]:
+            rank[c] = n_voxels
+            n_voxels += 1
+    inverse = np.empty(keys.shape[0], dtype=np.int64)
+    for i in range(keys.shape[0]):
+        inverse[i] = rank[keys[i]]
+    return inverse, n_voxels
+
+
+@njit(cache=True, nogil=True)
+def _sorted_labels(keys, n_cells):  # pragma: no cover - compiled
+    """``_dense_labels`` from a sort of the keys."""
+    n = keys.shape[0]
+    order = _radix_argsort(keys, n_cells - 1)
     inverse = np.empty(n, dtype=np.int64)
-    if n_cells <= 2 * n + 65536:  # few cells: a dense occupancy table labels without a sort
-        rank = np.zeros(n_cells, dtype=np.int64)
-        for i in range(n):
-            rank[keys[i]] = 1
-        n_voxels = 0
-        for c in range(n_cells):
-            if rank[c]:
-                rank[c] = n_voxels
-                n_voxels += 1
-        for i in range(n):
-            inverse[i] = rank[keys[i]]
-    else:
-        order = _radix_argsort(keys, n_cells - 1)
-        n_voxels = 0
-        for k in range(n):
-            if k > 0 and keys[order[k]] != keys[order[k - 1]]:
-                n_voxels += 1
-            inverse[order[k]] = n_voxels
-        n_voxels += 1
+    n_voxels = 0
+    for k in range(n):
+        if k > 0 and keys[order[k]] != keys[order[k - 1]]:
+            n_voxels += 1
+        inverse[order[k]] = n_voxels
+    return inverse, n_voxels + 1
+
+
+@njit(cache=True, nogil=True)
+def _labelled_centroids(xyz, intensity, labels):  # pragma: no cover - compiled
+    """Mean position and intensity per voxel, summed in input order."""
+    inverse, n_voxels = labels
     sums = np.zeros((n_voxels, 3))
     sum_i = np.zeros(n_voxels)
     counts = np.zeros(n_voxels)
-    for i in range(n):
+    for i in range(xyz.shape[0]):
         v = inverse[i]
         sums[v, 0] += xyz[i, 0]
         sums[v, 1] += xyz[i, 1]

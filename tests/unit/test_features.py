@@ -16,7 +16,7 @@ from lio import geometry
 from lio.features.deskew import _check_pose_times, constant_velocity_poses, deskew_points
 from lio.features.extraction import _regions, curvature, extract_features, select_features, unreliable_mask
 from lio.features.projection import OrganizedCloud, project
-from lio.features.voxel import _radix_argsort, voxel_downsample
+from lio.features.voxel import _HASH_BELOW_CHANGES, _radix_argsort, _voxel_keys, _voxel_labels, voxel_downsample
 
 N_SCAN = 16
 HORIZON_SCAN = 1800
@@ -206,6 +206,37 @@ def test_voxel_of_100k_points_matches_a_plain_reference():
     ref /= np.bincount(inverse)[:, None]
     assert len(out) == len(cells)
     np.testing.assert_allclose(np.sort(out[:, 0]), np.sort(ref[:, 0]).astype(np.float32), atol=1e-5)
+
+
+@pytest.mark.parametrize("path", ["dense-table", "sorted-keys", "hashed-runs"])
+def test_voxel_every_labelling_path_gives_numpys_answer_to_the_bit(path):
+    """Few cells: an occupancy table; many cells in scattered order: a sort of the points;
+    many cells in runs (a scan's points, ring by ring): a hash table and a sort of the cells.
+    Each gives the bits of the plain numpy version (keys, a stable sort, bincount)."""
+    rng = np.random.default_rng(4)
+    n = 60_000
+    if path == "dense-table":
+        xyz = rng.uniform(-3, 3, (n, 3))
+    else:
+        xyz = rng.uniform(-400, 400, (n, 3)) * [1.0, 1.0, 0.05]
+    if path == "hashed-runs":  # runs of points along a path, as a ring is: cells change at one point in six
+        xyz = np.cumsum(rng.normal(0.0, 0.05, (n, 3)), axis=0) + rng.uniform(-400, 400, 3)
+    intensity = rng.uniform(0, 255, n).astype(np.float32)
+    groups = rng.integers(0, 4, n) if path == "dense-table" else np.repeat(np.arange(4), n // 4)
+    leaf = 0.4
+    keys = _voxel_keys(xyz, leaf, groups)
+    n_cells, changes = int(keys.max()) + 1, int(np.count_nonzero(np.diff(keys)))
+    assert (n_cells <= 2 * n + 65536) == (path == "dense-table")
+    assert (changes < _HASH_BELOW_CHANGES * n) == (path == "hashed-runs") or path == "dense-table"
+
+    out, out_i = voxel_downsample(xyz, intensity, leaf, groups=groups)
+    inverse, n_voxels = _voxel_labels(keys)
+    counts = np.bincount(inverse, minlength=n_voxels).astype(np.float64)
+    ref = np.column_stack([np.bincount(inverse, weights=xyz[:, a], minlength=n_voxels) for a in range(3)])
+    ref_i = np.bincount(inverse, weights=intensity.astype(np.float64), minlength=n_voxels) / counts
+    np.testing.assert_array_equal(out, ref / counts[:, None])
+    np.testing.assert_array_equal(out_i, ref_i.astype(np.float32))
+    assert 1000 < len(out) < n
 
 
 @pytest.mark.parametrize("high", [1, 2048, 2049, 1 << 22, (1 << 62) - 1])
