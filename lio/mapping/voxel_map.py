@@ -269,7 +269,16 @@ def _match_row(
 
 @njit(cache=True, nogil=True, parallel=True)
 def _match_rows_threaded(
-    line_which, line_at, line_tables, line_out, plane_which, plane_at, plane_tables, plane_out, k, line_limit,
+    line_which,
+    line_at,
+    line_tables,
+    line_out,
+    plane_which,
+    plane_at,
+    plane_tables,
+    plane_out,
+    k,
+    line_limit,
     plane_limit,
 ):  # pragma: no cover - compiled
     """``match_in_place`` on all threads: one loop over both sides, each query alone."""
@@ -281,17 +290,39 @@ def _match_rows_threaded(
     found_p, centre_p, axis_p = plane_out
     for q in prange(m):
         if q < m_line:
-            _match_row(q, q, line_which, line_at, line_tables, k, True, line_limit, found_l, centre_l, axis_l, dist, idx)
+            _match_row(
+                q, q, line_which, line_at, line_tables, k, True, line_limit, found_l, centre_l, axis_l, dist, idx
+            )
         else:
             _match_row(
-                q - m_line, q, plane_which, plane_at, plane_tables, k, False, plane_limit, found_p, centre_p, axis_p,
-                dist, idx,
+                q - m_line,
+                q,
+                plane_which,
+                plane_at,
+                plane_tables,
+                k,
+                False,
+                plane_limit,
+                found_p,
+                centre_p,
+                axis_p,
+                dist,
+                idx,
             )
 
 
 @njit(cache=True, nogil=True)
 def _match_rows_serial(
-    line_which, line_at, line_tables, line_out, plane_which, plane_at, plane_tables, plane_out, k, line_limit,
+    line_which,
+    line_at,
+    line_tables,
+    line_out,
+    plane_which,
+    plane_at,
+    plane_tables,
+    plane_out,
+    k,
+    line_limit,
     plane_limit,
 ):  # pragma: no cover - compiled
     """``match_in_place`` on the calling thread (the same answers)."""
