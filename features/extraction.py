@@ -262,9 +262,7 @@ def extract_features(
             regions=regions,
         )
     corner, surf = selection.corner, selection.surf
-    surf_xyz, surf_intensity = voxel_downsample(
-        cloud.xyz[surf], cloud.intensity[surf], surf_leaf_m, groups=cloud.ring[surf]
-    )
+    surf_xyz, surf_intensity = voxel_downsample(cloud.xyz, cloud.intensity, surf_leaf_m, groups=cloud.ring, rows=surf)
     return Features(
         corner_xyz=cloud.xyz[corner].astype(np.float32, copy=False),
         corner_intensity=cloud.intensity[corner].astype(np.float32, copy=False),

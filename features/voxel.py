@@ -57,28 +57,44 @@ def _voxel_labels(keys: np.ndarray) -> tuple[np.ndarray, int]:
 
 
 def voxel_downsample(
-    xyz: np.ndarray, intensity: np.ndarray, leaf_m: float, *, groups: np.ndarray | None = None
+    xyz: np.ndarray,
+    intensity: np.ndarray,
+    leaf_m: float,
+    *,
+    groups: np.ndarray | None = None,
+    rows: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Centroid per voxel of edge ``leaf_m`` metres; intensity averaged per voxel.
 
     ``groups`` (N,) int, optional: points of different groups never share a voxel (LIO-SAM
     voxelises the surface cloud ring by ring; pass the ring to get exactly that).
+    ``rows`` (M,) int, optional: voxelise only these points, in this order, as if
+    ``xyz[rows]``, ``intensity[rows]`` and ``groups[rows]`` were given (one compiled gather
+    instead of a copy of each).
     Returns (xyz (V,3) with the input dtype, intensity (V,) float32). ``leaf_m <= 0`` returns
     the input unchanged.
     """
     xyz = np.asarray(xyz)
     intensity = np.asarray(intensity)
+    if rows is not None and (leaf_m <= 0 or len(rows) == 0 or groups is None):
+        xyz, intensity = xyz[rows], intensity[rows]
+        groups, rows = (None if groups is None else np.asarray(groups)[rows]), None
     if leaf_m <= 0 or len(xyz) == 0:
         return xyz, intensity
-    xyz64 = np.ascontiguousarray(xyz, dtype=np.float64)
-    weights = np.ascontiguousarray(intensity, dtype=np.float64).reshape(-1)
-    group = np.zeros(0, dtype=np.int64) if groups is None else np.ascontiguousarray(groups, dtype=np.int64).reshape(-1)
+    if rows is not None:
+        xyz64, weights, group = _gathered(xyz, intensity.reshape(-1), np.asarray(groups).reshape(-1), rows)
+    else:
+        xyz64 = np.ascontiguousarray(xyz, dtype=np.float64)
+        weights = np.ascontiguousarray(intensity, dtype=np.float64).reshape(-1)
+        group = (
+            np.zeros(0, dtype=np.int64) if groups is None else np.ascontiguousarray(groups, dtype=np.int64).reshape(-1)
+        )
     out = _voxel_centroids(xyz64, weights, 1.0 / leaf_m, group, groups is not None)
     if out is not None:
         centroids, mean_intensity = out
         return centroids.astype(xyz.dtype, copy=False), mean_intensity.astype(np.float32)
     # Huge extent at a tiny leaf (keys past 2^62): label the rows instead (slower, same voxels).
-    keys = _voxel_keys(xyz64, leaf_m, groups)
+    keys = _voxel_keys(xyz64, leaf_m, None if groups is None else group)
     inverse, n_voxels = _voxel_labels(keys)
     counts = np.bincount(inverse, minlength=n_voxels).astype(np.float64)
     centroids = (
@@ -87,6 +103,21 @@ def voxel_downsample(
     )
     mean_intensity = np.bincount(inverse, weights=weights, minlength=n_voxels) / counts
     return centroids.astype(xyz.dtype, copy=False), mean_intensity.astype(np.float32)
+
+
+@njit(cache=True, nogil=True)
+def _gathered(xyz, intensity, groups, rows):  # pragma: no cover - compiled
+    """The points ``rows`` as float64 coordinates, float64 intensities and int64 groups."""
+    m = rows.shape[0]
+    out_xyz = np.empty((m, 3))
+    out_i = np.empty(m)
+    out_g = np.empty(m, dtype=np.int64)
+    for r in range(m):
+        i = rows[r]
+        out_xyz[r, 0], out_xyz[r, 1], out_xyz[r, 2] = xyz[i, 0], xyz[i, 1], xyz[i, 2]
+        out_i[r] = intensity[i]
+        out_g[r] = groups[i]
+    return out_xyz, out_i, out_g
 
 
 _RADIX_BITS = 11

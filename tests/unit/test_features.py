@@ -239,6 +239,26 @@ def test_voxel_every_labelling_path_gives_numpys_answer_to_the_bit(path):
     assert 1000 < len(out) < n
 
 
+def test_voxel_of_rows_is_the_voxel_of_their_copy_to_the_bit():
+    """``rows`` voxelises the chosen points of a scan's arrays in place (float32 points, a
+    uint16 ring, rows out of order and repeated), as a copy of those points would be."""
+    rng = np.random.default_rng(9)
+    n = 20_000
+    xyz = (np.cumsum(rng.normal(0.0, 0.05, (n, 3)), axis=0) + 50.0).astype(np.float32)
+    intensity = rng.uniform(0, 255, n).astype(np.float32)
+    ring = rng.integers(0, 16, n).astype(np.uint16)
+    rows = np.concatenate([rng.permutation(n)[: n // 2], [3, 3, 7]])
+    for leaf in (0.4, 0.0):
+        got = voxel_downsample(xyz, intensity, leaf, groups=ring, rows=rows)
+        want = voxel_downsample(xyz[rows], intensity[rows], leaf, groups=ring[rows])
+        for a, b in zip(got, want):
+            assert a.dtype == b.dtype
+            np.testing.assert_array_equal(a, b)
+    got = voxel_downsample(xyz, intensity, 0.4, rows=rows)  # without groups
+    np.testing.assert_array_equal(got[0], voxel_downsample(xyz[rows], intensity[rows], 0.4)[0])
+    assert len(voxel_downsample(xyz, intensity, 0.4, groups=ring, rows=rows[:0])[0]) == 0
+
+
 @pytest.mark.parametrize("high", [1, 2048, 2049, 1 << 22, (1 << 62) - 1])
 def test_radix_argsort_is_a_stable_argsort(high):
     rng = np.random.default_rng(high % 1000)
