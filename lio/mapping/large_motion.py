@@ -141,8 +141,9 @@ def start_alignment(xyz: np.ndarray, target: np.ndarray, T_guess: np.ndarray) ->
     for offset in offsets:
         T0 = T_guess.copy()
         T0[:3, 3] += T_guess[:3, :3] @ offset  # along the LiDAR's own headings
-        index, _ = prepared.tree.batch_nearest_neighbor_search(geometry.transform(T0, xyz))
-        d = np.linalg.norm(geometry.transform(T0, xyz) - prepared.xyz[np.asarray(index)], axis=1)
+        moved = geometry.transform(T0, xyz)
+        index, _ = prepared.tree.batch_nearest_neighbor_search(moved)
+        d = np.linalg.norm(moved - prepared.xyz[np.asarray(index)], axis=1)
         near.append((float(np.mean(d < START_GATE_M)), -len(near), T0))
     for _, _, T0 in sorted(near, key=lambda n: (n[0], n[1]), reverse=True)[:START_REFINED]:
         result = cloud_alignment.align(
