@@ -10,7 +10,7 @@ import numpy as np
 
 from lio.errors import LioError
 from lio.output import folder, writers
-from lio.output.plot_data import elevation_args
+from lio.output.plot_data import corrected, elevation_args
 
 
 def _read_json(path: Path) -> dict:
@@ -96,6 +96,8 @@ def replot(out_dir: Path) -> list[str]:
     gps_xy = None
     if gps is not None and np.isfinite(gps[1][gps[2]]).all():
         gps_xy = gps[1][gps[2], :2]
+    if not corrected(edges, report.get("gps")):
+        odom = None  # nothing moved the keyframes off their odometry: one panel, as the run drew
     written = []
     plots.plot_trajectory(
         out_dir / "trajectory.png",

@@ -16,6 +16,14 @@ from numba import njit
 MAP_WIDTH_PX = 1000  # top-view grid across the map's longer side (the figure is ~1100 px wide)
 
 
+def corrected(loop_edges, gps_report) -> bool:
+    """Loops or GPS factors moved the keyframes off their odometry: trajectory.png then shows
+    both, side by side ("odometry only" and "optimised"). Without either the two are the same
+    trajectory, drawn once. ``gps_report`` is report.json's "gps" section (or None)."""
+    gps_factors = gps_report.get("factors_added", 0) if isinstance(gps_report, dict) else 0
+    return bool(loop_edges) or (isinstance(gps_factors, int) and gps_factors > 0)
+
+
 @dataclass
 class TopView:
     top: np.ndarray  # (rows = y, columns = x) highest z per pixel (m), NaN where empty

@@ -143,7 +143,11 @@ def plot_trajectory(
     times_s = np.asarray(times_s, dtype=float)
     t_rel_s = times_s - times_s[0] if len(times_s) else times_s
     if odom_positions is None:
-        fig, ax = plt.subplots(figsize=(8, 7))
+        span = np.ptp(xy, axis=0) + 1.0 if len(xy) else np.ones(2)
+        # A track much wider than tall (a straight drive) gets a wide, low figure: at equal
+        # aspect a square one would leave it a thin line in white space.
+        height = float(np.clip(10.0 * span[1] / span[0] + 2.5, 3.5, 7.0)) if span[0] > 2.5 * span[1] else 7.0
+        fig, ax = plt.subplots(figsize=(8, 7) if height == 7.0 else (12, height))
         sc = _trajectory_panel(
             ax, xy, t_rel_s, loop_edges, gps_xy, _title("Trajectory from above", title_suffix), gt_xy=gt_xy
         )

@@ -19,7 +19,7 @@ from lio.errors import LioError
 from lio.factors.gps import GpsFactorizer
 from lio.output import writers
 from lio.output.georef import Georeference, antenna_positions, crs_for, geojson
-from lio.output.plot_data import MAP_WIDTH_PX, elevation_args, top_view
+from lio.output.plot_data import MAP_WIDTH_PX, corrected, elevation_args, top_view
 from lio.output.writers import MapParts
 from lio.runtime.plot_worker import PlotJob, PlotWorker
 
@@ -261,7 +261,9 @@ def _plot_jobs(out: Path, result: RunResult, gt_path=None) -> list[PlotJob]:
     )
     loop_edges = [(r.query, r.match, r.method) for r in result.loops if r.accepted]
     gps_xy = result.gps_fixes_map[:, :2] if result.gps_fixes_map is not None and len(result.gps_fixes_map) else None
-    odom = result.odometry_keyframe_poses[:, :3, 3] if len(result.odometry_keyframe_poses) else None
+    odom = None
+    if corrected(loop_edges, result.report.get("gps")) and len(result.odometry_keyframe_poses):
+        odom = result.odometry_keyframe_poses[:, :3, 3]
     jobs = [
         PlotJob(
             "trajectory.png",

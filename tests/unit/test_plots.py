@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from lio.output import plots
-from lio.output.plot_data import top_view
+from lio.output.plot_data import corrected, top_view
 
 
 def _ink_fraction(path) -> float:
@@ -148,3 +148,14 @@ def test_saving_skips_the_extra_draw_and_writes_the_same_file(tmp_path, run, mon
     plots._save(figure(), tmp_path / "saved.png")
     assert (tmp_path / "saved.png").read_bytes() == (tmp_path / "plain.png").read_bytes()
     assert len(draws) == 1
+
+
+def test_the_odometry_panel_is_drawn_only_when_loops_or_gps_moved_the_keyframes():
+    """Without a loop or a GPS factor, "odometry only" and "optimised" are one trajectory:
+    trajectory.png then has one panel (the run's figure and `lio plot`'s alike)."""
+    assert not corrected([], {"enabled": False})
+    assert not corrected([], {"received": 40, "accepted": 40, "factors_added": 0})
+    assert not corrected([], None)
+    assert not corrected([], "garbled")
+    assert corrected([(12, 3, "radius")], {"enabled": False})
+    assert corrected([], {"received": 40, "factors_added": 2})
