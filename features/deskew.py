@@ -126,6 +126,8 @@ def constant_velocity_poses(T_prev_curr: np.ndarray, dt_prev_s: float, times_s: 
         raise SensorError(f"constant-velocity deskew needs a positive previous interval, got {dt_prev_s} s")
     T_prev_curr = np.asarray(T_prev_curr, dtype=np.float64)
     times_s = np.asarray(times_s, dtype=np.float64).reshape(-1)
+    if not times_s.any():  # every pose at t = 0 (deskew off): the identity, with no conversions
+        return np.tile(np.eye(4), (len(times_s), 1, 1))
     omega = Rotation.from_matrix(T_prev_curr[:3, :3]).as_rotvec()
     u = np.linalg.solve(_left_jacobian(omega[None])[0], T_prev_curr[:3, 3])  # twist translation
 

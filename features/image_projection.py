@@ -37,5 +37,9 @@ def deskew_cloud(raw: OrganizedCloud, scan: Scan, motion: SweepMotion) -> Organi
     # loads scipy.spatial (0.11 s of the helper's start-up, beside the run's own imports).
     from lio.features.deskew import deskew_points
 
+    if len(motion.T_ref_pose) == 1 and np.array_equal(motion.T_ref_pose[0], np.eye(4)):
+        # One pose, the identity (deskew off: every point time 0): the points as they are,
+        # the same bits as moving them by the identity.
+        return dataclasses.replace(raw, xyz=raw.xyz.astype(np.float32, copy=True))
     xyz = deskew_points(raw.xyz.astype(np.float64), scan.t_rel_s[raw.index], motion.times_rel_s, motion.T_ref_pose)
     return dataclasses.replace(raw, xyz=xyz.astype(np.float32))

@@ -463,6 +463,41 @@ def test_constant_velocity_pure_translation():
     np.testing.assert_allclose(poses[0][:3, :3], np.eye(3), atol=1e-12)
 
 
+def test_deskew_off_keeps_every_point_as_it_is():
+    """Deskew off: every point time 0, one pose, the identity (exactly, with no rotation
+    conversion): the deskewed cloud is the raw one, point for point."""
+    from lio.features.image_projection import deskew_cloud
+    from lio.io.records import Scan, SweepMotion
+
+    np.testing.assert_array_equal(
+        constant_velocity_poses(geometry.make_pose(t=[3.0, 1.0, 0.2]), 0.1, [0.0]), [np.eye(4)]
+    )
+    rng = np.random.default_rng(2)
+    xyz = rng.uniform(-30, 30, (4000, 3)).astype(np.float32)
+    cloud = project(
+        xyz,
+        np.ones(4000),
+        np.repeat(np.arange(16), 250),
+        n_scan=16,
+        horizon_scan=1800,
+        min_range_m=1.0,
+        max_range_m=100.0,
+    )
+    scan = Scan(
+        0,
+        "lidar",
+        xyz,
+        np.ones(4000, np.float32),
+        np.repeat(np.arange(16), 250).astype(np.uint16),
+        np.zeros(4000, np.float32),
+    )
+    same = deskew_cloud(cloud, scan, SweepMotion(np.eye(4), np.array([0.0]), np.eye(4)[None]))
+    assert same.xyz.dtype == np.float32 and same.xyz is not cloud.xyz
+    np.testing.assert_array_equal(same.xyz, cloud.xyz)
+    moved = deskew_cloud(cloud, scan, SweepMotion(np.eye(4), np.array([0.0]), geometry.make_pose(t=[0.5, 0, 0])[None]))
+    np.testing.assert_allclose(moved.xyz, cloud.xyz + np.float32([0.5, 0, 0]), atol=1e-5)
+
+
 # --- curvature, occlusion, extraction --------------------------------------------------------
 
 
