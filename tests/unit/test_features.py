@@ -393,6 +393,30 @@ def test_deskew_restores_static_geometry(scene, motion):
     assert np.median(np.linalg.norm(xyz - true_world, axis=1)) > 0.1
 
 
+@pytest.mark.parametrize("turn_rad", [1e-7, 2e-3, 9.9e-3, 1.01e-2, 0.3])
+def test_deskew_rotates_as_rodrigues_with_sin_and_cos(turn_rad):
+    """Small turns use the series of sin(t)/t and (1 - cos t)/t^2 (below 0.01 rad), larger
+    ones sin and cos: either way each point turns by the slerp's share of the segment's turn,
+    to the last bits of a point at 100 m."""
+    rng = np.random.default_rng(int(turn_rad * 1e7))
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    T = np.tile(np.eye(4), (2, 1, 1))
+    T[1, :3, :3] = Rotation.from_rotvec(turn_rad * axis).as_matrix()
+    xyz = rng.uniform(-100.0, 100.0, (500, 3))
+    t_rel_s = rng.uniform(0.0, 0.1, 500)
+    out = deskew_points(xyz, t_rel_s, np.array([0.0, 0.1]), T)
+    w = (t_rel_s / 0.1)[:, None] * (Rotation.from_matrix(T[1, :3, :3]).as_rotvec())[None]
+    theta = np.linalg.norm(w, axis=1, keepdims=True)
+    k = w / theta
+    rodrigues = (
+        xyz * np.cos(theta)
+        + np.cross(k, xyz) * np.sin(theta)
+        + k * np.sum(k * xyz, axis=1, keepdims=True) * (1.0 - np.cos(theta))
+    )
+    np.testing.assert_allclose(out, rodrigues, rtol=0, atol=1e-12)
+
+
 def test_deskew_clamps_times_and_keeps_dtype():
     xyz = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]], dtype=np.float32)
     T = np.tile(np.eye(4), (2, 1, 1))
