@@ -18,7 +18,6 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 from numba import njit
-from scipy.spatial.transform import Rotation
 
 from lio.errors import SensorError
 
@@ -57,7 +56,7 @@ def deskew_points(xyz: np.ndarray, t_rel_s: np.ndarray, pose_times_s: np.ndarray
     # Slerp within segment k: R(t) = R_k exp(frac · log(R_kᵀ R_{k+1})), applied as R_k (exp(·) p),
     # so only K-1 logarithms are taken and the per-point work is one Rodrigues rotation.
     R = np.ascontiguousarray(T_ref_pose[:, :3, :3])
-    step_rotvec = Rotation.from_matrix(np.transpose(R[:-1], (0, 2, 1)) @ R[1:]).as_rotvec()
+    step_rotvec = np.array([gtsam.Rot3.Logmap(gtsam.Rot3(step)) for step in np.transpose(R[:-1], (0, 2, 1)) @ R[1:]])
     trans = np.ascontiguousarray(T_ref_pose[:, :3, 3])
     out = np.empty_like(p, dtype=np.float64)
     _deskew_kernel(np.ascontiguousarray(p, dtype=np.float64), t_rel_s, pose_times_s, R, step_rotvec, trans, out)

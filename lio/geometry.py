@@ -10,7 +10,6 @@ and TUM files order them. Angles in radians, lengths in metres.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 
 def inv(T: np.ndarray) -> np.ndarray:
@@ -150,7 +149,11 @@ def matrix_from_quat(quat_xyzw) -> np.ndarray:
 def quat_from_matrix(R: np.ndarray) -> np.ndarray:
     """(3,3) or (N,3,3) -> quaternions (x, y, z, w) with w >= 0, one sign per rotation so that
     files written from the same rotations compare equal."""
-    q = Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat()
+    import gtsam  # gtsam's conversion: scipy.spatial would cost a run 0.13 s of imports for it
+
+    R = np.asarray(R, dtype=np.float64)
+    quats = [gtsam.Rot3(m).toQuaternion() for m in R.reshape(-1, 3, 3)]
+    q = np.array([[c.x(), c.y(), c.z(), c.w()] for c in quats]).reshape(R.shape[:-2] + (4,))
     return np.where(q[..., 3:4] < 0.0, -q, q)
 
 

@@ -9,7 +9,6 @@ does not have that limit).
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 
 def radius_candidates(
@@ -28,6 +27,8 @@ def radius_candidates(
     older = np.flatnonzero(stamps_s[:query_index] < stamps_s[query_index] - time_diff_s)
     if older.size == 0:
         return []
+    from scipy.spatial import cKDTree  # here: runs without loops never load scipy.spatial
+
     tree = cKDTree(positions[older])
     distance_m, nearest = tree.query(positions[query_index], k=1, distance_upper_bound=search_radius_m)
     if not np.isfinite(distance_m):

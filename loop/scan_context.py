@@ -18,7 +18,6 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from lio.config import ScanContext
 
@@ -119,7 +118,7 @@ class ScanContextDatabase:
         self._ring_keys: list[np.ndarray] = []
         self._keyframe_indices: list[int] = []
         self._row_of: dict[int, int] = {}
-        self._tree: cKDTree | None = None
+        self._tree = None  # scipy's cKDTree of the ring keys
         self._tree_rows = np.zeros(0, dtype=np.int64)
         self.query_times_s: list[float] = []
 
@@ -152,6 +151,8 @@ class ScanContextDatabase:
         newest = self._keyframe_indices[-1]
         rows = np.flatnonzero(np.asarray(self._keyframe_indices) <= newest - self.cfg.exclude_recent)
         self._tree_rows = rows
+        from scipy.spatial import cKDTree  # here: runs without loops never load scipy.spatial
+
         self._tree = cKDTree(np.asarray(self._ring_keys)[rows]) if rows.size else None
 
     def query(self, keyframe_index: int) -> list[Candidate]:

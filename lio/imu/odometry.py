@@ -102,8 +102,6 @@ class SpecificForceLog:
         and averaged, less the change of velocity. The map frame starts gravity-aligned; an
         attitude error after the start tilts it, and heights are measured along this instead.
         None for a run shorter than UP_MIN_SPAN_S or with too few IMU windows."""
-        from scipy.spatial.transform import Rotation, Slerp
-
         stamps_s = np.asarray(stamps_s, dtype=float)
         if len(stamps_s) < 4 or not self.windows:
             return None
@@ -116,8 +114,7 @@ class SpecificForceLog:
             return None
         counts = np.asarray(self.counts, dtype=float)[inside]
         mean_f = np.asarray(self.sums, dtype=float)[inside] / FORCE_UNITS / counts[:, None]
-        attitude = Slerp(stamps_s, Rotation.from_matrix(poses[:, :3, :3]))(centre_s[inside])
-        force_map = np.average(attitude.apply(mean_f), axis=0, weights=counts)
+        force_map = np.average(_slerped(stamps_s, poses[:, :3, :3], centre_s[inside], mean_f), axis=0, weights=counts)
 
         def position(t: float) -> np.ndarray:
             return np.array([np.interp(t, stamps_s, poses[:, k, 3]) for k in range(3)])
@@ -127,6 +124,18 @@ class SpecificForceLog:
         up = force_map - (v_b - v_a) / (t_b - t_a)
         norm = float(np.linalg.norm(up))
         return up / norm if norm > 0.5 * 9.8 else None
+
+
+def _slerped(stamps_s: np.ndarray, R: np.ndarray, times_s: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """Each of ``vectors`` (M,3) rotated by the attitude at its time in ``times_s`` (within
+    ``stamps_s``): the slerp between the rotations ``R`` (N,3,3) at the stamps around it."""
+    last = len(stamps_s) - 2
+    out = np.empty_like(vectors)
+    for m, t in enumerate(times_s):
+        i = min(max(int(np.searchsorted(stamps_s, t, side="right")) - 1, 0), last)
+        f = (t - stamps_s[i]) / (stamps_s[i + 1] - stamps_s[i])
+        out[m] = gtsam.Rot3(R[i]).slerp(f, gtsam.Rot3(R[i + 1])).matrix() @ vectors[m]
+    return out
 
 
 class ConstantVelocityOdometry:

@@ -13,7 +13,6 @@ import os
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from lio.errors import TrajectoryError
 
@@ -120,8 +119,17 @@ def read_tum(path: str | os.PathLike, option: str = "", min_poses: int = 1) -> t
     if rows:
         values = np.asarray(rows, dtype=np.float64)
         poses[:, :3, 3] = values[:, :3]
-        poses[:, :3, :3] = Rotation.from_quat(values[:, 3:7]).as_matrix()
+        poses[:, :3, :3] = _rotations(values[:, 3:7])
     return np.asarray(stamps, dtype=np.int64), poses
+
+
+def _rotations(quat_xyzw: np.ndarray) -> np.ndarray:
+    """(N,3,3) rotations of the quaternions (x, y, z, w), each normalised (gtsam's conversion:
+    a run reads its ground truth without loading scipy.spatial)."""
+    import gtsam
+
+    q = quat_xyzw / np.linalg.norm(quat_xyzw, axis=1, keepdims=True)
+    return np.array([gtsam.Rot3.Quaternion(w, x, y, z).matrix() for x, y, z, w in q]).reshape(-1, 3, 3)
 
 
 def read_kitti(path: str | os.PathLike, option: str = "", min_poses: int = 1) -> np.ndarray:
@@ -157,6 +165,7 @@ def sniff_kitti(path: str | os.PathLike) -> bool:
 def to_evo(stamps_ns: np.ndarray, poses: np.ndarray):
     """An evo PoseTrajectory3D from stamps (ns) and (N,4,4) poses."""
     from evo.core.trajectory import PoseTrajectory3D
+    from scipy.spatial.transform import Rotation  # evo loads scipy anyway
 
     quat_xyzw = Rotation.from_matrix(poses[:, :3, :3]).as_quat()
     return PoseTrajectory3D(

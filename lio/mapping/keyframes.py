@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
+import small_gicp
 
 from lio import geometry
 from lio.config import Mapping
@@ -236,7 +236,7 @@ class KeyframeStore:
         self._poses = self._poses_buf  # the first len(self) rows of the buffers
         self._stamps_s = self._stamps_buf
         self._pose_rev = self._pose_rev_buf  # bumped when a keyframe's pose moves
-        self._position_tree: cKDTree | None = None
+        self._position_tree: small_gicp.KdTree | None = None  # keyframe positions
         self._map_frame_features: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._local_map: LocalMap | None = None
         self._local_map_key: tuple[bytes, bytes] | None = None
@@ -342,14 +342,16 @@ class KeyframeStore:
             return np.empty(0, dtype=np.int64)
         positions = self._poses[:, :3, 3]
         if self._position_tree is None:
-            self._position_tree = cKDTree(positions)
+            self._position_tree = small_gicp.KdTree(np.ascontiguousarray(positions), num_threads=1)
         radius = self._cfg.keyframe_search_radius_m
         last = positions[-1]
-        near = np.asarray(self._position_tree.query_ball_point(last, radius), dtype=np.int64)
+        # Within the radius, ascending: a pass over the positions (a few thousand at most).
+        offset = positions - last
+        near = np.flatnonzero(np.einsum("ij,ij->i", offset, offset) <= radius * radius)
         # One keyframe per density cell: the one nearest the cell's centroid (LIO-SAM keeps
         # the keyframe nearest each voxel-filtered position).
         centroids = _voxelise(positions[near], self._cfg.keyframe_density_m)
-        _, picked = self._position_tree.query(centroids, k=1)
+        picked, _ = self._position_tree.batch_nearest_neighbor_search(np.ascontiguousarray(centroids))
         recent = np.flatnonzero(stamp_s - self._stamps_s < self._cfg.recent_keyframe_s)
         chosen = np.union1d(np.asarray(picked, dtype=np.int64), recent)
         # As LIO-SAM's extractCloud: nothing farther than the search radius from the newest.

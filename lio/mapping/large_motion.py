@@ -164,7 +164,8 @@ def start_alignment(xyz: np.ndarray, target: np.ndarray, T_guess: np.ndarray) ->
 
 def _inliers(res: RegistrationResult, xyz: np.ndarray, target: np.ndarray, gate_m: float = 0.5) -> float:
     """Share of the scan's points within ``gate_m`` of the map at the registered pose."""
-    from scipy.spatial import cKDTree
+    import small_gicp
 
-    d, _ = cKDTree(target).query(geometry.transform(res.T_map_lidar, xyz), distance_upper_bound=gate_m)
+    tree = small_gicp.KdTree(np.ascontiguousarray(target, dtype=np.float64), num_threads=1)
+    d, _ = cloud_alignment._nearest_within(tree, target, geometry.transform(res.T_map_lidar, xyz), gate_m)
     return float(np.mean(np.isfinite(d)))

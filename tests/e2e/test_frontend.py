@@ -255,3 +255,28 @@ def test_a_helper_that_cannot_start_leaves_the_work_to_the_run(tmp_path, monkeyp
     assert plots._proc is None and not loops.alive and not loops.submit([])
     plots.submit(_jobs(tmp_path, "nostart"))
     assert plots.collect()["map.png"] is None and (tmp_path / "nostart" / "map.png").is_file()
+
+
+def test_a_run_without_loops_or_gps_does_not_load_scipy_spatial(drive_bag, tmp_path):
+    """scipy.spatial costs 0.13 s of imports (its KD-tree, Qhull and distance modules come
+    with the rotations): the run's rotations come from gtsam, the keyframe search from a pass
+    over the positions and small_gicp's tree. Loops (scipy's KD-tree) and GPS (filterpy) load it."""
+    import subprocess
+    import sys
+
+    from lio.config import load_config
+
+    config, _ = load_config(drive_bag.config_yaml)
+    config.loop.enable = False
+    config.topics.gps = "odometry/gpsz"  # LIO-SAM's default, not in the bag: GPS off
+    cfg = tmp_path / "config.yaml"
+    cfg.write_text(config.to_yaml())
+    script = (
+        "import sys\n"
+        "from lio.commands.cli import main\n"
+        f"rc = main(['run', {str(drive_bag.bag_path)!r}, '--config', {str(cfg)!r}, '--out', {str(tmp_path / 'out')!r},"
+        " '-q', '--duration', '4'])\n"
+        "print(rc, 'scipy.spatial' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert out.stdout.split()[-2:] == ["0", "False"], out.stdout + out.stderr

@@ -184,6 +184,13 @@ def test_tum_round_trip_keeps_nanoseconds(tmp_path):
     stamps_back, poses_back = writers.read_tum(path)
     np.testing.assert_array_equal(stamps_back, stamps_ns)
     np.testing.assert_allclose(poses_back, poses, atol=1e-8)
+    # The quaternions are scipy's (x, y, z, w), with the sign that makes w >= 0.
+    from scipy.spatial.transform import Rotation
+
+    expected = Rotation.from_matrix(poses[:, :3, :3]).as_quat()
+    expected *= np.where(expected[:, 3:] < 0, -1.0, 1.0)
+    written = np.array([line.split()[4:] for line in path.read_text().splitlines()], dtype=float)
+    np.testing.assert_allclose(written, expected, atol=2e-9)
 
 
 def test_kitti_rows_are_3x4_row_major(tmp_path):

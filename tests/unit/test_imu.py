@@ -434,3 +434,20 @@ def test_the_specific_force_sums_do_not_depend_on_how_the_samples_came():
         runs.add_batch(t_s[a:b], f[a:b])
     assert one.windows == runs.windows and one.counts == runs.counts
     assert all(np.array_equal(x, y) for x, y in zip(one.sums, runs.sums))
+
+
+def test_attitudes_between_poses_are_scipys_slerp():
+    """up_in_map rotates each IMU window's force by the attitude at its time: gtsam's slerp
+    between the poses around it, as scipy's Slerp gives (to rounding)."""
+    from scipy.spatial.transform import Slerp
+
+    from lio.imu.odometry import _slerped
+
+    rng = np.random.default_rng(3)
+    stamps_s = np.cumsum(rng.uniform(0.05, 0.3, 40))
+    R = Rotation.from_rotvec(np.cumsum(rng.normal(0.0, 0.2, (40, 3)), axis=0)).as_matrix()
+    times_s = rng.uniform(stamps_s[0], stamps_s[-1], 200)
+    times_s[:2] = stamps_s[0], stamps_s[-1]
+    vectors = rng.normal(0.0, 9.8, (200, 3))
+    expected = Slerp(stamps_s, Rotation.from_matrix(R))(times_s).apply(vectors)
+    np.testing.assert_allclose(_slerped(stamps_s, R, times_s, vectors), expected, atol=1e-9)
