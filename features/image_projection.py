@@ -34,7 +34,7 @@ def project_scan(scan: Scan, sensor: Sensor) -> OrganizedCloud:
 def deskew_cloud(raw: OrganizedCloud, scan: Scan, motion: SweepMotion) -> OrganizedCloud:
     """A copy of ``raw`` with its points deskewed by the sweep's motion (ranges stay raw)."""
     # Imported here: the bag helper projects scans and never deskews, and the deskew's module
-    # loads scipy.spatial (0.11 s of the helper's start-up, beside the run's own imports).
+    # loads gtsam (0.06 s of the helper's start-up, beside the run's own imports).
     from lio.features.deskew import deskew_points
 
     if len(motion.T_ref_pose) == 1 and np.array_equal(motion.T_ref_pose[0], np.eye(4)):

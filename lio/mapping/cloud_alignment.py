@@ -122,7 +122,7 @@ def align(
         )
         T = np.asarray(result.T_target_source, dtype=np.float64)
     aligned = source @ T[:3, :3].T + T[:3, 3]
-    nn_dist_m, nn_index = _nearest_within(tree, target_xyz, aligned, coarse_gate_m)
+    nn_dist_m, nn_index = nearest_within(tree, target_xyz, aligned, coarse_gate_m)
     near = np.isfinite(nn_dist_m)
     fine = nn_dist_m <= gates[-1]
     return Alignment(
@@ -139,7 +139,7 @@ def align(
     )
 
 
-def _nearest_within(tree, target_xyz: np.ndarray, xyz: np.ndarray, gate_m: float) -> tuple[np.ndarray, np.ndarray]:
+def nearest_within(tree, target_xyz: np.ndarray, xyz: np.ndarray, gate_m: float) -> tuple[np.ndarray, np.ndarray]:
     """(distance m, index) of each point's nearest target point, inf and len(target) beyond
     ``gate_m``: scipy's cKDTree query with distance_upper_bound (its answer to the bit: the
     distance is the same sum of squares, and the bound is strict), from the ICP's own tree

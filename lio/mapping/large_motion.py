@@ -167,5 +167,5 @@ def _inliers(res: RegistrationResult, xyz: np.ndarray, target: np.ndarray, gate_
     import small_gicp
 
     tree = small_gicp.KdTree(np.ascontiguousarray(target, dtype=np.float64), num_threads=1)
-    d, _ = cloud_alignment._nearest_within(tree, target, geometry.transform(res.T_map_lidar, xyz), gate_m)
+    d, _ = cloud_alignment.nearest_within(tree, target, geometry.transform(res.T_map_lidar, xyz), gate_m)
     return float(np.mean(np.isfinite(d)))

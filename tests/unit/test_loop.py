@@ -295,13 +295,13 @@ def test_verify_is_the_same_on_any_number_of_threads(town, loop_scene):
     )
 
 
-def test_nearest_within_is_ckdtrees_answer():
+def testnearest_within_is_ckdtrees_answer():
     """The alignment's last nearest-neighbour pass uses the ICP's own tree: scipy's cKDTree
     query with distance_upper_bound to the bit, the bound strict."""
     import small_gicp
     from scipy.spatial import cKDTree
 
-    from lio.mapping.cloud_alignment import _nearest_within
+    from lio.mapping.cloud_alignment import nearest_within
 
     rng = np.random.default_rng(4)
     target = rng.uniform(-20.0, 20.0, (5000, 3))
@@ -310,7 +310,7 @@ def test_nearest_within_is_ckdtrees_answer():
     on_bound = np.array([[0.5, 0.0, 0.0], [0.3, 0.4, 0.0], [0.49999999, 0.0, 0.0]])  # 0.5 m from the origin
     for tgt, q, gate in ((target, queries, 2.0), (np.vstack([lattice] * 60), on_bound, 0.5)):
         tree = small_gicp.KdTree(small_gicp.PointCloud(np.ascontiguousarray(tgt)), num_threads=1)
-        dist, index = _nearest_within(tree, tgt, q, gate)
+        dist, index = nearest_within(tree, tgt, q, gate)
         want_dist, want_index = cKDTree(tgt).query(q, k=1, distance_upper_bound=gate)
         np.testing.assert_array_equal(dist, want_dist)
         near = np.isfinite(want_dist)
