@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lio import geometry
 from lio.errors import TrajectoryError
 
 MAX_FILE_BYTES = 2 * 1024**3  # a TUM file this large is not a trajectory
@@ -119,17 +120,8 @@ def read_tum(path: str | os.PathLike, option: str = "", min_poses: int = 1) -> t
     if rows:
         values = np.asarray(rows, dtype=np.float64)
         poses[:, :3, 3] = values[:, :3]
-        poses[:, :3, :3] = _rotations(values[:, 3:7])
+        poses[:, :3, :3] = [geometry.matrix_from_quat(q) for q in values[:, 3:7]]
     return np.asarray(stamps, dtype=np.int64), poses
-
-
-def _rotations(quat_xyzw: np.ndarray) -> np.ndarray:
-    """(N,3,3) rotations of the quaternions (x, y, z, w), each normalised (gtsam's conversion:
-    a run reads its ground truth without loading scipy.spatial)."""
-    import gtsam
-
-    q = quat_xyzw / np.linalg.norm(quat_xyzw, axis=1, keepdims=True)
-    return np.array([gtsam.Rot3.Quaternion(w, x, y, z).matrix() for x, y, z, w in q]).reshape(-1, 3, 3)
 
 
 def read_kitti(path: str | os.PathLike, option: str = "", min_poses: int = 1) -> np.ndarray:
