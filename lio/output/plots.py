@@ -28,6 +28,9 @@ _DPI = 110
 # Level 1 instead of 6: the four figures of a KITTI run 0.45 -> 0.40 s of CPU, files 10-20 %
 # larger (the map 224 -> 249 KB).
 PNG_COMPRESS_LEVEL = 1
+# A track this many times wider than tall (a straight drive) is drawn in wide, low panels: at
+# equal aspect a square one would leave it a thin line in white space.
+_WIDE_TRACK = 2.5
 
 
 def _title(text: str, suffix: str) -> str:
@@ -144,10 +147,10 @@ def plot_trajectory(
     t_rel_s = times_s - times_s[0] if len(times_s) else times_s
     if odom_positions is None:
         span = np.ptp(xy, axis=0) + 1.0 if len(xy) else np.ones(2)
-        # A track much wider than tall (a straight drive) gets a wide, low figure: at equal
-        # aspect a square one would leave it a thin line in white space.
-        height = float(np.clip(10.0 * span[1] / span[0] + 2.5, 3.5, 7.0)) if span[0] > 2.5 * span[1] else 7.0
-        fig, ax = plt.subplots(figsize=(8, 7) if height == 7.0 else (12, height))
+        figsize = (8, 7)
+        if span[0] > _WIDE_TRACK * span[1]:  # a wide, low figure: a square one leaves a thin line
+            figsize = (12, float(np.clip(10.0 * span[1] / span[0] + 2.5, 3.5, 7.0)))
+        fig, ax = plt.subplots(figsize=figsize)
         sc = _trajectory_panel(
             ax, xy, t_rel_s, loop_edges, gps_xy, _title("Trajectory from above", title_suffix), gt_xy=gt_xy
         )
@@ -158,7 +161,7 @@ def plot_trajectory(
     span = np.ptp(np.concatenate([xy, odom_xy]), axis=0) + 1.0
     # A track much wider than tall (a straight drive) gets the panels one above the other, so
     # each keeps a useful height at equal aspect.
-    wide = span[0] > 2.5 * span[1]
+    wide = span[0] > _WIDE_TRACK * span[1]
     if wide:
         panel_h = float(np.clip(11.0 * span[1] / span[0], 1.5, 5.0))
         fig, (ax_odom, ax_opt) = plt.subplots(2, 1, figsize=(14, 2 * panel_h + 2.2), layout="constrained")
