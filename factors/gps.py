@@ -41,6 +41,13 @@ MIN_FILTER_VARIANCE_M2 = 1e-4
 GPS_NOISE_FLOOR_M2 = 1.0
 KEYFRAME_SPAN_MIN_M = 5.0
 
+# The outlier gate's track: position and velocity, ENU. It observes the position, and has no
+# control input (gtsam's KalmanFilter asks for one).
+_STATE_DIM = 6
+_OBSERVE_POSITION = np.hstack([np.eye(3), np.zeros((3, 3))])
+_NO_CONTROL_B = np.zeros((_STATE_DIM, 1))
+_NO_CONTROL_U = np.zeros(1)
+
 SKIP_REASONS = ("no_fix", "nan", "zero_position", "out_of_range", "invalid_covariance", "huge_covariance")
 
 
@@ -118,7 +125,9 @@ class EnuConverter:
 
 
 class GpsOutlierFilter:
-    """Constant-velocity Kalman filter on the ENU track with a chi-square innovation gate.
+    """Constant-velocity Kalman filter on the ENU track with a chi-square innovation gate
+    (gtsam's KalmanFilter: already loaded by the run, where filterpy's import brought
+    scipy.stats, 0.35-0.7 s, before the first scan).
 
     A fix whose Mahalanobis innovation exceeds ``gate_chi2`` (3 dof) is rejected and not fused,
     so a multipath jump of a few samples cannot drag the track. The filter re-initialises on
@@ -140,27 +149,18 @@ class GpsOutlierFilter:
         self.max_consecutive_rejections = int(max_consecutive_rejections)
         self.accel_psd = float(accel_psd)  # white-acceleration spectral density, m²/s³
         self.init_velocity_sigma = float(init_velocity_sigma)  # m/s
-        self._kf = None  # made at the first fix: filterpy (and scipy.stats) load only when GPS is used
+        self._kf = gtsam.KalmanFilter(_STATE_DIM)
+        self._state: gtsam.GaussianDensity | None = None  # mean and covariance, set at the first fix
         self._t_s: float | None = None
         self._rejections_in_row = 0
         self.last_chi2 = 0.0
         self.counts: Counter[str] = Counter()
 
-    @property
-    def kf(self):
-        """The filterpy Kalman filter, state x y z vx vy vz (ENU)."""
-        if self._kf is None:
-            from filterpy.kalman import KalmanFilter
-
-            self._kf = KalmanFilter(dim_x=6, dim_z=3)
-            self._kf.H = np.hstack([np.eye(3), np.zeros((3, 3))])
-        return self._kf
-
     def _reinit(self, t_s: float, position: np.ndarray, cov: np.ndarray, why: str) -> None:
-        self.kf.x = np.concatenate([position, np.zeros(3)]).reshape(6, 1)
-        self.kf.P = np.zeros((6, 6))
-        self.kf.P[:3, :3] = cov
-        self.kf.P[3:, 3:] = np.eye(3) * self.init_velocity_sigma**2
+        P = np.zeros((_STATE_DIM, _STATE_DIM))
+        P[:3, :3] = cov
+        P[3:, 3:] = np.eye(3) * self.init_velocity_sigma**2
+        self._state = self._kf.init(np.concatenate([position, np.zeros(3)]), P)
         self._t_s = t_s
         self._rejections_in_row = 0
         self.last_chi2 = 0.0
@@ -172,7 +172,17 @@ class GpsOutlierFilter:
         eye = np.eye(3)
         F = np.block([[eye, dt * eye], [np.zeros((3, 3)), eye]])
         Q = self.accel_psd * np.block([[dt**3 / 3 * eye, dt**2 / 2 * eye], [dt**2 / 2 * eye, dt * eye]])
-        self.kf.predict(F=F, Q=Q)
+        self._state = self._kf.predictQ(self._state, F, _NO_CONTROL_B, _NO_CONTROL_U, Q)
+
+    @property
+    def mean(self) -> np.ndarray:
+        """The track's state (6,): x y z vx vy vz, ENU metres and m/s."""
+        return self._state.mean()
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """Its covariance (6,6)."""
+        return self._state.covariance()
 
     def accept(self, t_s: float, position: np.ndarray, cov: np.ndarray) -> bool:
         """True if the fix at ``t_s`` (ENU metres, cov m²) is consistent with the track."""
@@ -186,11 +196,11 @@ class GpsOutlierFilter:
             return True
         self._predict(t_s - self._t_s)
         self._t_s = max(self._t_s, t_s)
-        innovation = position - (self.kf.H @ self.kf.x).ravel()
-        S = self.kf.H @ self.kf.P @ self.kf.H.T + R
+        innovation = position - self.mean[:3]
+        S = self.covariance[:3, :3] + R
         self.last_chi2 = float(innovation @ np.linalg.solve(S, innovation))
         if self.last_chi2 <= self.gate_chi2:
-            self.kf.update(position.reshape(3, 1), R=R)
+            self._state = self._kf.updateQ(self._state, _OBSERVE_POSITION, position, R)
             self._rejections_in_row = 0
             return True
         self._rejections_in_row += 1

@@ -8,6 +8,7 @@ import os
 import pickle
 
 import numpy as np
+import pytest
 
 from lio.frontend import timed
 from lio.io.records import Scan
@@ -257,10 +258,17 @@ def test_a_helper_that_cannot_start_leaves_the_work_to_the_run(tmp_path, monkeyp
     assert plots.collect()["map.png"] is None and (tmp_path / "nostart" / "map.png").is_file()
 
 
-def test_a_run_without_loops_or_gps_does_not_load_scipy_spatial(drive_bag, tmp_path):
+@pytest.mark.parametrize(
+    ("gps", "unloaded"),
+    [(False, "scipy.spatial"), (True, "scipy.stats")],
+    ids=["no-gps-no-scipy-spatial", "gps-no-scipy-stats"],
+)
+def test_a_run_without_loops_leaves_scipy_modules_unloaded(drive_bag, tmp_path, gps, unloaded):
     """scipy.spatial costs 0.13 s of imports (its KD-tree, Qhull and distance modules come
     with the rotations): the run's rotations come from gtsam, the keyframe search from a pass
-    over the positions and small_gicp's tree. Loops (scipy's KD-tree) and GPS (filterpy) load it."""
+    over the positions and small_gicp's tree; loops (scipy's KD-tree) load it. scipy.stats
+    costs 0.35 s: the GPS outlier gate is gtsam's Kalman filter, not filterpy's."""
+    import json
     import subprocess
     import sys
 
@@ -268,15 +276,18 @@ def test_a_run_without_loops_or_gps_does_not_load_scipy_spatial(drive_bag, tmp_p
 
     config, _ = load_config(drive_bag.config_yaml)
     config.loop.enable = False
-    config.topics.gps = "odometry/gpsz"  # LIO-SAM's default, not in the bag: GPS off
+    if not gps:
+        config.topics.gps = "odometry/gpsz"  # LIO-SAM's default, not in the bag: GPS off
     cfg = tmp_path / "config.yaml"
     cfg.write_text(config.to_yaml())
     script = (
         "import sys\n"
         "from lio.commands.cli import main\n"
         f"rc = main(['run', {str(drive_bag.bag_path)!r}, '--config', {str(cfg)!r}, '--out', {str(tmp_path / 'out')!r},"
-        " '-q', '--duration', '4'])\n"
-        "print(rc, 'scipy.spatial' in sys.modules)\n"
+        " '-q', '--duration', '4', '--no-plots'])\n"
+        f"print(rc, {unloaded!r} in sys.modules)\n"
     )
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
     assert out.stdout.split()[-2:] == ["0", "False"], out.stdout + out.stderr
+    gps_report = json.loads((tmp_path / "out" / "report.json").read_text()).get("gps") or {}
+    assert (gps_report.get("accepted", 0) > 10) == gps  # the gate ran on the fixes

@@ -165,6 +165,37 @@ def test_outlier_filter_recovers_after_outage_and_persistent_offset():
     assert f2.counts["reinit_lockout"] == 1
 
 
+def test_outlier_filter_state_follows_the_covariance_form_equations():
+    """gtsam's square-root information filter against the textbook predict and update,
+    x' = x + K (z - H x), P' = (I - K H) P, for one fix accepted and one rejected."""
+    R = np.diag([0.5, 0.3, 1.2])
+    f = GpsOutlierFilter(accel_psd=2.0, init_velocity_sigma=10.0)
+    assert f.accept(0.0, np.array([1.0, 2.0, 3.0]), R - np.eye(3) * 1e-4)
+    x = np.array([1.0, 2.0, 3.0, 0.0, 0.0, 0.0])
+    P = np.zeros((6, 6))
+    P[:3, :3], P[3:, 3:] = R, np.eye(3) * 100.0
+    np.testing.assert_allclose(f.mean, x, atol=1e-12)
+    np.testing.assert_allclose(f.covariance, P, rtol=1e-12, atol=1e-12)
+
+    dt, z, eye = 0.2, np.array([1.9, 2.4, 3.1]), np.eye(3)
+    assert f.accept(dt, z, R - np.eye(3) * 1e-4)
+    F = np.block([[eye, dt * eye], [0 * eye, eye]])
+    Q = 2.0 * np.block([[dt**3 / 3 * eye, dt**2 / 2 * eye], [dt**2 / 2 * eye, dt * eye]])
+    x, P = F @ x, F @ P @ F.T + Q
+    H = np.hstack([eye, 0 * eye])
+    S = H @ P @ H.T + R
+    K = P @ H.T @ np.linalg.inv(S)
+    assert f.last_chi2 == pytest.approx((z - H @ x) @ np.linalg.solve(S, z - H @ x), rel=1e-10)
+    x, P = x + K @ (z - H @ x), (np.eye(6) - K @ H) @ P
+    np.testing.assert_allclose(f.mean, x, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(f.covariance, P, rtol=1e-9, atol=1e-12)
+
+    before = (f.mean.copy(), f.covariance.copy())
+    assert not f.accept(dt, z + 20.0, R - np.eye(3) * 1e-4)  # same stamp: no prediction; rejected: no update
+    np.testing.assert_array_equal(f.mean, before[0])
+    np.testing.assert_array_equal(f.covariance, before[1])
+
+
 # --- alignment -----------------------------------------------------------------------
 
 
