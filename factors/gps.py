@@ -125,9 +125,9 @@ class EnuConverter:
 
 
 class GpsOutlierFilter:
-    """Constant-velocity Kalman filter on the ENU track with a chi-square innovation gate
-    (gtsam's KalmanFilter: already loaded by the run, where filterpy's import brought
-    scipy.stats, 0.35-0.7 s, before the first scan).
+    """Constant-velocity Kalman filter on the ENU track with a chi-square innovation gate.
+    The filter is gtsam's, which the run has loaded anyway (filterpy's import loaded
+    scipy.stats: 0.35-0.7 s before the first scan).
 
     A fix whose Mahalanobis innovation exceeds ``gate_chi2`` (3 dof) is rejected and not fused,
     so a multipath jump of a few samples cannot drag the track. The filter re-initialises on
@@ -176,7 +176,7 @@ class GpsOutlierFilter:
 
     @property
     def mean(self) -> np.ndarray:
-        """The track's state (6,): x y z vx vy vz, ENU metres and m/s."""
+        """The track's state (6,) since the first fix: x y z vx vy vz, ENU metres and m/s."""
         return self._state.mean()
 
     @property
