@@ -49,6 +49,11 @@ class LoopVerification:
 # tighter start, then lio.mapping.cloud_alignment refines at 1 m and 0.5 m.
 LOOP_ICP_COARSE_GATE_M = 5.0
 LOOP_ICP_RANGE_M = 40.0  # points kept around the query and candidate keyframes for loop ICP
+# The submap's normals from its 10 nearest points (the other alignments use 20): at the submap's
+# 0.4 m spacing they span about a metre, enough for a plane, and normals were half of a
+# verification's time. On the loops bench bag's 197 verifications: 141 -> 97 ms each, the same
+# loops accepted, corrections 4 mm apart (median).
+LOOP_NORMAL_NEIGHBOURS = 10
 
 
 def keyframe_cloud_map(T_map_lidar: np.ndarray, corner_lidar: np.ndarray, surf_lidar: np.ndarray) -> np.ndarray:
@@ -159,6 +164,7 @@ def verify_loop(
         iterations=iterations,
         leaf_m=leaf_m,
         threads=threads,
+        normal_neighbours=LOOP_NORMAL_NEIGHBOURS,
     )
     if result is None:
         n_source = len(voxelise(source_xyz_map, leaf_m))

@@ -69,12 +69,12 @@ class Target:
     tree: object
 
     @classmethod
-    def of(cls, target_xyz: np.ndarray, threads: int = 1) -> Target:
+    def of(cls, target_xyz: np.ndarray, threads: int = 1, normal_neighbours: int = NORMAL_NEIGHBOURS) -> Target:
         xyz = np.ascontiguousarray(np.asarray(target_xyz, dtype=np.float64).reshape(-1, 3))
         cloud = small_gicp.PointCloud(xyz)
         tree = small_gicp.KdTree(cloud, num_threads=1)
         if len(xyz) >= MIN_POINTS:
-            small_gicp.estimate_normals(cloud, tree, num_neighbors=NORMAL_NEIGHBOURS, num_threads=max(int(threads), 1))
+            small_gicp.estimate_normals(cloud, tree, num_neighbors=normal_neighbours, num_threads=max(int(threads), 1))
         return cls(xyz, cloud, tree)
 
 
@@ -88,11 +88,13 @@ def align(
     iterations: int = 30,
     leaf_m: float = 0.4,
     threads: int = 1,
+    normal_neighbours: int = NORMAL_NEIGHBOURS,
 ) -> Alignment | None:
     """Point-to-plane ICP of ``source_xyz`` (voxelised at ``leaf_m``) onto ``target_xyz`` (or
     a prepared ``Target``) from ``T_init``, coarse to fine; None when either cloud has fewer
     than MIN_POINTS points. ``threads`` estimate the target's normals (the answer does not
-    depend on it)."""
+    depend on it), each from its ``normal_neighbours`` nearest target points (a prepared
+    ``Target`` has its normals already)."""
     source = voxelise(source_xyz, leaf_m)
     prepared = target_xyz if isinstance(target_xyz, Target) else None
     target_xyz = (
@@ -102,7 +104,7 @@ def align(
     )
     if len(source) < MIN_POINTS or len(target_xyz) < MIN_POINTS:
         return None
-    prepared = prepared if prepared is not None else Target.of(target_xyz, threads)
+    prepared = prepared if prepared is not None else Target.of(target_xyz, threads, normal_neighbours)
     target, tree = prepared.cloud, prepared.tree
     source_cloud = small_gicp.PointCloud(source)
     gates = [coarse_gate_m] + [g for g in fine_gates_m if g < coarse_gate_m]

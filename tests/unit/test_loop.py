@@ -295,6 +295,51 @@ def test_verify_is_the_same_on_any_number_of_threads(town, loop_scene):
     )
 
 
+def test_alignment_normals_come_from_the_nearest_points_asked_for():
+    """Each target normal is the least-spread axis of its ``normal_neighbours`` nearest target
+    points (itself among them): checked against numpy's eigh of those points' covariance, on a
+    curved surface where 10 and 20 neighbours give different normals."""
+    from scipy.spatial import cKDTree
+
+    from lio.mapping.cloud_alignment import align
+
+    rng = np.random.default_rng(8)
+    u, v = np.meshgrid(np.arange(-4.0, 4.0, 0.35), np.arange(-4.0, 4.0, 0.35))
+    surface = np.column_stack([u.ravel(), v.ravel(), 0.08 * (u.ravel() ** 2 + v.ravel() ** 2)])
+    surface += rng.normal(0.0, 0.002, surface.shape)
+
+    def normals(k: int) -> np.ndarray:
+        _, index = cKDTree(surface).query(surface, k=k)
+        local = surface[index] - surface[index].mean(axis=1, keepdims=True)
+        return np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))[1][:, :, 0]
+
+    want = {k: normals(k) for k in (10, 20)}
+    for k, other in ((10, 20), (20, 10)):
+        got = align(surface[::3], surface, np.eye(4), leaf_m=0.0, normal_neighbours=k).target_normals
+        assert np.abs(np.einsum("ij,ij->i", got, want[k])).min() > 1.0 - 1e-6
+        assert np.abs(np.einsum("ij,ij->i", got, want[other])).min() < 1.0 - 1e-5  # the test tells them apart
+
+
+def test_loop_verification_estimates_its_normals_from_the_loop_neighbourhood(town, loop_scene, monkeypatch):
+    """verify_loop asks the alignment for LOOP_NORMAL_NEIGHBOURS-point normals."""
+    import lio.loop.icp as icp
+
+    asked = []
+    real_align = icp.align
+
+    def spy(*args, **kwargs):
+        asked.append(kwargs.get("normal_neighbours"))
+        return real_align(*args, **kwargs)
+
+    monkeypatch.setattr(icp, "align", spy)
+    T_true = loop_scene["T_same"]
+    ver = verify_loop(
+        transform(pose(0.6, -0.8, 5.0, z=0.0) @ T_true, town.scan(T_true)), loop_scene["target"], np.eye(4)
+    )
+    assert ver.accepted, ver.reason
+    assert asked == [icp.LOOP_NORMAL_NEIGHBOURS] and icp.LOOP_NORMAL_NEIGHBOURS == 10
+
+
 def testnearest_within_is_ckdtrees_answer():
     """The alignment's last nearest-neighbour pass uses the ICP's own tree: scipy's cKDTree
     query with distance_upper_bound to the bit, the bound strict."""
