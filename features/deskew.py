@@ -17,9 +17,9 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
-from numba import njit
 
 from lio.errors import SensorError
+from lio.runtime.jit import njit
 
 
 def _check_pose_times(pose_times_s: np.ndarray, T_poses: np.ndarray) -> None:

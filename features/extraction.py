@@ -19,11 +19,11 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-from numba import njit
 
 from lio.features.projection import OrganizedCloud
 from lio.features.voxel import voxel_downsample
 from lio.io.records import CloudInfo
+from lio.runtime.jit import njit
 
 if TYPE_CHECKING:
     from lio.config import Features as FeaturesConfig

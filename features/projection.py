@@ -10,9 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from lio.errors import SensorError
+from lio.runtime.jit import njit
 
 
 @dataclass

@@ -8,7 +8,8 @@ intensity, ordered by cell (deterministic: the output depends on the input value
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from lio.runtime.jit import njit
 
 # Above this many distinct cells a single int64 key could overflow; fall back to row-unique.
 _MAX_FLAT_KEY = 2**62

@@ -11,11 +11,11 @@ from __future__ import annotations
 import logging
 
 import numpy as np
-from numba import njit
 
 from lio.config import Sensor
 from lio.errors import LayoutError
 from lio.io.records import Scan
+from lio.runtime.jit import njit
 
 log = logging.getLogger("lio")
 

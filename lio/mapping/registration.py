@@ -30,10 +30,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from lio import geometry
 from lio.mapping.voxel_map import VoxelHashMap, match_in_place
+from lio.runtime.jit import njit
 
 NUM_NEIGHBOURS = 5
 MAX_NEIGHBOUR_DIST_M = 1.0  # LIO-SAM: 5th neighbour's squared distance < 1.0

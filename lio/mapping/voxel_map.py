@@ -20,9 +20,8 @@ answered alone, so the answer is the same either way and on any number of thread
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
 
-from lio.runtime import threads  # noqa: F401 - threads for the queries
+from lio.runtime.jit import njit, prange
 
 KEY_BITS = 21  # per axis: cells -2^20 .. 2^20 - 1 (+-1048 km at 1 m, +-209 km at a 0.2 m leaf)
 _HALF = 1 << (KEY_BITS - 1)

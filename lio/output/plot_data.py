@@ -11,7 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+
+from lio.runtime.jit import njit
 
 MAP_WIDTH_PX = 1000  # top-view grid across the map's longer side (the figure is ~1100 px wide)
 

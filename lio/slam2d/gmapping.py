@@ -20,10 +20,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
 
 from lio.config import Slam2d
 from lio.errors import LioError
+from lio.runtime.jit import njit, prange
 from lio.slam2d import grid as grid_mod
 from lio.slam2d import pose2
 from lio.slam2d.bag2d import Inputs2D

@@ -14,7 +14,8 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-from numba import njit
+
+from lio.runtime.jit import njit
 
 OCCUPIED, FREE, UNKNOWN = 100, 0, -1
 PGM_OCCUPIED, PGM_FREE, PGM_UNKNOWN = 0, 254, 205  # what map_saver writes

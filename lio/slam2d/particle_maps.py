@@ -18,8 +18,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
 
+from lio.runtime.jit import njit, prange
 from lio.slam2d.grid import GridSpec, beam_cells, beam_room
 
 PATCH_SHIFT = 4

@@ -260,14 +260,15 @@ def test_a_helper_that_cannot_start_leaves_the_work_to_the_run(tmp_path, monkeyp
 
 @pytest.mark.parametrize(
     ("gps", "unloaded"),
-    [(False, "scipy.spatial"), (True, "scipy.stats")],
+    [(False, ("scipy.spatial", "scipy.linalg")), (True, ("scipy.stats", "scipy.linalg"))],
     ids=["no-gps-no-scipy-spatial", "gps-no-scipy-stats"],
 )
 def test_a_run_without_loops_leaves_scipy_modules_unloaded(drive_bag, tmp_path, gps, unloaded):
     """scipy.spatial costs 0.13 s of imports (its KD-tree, Qhull and distance modules come
     with the rotations): the run's rotations come from gtsam, the keyframe search from a pass
     over the positions and small_gicp's tree; loops (scipy's KD-tree) load it. scipy.stats
-    costs 0.35 s: the GPS outlier gate is gtsam's Kalman filter, not filterpy's."""
+    costs 0.35 s: the GPS outlier gate is gtsam's Kalman filter, not filterpy's. scipy.linalg
+    (0.065-0.3 s) came with numba's first kernel call (lio.runtime.jit)."""
     import json
     import subprocess
     import sys
@@ -285,9 +286,9 @@ def test_a_run_without_loops_leaves_scipy_modules_unloaded(drive_bag, tmp_path, 
         "from lio.commands.cli import main\n"
         f"rc = main(['run', {str(drive_bag.bag_path)!r}, '--config', {str(cfg)!r}, '--out', {str(tmp_path / 'out')!r},"
         " '-q', '--duration', '4', '--no-plots'])\n"
-        f"print(rc, {unloaded!r} in sys.modules)\n"
+        f"print(rc, *(m in sys.modules for m in {unloaded!r}))\n"
     )
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
-    assert out.stdout.split()[-2:] == ["0", "False"], out.stdout + out.stderr
+    assert out.stdout.split()[-3:] == ["0", "False", "False"], out.stdout + out.stderr
     gps_report = json.loads((tmp_path / "out" / "report.json").read_text()).get("gps") or {}
     assert (gps_report.get("accepted", 0) > 10) == gps  # the gate ran on the fixes

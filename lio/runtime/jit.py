@@ -1,0 +1,52 @@
+"""The project's numba: every compiled kernel is made with the ``njit`` and ``prange`` from here.
+
+Importing this module sets numba up once for the process:
+
+- the threads (``lio.runtime.threads``: the threading layer, idle threads that sleep);
+- numba's numpy support, loaded without scipy.linalg. A process's first kernel call makes
+  numba load its numpy implementations, and ``numba.np.arraymath`` imports scipy.linalg there
+  for one question: is a BLAS at hand for the inner product of ``np.correlate`` and
+  ``np.convolve``? No kernel here calls either. That import was the larger part of numba's
+  first call: 0.065 s of every run's start-up in a fast hour, 0.15-0.3 s in a slow one. So
+  the module is loaded here with scipy.linalg out of reach, and numba takes the answer
+  "no BLAS" (those two would loop instead). Nothing else changes: a kernel that calls
+  ``np.linalg`` still finds scipy's LAPACK, which numba looks up when such a kernel is
+  compiled or first called, after this import. When scipy.linalg is loaded already, numba's
+  own import runs unchanged.
+"""
+
+from __future__ import annotations
+
+import importlib.abc
+import sys
+
+from numba import njit, prange
+
+from lio.runtime import threads as _threads  # noqa: F401 - sets the threads up
+
+__all__ = ["njit", "prange"]
+
+_SCIPY_LINALG = "scipy.linalg"
+
+
+class _NoScipyLinalg(importlib.abc.MetaPathFinder):
+    """Refuses scipy.linalg and its modules, while it is on ``sys.meta_path``."""
+
+    def find_spec(self, name, path=None, target=None):
+        if name == _SCIPY_LINALG or name.startswith(_SCIPY_LINALG + "."):
+            raise ImportError(f"{name} is kept out while numba loads its numpy support (lio.runtime.jit)")
+        return None
+
+
+def _load_numpy_support() -> None:
+    if "numba.np.arraymath" in sys.modules or _SCIPY_LINALG in sys.modules:
+        return
+    finder = _NoScipyLinalg()
+    sys.meta_path.insert(0, finder)
+    try:
+        import numba.np.arraymath  # noqa: F401
+    finally:
+        sys.meta_path.remove(finder)
+
+
+_load_numpy_support()
