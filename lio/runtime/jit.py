@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import importlib.abc
 import sys
+import threading
 
 from numba import njit, prange
 
@@ -30,10 +31,14 @@ _SCIPY_LINALG = "scipy.linalg"
 
 
 class _NoScipyLinalg(importlib.abc.MetaPathFinder):
-    """Refuses scipy.linalg and its modules, while it is on ``sys.meta_path``."""
+    """Refuses scipy.linalg and its modules to the thread that made it, while it is on
+    ``sys.meta_path`` (another thread's import of them goes on as usual)."""
+
+    def __init__(self) -> None:
+        self._thread = threading.get_ident()
 
     def find_spec(self, name, path=None, target=None):
-        if name == _SCIPY_LINALG or name.startswith(_SCIPY_LINALG + "."):
+        if threading.get_ident() == self._thread and (name == _SCIPY_LINALG or name.startswith(_SCIPY_LINALG + ".")):
             raise ImportError(f"{name} is kept out while numba loads its numpy support (lio.runtime.jit)")
         return None
 

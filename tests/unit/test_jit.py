@@ -43,3 +43,23 @@ def test_a_process_that_loaded_it_first_keeps_numbas_own_import(first):
         "print('scipy.linalg' in sys.modules, arraymath._HAVE_BLAS)\n"
     )
     assert words == ["True", "True"]
+
+
+def test_only_the_loading_thread_is_refused_scipy_linalg():
+    words = _run(
+        "import sys, threading\n"
+        "from lio.runtime.jit import _NoScipyLinalg\n"
+        "finder = _NoScipyLinalg()\n"
+        "sys.meta_path.insert(0, finder)\n"
+        "try:\n"
+        "    import scipy.linalg\n"
+        "    print('imported')\n"
+        "except ImportError:\n"
+        "    print('refused')\n"
+        "other = []\n"
+        "t = threading.Thread(target=lambda: other.append(__import__('scipy.linalg').linalg.inv))\n"
+        "t.start(); t.join()\n"
+        "print(len(other))\n"
+        "sys.meta_path.remove(finder)\n"
+    )
+    assert words == ["refused", "1"]
