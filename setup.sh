@@ -23,13 +23,13 @@ if [ ! -x .venv/bin/python ]; then
     "$PYTHON" -m venv .venv
 fi
 .venv/bin/python -m pip install -q --upgrade pip
-echo "setup: installing the project${extras:+ with $extras} (first time takes a few minutes)"
+echo "setup: installing the project${extras:+ with $extras}, building its compiled core (first time takes a few minutes)"
 .venv/bin/python -m pip install -q -e ".${extras}"
 .venv/bin/python -c "import open3d, gtsam, rosbags" >/dev/null
 # An editable install leaves the project's own modules uncompiled, and where
 # PYTHONDONTWRITEBYTECODE is set (CI images, containers) every run and helper process would
 # compile them again: about 0.2 s of each start-up.
 .venv/bin/python -m compileall -q lio features factors loop >/dev/null
-echo "setup: compiling the numba kernels once, on two short simulated bags (2-3 minutes on 2 cores)"
+echo "setup: compiling the 2D numba kernels once, on a short simulated bag (about a minute on 2 cores)"
 .venv/bin/python -m lio.runtime.warmup || echo "setup: warm-up failed; the first run compiles its kernels instead"
 echo "setup: done in ${SECONDS} s ($(du -sh .venv 2>/dev/null | cut -f1) in .venv). Run: .venv/bin/lio --help, or activate it: source .venv/bin/activate"

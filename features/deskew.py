@@ -19,7 +19,7 @@ import gtsam
 import numpy as np
 
 from lio.errors import SensorError
-from lio.runtime.jit import njit
+from lio.features._deskew import deskew as _deskew_kernel
 
 
 def _check_pose_times(pose_times_s: np.ndarray, T_poses: np.ndarray) -> None:
@@ -59,41 +59,16 @@ def deskew_points(xyz: np.ndarray, t_rel_s: np.ndarray, pose_times_s: np.ndarray
     step_rotvec = np.array([gtsam.Rot3.Logmap(gtsam.Rot3(step)) for step in np.transpose(R[:-1], (0, 2, 1)) @ R[1:]])
     trans = np.ascontiguousarray(T_ref_pose[:, :3, 3])
     out = np.empty_like(p, dtype=np.float64)
-    _deskew_kernel(np.ascontiguousarray(p, dtype=np.float64), t_rel_s, pose_times_s, R, step_rotvec, trans, out)
+    _deskew_kernel(
+        np.ascontiguousarray(p, dtype=np.float64),
+        np.ascontiguousarray(t_rel_s),
+        np.ascontiguousarray(pose_times_s),
+        R,
+        np.ascontiguousarray(step_rotvec),
+        trans,
+        out,
+    )
     return out.astype(xyz.dtype, copy=False)
-
-
-@njit(cache=True, nogil=True)
-def _deskew_kernel(p, t_rel, pose_t, R, step_rotvec, trans, out):  # pragma: no cover - compiled
-    # Per point: the segment s (pose s -> s+1) holding its time (clamped to the poses' span)
-    # and the fraction f along it; then Rodrigues rotation by f * the segment's rotation
-    # vector, the segment's start pose, and the linearly interpolated translation: slerp and
-    # lerp between the poses, in one pass without (N,3,3) temporaries.
-    last = pose_t.shape[0] - 1
-    for n in range(p.shape[0]):
-        t = min(max(t_rel[n], pose_t[0]), pose_t[last])
-        s = min(max(np.searchsorted(pose_t, t, side="right") - 1, 0), last - 1)
-        f = (t - pose_t[s]) / (pose_t[s + 1] - pose_t[s])
-        wx, wy, wz = f * step_rotvec[s, 0], f * step_rotvec[s, 1], f * step_rotvec[s, 2]
-        vx, vy, vz = p[n, 0], p[n, 1], p[n, 2]
-        t2 = wx * wx + wy * wy + wz * wz
-        if t2 < 1e-4:  # |w| < 0.01 rad: the series to the double's precision
-            a = 1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0)))
-            b = 0.5 * (1.0 - t2 / 12.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0 * (1.0 - t2 / 90.0))))
-            c = 1.0 - t2 * b
-        else:
-            theta = np.sqrt(t2)
-            a = np.sin(theta) / theta
-            b = (1.0 - np.cos(theta)) / (theta * theta)
-            c = np.cos(theta)
-        dot = wx * vx + wy * vy + wz * vz
-        rx = vx * c + a * (wy * vz - wz * vy) + b * dot * wx
-        ry = vy * c + a * (wz * vx - wx * vz) + b * dot * wy
-        rz = vz * c + a * (wx * vy - wy * vx) + b * dot * wz
-        for i in range(3):
-            out[n, i] = (
-                R[s, i, 0] * rx + R[s, i, 1] * ry + R[s, i, 2] * rz + trans[s, i] + f * (trans[s + 1, i] - trans[s, i])
-            )
 
 
 def constant_velocity_poses(T_prev_curr: np.ndarray, dt_prev_s: float, times_s: np.ndarray) -> np.ndarray:

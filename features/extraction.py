@@ -20,10 +20,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from lio.features._extraction import label_points as _label_points
 from lio.features.projection import OrganizedCloud
 from lio.features.voxel import voxel_downsample
 from lio.io.records import CloudInfo
-from lio.runtime.jit import njit
 
 if TYPE_CHECKING:
     from lio.config import Features as FeaturesConfig
@@ -99,113 +99,6 @@ def _regions(cloud: OrganizedCloud, regions: int) -> tuple[np.ndarray, np.ndarra
     return sp[valid], ep[valid]
 
 
-@njit(cache=True, nogil=True)
-def _suppress(ind, picked, column):
-    n = len(picked)
-    for k in range(1, HALF_WINDOW + 1):
-        if ind + k >= n or abs(column[ind + k] - column[ind + k - 1]) > SUPPRESS_MAX_COLUMN_GAP:
-            break
-        picked[ind + k] = True
-    for k in range(1, HALF_WINDOW + 1):
-        if ind - k < 0 or abs(column[ind - k] - column[ind - k + 1]) > SUPPRESS_MAX_COLUMN_GAP:
-            break
-        picked[ind - k] = True
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _precedes(q, p, curv, ep):  # pragma: no cover - compiled
-    """q comes before p in a region's flat pass (ascending curvature, ties in cloud order; the
-    region's last point ``ep`` last of all)."""
-    if q == ep:
-        return False
-    if p == ep:
-        return True
-    return curv[q] < curv[p] or (curv[q] == curv[p] and q < p)
-
-
-@njit(cache=True, nogil=True)
-def _becomes_flat(p, sp, ep, curv, picked, column, surf_threshold, state):  # pragma: no cover
-    """Whether region [sp, ep]'s flat pass (LIO-SAM's, ``_select``'s second loop) makes ``p``
-    a flat. A point becomes flat when it is below the threshold, not picked before the pass,
-    and no flat before it in the pass covers it (±HALF_WINDOW, no column gap): decided from the
-    flatter neighbours only, depth first. ``state`` (-1 unknown, 0 no, 1 yes) is the memo."""
-    stack = [p]
-    while len(stack) > 0:
-        x = stack[-1]
-        if state[x] >= 0:
-            stack.pop()
-            continue
-        if picked[x] or not curv[x] < surf_threshold:
-            state[x] = 0
-            stack.pop()
-            continue
-        result, pending = 1, False
-        for side in (1, -1):
-            for k in range(1, HALF_WINDOW + 1):
-                q = x + side * k
-                if q < sp or q > ep or abs(column[q] - column[q - side]) > SUPPRESS_MAX_COLUMN_GAP:
-                    break
-                if not _precedes(q, x, curv, ep):
-                    continue
-                if state[q] < 0:
-                    stack.append(q)
-                    pending = True
-                    break
-                if state[q] == 1:
-                    result = 0
-                    break
-            if pending or result == 0:
-                break
-        if not pending:
-            state[x] = result
-            stack.pop()
-    return state[p] == 1
-
-
-@njit(cache=True, nogil=True)
-def _select(sp, ep, curv, picked, column, edge_threshold, surf_threshold, max_edges):  # pragma: no cover
-    """LIO-SAM's pick, region after region; label 1 = edge, 0 = other.
-
-    Per region [sp, ep], in the order of LIO-SAM's sort (curvature ascending on [sp, ep), ties
-    in cloud order, ``ep`` last): up to ``max_edges`` unpicked points above
-    ``edge_threshold``, highest first, become edges and suppress their ±HALF_WINDOW
-    neighbours; then the flattest unpicked points below ``surf_threshold`` are picked and
-    suppress theirs. Every region point that is not an edge is a surface point, so the flat
-    pass matters only through what it suppresses in the next region (its edges): only the
-    flats within HALF_WINDOW of ``ep`` are worked out (``_becomes_flat``), and only the edge
-    candidates are sorted. The labels are those of the whole sort, point for point."""
-    label = np.zeros(len(curv), dtype=np.int8)
-    state = np.full(len(curv), -1, dtype=np.int8)
-    candidates = np.empty(len(curv), dtype=np.int64)
-    for s in range(len(sp)):
-        lo, hi = sp[s], ep[s]
-        n_edges = 0
-        n_cand = 0
-        for i in range(lo, hi):
-            if curv[i] > edge_threshold:
-                candidates[n_cand] = i
-                n_cand += 1
-        by_curv = np.argsort(curv[candidates[:n_cand]], kind="mergesort")
-        for k in range(n_cand, -1, -1):  # highest curvature first; ep leads (last in the sort)
-            ind = hi if k == n_cand else candidates[by_curv[k]]
-            if not picked[ind] and curv[ind] > edge_threshold:
-                n_edges += 1
-                if n_edges > max_edges:
-                    break
-                label[ind] = 1
-                picked[ind] = True
-                _suppress(ind, picked, column)
-        first = max(lo, hi - HALF_WINDOW + 1)
-        flat = np.zeros(hi - first + 1, dtype=np.bool_)
-        for p in range(first, hi + 1):
-            flat[p - first] = _becomes_flat(p, lo, hi, curv, picked, column, surf_threshold, state)
-        for p in range(first, hi + 1):
-            if flat[p - first]:
-                picked[p] = True
-                _suppress(p, picked, column)
-    return label
-
-
 @dataclass
 class Selection:
     """Which points of an organised cloud are features: LOAM's choice depends on the ranges and
@@ -269,47 +162,6 @@ def extract_features(
         surf_xyz=surf_xyz.astype(np.float32, copy=False),
         surf_intensity=surf_intensity.astype(np.float32, copy=False),
     )
-
-
-@njit(cache=True, nogil=True)
-def _label_points(range_m, column, sp, ep, edge_threshold, surf_threshold, max_edges):  # pragma: no cover
-    """curvature, unreliable_mask and the per-region pick (``_select``) in one compiled pass;
-    returns the labels (1 edge, 0 other) and the region members, region after region."""
-    n = range_m.shape[0]
-    r = range_m.astype(np.float64)
-    curv = np.zeros(n)
-    if n > 2 * HALF_WINDOW:
-        c = np.zeros(n + 1)
-        for i in range(n):
-            c[i + 1] = c[i] + r[i]
-        for i in range(HALF_WINDOW, n - HALF_WINDOW):
-            window = c[i + HALF_WINDOW + 1] - c[i - HALF_WINDOW]  # includes r_i itself
-            curv[i] = (window - (2 * HALF_WINDOW + 1) * r[i]) ** 2
-    picked = np.zeros(n, dtype=np.bool_)
-    for i in range(HALF_WINDOW, n - HALF_WINDOW - 1):
-        d1, d2 = r[i], r[i + 1]
-        if abs(column[i + 1] - column[i]) < OCCLUSION_MAX_COLUMN_GAP:
-            # The far side of a jump is hidden behind the near object from nearby viewpoints.
-            if d1 - d2 > OCCLUSION_DEPTH_M:
-                for k in range(HALF_WINDOW + 1):
-                    picked[i - k] = True
-            elif d2 - d1 > OCCLUSION_DEPTH_M:
-                for k in range(HALF_WINDOW + 1):
-                    picked[i + 1 + k] = True
-    for i in range(HALF_WINDOW, n - HALF_WINDOW - 1):
-        d1 = r[i]
-        if abs(r[i - 1] - d1) > PARALLEL_BEAM_RATIO * d1 and abs(r[i + 1] - d1) > PARALLEL_BEAM_RATIO * d1:
-            picked[i] = True
-    n_regions = sp.shape[0]
-    seg_offsets = np.zeros(n_regions + 1, dtype=np.int64)
-    for s in range(n_regions):
-        seg_offsets[s + 1] = seg_offsets[s] + ep[s] - sp[s] + 1
-    members = np.empty(seg_offsets[n_regions], dtype=np.int64)
-    for s in range(n_regions):
-        for k in range(ep[s] - sp[s] + 1):
-            members[seg_offsets[s] + k] = sp[s] + k
-    label = _select(sp, ep, curv, picked, column, edge_threshold, surf_threshold, max_edges)
-    return label, members
 
 
 def selection(cloud: OrganizedCloud, features_cfg: FeaturesConfig) -> Selection:

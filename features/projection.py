@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lio.errors import SensorError
-from lio.runtime.jit import njit
+from lio.features._projection import range_image as _range_image
 
 
 @dataclass
@@ -79,12 +79,13 @@ def project(
 
     xyz32 = np.ascontiguousarray(xyz, dtype=np.float32)
     xyz64 = xyz32.astype(np.float64)
-    angle_rad = np.arctan2(xyz64[:, 0], xyz64[:, 1])  # numpy's vectorised loop: twice numba's scalar calls
+    # numpy's vectorised loop: twice as fast as a scalar call per point.
+    angle_rad = np.arctan2(xyz64[:, 0], xyz64[:, 1])
     parts = _range_image(
         xyz32,
         np.ascontiguousarray(intensity, dtype=np.float32),
         angle_rad,
-        ring,
+        np.ascontiguousarray(ring),
         int(n_scan),
         int(horizon_scan),
         float(min_range_m),
@@ -92,56 +93,3 @@ def project(
         int(downsample_rate),
     )
     return OrganizedCloud(*parts)
-
-
-@njit(cache=True, nogil=True)
-def _range_image(
-    xyz, intensity, angle_rad, ring, n_scan, horizon_scan, min_range_m, max_range_m, downsample_rate
-):  # pragma: no cover
-    """The OrganizedCloud's arrays: one pass fills the image with the first point reaching each
-    cell, a second reads it out row by row, gathering the kept points' fields."""
-    n = xyz.shape[0]
-    range_all = np.empty(n, dtype=np.float32)
-    column_all = np.empty(n, dtype=np.int32)
-    image = np.full(n_scan * horizon_scan, -1, dtype=np.int64)
-    res_deg = 360.0 / horizon_scan
-    half = horizon_scan // 2
-    count = 0
-    for i in range(n):
-        x, y, z = xyz[i, 0], xyz[i, 1], xyz[i, 2]
-        r = np.float32(np.sqrt(np.float32(x * x + y * y + z * z)))
-        rg = ring[i]
-        if not (r >= min_range_m and r <= max_range_m and rg >= 0 and rg < n_scan and rg % downsample_rate == 0):
-            continue
-        v = (np.degrees(angle_rad[i]) - 90.0) / res_deg
-        rounded = np.trunc(v + np.copysign(0.5, v))  # C's round(): halves away from zero
-        c = (-np.int64(rounded) + half) % horizon_scan
-        cell = rg * horizon_scan + c
-        if image[cell] < 0:
-            image[cell] = i
-            range_all[i] = r
-            column_all[i] = c
-            count += 1
-    out_xyz = np.empty((count, 3), dtype=np.float32)
-    out_intensity = np.empty(count, dtype=np.float32)
-    out_ring = np.empty(count, dtype=np.int32)
-    out_column = np.empty(count, dtype=np.int32)
-    out_range = np.empty(count, dtype=np.float32)
-    index = np.empty(count, dtype=np.int64)
-    ring_start = np.zeros(n_scan, dtype=np.int64)
-    ring_end = np.zeros(n_scan, dtype=np.int64)
-    k = 0
-    for rg in range(n_scan):
-        ring_start[rg] = k
-        for cell in range(rg * horizon_scan, (rg + 1) * horizon_scan):
-            i = image[cell]
-            if i >= 0:
-                out_xyz[k, 0], out_xyz[k, 1], out_xyz[k, 2] = xyz[i, 0], xyz[i, 1], xyz[i, 2]
-                out_intensity[k] = intensity[i]
-                out_ring[k] = rg
-                out_column[k] = column_all[i]
-                out_range[k] = range_all[i]
-                index[k] = i
-                k += 1
-        ring_end[rg] = k
-    return out_xyz, out_intensity, out_ring, out_column, out_range, ring_start, ring_end, index

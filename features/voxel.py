@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from lio.runtime.jit import njit
+from lio.features import _voxel as _kernels
+from lio.features._voxel import HASH_BELOW_CHANGES as _HASH_BELOW_CHANGES  # noqa: F401 - the tests' threshold
 
 # Above this many distinct cells a single int64 key could overflow; fall back to row-unique.
 _MAX_FLAT_KEY = 2**62
@@ -90,7 +91,7 @@ def voxel_downsample(
         group = (
             np.zeros(0, dtype=np.int64) if groups is None else np.ascontiguousarray(groups, dtype=np.int64).reshape(-1)
         )
-    out = _voxel_centroids(xyz64, weights, 1.0 / leaf_m, group, groups is not None)
+    out = _kernels.voxel_centroids(xyz64, weights, 1.0 / leaf_m, group, groups is not None)
     if out is not None:
         centroids, mean_intensity = out
         return centroids.astype(xyz.dtype, copy=False), mean_intensity.astype(np.float32)
@@ -106,220 +107,23 @@ def voxel_downsample(
     return centroids.astype(xyz.dtype, copy=False), mean_intensity.astype(np.float32)
 
 
-@njit(cache=True, nogil=True)
-def _gathered(xyz, intensity, groups, rows):  # pragma: no cover - compiled
-    """The points ``rows`` as float64 coordinates, float64 intensities and int64 groups."""
-    m = rows.shape[0]
-    out_xyz = np.empty((m, 3))
-    out_i = np.empty(m)
-    out_g = np.empty(m, dtype=np.int64)
-    for r in range(m):
-        i = rows[r]
-        out_xyz[r, 0], out_xyz[r, 1], out_xyz[r, 2] = xyz[i, 0], xyz[i, 1], xyz[i, 2]
-        out_i[r] = intensity[i]
-        out_g[r] = groups[i]
-    return out_xyz, out_i, out_g
+def _gathered(xyz: np.ndarray, intensity: np.ndarray, groups: np.ndarray, rows: np.ndarray) -> tuple:
+    """The points ``rows`` as float64 coordinates, float64 intensities and int64 groups: one
+    compiled gather for a scan's float32 arrays, numpy's for any other types (the same values)."""
+    if xyz.dtype == np.float32 and intensity.dtype == np.float32 and groups.dtype in _GATHER_GROUP_TYPES:
+        return _kernels.gathered(
+            np.ascontiguousarray(xyz),
+            np.ascontiguousarray(intensity),
+            np.ascontiguousarray(groups),
+            np.ascontiguousarray(rows, dtype=np.int64),
+        )
+    return xyz[rows].astype(np.float64), intensity[rows].astype(np.float64), groups[rows].astype(np.int64)
 
 
-_RADIX_BITS = 11
+_GATHER_GROUP_TYPES = tuple(np.dtype(t) for t in (np.int16, np.uint16, np.int32, np.uint32, np.int64))
 
 
-@njit(cache=True, nogil=True)
-def _radix_argsort(keys, max_key):  # pragma: no cover - compiled
-    """Indices that sort the non-negative ``keys`` (all <= ``max_key``): least significant
-    digit first, 11 bits per pass, stable. O(N) per pass, several times faster than the
-    compiled quicksort of np.argsort on the 10^5 keys of a local map."""
-    n = keys.shape[0]
-    order = np.arange(n)
-    scratch = np.empty(n, dtype=np.int64)
-    buckets = 1 << _RADIX_BITS
-    mask = buckets - 1
-    count = np.empty(buckets + 1, dtype=np.int64)
-    shift = 0
-    while shift == 0 or (max_key >> shift) > 0:
-        count[:] = 0
-        for i in range(n):
-            count[((keys[i] >> shift) & mask) + 1] += 1
-        for b in range(buckets):
-            count[b + 1] += count[b]
-        for i in range(n):
-            o = order[i]
-            d = (keys[o] >> shift) & mask
-            scratch[count[d]] = o
-            count[d] += 1
-        order, scratch = scratch, order
-        shift += _RADIX_BITS
-    return order
-
-
-_FIB = np.uint64(0x9E3779B97F4A7C15)  # Fibonacci hashing: the top bits of key * 2^64 / phi
-# Points in scan order fill a cell in runs (a scan's surface points, ring by ring: the cell
-# changes at about one point in five); then a hash table, looked up once per run, beats the
-# sort of every point (128 beams 3.9 -> 2.8 ms, 16 beams 0.36 -> 0.22 ms). Points from many
-# voxelised clouds change cell at nearly every point (a local map: 95 %), and the sort is
-# quicker (1.7 against 1.9 ms on 131k points).
-_HASH_BELOW_CHANGES = 0.5
-
-
-@njit(cache=True, nogil=True)
-def _hashed_centroids(xyz, intensity, keys, most):  # pragma: no cover - compiled
-    """``_voxel_centroids`` for keys spread over many cells, at ``most`` cells (a new cell
-    needs a new key in the sequence): each point's cell found in a hash table (open
-    addressing) and summed there in input order, then only the occupied cells sorted by key
-    (``_radix_argsort``). The same sums in the same order as labelling every point by a sort:
-    the same bits, from a sort of the cells instead of the points."""
-    n = keys.shape[0]
-    bits = 1
-    while (1 << bits) < 2 * most:
-        bits += 1
-    mask = (1 << bits) - 1
-    shift = np.uint64(64 - bits)
-    table = np.full(1 << bits, -1, dtype=np.int64)  # slot -> voxel, in order of first point
-    cell_keys = np.empty(most, dtype=np.int64)
-    sums = np.zeros((most, 3))
-    sum_i = np.zeros(most)
-    counts = np.zeros(most)
-    n_voxels = 0
-    last_key, v = -1, -1
-    for i in range(n):
-        key = keys[i]
-        if key != last_key:  # neighbouring points often share a cell: no lookup then
-            h = np.int64((np.uint64(key) * _FIB) >> shift)
-            while table[h] >= 0 and cell_keys[table[h]] != key:
-                h = (h + 1) & mask
-            v = table[h]
-            if v < 0:
-                v = n_voxels
-                table[h] = v
-                cell_keys[v] = key
-                n_voxels += 1
-            last_key = key
-        sums[v, 0] += xyz[i, 0]
-        sums[v, 1] += xyz[i, 1]
-        sums[v, 2] += xyz[i, 2]
-        sum_i[v] += intensity[i]
-        counts[v] += 1.0
-    max_key = 0
-    for v in range(n_voxels):
-        max_key = max(max_key, cell_keys[v])
-    order = _radix_argsort(cell_keys[:n_voxels], max_key)
-    centroids = np.empty((n_voxels, 3))
-    mean_i = np.empty(n_voxels)
-    for r in range(n_voxels):
-        v = order[r]
-        centroids[r, 0] = sums[v, 0] / counts[v]
-        centroids[r, 1] = sums[v, 1] / counts[v]
-        centroids[r, 2] = sums[v, 2] / counts[v]
-        mean_i[r] = sum_i[v] / counts[v]
-    return centroids, mean_i
-
-
-@njit(cache=True, nogil=True)
-def _voxel_centroids(xyz, intensity, inv_leaf, groups, has_groups):  # pragma: no cover - compiled
-    """Centroids and mean intensity per occupied cell, ordered by cell key; None when the
-    keys would pass 2^62 (the caller labels rows instead). Sums run in input order, as
-    np.bincount's: the result is the numpy version's to the last bit."""
-    keys = _cell_keys(xyz, inv_leaf, groups, has_groups)
-    if keys is None:
-        return None
-    n = keys.shape[0]
-    n_cells = 0
-    for i in range(n):
-        n_cells = max(n_cells, keys[i] + 1)
-    if n_cells <= 2 * n + 65536:  # few cells: a dense occupancy table labels without a sort
-        return _labelled_centroids(xyz, intensity, _dense_labels(keys, n_cells))
-    changes = 0
-    for i in range(1, n):
-        if keys[i] != keys[i - 1]:
-            changes += 1
-    if changes < _HASH_BELOW_CHANGES * n:
-        return _hashed_centroids(xyz, intensity, keys, changes + 1)
-    return _labelled_centroids(xyz, intensity, _sorted_labels(keys, n_cells))
-
-
-@njit(cache=True, nogil=True)
-def _cell_keys(xyz, inv_leaf, groups, has_groups):  # pragma: no cover - compiled
-    """One int64 per (i, j, k[, group]) cell, from 0 (x fastest, the group slowest); None
-    when they would pass 2^62."""
-    n = xyz.shape[0]
-    n_axes = 4 if has_groups else 3
-    cols = np.empty((n_axes, n), dtype=np.int64)
-    for i in range(n):
-        for a in range(3):
-            cols[a, i] = np.int64(np.floor(xyz[i, a] * inv_leaf))
-        if has_groups:
-            cols[3, i] = groups[i]
-    sizes = np.empty(n_axes, dtype=np.int64)
-    span = 1.0
-    for a in range(n_axes):
-        lo = cols[a, 0]
-        hi = cols[a, 0]
-        for i in range(n):
-            lo = min(lo, cols[a, i])
-            hi = max(hi, cols[a, i])
-        for i in range(n):
-            cols[a, i] -= lo
-        sizes[a] = hi - lo + 1
-        span *= float(sizes[a])
-    if span >= 4.611686018427388e18:  # 2^62
-        return None
-    keys = cols[0].copy()
-    stride = sizes[0]
-    for a in range(1, n_axes):
-        for i in range(n):
-            keys[i] += cols[a, i] * stride
-        stride *= sizes[a]
-    return keys
-
-
-@njit(cache=True, nogil=True)
-def _dense_labels(keys, n_cells):  # pragma: no cover - compiled
-    """(each point's voxel, ranked by key; the number of voxels) from an occupancy table."""
-    rank = np.zeros(n_cells, dtype=np.int64)
-    for i in range(keys.shape[0]):
-        rank[keys[i]] = 1
-    n_voxels = 0
-    for c in range(n_cells):
-        if rank[c]:
-            rank[c] = n_voxels
-            n_voxels += 1
-    inverse = np.empty(keys.shape[0], dtype=np.int64)
-    for i in range(keys.shape[0]):
-        inverse[i] = rank[keys[i]]
-    return inverse, n_voxels
-
-
-@njit(cache=True, nogil=True)
-def _sorted_labels(keys, n_cells):  # pragma: no cover - compiled
-    """``_dense_labels`` from a sort of the keys."""
-    n = keys.shape[0]
-    order = _radix_argsort(keys, n_cells - 1)
-    inverse = np.empty(n, dtype=np.int64)
-    n_voxels = 0
-    for k in range(n):
-        if k > 0 and keys[order[k]] != keys[order[k - 1]]:
-            n_voxels += 1
-        inverse[order[k]] = n_voxels
-    return inverse, n_voxels + 1
-
-
-@njit(cache=True, nogil=True)
-def _labelled_centroids(xyz, intensity, labels):  # pragma: no cover - compiled
-    """Mean position and intensity per voxel, summed in input order."""
-    inverse, n_voxels = labels
-    sums = np.zeros((n_voxels, 3))
-    sum_i = np.zeros(n_voxels)
-    counts = np.zeros(n_voxels)
-    for i in range(xyz.shape[0]):
-        v = inverse[i]
-        sums[v, 0] += xyz[i, 0]
-        sums[v, 1] += xyz[i, 1]
-        sums[v, 2] += xyz[i, 2]
-        sum_i[v] += intensity[i]
-        counts[v] += 1.0
-    for v in range(n_voxels):
-        sums[v, 0] /= counts[v]
-        sums[v, 1] /= counts[v]
-        sums[v, 2] /= counts[v]
-        sum_i[v] /= counts[v]
-    return sums, sum_i
+def _radix_argsort(keys: np.ndarray, max_key: int) -> np.ndarray:
+    """Indices that sort the non-negative int64 ``keys`` (all <= ``max_key``), stably: the
+    compiled radix sort the voxel grid sorts its cells with."""
+    return _kernels.radix_argsort(np.ascontiguousarray(keys, dtype=np.int64), int(max_key))

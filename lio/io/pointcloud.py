@@ -14,8 +14,8 @@ import numpy as np
 
 from lio.config import Sensor
 from lio.errors import LayoutError
+from lio.io import _pointcloud as _kernels
 from lio.io.records import Scan
-from lio.runtime.jit import njit
 
 log = logging.getLogger("lio")
 
@@ -249,38 +249,11 @@ def _by_elevation(xyz: np.ndarray, bounds_deg: np.ndarray, exact) -> np.ndarray:
         tan_bounds = np.tan(np.radians(np.clip(bounds_deg, -90.0, 90.0)))
     tan_bounds[bounds_deg >= 90.0] = np.inf
     tan_bounds[bounds_deg <= -90.0] = -np.inf
-    count, unsure = _count_below(np.ascontiguousarray(xyz), tan_bounds, _ELEVATION_TAN_MARGIN)
+    count, unsure = _kernels.count_below(np.ascontiguousarray(_real(xyz)), tan_bounds, _ELEVATION_TAN_MARGIN)
     if unsure.any():
         where = np.flatnonzero(unsure)
         count[where] = exact(elevation_deg(np.asarray(xyz)[where]))
     return count
-
-
-@njit(cache=True, nogil=True)
-def _count_below(xyz, tan_bounds, margin):  # pragma: no cover - compiled
-    n = xyz.shape[0]
-    m = tan_bounds.shape[0]
-    count = np.zeros(n, dtype=np.int64)
-    unsure = np.zeros(n, dtype=np.bool_)
-    for i in range(n):
-        x, y, z = np.float64(xyz[i, 0]), np.float64(xyz[i, 1]), np.float64(xyz[i, 2])
-        h = np.sqrt(x * x + y * y)
-        if h == 0.0:
-            unsure[i] = True
-            continue
-        t = z / h
-        tol = margin * (1.0 + t * t)
-        lo, hi = 0, m
-        while lo < hi:
-            mid = (lo + hi) // 2
-            if tan_bounds[mid] < t:
-                lo = mid + 1
-            else:
-                hi = mid
-        count[i] = lo
-        if (lo > 0 and not (t - tan_bounds[lo - 1] > tol)) or (lo < m and not (tan_bounds[lo] - t > tol)):
-            unsure[i] = True
-    return count, unsure
 
 
 def _swept(xyz: np.ndarray, ring: np.ndarray) -> tuple[np.ndarray, int, int]:
@@ -288,9 +261,10 @@ def _swept(xyz: np.ndarray, ring: np.ndarray) -> tuple[np.ndarray, int, int]:
     positive), unwrapped ring by ring in storage order; and the counts of moving and of
     negative azimuth steps along the rings (the spin's evidence)."""
     xyz = np.asarray(xyz, dtype=np.float64)
-    az = np.arctan2(xyz[:, 1], xyz[:, 0])  # numpy's vectorised loop: twice numba's scalar calls
+    # numpy's vectorised loop: twice as fast as a scalar call per point.
+    az = np.arctan2(xyz[:, 1], xyz[:, 0])
     ring64 = np.ascontiguousarray(ring, dtype=np.int64)
-    return _swept_azimuth(az, ring64, int(ring64.max()) + 1 if len(ring64) else 1)
+    return _kernels.swept_azimuth(np.ascontiguousarray(az), ring64, int(ring64.max()) + 1 if len(ring64) else 1)
 
 
 def deskew_mode(sensor: Sensor, has_time_field: bool) -> tuple[str, str]:
@@ -355,71 +329,20 @@ def times_from_azimuth(xyz: np.ndarray, ring: np.ndarray, sensor: Sensor, spin: 
     return _times_from_swept(_swept(xyz, ring)[0], sensor, spin)
 
 
-@njit(cache=True, nogil=True)
-def _usable(x, y, z, max_range_m):  # pragma: no cover - compiled
-    """Keep mask (finite, not all-zero, range <= max_range_m) and the counts of non-finite,
-    all-zero and too-far points, in one pass over the raw fields."""
-    n = x.shape[0]
-    keep = np.zeros(n, dtype=np.bool_)
-    nonfinite = zero = far = 0
-    for i in range(n):
-        px, py, pz = np.float64(x[i]), np.float64(y[i]), np.float64(z[i])
-        if not (np.isfinite(px) and np.isfinite(py) and np.isfinite(pz)):
-            nonfinite += 1
-        elif px == 0.0 and py == 0.0 and pz == 0.0:
-            zero += 1
-        elif not (np.sqrt(px * px + py * py + pz * pz) <= max_range_m):
-            far += 1
-        else:
-            keep[i] = True
-    return keep, nonfinite, zero, far
+_REAL_TYPES = (np.dtype(np.float32), np.dtype(np.float64))
 
 
-@njit(cache=True, nogil=True)
-def _gather_xyz(x, y, z, keep, count):  # pragma: no cover - compiled
-    out = np.empty((count, 3), dtype=np.float32)
-    k = 0
-    for i in range(x.shape[0]):
-        if keep[i]:
-            out[k, 0], out[k, 1], out[k, 2] = x[i], y[i], z[i]
-            k += 1
-    return out
+def _real(a: np.ndarray) -> np.ndarray:
+    """``a`` as float32 or float64, the types the compiled kernels take: any other field type
+    as float64, which holds each of its values exactly."""
+    return a if a.dtype in _REAL_TYPES else a.astype(np.float64)
 
 
-@njit(cache=True, nogil=True)
-def _wrap_pi(a):  # pragma: no cover - compiled
-    return (a + np.pi) % (2 * np.pi) - np.pi
-
-
-@njit(cache=True, nogil=True)
-def _swept_azimuth(az_all, ring, n_rings):  # pragma: no cover - compiled
-    n = az_all.shape[0]
-    swept = np.empty(n)
-    prev = np.zeros(n_rings)
-    cum = np.zeros(n_rings)
-    offset = np.zeros(n_rings)
-    seen = np.zeros(n_rings, dtype=np.bool_)
-    moving = negative = 0
-    if n == 0:
-        return swept, moving, negative
-    az0 = az_all[0]
-    for i in range(n):
-        r = ring[i]
-        az = az_all[i]
-        if not seen[r]:  # a ring starts at its own azimuth offset from the scan's first point
-            seen[r] = True
-            offset[r] = _wrap_pi(az - az0)
-            swept[i] = offset[r]
-        else:
-            step = _wrap_pi(az - prev[r])
-            cum[r] += step
-            swept[i] = cum[r] + offset[r]
-            if abs(step) > 1e-6:
-                moving += 1
-                if step < 0.0:
-                    negative += 1
-        prev[r] = az
-    return swept, moving, negative
+def _reals(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The coordinate fields in place when they share a float type, else as float64."""
+    if x.dtype == y.dtype == z.dtype and x.dtype in _REAL_TYPES:
+        return x, y, z
+    return x.astype(np.float64), y.astype(np.float64), z.astype(np.float64)
 
 
 def decode_pointcloud2(
@@ -438,12 +361,13 @@ def decode_pointcloud2(
     points, roles = read_points(msg)
     filled = []
     # (0,0,0) is what Ouster and others publish for "no return".
-    keep, nonfinite, zero, far = _usable(points["x"], points["y"], points["z"], float(sensor.max_range_m))
+    x, y, z = _reals(points["x"], points["y"], points["z"])
+    keep, nonfinite, zero, far = _kernels.usable(x, y, z, float(sensor.max_range_m))
     stats.count("points_nonfinite", nonfinite)
     stats.count("points_zero", zero)
     stats.count("points_beyond_max_range", far)
     dropped = nonfinite + zero + far
-    xyz = _gather_xyz(points["x"], points["y"], points["z"], keep, len(points) - dropped)
+    xyz = _kernels.gather_xyz(x, y, z, keep, len(points) - dropped)
     if "intensity" in roles:
         intensity = points["intensity"][keep].astype(np.float64)
         bad = ~np.isfinite(intensity)

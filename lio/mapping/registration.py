@@ -32,15 +32,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from lio import geometry
+from lio.mapping._registration import MIN_WEIGHT, WEIGHT_SLOPE  # noqa: F401 - the row weights, compiled in
+from lio.mapping._registration import both_sides as _both_sides
+from lio.mapping._registration import moved as _moved
+from lio.mapping._registration import sqrt_ranges as _sqrt_ranges
 from lio.mapping.voxel_map import VoxelHashMap, match_in_place
-from lio.runtime.jit import njit
 
 NUM_NEIGHBOURS = 5
 MAX_NEIGHBOUR_DIST_M = 1.0  # LIO-SAM: 5th neighbour's squared distance < 1.0
 EDGE_EIGEN_RATIO = 3.0  # largest covariance eigenvalue > 3 x the second: a line
 PLANE_MAX_DEVIATION_M = 0.2
-WEIGHT_SLOPE = 0.9  # s = 1 - 0.9 |d| (planes: |d| / sqrt(range))
-MIN_WEIGHT = 0.1
+# WEIGHT_SLOPE = 0.9: s = 1 - 0.9 |d| (planes: |d| / sqrt(range)); rows with s <= MIN_WEIGHT = 0.1 are dropped.
 MIN_CORRESPONDENCES = 50
 # Outliers among the matches (points on things that moved): once the registration has
 # converged, matches farther than ROBUST_GATE_K robust sigmas of all matches' distances are
@@ -140,27 +142,6 @@ class _PointMatches:
         return self.found, self.centre, self.axis
 
 
-@njit(cache=True, nogil=True)
-def _moved(points_lidar, R, t, matched_at, limit_m, every):  # pragma: no cover - compiled
-    """Indices (ascending) of the points that ``R``, ``t`` puts farther than ``limit_m`` from
-    where they were when matched (``matched_at``, map frame), every point when ``every``;
-    their rows of ``matched_at`` become where the pose puts them now."""
-    moved = np.empty(points_lidar.shape[0], dtype=np.int64)
-    n = 0
-    limit2 = limit_m * limit_m
-    for i in range(points_lidar.shape[0]):
-        px, py, pz = points_lidar[i, 0], points_lidar[i, 1], points_lidar[i, 2]
-        x = R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz + t[0]
-        y = R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz + t[1]
-        z = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz + t[2]
-        dx, dy, dz = x - matched_at[i, 0], y - matched_at[i, 1], z - matched_at[i, 2]
-        if every or dx * dx + dy * dy + dz * dz > limit2:
-            matched_at[i, 0], matched_at[i, 1], matched_at[i, 2] = x, y, z
-            moved[n] = i
-            n += 1
-    return moved[:n]
-
-
 def match_moved(lines: _PointMatches, planes: _PointMatches, local_map: LocalMap, R, t, first: bool) -> None:
     """Match again the points of ``lines`` and ``planes`` that the pose (``R``, ``t``) moved
     more than REASSOCIATE_DISPLACEMENT_M since their match (every point when ``first``):
@@ -180,74 +161,6 @@ def match_moved(lines: _PointMatches, planes: _PointMatches, local_map: LocalMap
 # --- residuals and Jacobians --------------------------------------------------------------
 
 
-@njit(cache=True, nogil=True)
-def _accumulate(points, index, centre, axis, R, t, scale, line, H, g, max_d, dist):  # pragma: no cover - compiled
-    """Add the weighted point-to-line (``line``) or point-to-plane rows of the matched points
-    ``index`` (their lines or planes in rows of ``centre`` and ``axis``, one per scan point) to
-    the normal equations H (6,6) and g (6,); returns how many rows were kept.
-
-    Row: residual s*d, Jacobian s*[(R p) x n, n] (LIO-SAM's la, lb, lc and coeff.intensity),
-    with n the unit normal from the line to the point, or the plane's normal, and
-    s = 1 - 0.9 d (lines) or 1 - 0.9 |d| / scale[i] (planes: scale = sqrt of the point's
-    range, far points tolerate more). Rows with s <= 0.1, or a distance beyond ``max_d``, are
-    dropped. ``dist[m]`` gets each match's distance |d|. One pass, no temporaries.
-    """
-    kept = 0
-    J = np.empty(6)
-    for m in range(index.shape[0]):
-        i = index[m]
-        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
-        rx = R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz
-        ry = R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz
-        rz = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz
-        ox, oy, oz = rx + t[0] - centre[i, 0], ry + t[1] - centre[i, 1], rz + t[2] - centre[i, 2]
-        ax, ay, az = axis[i, 0], axis[i, 1], axis[i, 2]
-        if line:
-            along = ox * ax + oy * ay + oz * az
-            nx, ny, nz = ox - along * ax, oy - along * ay, oz - along * az
-            d = np.sqrt(nx * nx + ny * ny + nz * nz)
-            dist[m] = d
-            s = 1.0 - WEIGHT_SLOPE * d
-            if not (s > MIN_WEIGHT and d > 1e-12 and d <= max_d):
-                continue
-            nx, ny, nz = nx / d, ny / d, nz / d
-        else:
-            d = ox * ax + oy * ay + oz * az
-            dist[m] = abs(d)
-            s = 1.0 - WEIGHT_SLOPE * abs(d) / scale[i]
-            if not (s > MIN_WEIGHT and abs(d) <= max_d):
-                continue
-            nx, ny, nz = ax, ay, az
-        J[0] = s * (ry * nz - rz * ny)
-        J[1] = s * (rz * nx - rx * nz)
-        J[2] = s * (rx * ny - ry * nx)
-        J[3], J[4], J[5] = s * nx, s * ny, s * nz
-        r = s * d
-        for a in range(6):
-            g[a] += J[a] * r
-            for b in range(a, 6):
-                H[a, b] += J[a] * J[b]
-        kept += 1
-    return kept
-
-
-@njit(cache=True, nogil=True)
-def _both_sides(
-    corner, found_l, centre_l, axis_l, surf, found_p, centre_p, axis_p, sqrt_range, R, t, gate_l, gate_p
-):  # pragma: no cover - compiled
-    """``_normal_equations`` in one compiled call: corner rows, then surface rows."""
-    H, g = np.zeros((6, 6)), np.zeros(6)
-    index_l, index_p = np.flatnonzero(found_l), np.flatnonzero(found_p)
-    d_corner = np.full(index_l.shape[0], np.nan)
-    d_surf = np.full(index_p.shape[0], np.nan)
-    n_corner = _accumulate(corner, index_l, centre_l, axis_l, R, t, sqrt_range, True, H, g, gate_l, d_corner)
-    n_surf = _accumulate(surf, index_p, centre_p, axis_p, R, t, sqrt_range, False, H, g, gate_p, d_surf)
-    for a in range(6):  # the lower triangle from the upper
-        for b in range(a + 1, 6):
-            H[b, a] = H[a, b]
-    return H, g, n_corner, n_surf, d_corner, d_surf
-
-
 def _normal_equations(
     corner, surf, sqrt_range, R, t, lines: _PointMatches, planes: _PointMatches, gate=(np.inf, np.inf)
 ) -> tuple[np.ndarray, np.ndarray, int, int, np.ndarray, np.ndarray]:
@@ -258,16 +171,6 @@ def _normal_equations(
         corner, lines.found, lines.centre, lines.axis, surf, planes.found, planes.centre, planes.axis,
         sqrt_range, R, t, float(gate[0]), float(gate[1]),
     )  # fmt: skip
-
-
-@njit(cache=True, nogil=True)
-def _sqrt_ranges(xyz):  # pragma: no cover - compiled
-    """sqrt of each point's range (at least 1e-3): the surface rows' weight scale."""
-    out = np.empty(xyz.shape[0])
-    for i in range(xyz.shape[0]):
-        r = np.sqrt(xyz[i, 0] * xyz[i, 0] + xyz[i, 1] * xyz[i, 1] + xyz[i, 2] * xyz[i, 2])
-        out[i] = np.sqrt(max(r, 1e-6))
-    return out
 
 
 def robust_gate(distances: np.ndarray) -> float:

@@ -12,7 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lio.runtime.jit import njit
+from lio.output._plot_data import bounds as _bounds
+from lio.output._plot_data import fill as _fill
 
 MAP_WIDTH_PX = 1000  # top-view grid across the map's longer side (the figure is ~1100 px wide)
 
@@ -32,30 +33,9 @@ class TopView:
     n_points: int  # finite points drawn
 
 
-@njit(cache=True, nogil=True)
-def _bounds(xyz, lo, hi):  # pragma: no cover - compiled
-    n = 0
-    for p in range(xyz.shape[0]):
-        x, y, z = np.float64(xyz[p, 0]), np.float64(xyz[p, 1]), np.float64(xyz[p, 2])
-        if np.isfinite(x) and np.isfinite(y) and np.isfinite(z):
-            lo[0], lo[1] = min(lo[0], x), min(lo[1], y)
-            hi[0], hi[1] = max(hi[0], x), max(hi[1], y)
-            n += 1
-    return n
-
-
-@njit(cache=True, nogil=True)
-def _fill(xyz, lo, cell_m, top):  # pragma: no cover - compiled
-    for p in range(xyz.shape[0]):
-        x, y, z = np.float64(xyz[p, 0]), np.float64(xyz[p, 1]), np.float64(xyz[p, 2])
-        if np.isfinite(x) and np.isfinite(y) and np.isfinite(z):
-            i = min(np.int64(np.floor((x - lo[0]) / cell_m)), top.shape[1] - 1)
-            j = min(np.int64(np.floor((y - lo[1]) / cell_m)), top.shape[0] - 1)
-            top[j, i] = max(top[j, i], z)
-
-
 def _contiguous(part) -> np.ndarray:
-    return np.ascontiguousarray(np.asarray(part).reshape(-1, 3))
+    xyz = np.asarray(part).reshape(-1, 3)
+    return np.ascontiguousarray(xyz, dtype=xyz.dtype if xyz.dtype in (np.float32, np.float64) else np.float64)
 
 
 def top_view(parts, width_px: int) -> TopView | None:

@@ -151,7 +151,8 @@ def _stream(conn, job: dict, ring: SharedRing | None, source=None) -> None:  # p
 
 
 def _warm_up() -> None:  # pragma: no cover - runs in the helper process
-    """Load the range-image and feature kernels (numba caches) on a small synthetic sweep."""
+    """Run the range-image and feature code once on a small synthetic sweep (its modules
+    loaded and their first calls made while the run starts)."""
     import numpy as np
 
     from lio.config import Config

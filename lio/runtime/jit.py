@@ -1,8 +1,9 @@
-"""The project's numba: every compiled kernel is made with the ``njit`` and ``prange`` from here.
+"""The project's numba, for the 2D kernels (``lio.slam2d``): they are made with the ``njit`` and
+``prange`` from here. The 3D path's kernels are the compiled core (setup.py) and never load numba.
 
 Importing this module sets numba up once for the process:
 
-- the threads (``lio.runtime.threads``: the threading layer, idle threads that sleep);
+- the threads (OpenMP's threading layer, idle threads that sleep, ``lio.runtime.threads``'s count);
 - numba's numpy support, loaded without scipy.linalg. A process's first kernel call makes
   numba load its numpy implementations, and ``numba.np.arraymath`` imports scipy.linalg there
   for one question: is a BLAS at hand for the inner product of ``np.correlate`` and
@@ -18,14 +19,21 @@ Importing this module sets numba up once for the process:
 from __future__ import annotations
 
 import importlib.abc
+import os
 import sys
 import threading
 
+import numba
 from numba import njit, prange
 
-from lio.runtime import threads as _threads  # noqa: F401 - sets the threads up
+from lio.runtime import threads as _threads  # idle OpenMP threads sleep (set before libgomp loads)
 
-__all__ = ["njit", "prange"]
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    # OpenMP, else numba's own queue; the TBB these wheels find is too old and would print a
+    # warning on every run.
+    numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
+
+__all__ = ["njit", "prange", "use_threads"]
 
 _SCIPY_LINALG = "scipy.linalg"
 
@@ -55,3 +63,11 @@ def _load_numpy_support() -> None:
 
 
 _load_numpy_support()
+
+
+def use_threads(threads: int) -> None:
+    """Run numba's kernels on ``threads`` threads (at most numba's own count)."""
+    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+
+
+use_threads(_threads.threads())

@@ -1,33 +1,38 @@
-"""Threads for the compiled kernels (numba ``prange``).
+"""Threads for the compiled kernels: the core's OpenMP loops (``lio.mapping._voxel_map``) and,
+in 2D runs, numba's ``prange`` (``lio.runtime.jit``).
 
 The kernels that run on several threads split work whose items are independent (one query,
 point or particle each), so their results are the same on any number of threads: reruns stay
 byte-identical whatever the machine.
 
-Importing this module chooses numba's threading layer (OpenMP, else numba's own queue; the TBB
-these wheels find is too old and would print a warning on every run) and makes idle OpenMP
-threads sleep instead of spinning: between two kernels the run's other process (the bag
-helper) needs that core. Both are left alone when the user set them in the environment.
+Importing this module makes idle OpenMP threads sleep instead of spinning: between two kernels
+the run's other process (the bag helper) needs that core. libgomp reads the setting when it is
+first loaded, so the kernel modules import this module before their compiled part. It is left
+alone when the user set it in the environment.
 """
 
 from __future__ import annotations
 
 import os
-
-import numba
+import sys
 
 if "OMP_WAIT_POLICY" not in os.environ:
-    os.environ["OMP_WAIT_POLICY"] = "PASSIVE"  # read by libgomp when numba first loads it
-if "NUMBA_THREADING_LAYER" not in os.environ:
-    numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
+    os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
+
+AVAILABLE = os.cpu_count() or 1
+_threads = AVAILABLE
 
 
 def use_threads(threads: int) -> None:
     """Run the kernels on ``threads`` threads (LIO-SAM numberOfCores; -1 or 0: all)."""
-    available = numba.config.NUMBA_NUM_THREADS
-    numba.set_num_threads(available if threads < 1 else min(int(threads), available))
+    global _threads
+    _threads = AVAILABLE if threads < 1 else min(int(threads), AVAILABLE)
+    if "numba" in sys.modules:  # the 2D kernels are loaded
+        from lio.runtime import jit
+
+        jit.use_threads(_threads)
 
 
 def threads() -> int:
     """How many threads the kernels run on (``use_threads``)."""
-    return int(numba.get_num_threads())
+    return _threads

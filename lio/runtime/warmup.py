@@ -1,11 +1,11 @@
-"""Compile the numba kernels once, when the project is set up, so that no run pays for it.
+"""Compile the 2D numba kernels once, when the project is set up, so that no run pays for it.
 
-The kernels are compiled with ``cache=True`` on first use, for the argument types of that use,
-and the machine code is kept beside the modules. ``./setup.sh`` runs this module: it maps two
-short simulated bags without writing any results. One is a VLP-16 with IMU and GPS, giving
-ring and time fields. The other is a 32-beam LiDAR-only sensor with x, y, z and intensity only,
-so rings and times are derived. A few seconds of a simulated TurtleBot3 bag compile the 2D
-kernels. A failure here only means the first run compiles instead.
+The 2D kernels (``lio.slam2d``: grid rays, GMapping's scan matcher) are compiled with
+``cache=True`` on first use, for the argument types of that use, and the machine code is kept
+beside the modules. ``./setup.sh`` runs this module: it maps a few seconds of a simulated
+TurtleBot3 bag with both 2D methods, writing no results. The 3D path needs nothing of this:
+its kernels are the compiled core, built by ``pip install``. A failure here only means the
+first 2D run compiles instead.
 
     python -m lio.runtime.warmup
 """
@@ -17,35 +17,14 @@ import tempfile
 import time
 from pathlib import Path
 
-BAGS = {
-    "vlp16": {"profile": "drive", "duration_s": 6.0},
-    "xyzi": {
-        "profile": "drive",
-        "duration_s": 4.0,
-        "layout": "xyzi",
-        "imu": False,
-        "gps": False,
-        "n_scan": 32,
-        "horizon_scan": 1024,
-    },
-}
-
 
 def warm_up() -> float:
-    """Map the bags of BAGS; returns the seconds taken."""
+    """Map a short TurtleBot3 bag with both 2D methods; returns the seconds taken."""
     import logging
-
-    from lio.config import load_config
-    from lio.pipeline import Pipeline
-    from lio.sim import simulate
 
     logging.getLogger("lio").setLevel(logging.ERROR)
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="lio-warmup-") as tmp:
-        for name, kwargs in BAGS.items():
-            sim = simulate(Path(tmp) / name, seed=0, **kwargs)
-            cfg, _ = load_config(sim.config_yaml)
-            Pipeline(cfg).run(sim.bag_path)
         _warm_up_2d(Path(tmp) / "turtlebot")
     return time.perf_counter() - t0
 

@@ -18,9 +18,8 @@ def test_the_first_kernel_call_leaves_scipy_linalg_unloaded_and_linalg_kernels_s
     words = _run(
         "import sys\n"
         "import numpy as np\n"
-        "from lio.features.voxel import voxel_downsample\n"
-        "xyz = np.random.default_rng(0).uniform(-5, 5, (2000, 3))\n"
-        "voxel_downsample(xyz, np.zeros(len(xyz), np.float32), 0.5)\n"
+        "from lio.runtime.jit import njit\n"
+        "njit(lambda a: a.sum())(np.arange(5.0))\n"  # the process's first kernel call
         "import numba.np.arraymath as arraymath\n"
         "print('scipy.linalg' in sys.modules, arraymath._HAVE_BLAS)\n"
         # A kernel that needs LAPACK, compiled after: numba still finds scipy's.
