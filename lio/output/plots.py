@@ -267,7 +267,7 @@ def plot_timing(
     """Processing time per scan, one stacked band per stage, with the mean total in the title.
 
     ``times_s`` are the scans' stamps (None: plotted against the scan number). The y axis stops
-    near the 95th percentile, so one slow scan (the first one compiles numba kernels) does not
+    near the 95th percentile, so one slow scan (the first one, or one with a loop check) does not
     flatten the rest; its value is written on the plot.
     """
     stages = list(per_scan_ms)

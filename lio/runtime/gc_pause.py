@@ -1,6 +1,6 @@
 """Python's cyclic garbage collector paused while a process loads its modules.
 
-Importing numpy, scipy, numba, gtsam, pydantic and rosbags allocates about a million objects
+Importing numpy, scipy, gtsam, pydantic and rosbags (and numba, in 2D runs) allocates about a million objects
 that live as long as the process. The collector, triggered every 700 allocations, traverses
 them again and again, a tenth of the import time (CHANGELOG.md). Paused while loading, then ``gc.freeze()``: what was loaded moves to the permanent
 generation, so the collections of the run no longer traverse it either. Nothing computed

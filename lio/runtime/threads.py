@@ -19,7 +19,19 @@ import sys
 if "OMP_WAIT_POLICY" not in os.environ:
     os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
 
-AVAILABLE = os.cpu_count() or 1
+
+def _available() -> int:
+    """The cores, or fewer when the environment caps the kernels' threads (OMP_NUM_THREADS, or
+    NUMBA_NUM_THREADS as before the compiled core)."""
+    cores = os.cpu_count() or 1
+    for name in ("OMP_NUM_THREADS", "NUMBA_NUM_THREADS"):
+        value = os.environ.get(name, "").split(",")[0].strip()
+        if value.isdigit() and int(value) > 0:
+            cores = min(cores, int(value))
+    return cores
+
+
+AVAILABLE = _available()
 _threads = AVAILABLE
 
 

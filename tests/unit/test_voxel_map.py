@@ -147,8 +147,9 @@ def test_small_batches_on_the_calling_thread_answer_as_large_ones_on_all(monkeyp
 
 
 def test_queries_and_fits_are_the_same_on_one_thread_and_on_all():
-    numba = pytest.importorskip("numba")
-    if numba.config.NUMBA_NUM_THREADS < 2:
+    from lio.runtime import threads
+
+    if threads.AVAILABLE < 2:
         pytest.skip("one core: the kernels run on one thread only")
     rng = np.random.default_rng(5)
     pts = _cloud(rng, 20000, spread_m=30.0)
@@ -157,8 +158,9 @@ def test_queries_and_fits_are_the_same_on_one_thread_and_on_all():
     queries = _cloud(rng, 8000, spread_m=30.0) + rng.normal(0, 0.1, (16000 + 2000, 3))
     answers = []
     try:
-        for threads in (1, numba.config.NUMBA_NUM_THREADS):
-            numba.set_num_threads(threads)
+        for count in (1, threads.AVAILABLE):
+            threads.use_threads(count)
+            assert threads.threads() == count
             dist, idx = vm.query(queries, 5)
             found = np.flatnonzero(np.isfinite(dist[:, -1]))
             answers.append((dist, idx, *fit_neighbourhoods(vm.xyz, idx[found], False, 0.2)))
@@ -167,7 +169,7 @@ def test_queries_and_fits_are_the_same_on_one_thread_and_on_all():
                 a for pair in fit_lines_and_planes(vm, queries, vm, queries, 5, 3.0, 0.2) for a in pair
             )
     finally:
-        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+        threads.use_threads(threads.AVAILABLE)
     assert len(answers[0][2]) > 1000
     for one, many in zip(*answers):
         np.testing.assert_array_equal(one, many)
