@@ -6,11 +6,17 @@ Python-level arithmetic they are written in, on any x86-64 or ARM machine.
 """
 
 import os
+import platform
 
 from Cython.Build import cythonize
 from setuptools import Extension, setup
 
 _FLAGS = ["-O3", "-ffp-contract=off", "-fno-math-errno"]
+if platform.machine().lower() in ("x86_64", "amd64"):
+    # SSE4.1's rounding instruction makes floor() one instruction instead of a call (the voxel
+    # keys: a local map's insert 18 -> 15 ms for 131k points). Every x86-64 CPU since 2008 has
+    # it; -march=native would build for this machine only and gained nothing measurable.
+    _FLAGS.append("-msse4.2")
 # The local-map queries run on several threads (OpenMP, libgomp: lio.runtime.threads).
 _THREADED = {"lio.mapping._voxel_map"}
 _KERNELS = {
