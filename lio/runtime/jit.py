@@ -70,4 +70,5 @@ def use_threads(threads: int) -> None:
     numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
 
 
-use_threads(_threads.threads())
+if _threads.threads() < numba.config.NUMBA_NUM_THREADS:  # a count chosen before numba was loaded
+    use_threads(_threads.threads())
