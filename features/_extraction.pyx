@@ -139,9 +139,16 @@ cdef void _select(
     int64_t n, double edge_threshold, double surf_threshold, int64_t max_edges, int8_t* label, int8_t* state,
     int64_t* candidates, int64_t* scratch,
 ) noexcept nogil:
-    """LIO-SAM's pick, region after region; label 1 = edge, 0 = other (see
-    extraction._select's account: edges highest curvature first, ``ep`` leading; only the
-    flats within HALF_WINDOW of ``ep`` are worked out)."""
+    """LIO-SAM's pick, region after region; label 1 = edge, 0 = other.
+
+    Per region [sp, ep], in the order of LIO-SAM's sort (curvature ascending on [sp, ep), ties
+    in cloud order, ``ep`` last): up to ``max_edges`` unpicked points above
+    ``edge_threshold``, highest first, become edges and suppress their +-HALF_WINDOW
+    neighbours; then the flattest unpicked points below ``surf_threshold`` are picked and
+    suppress theirs. Every region point that is not an edge is a surface point, so the flat
+    pass matters only through what it suppresses in the next region (its edges): only the
+    flats within HALF_WINDOW of ``ep`` are worked out (``_becomes_flat``), and only the edge
+    candidates are sorted. The labels are those of the whole sort, point for point."""
     cdef int64_t s, lo, hi, n_edges, n_cand, i, k, ind, first, p
     cdef bint flat[_HALF_WINDOW + 1]
     for s in range(sp.shape[0]):

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from lio.features._extraction import label_points as _label_points
+from lio.features import _extraction
 from lio.features.projection import OrganizedCloud
 from lio.features.voxel import voxel_downsample
 from lio.io.records import CloudInfo
@@ -29,11 +29,16 @@ if TYPE_CHECKING:
     from lio.config import Features as FeaturesConfig
     from lio.config import Mapping as MappingConfig
 
-HALF_WINDOW = 5  # neighbours each side for curvature and suppression
-OCCLUSION_DEPTH_M = 0.3
-OCCLUSION_MAX_COLUMN_GAP = 10  # neighbours further apart than this are not compared
-SUPPRESS_MAX_COLUMN_GAP = 10
-PARALLEL_BEAM_RATIO = 0.02
+# LOAM's constants, compiled into the pick (features/_extraction.pyx) and shared from there:
+# HALF_WINDOW = 5 neighbours each side for curvature and suppression; neighbours more than
+# OCCLUSION_MAX_COLUMN_GAP = 10 columns apart are not compared for occlusion (depth jump
+# OCCLUSION_DEPTH_M = 0.3), nor suppressed across SUPPRESS_MAX_COLUMN_GAP = 10; a beam nearly
+# parallel to the surface differs from both neighbours by PARALLEL_BEAM_RATIO = 2 % of its range.
+HALF_WINDOW = _extraction.HALF_WINDOW
+OCCLUSION_DEPTH_M = _extraction.OCCLUSION_DEPTH_M
+OCCLUSION_MAX_COLUMN_GAP = _extraction.OCCLUSION_MAX_COLUMN_GAP
+SUPPRESS_MAX_COLUMN_GAP = _extraction.SUPPRESS_MAX_COLUMN_GAP
+PARALLEL_BEAM_RATIO = _extraction.PARALLEL_BEAM_RATIO
 
 
 @dataclass
@@ -118,7 +123,7 @@ def select_features(
 ) -> Selection:
     """LIO-SAM's edge and surface choice on one organised scan (its raw ranges)."""
     sp, ep = _regions(cloud, regions)
-    label, members = _label_points(
+    label, members = _extraction.label_points(
         cloud.range_m,
         cloud.column.astype(np.int64),
         sp,

@@ -19,6 +19,7 @@ KEY_BITS = _KEY_BITS
 cdef int64_t _HALF = 1 << (_KEY_BITS - 1)
 cdef int64_t _EMPTY = -1  # keys are >= 0
 cdef double _MAX_LOAD = 0.5  # open addressing with linear probing: short probe chains
+MAX_LOAD = _MAX_LOAD
 cdef uint64_t _FIB = 0x9E3779B97F4A7C15ULL  # Fibonacci hashing: the top bits of key * 2^64 / phi
 # A plane's neighbours must spread both ways: the middle eigenvalue of their covariance at least
 # this share of the largest (see voxel_map.PLANE_MIN_MID_RATIO, which is this value).

@@ -30,7 +30,7 @@ KEY_BITS = _kernels.KEY_BITS
 _HALF = 1 << (KEY_BITS - 1)
 _EMPTY = -1  # keys are >= 0
 _MIN_BITS = 10
-_MAX_LOAD = 0.5  # open addressing with linear probing: short probe chains (the kernels' limit)
+_MAX_LOAD = _kernels.MAX_LOAD  # a table's load limit: open addressing with linear probing, short probe chains
 # A plane's neighbours must spread both ways: the middle eigenvalue of their covariance at least
 # this share of the largest (a patch at least ~1/3 as wide as it is long). Through points along
 # one line, such as one ring on the ground seen from one place, any tilt about the line fits, and
