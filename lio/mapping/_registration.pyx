@@ -3,7 +3,7 @@
 
 import numpy as np
 
-from libc.math cimport NAN, fabs, sqrt
+from libc.math cimport fabs, sqrt
 from libc.stdint cimport int64_t
 
 cdef double _WEIGHT_SLOPE = 0.9  # registration.WEIGHT_SLOPE

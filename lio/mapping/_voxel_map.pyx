@@ -282,7 +282,6 @@ def fit_neighbourhoods(const double[:, ::1] xyz, const int64_t[:, ::1] idx, bint
     cdef unsigned char[::1] ok = ok_a.view(np.uint8)
     cdef double[:, ::1] centre = centre_a
     cdef double[:, ::1] axis = axis_a
-    cdef double out[6]
     if m_count == 0 or k == 0:
         return ok_a, centre_a, axis_a
     for m in prange(m_count, nogil=True, num_threads=threads, schedule="static"):
@@ -335,15 +334,10 @@ cdef inline void _match_row(int64_t q, const Side* side, int64_t k, double* dist
     ``which[q]`` of found, centre and axis."""
     cdef int64_t i = side.which[q]
     cdef double r = side.t.radius
-    cdef double out[6]
-    cdef bint ok
     _nearest(side.at[3 * i], side.at[3 * i + 1], side.at[3 * i + 2], dist, idx, k, r * r, &side.t)
     side.found[i] = False
     if sqrt(dist[k - 1]) < r:
-        ok = _fit(side.t.xyz, idx, k, side.line, side.limit, out)
-        side.found[i] = ok
-        side.centre[3 * i], side.centre[3 * i + 1], side.centre[3 * i + 2] = out[0], out[1], out[2]
-        side.axis[3 * i], side.axis[3 * i + 1], side.axis[3 * i + 2] = out[3], out[4], out[5]
+        side.found[i] = _fit_row(side.t.xyz, idx, k, side.line, side.limit, side.centre + 3 * i, side.axis + 3 * i)
 
 
 def match_rows(
