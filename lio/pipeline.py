@@ -415,17 +415,20 @@ class _Run:
                 local_map = self.mapper.local_map(t0)
             res = self.register(info, local_map, motion.T_map_lidar)
             if not self.odometry.has_imu:
-                res, info = refine_lidar_only(
-                    self.odometry,
-                    self.cloud_info,
-                    self.register,
-                    self.scans.lidar_only,
-                    scan,
-                    motion,
-                    res,
-                    info,
-                    local_map,
-                )
+                # Its own stage: the start alignment and coarse ICPs (its registrations and
+                # deskews count for theirs).
+                with self.timers.clock("lidar_only"):
+                    res, info = refine_lidar_only(
+                        self.odometry,
+                        self.cloud_info,
+                        self.register,
+                        self.scans.lidar_only,
+                        scan,
+                        motion,
+                        res,
+                        info,
+                        local_map,
+                    )
             if not res.ok:
                 self.scans.skip(f"registration_failed:{res.reason}")
                 return

@@ -27,7 +27,9 @@ log = logging.getLogger("lio")
 
 # As a scan meets them: bag_read (read and decode), projection (range image and feature
 # choice, lio.frontend), then the motion-dependent stages.
-STAGE_ORDER = ("bag_read", "projection", "deskew", "features", "local_map", "registration", "graph", "imu", "loop")
+STAGE_ORDER = (
+    "bag_read", "projection", "deskew", "features", "local_map", "registration", "lidar_only", "graph", "imu", "loop",
+)  # fmt: skip
 
 
 @dataclass

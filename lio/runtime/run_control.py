@@ -32,6 +32,7 @@ class Timers:
         self.total_s: dict[str, float] = {}
         self.per_scan_ms: dict[str, list[float]] = {}
         self._current: dict[str, float] = {}
+        self._inner_s: list[float] = []  # per open clock, innermost last: the time of the clocks inside it
         self.created = time.perf_counter()
         self.first_mapped: dict[str, float | None] = {}
 
@@ -56,7 +57,9 @@ class Timers:
         self._current = {}
 
     def clock(self, stage: str) -> _Clock:
-        """``with timers.clock("registration"): ...`` adds the block's wall time to the stage."""
+        """``with timers.clock("registration"): ...`` adds the block's wall time to the stage;
+        a clock opened inside another counts for its own stage only (the stages add up to
+        the time spent in them)."""
         return _Clock(self, stage)
 
 
@@ -65,10 +68,15 @@ class _Clock:
         self.timers, self.stage = timers, stage
 
     def __enter__(self) -> None:
+        self.timers._inner_s.append(0.0)
         self.t0 = time.perf_counter()
 
     def __exit__(self, *exc) -> None:
-        self.timers.add(self.stage, time.perf_counter() - self.t0)
+        dt_s = time.perf_counter() - self.t0
+        inner_s = self.timers._inner_s.pop()
+        if self.timers._inner_s:
+            self.timers._inner_s[-1] += dt_s  # not the outer clock's own time
+        self.timers.add(self.stage, dt_s - inner_s)
 
 
 class StopFlag:
