@@ -8,6 +8,7 @@ import pymap3d
 import pytest
 from gtsam.symbol_shorthand import X
 
+from lio import geometry
 from lio.config import Gps
 from lio.factors import odometry
 from lio.factors.gps import EnuConverter, EnuMapAlignment, GpsFactorizer, GpsOutlierFilter, validate_fix
@@ -443,6 +444,7 @@ def test_graph_pose_of_one_key_is_that_keys_whole_estimate():
     rng = np.random.default_rng(8)
     graph = PoseGraph()
     T_rel = np.eye(4)
+    T_rel[:3, :3] = geometry.rot_z(0.1)
     T_rel[:3, 3] = (1.0, 0.1, 0.0)
     for i in range(30):
         T = np.eye(4) if i == 0 else graph.pose(i - 1) @ T_rel
@@ -457,3 +459,9 @@ def test_graph_pose_of_one_key_is_that_keys_whole_estimate():
         one = graph.pose(i)
         assert one.tobytes() == graph.poses()[i].tobytes()
         assert graph.pose(i).tobytes() == one.tobytes()
+    # poses() takes every Pose3 in one call: the same doubles as key by key, turns included.
+    graph.add_factor(odometry.between_factor(0, 29, np.linalg.inv(graph.pose(0)) @ graph.pose(29)), "loop", 0, 29)
+    graph.update()
+    all_at_once = graph.poses()
+    assert np.stack([graph.pose(k) for k in range(30)]).tobytes() == all_at_once.tobytes()
+    assert abs(geometry.yaw_of(all_at_once[-1][:3, :3])) > 0.5
