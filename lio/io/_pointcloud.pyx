@@ -58,7 +58,14 @@ def count_below(const real_t[:, ::1] xyz, const double[::1] tan_bounds, double m
     unsure_a = np.zeros(n, dtype=np.bool_)
     cdef int64_t[::1] count = count_a
     cdef unsigned char[::1] unsure = unsure_a.view(np.uint8)
-    cdef double x, y, z, h, t, tol
+    cdef double x, y, z, h, t, tol, g
+    # Bounds about evenly spaced in tangent (a LiDAR's rings) put a point's count within a step
+    # or two of where a straight line through the first and last bound says: start there and
+    # walk, instead of a binary search's branches that no predictor guesses. The walk ends at
+    # the same count, which every bound below t and none at or above it decides.
+    cdef bint line = m >= 2 and isfinite(tan_bounds[0]) and isfinite(tan_bounds[m - 1]) and tan_bounds[m - 1] > tan_bounds[0]
+    cdef double first = tan_bounds[0] if m > 0 else 0.0
+    cdef double per_tan = (m - 1) / (tan_bounds[m - 1] - tan_bounds[0]) if line else 0.0
     with nogil:
         for i in range(n):
             x, y, z = xyz[i, 0], xyz[i, 1], xyz[i, 2]
@@ -68,13 +75,21 @@ def count_below(const real_t[:, ::1] xyz, const double[::1] tan_bounds, double m
                 continue
             t = z / h
             tol = margin * (1.0 + t * t)
-            lo, hi = 0, m
-            while lo < hi:
-                mid = (lo + hi) // 2
-                if tan_bounds[mid] < t:
-                    lo = mid + 1
-                else:
-                    hi = mid
+            if line:
+                g = (t - first) * per_tan + 1.0  # bounds below t, if they were on the line
+                lo = 0 if not g > 0.0 else (m if g >= m else <int64_t>g)
+                while lo < m and tan_bounds[lo] < t:
+                    lo += 1
+                while lo > 0 and not (tan_bounds[lo - 1] < t):
+                    lo -= 1
+            else:
+                lo, hi = 0, m
+                while lo < hi:
+                    mid = (lo + hi) // 2
+                    if tan_bounds[mid] < t:
+                        lo = mid + 1
+                    else:
+                        hi = mid
             count[i] = lo
             if (lo > 0 and not (t - tan_bounds[lo - 1] > tol)) or (lo < m and not (tan_bounds[lo] - t > tol)):
                 unsure[i] = True
