@@ -35,11 +35,11 @@ def deskew_cloud(raw: OrganizedCloud, scan: Scan, motion: SweepMotion) -> Organi
     """A copy of ``raw`` with its points deskewed by the sweep's motion (ranges stay raw)."""
     # Imported here: the bag helper projects scans and never deskews, and the deskew's module
     # loads gtsam (0.06 s of the helper's start-up, beside the run's own imports).
-    from lio.features.deskew import deskew_points
+    from lio.features.deskew import deskew_organised
 
     if len(motion.T_ref_pose) == 1 and np.array_equal(motion.T_ref_pose[0], np.eye(4)):
         # One pose, the identity (deskew off: every point time 0): the points as they are,
         # the same bits as moving them by the identity.
         return dataclasses.replace(raw, xyz=raw.xyz.astype(np.float32, copy=True))
-    xyz = deskew_points(raw.xyz.astype(np.float64), scan.t_rel_s[raw.index], motion.times_rel_s, motion.T_ref_pose)
-    return dataclasses.replace(raw, xyz=xyz.astype(np.float32))
+    xyz = deskew_organised(raw.xyz, scan.t_rel_s, raw.index, raw.column, motion.times_rel_s, motion.T_ref_pose)
+    return dataclasses.replace(raw, xyz=xyz)

@@ -13,7 +13,7 @@ from scipy.linalg import expm
 from scipy.spatial.transform import Rotation, Slerp
 
 from lio import geometry
-from lio.features.deskew import _check_pose_times, constant_velocity_poses, deskew_points
+from lio.features.deskew import _check_pose_times, constant_velocity_poses, deskew_organised, deskew_points
 from lio.features.extraction import _regions, curvature, extract_features, select_features, unreliable_mask
 from lio.features.projection import OrganizedCloud, project
 from lio.features.voxel import _HASH_BELOW_CHANGES, _radix_argsort, _voxel_keys, _voxel_labels, voxel_downsample
@@ -415,6 +415,35 @@ def test_deskew_rotates_as_rodrigues_with_sin_and_cos(turn_rad):
         + k * np.sum(k * xyz, axis=1, keepdims=True) * (1.0 - np.cos(theta))
     )
     np.testing.assert_allclose(out, rodrigues, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("shared", [True, False])
+def test_deskew_of_an_organised_cloud_is_deskew_points_in_float32(shared):
+    """``deskew_organised`` (one pass, motion kept per column) moves every point to the same
+    float32 as ``deskew_points`` of its float64 copy, whether a column's points share their
+    time (Ouster) or each has its own (Velodyne), with turns on both sides of the series."""
+    rng = np.random.default_rng(5 if shared else 6)
+    n_rings, n_columns = 16, 300
+    ring, column = np.divmod(np.arange(n_rings * n_columns), n_columns)
+    keep = rng.random(len(ring)) < 0.8  # dropped returns: not every pixel has a point
+    ring, column = ring[keep], column[keep].astype(np.int32)
+    t_column = np.linspace(0.0, 0.1, n_columns)
+    t_all = t_column[column] if shared else t_column[column] + ring * 2.3e-6
+    order = rng.permutation(len(t_all))  # the scan's own point order, not the image's
+    t_scan = np.empty_like(t_all)
+    t_scan[order] = t_all
+    xyz = rng.uniform(-60.0, 60.0, (len(ring), 3)).astype(np.float32)
+    pose_times_s = np.linspace(-0.01, 0.11, 7)
+    T_ref_pose = np.tile(np.eye(4), (7, 1, 1))
+    for k, t in enumerate(pose_times_s):
+        T_ref_pose[k, :3, :3] = Rotation.from_rotvec([0.02 * t, -0.05 * t, 1.5 * t]).as_matrix()
+        T_ref_pose[k, :3, 3] = (8.0 * t, 0.3 * t, 0.0)
+    got = deskew_organised(xyz, t_scan, order, column, pose_times_s, T_ref_pose)
+    want = deskew_points(xyz.astype(np.float64), t_scan[order], pose_times_s, T_ref_pose).astype(np.float32)
+    assert got.dtype == np.float32
+    assert got.tobytes() == want.tobytes()
+    with pytest.raises(IndexError, match="column"):
+        deskew_organised(xyz, t_scan, order, np.full(len(xyz), -1, np.int32), pose_times_s, T_ref_pose)
 
 
 def test_deskew_clamps_times_and_keeps_dtype():
