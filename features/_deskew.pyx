@@ -74,13 +74,16 @@ def deskew(
     """Per point: the segment s (pose s -> s+1) holding its time (clamped to the poses' span)
     and the fraction f along it; then Rodrigues rotation by f * the segment's rotation vector,
     the segment's start pose, and the linearly interpolated translation: slerp and lerp
-    between the poses, in one pass."""
+    between the poses, in one pass. A point with the previous point's time (a column stored
+    point after point, as Ouster's) takes its motion as it is."""
     cdef _Motion m
     cdef int64_t n
     cdef double moved[3]
+    m.t = NAN
     with nogil:
         for n in range(p.shape[0]):
-            _motion_at(t_rel[n], pose_t, step_rotvec, &m)
+            if not (m.t == t_rel[n]):
+                _motion_at(t_rel[n], pose_t, step_rotvec, &m)
             _move(p[n, 0], p[n, 1], p[n, 2], &m, R, trans, moved)
             out[n, 0], out[n, 1], out[n, 2] = moved[0], moved[1], moved[2]
 

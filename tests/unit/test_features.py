@@ -442,6 +442,11 @@ def test_deskew_of_an_organised_cloud_is_deskew_points_in_float32(shared):
     want = deskew_points(xyz.astype(np.float64), t_scan[order], pose_times_s, T_ref_pose).astype(np.float32)
     assert got.dtype == np.float32
     assert got.tobytes() == want.tobytes()
+    # Stored column after column (consecutive points share their time), deskew_points reuses
+    # the motion from one point to the next: the same answer as point by point.
+    by_time = np.argsort(t_scan[order], kind="stable")
+    in_columns = deskew_points(xyz[by_time].astype(np.float64), t_scan[order][by_time], pose_times_s, T_ref_pose)
+    assert in_columns.astype(np.float32).tobytes() == want[by_time].tobytes()
     with pytest.raises(IndexError, match="column"):
         deskew_organised(xyz, t_scan, order, np.full(len(xyz), -1, np.int32), pose_times_s, T_ref_pose)
 
