@@ -155,11 +155,12 @@ def start_alignment(xyz: np.ndarray, target: np.ndarray, T_guess: np.ndarray) ->
         near.append((float(np.mean(d < START_GATE_M)), -len(near), T0))
     landed: list[np.ndarray] = []  # where each refined hypothesis's first gate took it
     for _, _, T0 in sorted(near, key=lambda n: (n[0], n[1]), reverse=True)[:START_REFINED]:
-        moved = geometry.transform(T0, xyz)
+        # Voxelised once for both calls (as align would, each time, at leaf_m=COARSE_LEAF_M).
+        moved = cloud_alignment.voxelise(geometry.transform(T0, xyz), COARSE_LEAF_M)
         # The first gate, then the fine ones from where it ended: the same ICP as in one call.
         first = cloud_alignment.align(
             moved, prepared, np.eye(4), coarse_gate_m=START_GATE_M, fine_gates_m=(),
-            iterations=START_ICP_ITERATIONS, leaf_m=COARSE_LEAF_M,
+            iterations=START_ICP_ITERATIONS, leaf_m=0.0,
         )  # fmt: skip
         if first is None:
             continue
@@ -169,7 +170,7 @@ def start_alignment(xyz: np.ndarray, target: np.ndarray, T_guess: np.ndarray) ->
         landed.append(T_landed)
         result = cloud_alignment.align(
             moved, prepared, first.T_correction, coarse_gate_m=cloud_alignment.FINE_GATES_M[0],
-            fine_gates_m=cloud_alignment.FINE_GATES_M[1:], iterations=START_ICP_ITERATIONS, leaf_m=COARSE_LEAF_M,
+            fine_gates_m=cloud_alignment.FINE_GATES_M[1:], iterations=START_ICP_ITERATIONS, leaf_m=0.0,
         )  # fmt: skip
         if not cloud_alignment.good_overlap(result):
             continue
