@@ -14,6 +14,7 @@ import abc
 import contextlib
 import logging
 import os
+import select
 import signal
 import socket
 import subprocess
@@ -134,12 +135,35 @@ def stop(proc: subprocess.Popen | None, wait_s: float) -> None:
     """Wait up to ``wait_s`` for the helper to leave, then terminate it."""
     if proc is None:
         return
-    with contextlib.suppress(subprocess.TimeoutExpired):
-        proc.wait(timeout=wait_s)
+    if wait_exit(proc, wait_s):
         return
     proc.terminate()
-    with contextlib.suppress(subprocess.TimeoutExpired):
-        proc.wait(timeout=2.0)
+    if wait_exit(proc, 2.0):
         return
     proc.kill()
     proc.wait()
+
+
+def wait_exit(proc: subprocess.Popen, timeout_s: float) -> bool:
+    """Whether ``proc`` ended within ``timeout_s`` (it is then reaped). ``Popen.wait`` with a
+    timeout polls, sleeping up to 50 ms between looks, so a helper that leaves at once was seen
+    gone up to 50 ms late, at the end of every run; a pidfd (Linux) is readable the moment the
+    process ends. Elsewhere, or without pidfds, ``Popen.wait``."""
+    if proc.returncode is not None:
+        return True
+    fd = None
+    with contextlib.suppress(AttributeError, OSError):  # no os.pidfd_open, or the kernel has none
+        fd = os.pidfd_open(proc.pid)
+    if fd is None:
+        try:
+            proc.wait(timeout=timeout_s)
+            return True
+        except subprocess.TimeoutExpired:
+            return False
+    try:
+        if not select.select([fd], [], [], max(timeout_s, 0.0))[0]:
+            return False
+    finally:
+        os.close(fd)
+    proc.wait()
+    return True
