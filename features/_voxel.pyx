@@ -7,7 +7,7 @@ Sums run in input order, as np.bincount's: centroids are the numpy version's to 
 import numpy as np
 
 from libc.math cimport floor
-from libc.stdlib cimport calloc, free, malloc
+from libc.stdlib cimport calloc, free, malloc, realloc
 from libc.string cimport memcpy
 from libc.stdint cimport int16_t, int32_t, int64_t, uint16_t, uint32_t, uint64_t
 
@@ -313,3 +313,131 @@ cdef void _write_means(const double* sums, const int64_t* order, int64_t n_voxel
             centroids[r, 1] = sums[5 * v + 1] / sums[5 * v + 4]
             centroids[r, 2] = sums[5 * v + 2] / sums[5 * v + 4]
             mean_i[r] = sums[5 * v + 3] / sums[5 * v + 4]
+
+
+cdef enum:
+    _PACK_BITS = 16  # per axis and for the group in a packed key
+cdef int64_t _PACK_OFFSET = 1 << (_PACK_BITS - 1)  # cells -2^15 .. 2^15 - 1 per axis
+cdef int64_t _PACK_MASK = (1 << _PACK_BITS) - 1
+
+
+def gathered_centroids(
+    const float[:, ::1] xyz, const float[::1] intensity, const group_t[::1] groups, const int64_t[::1] rows,
+    double inv_leaf,
+):
+    """``voxel_centroids`` of the points ``rows`` of a scan's float32 arrays, never two groups in
+    one voxel, in one pass over them: no float64 copies, no pass for the grid's extent. A
+    point's cell (offset by 2^15 per axis) and group pack into one key of 16 bits each; None
+    when one does not fit (the caller then takes the general path). The cells, found in a hash
+    table, sum their points in input order, and the occupied cells are sorted by key: group,
+    then z, y, x, the order of the general path's keys. The same centroids in the same order,
+    to the bit."""
+    cdef int64_t m = rows.shape[0], r, i, a, key, h, v = -1, last_key = -1, n_voxels = 0, max_key = 0
+    cdef int64_t cap = 1024 if m < 4096 else m // 4, bits = 1
+    cdef double c
+    cdef double p[3]
+    cdef int64_t cell[3]
+    cdef int64_t g
+    cdef bint fits = True
+    if m == 0:
+        return np.zeros((0, 3)), np.zeros(0)
+    while (<int64_t>1 << bits) < 2 * cap:
+        bits += 1
+    cdef int64_t* table = <int64_t*>malloc((1 << bits) * sizeof(int64_t))
+    cdef int64_t* cell_keys = <int64_t*>malloc(cap * sizeof(int64_t))
+    cdef double* sums = <double*>malloc(5 * cap * sizeof(double))
+    cdef int64_t* order = NULL
+    try:
+        if table == NULL or cell_keys == NULL or sums == NULL:
+            raise MemoryError()
+        with nogil:
+            for h in range(1 << bits):
+                table[h] = -1
+            for r in range(m):
+                i = rows[r]
+                p[0], p[1], p[2] = xyz[i, 0], xyz[i, 1], xyz[i, 2]
+                g = <int64_t>groups[i]
+                if g < 0 or g >= _PACK_OFFSET:
+                    fits = False
+                    break
+                key = g
+                for a in range(2, -1, -1):  # z, y, x below the group
+                    c = floor(p[a] * inv_leaf)
+                    if not (c >= -_PACK_OFFSET and c < _PACK_OFFSET):  # NaN fails too
+                        fits = False
+                        break
+                    key = (key << _PACK_BITS) | ((<int64_t>c + _PACK_OFFSET) & _PACK_MASK)
+                if not fits:
+                    break
+                if key != last_key:  # neighbouring points often share a cell: no lookup then
+                    h = <int64_t>((<uint64_t>key * _FIB) >> (64 - bits))
+                    while table[h] >= 0 and cell_keys[table[h]] != key:
+                        h = (h + 1) & ((1 << bits) - 1)
+                    v = table[h]
+                    if v < 0:
+                        if n_voxels == cap:  # full: twice the cells, the table rebuilt
+                            if not _grow(&table, &cell_keys, &sums, &cap, &bits, n_voxels):
+                                fits = False
+                                break
+                            h = <int64_t>((<uint64_t>key * _FIB) >> (64 - bits))
+                            while table[h] >= 0:
+                                h = (h + 1) & ((1 << bits) - 1)
+                        v = n_voxels
+                        table[h] = v
+                        cell_keys[v] = key
+                        sums[5 * v] = sums[5 * v + 1] = sums[5 * v + 2] = sums[5 * v + 3] = sums[5 * v + 4] = 0.0
+                        n_voxels += 1
+                        if key > max_key:
+                            max_key = key
+                    last_key = key
+                sums[5 * v] += p[0]
+                sums[5 * v + 1] += p[1]
+                sums[5 * v + 2] += p[2]
+                sums[5 * v + 3] += intensity[i]
+                sums[5 * v + 4] += 1.0
+        if not fits:
+            return None
+        order = <int64_t*>malloc(2 * n_voxels * sizeof(int64_t))
+        if order == NULL:
+            raise MemoryError()
+        with nogil:
+            _radix_argsort(cell_keys, n_voxels, max_key, order, order + n_voxels)
+        centroids_a = np.empty((n_voxels, 3))
+        mean_i_a = np.empty(n_voxels)
+        _write_means(sums, order, n_voxels, centroids_a, mean_i_a)
+        return centroids_a, mean_i_a
+    finally:
+        free(table)
+        free(cell_keys)
+        free(sums)
+        free(order)
+
+
+cdef bint _grow(
+    int64_t** table, int64_t** cell_keys, double** sums, int64_t* cap, int64_t* bits, int64_t n_voxels
+) noexcept nogil:
+    """Room for twice ``cap`` cells: the keys and sums moved, the table twice as large and
+    filled again from the keys. False when memory ran out (the caller's buffers stay valid)."""
+    cdef int64_t new_cap = 2 * cap[0], new_bits = bits[0] + 1, v, h
+    cdef int64_t* new_table = <int64_t*>malloc((1 << new_bits) * sizeof(int64_t))
+    cdef int64_t* new_keys = <int64_t*>realloc(cell_keys[0], new_cap * sizeof(int64_t))
+    if new_keys != NULL:
+        cell_keys[0] = new_keys
+    cdef double* new_sums = <double*>realloc(sums[0], 5 * new_cap * sizeof(double))
+    if new_sums != NULL:
+        sums[0] = new_sums
+    if new_table == NULL or new_keys == NULL or new_sums == NULL:
+        free(new_table)
+        return False
+    for h in range(1 << new_bits):
+        new_table[h] = -1
+    for v in range(n_voxels):
+        h = <int64_t>((<uint64_t>new_keys[v] * _FIB) >> (64 - new_bits))
+        while new_table[h] >= 0:
+            h = (h + 1) & ((1 << new_bits) - 1)
+        new_table[h] = v
+    free(table[0])
+    table[0] = new_table
+    cap[0] = new_cap
+    bits[0] = new_bits
+    return True

@@ -84,6 +84,10 @@ def voxel_downsample(
     if leaf_m <= 0 or len(xyz) == 0:
         return xyz, intensity
     if rows is not None:
+        out = _scan_centroids(xyz, intensity.reshape(-1), np.asarray(groups).reshape(-1), rows, leaf_m)
+        if out is not None:
+            centroids, mean_intensity = out
+            return centroids.astype(xyz.dtype, copy=False), mean_intensity.astype(np.float32)
         xyz64, weights, group = _gathered(xyz, intensity.reshape(-1), np.asarray(groups).reshape(-1), rows)
     else:
         xyz64 = np.ascontiguousarray(xyz, dtype=np.float64)
@@ -105,6 +109,21 @@ def voxel_downsample(
     )
     mean_intensity = np.bincount(inverse, weights=weights, minlength=n_voxels) / counts
     return centroids.astype(xyz.dtype, copy=False), mean_intensity.astype(np.float32)
+
+
+def _scan_centroids(xyz: np.ndarray, intensity: np.ndarray, groups: np.ndarray, rows: np.ndarray, leaf_m: float):
+    """The voxels of the points ``rows`` of a scan's float32 arrays in one compiled pass (the
+    same answer as gathering them first); None for other types, or cells and groups past 16
+    bits (the caller then gathers)."""
+    if xyz.dtype == np.float32 and intensity.dtype == np.float32 and groups.dtype in _GATHER_GROUP_TYPES:
+        return _kernels.gathered_centroids(
+            np.ascontiguousarray(xyz),
+            np.ascontiguousarray(intensity),
+            np.ascontiguousarray(groups),
+            np.ascontiguousarray(rows, dtype=np.int64),
+            1.0 / leaf_m,
+        )
+    return None
 
 
 def _gathered(xyz: np.ndarray, intensity: np.ndarray, groups: np.ndarray, rows: np.ndarray) -> tuple:

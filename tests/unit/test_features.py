@@ -259,6 +259,33 @@ def test_voxel_of_rows_is_the_voxel_of_their_copy_to_the_bit():
     assert len(voxel_downsample(xyz, intensity, 0.4, groups=ring, rows=rows[:0])[0]) == 0
 
 
+@pytest.mark.parametrize("case", ["scattered", "far-cells", "high-groups"])
+def test_voxel_of_rows_in_one_pass_or_not_is_the_voxel_of_their_copy(case):
+    """The one-pass voxels of a scan's rows (cell and group packed in 16 bits each) against the
+    voxels of a copy: points each in a cell of their own (the pass's table grows many times),
+    cells past 16 bits and groups past 15 (the pass declines and the gathered path answers)."""
+    from lio.features import _voxel
+
+    rng = np.random.default_rng(12)
+    n, leaf = 30_000, 0.4
+    xyz = rng.uniform(-200.0, 200.0, (n, 3)).astype(np.float32)
+    ring = rng.integers(0, 128, n).astype(np.uint16)
+    rows = rng.permutation(n)[: 2 * n // 3]
+    if case == "far-cells":
+        xyz[rows[n // 3], 0] = 20_000.0  # cell 50 000 at a 0.4 m leaf
+    if case == "high-groups":
+        ring[rows[n // 4]] = 40_000
+    intensity = rng.uniform(0, 255, n).astype(np.float32)
+    one_pass = _voxel.gathered_centroids(xyz, intensity, ring, rows.astype(np.int64), 1.0 / leaf)
+    assert (one_pass is None) == (case != "scattered")
+    got = voxel_downsample(xyz, intensity, leaf, groups=ring, rows=rows)
+    want = voxel_downsample(xyz[rows], intensity[rows], leaf, groups=ring[rows])
+    assert len(got[0]) > len(rows) // 2  # most points alone in their cell
+    for a, b in zip(got, want):
+        assert a.dtype == b.dtype
+        np.testing.assert_array_equal(a, b)
+
+
 @pytest.mark.parametrize("high", [1, 2048, 2049, 1 << 22, (1 << 62) - 1])
 def test_radix_argsort_is_a_stable_argsort(high):
     rng = np.random.default_rng(high % 1000)
