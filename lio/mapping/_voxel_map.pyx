@@ -161,6 +161,50 @@ cdef inline void _nearest(
             p = t.nxt[p]
 
 
+cdef inline bint _any_within(double x, double y, double z, double radius, const Tables* t) noexcept nogil:
+    """Whether a map point lies closer than ``radius`` (at most half a cell) to (x, y, z), by
+    the distance sqrt(dx*dx + dy*dy + dz*dz) that numpy's norm of the difference gives; the
+    cells in ``_nearest``'s order, stopping at the first such point."""
+    cdef double cell_m = t.cell_m
+    cdef double inv_cell = 1.0 / cell_m
+    cdef int64_t cx = <int64_t>floor(x * inv_cell)
+    cdef int64_t cy = <int64_t>floor(y * inv_cell)
+    cdef int64_t cz = <int64_t>floor(z * inv_cell)
+    cdef double lx = x - cx * cell_m, ly = y - cy * cell_m, lz = z - cz * cell_m
+    cdef int64_t sx = -1 if lx < 0.5 * cell_m else 1
+    cdef int64_t sy = -1 if ly < 0.5 * cell_m else 1
+    cdef int64_t sz = -1 if lz < 0.5 * cell_m else 1
+    cdef double gx = lx * lx if sx < 0 else (cell_m - lx) * (cell_m - lx)
+    cdef double gy = ly * ly if sy < 0 else (cell_m - ly) * (cell_m - ly)
+    cdef double gz = lz * lz if sz < 0 else (cell_m - lz) * (cell_m - lz)
+    cdef int64_t o, h, p
+    cdef double dx, dy, dz
+    for o in range(8):  # bit a set: the neighbour along axis a
+        if (o & 1) * gx + ((o >> 1) & 1) * gy + ((o >> 2) & 1) * gz >= radius * radius:
+            continue  # the whole cell is farther than the radius
+        h = _slot(t.cells, t.mask, t.shift, _key(cx + sx * (o & 1), cy + sy * ((o >> 1) & 1), cz + sz * ((o >> 2) & 1)))
+        if t.cells[h] == _EMPTY:
+            continue
+        p = t.heads[h]
+        while p >= 0:
+            dx, dy, dz = t.xyz[3 * p] - x, t.xyz[3 * p + 1] - y, t.xyz[3 * p + 2] - z
+            if sqrt(dx * dx + dy * dy + dz * dz) < radius:
+                return True
+            p = t.nxt[p]
+    return False
+
+
+def count_within(const double[:, ::1] queries, double radius, tuple tables):
+    """How many queries have a map point closer than ``radius``: the count of ``knn``'s
+    nearest distances below it, without finding the nearest."""
+    cdef Tables t = _tables(tables)
+    cdef int64_t m = queries.shape[0], q, count = 0
+    with nogil:
+        for q in range(m):
+            count += _any_within(queries[q, 0], queries[q, 1], queries[q, 2], radius, &t)
+    return count
+
+
 def knn(const double[:, ::1] queries, int64_t k, double radius, tuple tables, int64_t missing, int threads):
     """Per query, its ``k`` nearest map points closer than ``radius``, nearest first
     (distances, indices); slots without a neighbour hold inf and ``missing``. Queries run on

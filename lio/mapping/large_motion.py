@@ -26,6 +26,7 @@ from lio.features.voxel import voxel_downsample
 from lio.io.records import CloudInfo, Scan, SweepMotion
 from lio.mapping import cloud_alignment
 from lio.mapping.registration import LocalMap, RegistrationResult
+from lio.mapping.voxel_map import VoxelHashMap
 
 COARSE_TRIGGER_M = 1.0
 COARSE_TRIGGER_RAD = np.deg2rad(5.0)
@@ -143,16 +144,16 @@ def start_alignment(xyz: np.ndarray, target: np.ndarray, T_guess: np.ndarray) ->
     headings = np.arange(START_HEADINGS) * (2 * np.pi / START_HEADINGS)
     offsets = [np.zeros(3)] + [d * np.array([np.cos(h), np.sin(h), 0.0]) for d in START_HYPOTHESES_M for h in headings]
     prepared = cloud_alignment.Target.of(target)
-    # Each hypothesis is first scored by the share of points near the map as it stands; only
-    # the START_REFINED best are aligned (a full ICP from every one would cost seconds).
+    # Each hypothesis is first scored by the share of points near the map as it stands (a map
+    # point within START_GATE_M; a point's search stops at the first); only the START_REFINED
+    # best are aligned (a full ICP from every one would cost seconds).
+    near_map = _within_map(prepared.xyz, START_GATE_M)
     near = []
     for offset in offsets:
         T0 = T_guess.copy()
         T0[:3, 3] += T_guess[:3, :3] @ offset  # along the LiDAR's own headings
         moved = geometry.transform(T0, xyz)
-        index, _ = prepared.tree.batch_nearest_neighbor_search(moved)
-        d = np.linalg.norm(moved - prepared.xyz[np.asarray(index)], axis=1)
-        near.append((float(np.mean(d < START_GATE_M)), -len(near), T0))
+        near.append((near_map.count_within(moved) / max(len(moved), 1), -len(near), T0))
     landed: list[np.ndarray] = []  # where each refined hypothesis's first gate took it
     for _, _, T0 in sorted(near, key=lambda n: (n[0], n[1]), reverse=True)[:START_REFINED]:
         # Voxelised once for both calls (as align would, each time, at leaf_m=COARSE_LEAF_M).
@@ -187,8 +188,13 @@ def _same_pose(T_a: np.ndarray, T_b: np.ndarray) -> bool:
 
 def _inliers(res: RegistrationResult, xyz: np.ndarray, target: np.ndarray, gate_m: float = 0.5) -> float:
     """Share of the scan's points within ``gate_m`` of the map at the registered pose."""
-    import small_gicp
+    return _within_map(target, gate_m).count_within(geometry.transform(res.T_map_lidar, xyz)) / max(len(xyz), 1)
 
-    tree = small_gicp.KdTree(np.ascontiguousarray(target, dtype=np.float64), num_threads=1)
-    d, _ = cloud_alignment.nearest_within(tree, target, geometry.transform(res.T_map_lidar, xyz), gate_m)
-    return float(np.mean(np.isfinite(d)))
+
+def _within_map(xyz: np.ndarray, radius_m: float) -> VoxelHashMap:
+    """``xyz``, every point kept, hashed for ``count_within`` at ``radius_m``: the share of
+    points within it, as the nearest-neighbour distances of a KD-tree give it (the same
+    sum of squares, the same strict bound), at a fraction of the cost."""
+    near = VoxelHashMap(radius_m, 2.0 * radius_m)
+    near.add(xyz, skip_known=False)
+    return near

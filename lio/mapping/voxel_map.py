@@ -148,6 +148,12 @@ class VoxelHashMap:
         pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
         return _kernels.knn(pts, int(k), self.radius_m, self.tables(), len(self), _threads.threads())
 
+    def count_within(self, points: np.ndarray) -> int:
+        """How many of ``points`` have a map point closer than ``radius_m`` (as the distances
+        of ``query`` would say, and sooner: a point's search ends at the first one)."""
+        pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+        return int(_kernels.count_within(pts, self.radius_m, self.tables()))
+
     def fit_neighbourhoods(
         self, points: np.ndarray, k: int, line: bool, limit: float
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

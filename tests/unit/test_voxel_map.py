@@ -35,6 +35,28 @@ def test_knn_within_radius_matches_a_kd_tree(radius_m):
     assert np.all(idx[~found] == len(pts))  # missing neighbours as the KD-tree marks them
 
 
+@pytest.mark.parametrize("radius_m", [3.0, 0.5])
+def test_count_within_is_the_count_of_nearest_distances_below_the_radius(radius_m):
+    """As the start alignment scored its hypotheses before: numpy's norm of the difference to
+    each point's nearest map point (a KD-tree's), strictly below the radius."""
+    rng = np.random.default_rng(5)
+    lattice = np.array([[16.0 * i, 16.0 * j, 100.0] for i in range(5) for j in range(8)])  # far apart
+    pts = np.concatenate([_cloud(rng, 3000) * 4.0, lattice])
+    vm = VoxelHashMap(radius_m, 2.0 * radius_m)
+    vm.add(pts, skip_known=False)
+    queries = np.concatenate([pts[::3] + rng.normal(0.0, radius_m, (len(pts[::3]), 3)), rng.uniform(-40, 40, (500, 3))])
+    on_bound = lattice + np.array([radius_m, 0.0, 0.0])  # the nearest map point exactly at the radius
+    assert np.all(np.linalg.norm(on_bound - lattice, axis=1) == radius_m)
+    queries = np.concatenate([queries, on_bound])
+    _, nearest = cKDTree(pts).query(queries, k=1)
+    below = np.linalg.norm(queries - pts[nearest], axis=1) < radius_m
+    assert 0.2 < below.mean() < 0.95  # points either side of the radius
+    assert vm.count_within(queries) == int(below.sum())
+    for part in (queries[:1], queries[-40:], queries[:0]):
+        _, nearest = cKDTree(pts).query(part, k=1) if len(part) else (None, np.zeros(0, dtype=int))
+        assert vm.count_within(part) == int((np.linalg.norm(part - pts[nearest], axis=1) < radius_m).sum())
+
+
 def test_new_points_in_held_leaf_voxels_are_dropped():
     vm = VoxelHashMap(1.0, 0.5)
     vm.add(np.array([[0.1, 0.1, 0.1], [-0.1, 0.1, 0.1], [0.2, 0.2, 0.2]]), skip_known=False)
