@@ -22,7 +22,6 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-import pymap3d
 from gtsam.symbol_shorthand import X
 
 from lio.config import Gps
@@ -109,6 +108,8 @@ class EnuConverter:
 
     def to_enu(self, fix: GpsFix) -> tuple[np.ndarray, np.ndarray]:
         """(position_enu (3,), cov_enu (3,3)); an unknown (all-zero) covariance becomes the default."""
+        import pymap3d  # here: a run without GPS does not load it (12 ms)
+
         if self.origin_lla is None:
             self.origin_lla = (float(fix.latitude_deg), float(fix.longitude_deg), float(fix.altitude_m))
         e, n, u = pymap3d.geodetic2enu(fix.latitude_deg, fix.longitude_deg, fix.altitude_m, *self.origin_lla)
@@ -119,6 +120,8 @@ class EnuConverter:
         """(N,3) or (3,) ENU metres → same shape of (lat_deg, lon_deg, alt_m)."""
         if self.origin_lla is None:
             raise ValueError("EnuConverter has no origin yet: convert a fix first or give origin_lla")
+        import pymap3d
+
         p = np.asarray(position_enu, dtype=float)
         lat, lon, alt = pymap3d.enu2geodetic(p[..., 0], p[..., 1], p[..., 2], *self.origin_lla)
         return np.stack([lat, lon, alt], axis=-1)

@@ -23,7 +23,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import pymap3d
 
 from lio.errors import ConfigError, LioError
 from lio.factors.gps import EnuConverter, GpsFactorizer, fit_yaw_translation
@@ -396,6 +395,8 @@ def check_fixes(reader, cfg, start_s: float | None = None, duration_s: float | N
 
 def _distance_m(a, b) -> float:
     if hasattr(a, "latitude_deg"):
+        import pymap3d  # here: a run without GPS fixes does not load it
+
         e, n, _ = pymap3d.geodetic2enu(b.latitude_deg, b.longitude_deg, 0.0, a.latitude_deg, a.longitude_deg, 0.0)
         return float(np.hypot(e, n))
     return float(np.linalg.norm(np.asarray(b.position_m)[:2] - np.asarray(a.position_m)[:2]))

@@ -260,7 +260,7 @@ def test_a_helper_that_cannot_start_leaves_the_work_to_the_run(tmp_path, monkeyp
 
 @pytest.mark.parametrize(
     ("gps", "unloaded"),
-    [(False, ("scipy.spatial", "scipy.linalg", "numba")), (True, ("scipy.stats", "scipy.linalg", "numba"))],
+    [(False, ("scipy.spatial", "scipy.linalg", "numba", "pymap3d")), (True, ("scipy.stats", "scipy.linalg", "numba"))],
     ids=["no-gps-no-scipy-spatial", "gps-no-scipy-stats"],
 )
 def test_a_run_without_loops_leaves_scipy_modules_and_numba_unloaded(drive_bag, tmp_path, gps, unloaded):
@@ -269,7 +269,8 @@ def test_a_run_without_loops_leaves_scipy_modules_and_numba_unloaded(drive_bag, 
     over the positions and small_gicp's tree; loops (scipy's KD-tree) load it. scipy.stats
     costs 0.35 s: the GPS outlier gate is gtsam's Kalman filter, not filterpy's. scipy.linalg
     (0.065-0.3 s) came with numba's first kernel call (lio.runtime.jit). numba itself (0.3 s
-    with its first call) is for the 2D kernels only: the 3D path's are the compiled core."""
+    with its first call) is for the 2D kernels only: the 3D path's are the compiled core.
+    pymap3d (12 ms) is for GPS fixes."""
     import json
     import subprocess
     import sys
@@ -290,6 +291,6 @@ def test_a_run_without_loops_leaves_scipy_modules_and_numba_unloaded(drive_bag, 
         f"print(rc, *(m in sys.modules for m in {unloaded!r}))\n"
     )
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
-    assert out.stdout.split()[-4:] == ["0", "False", "False", "False"], out.stdout + out.stderr
+    assert out.stdout.split()[-len(unloaded) - 1 :] == ["0"] + ["False"] * len(unloaded), out.stdout + out.stderr
     gps_report = json.loads((tmp_path / "out" / "report.json").read_text()).get("gps") or {}
     assert (gps_report.get("accepted", 0) > 10) == gps  # the gate ran on the fixes
