@@ -257,17 +257,15 @@ cdef tuple _hashed_centroids(
         bits += 1
     cdef int64_t mask = (1 << bits) - 1
     cdef uint64_t shift = 64 - bits
-    # One block: the table (slot -> voxel, in order of first point), the cells' keys, their
-    # sums (x, y, z, intensity, count) and the sort's two index arrays.
-    cdef int64_t* table = <int64_t*>malloc(((1 << bits) + 3 * most) * sizeof(int64_t))
+    # One block: the table (slot -> voxel, in order of first point) and the cells' keys; their
+    # sums (x, y, z, intensity, count) beside.
+    cdef int64_t* table = <int64_t*>malloc(((1 << bits) + most) * sizeof(int64_t))
     cdef double* sums = <double*>calloc(5 * most, sizeof(double))
     if table == NULL or sums == NULL:
         free(table)
         free(sums)
         raise MemoryError()
     cdef int64_t* cell_keys = table + (1 << bits)
-    cdef int64_t* order = cell_keys + most
-    centroids_a = None
     try:
         with nogil:
             for h in range(1 << bits):
@@ -294,14 +292,27 @@ cdef tuple _hashed_centroids(
             for v in range(n_voxels):
                 if cell_keys[v] > max_key:
                     max_key = cell_keys[v]
-            _radix_argsort(cell_keys, n_voxels, max_key, order, order + most)
+        return _means_by_key(cell_keys, n_voxels, max_key, sums)
+    finally:
+        free(table)
+        free(sums)
+
+
+cdef tuple _means_by_key(const int64_t* cell_keys, int64_t n_voxels, int64_t max_key, const double* sums):
+    """(centroids (V,3), mean intensities (V,)) of the cells, from their sums (x, y, z,
+    intensity, count; five per cell), in the order of their keys (all <= ``max_key``)."""
+    cdef int64_t* order = <int64_t*>malloc(max(2 * n_voxels, 1) * sizeof(int64_t))
+    if order == NULL:
+        raise MemoryError()
+    try:
+        with nogil:
+            _radix_argsort(cell_keys, n_voxels, max_key, order, order + n_voxels)
         centroids_a = np.empty((n_voxels, 3))
         mean_i_a = np.empty(n_voxels)
         _write_means(sums, order, n_voxels, centroids_a, mean_i_a)
         return centroids_a, mean_i_a
     finally:
-        free(table)
-        free(sums)
+        free(order)
 
 
 cdef void _write_means(const double* sums, const int64_t* order, int64_t n_voxels, double[:, ::1] centroids, double[::1] mean_i):
@@ -346,7 +357,6 @@ def gathered_centroids(
     cdef int64_t* table = <int64_t*>malloc((1 << bits) * sizeof(int64_t))
     cdef int64_t* cell_keys = <int64_t*>malloc(cap * sizeof(int64_t))
     cdef double* sums = <double*>malloc(5 * cap * sizeof(double))
-    cdef int64_t* order = NULL
     try:
         if table == NULL or cell_keys == NULL or sums == NULL:
             raise MemoryError()
@@ -397,20 +407,11 @@ def gathered_centroids(
                 sums[5 * v + 4] += 1.0
         if not fits:
             return None
-        order = <int64_t*>malloc(2 * n_voxels * sizeof(int64_t))
-        if order == NULL:
-            raise MemoryError()
-        with nogil:
-            _radix_argsort(cell_keys, n_voxels, max_key, order, order + n_voxels)
-        centroids_a = np.empty((n_voxels, 3))
-        mean_i_a = np.empty(n_voxels)
-        _write_means(sums, order, n_voxels, centroids_a, mean_i_a)
-        return centroids_a, mean_i_a
+        return _means_by_key(cell_keys, n_voxels, max_key, sums)
     finally:
         free(table)
         free(cell_keys)
         free(sums)
-        free(order)
 
 
 cdef bint _grow(

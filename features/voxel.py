@@ -115,28 +115,30 @@ def _scan_centroids(xyz: np.ndarray, intensity: np.ndarray, groups: np.ndarray, 
     """The voxels of the points ``rows`` of a scan's float32 arrays in one compiled pass (the
     same answer as gathering them first); None for other types, or cells and groups past 16
     bits (the caller then gathers)."""
-    if xyz.dtype == np.float32 and intensity.dtype == np.float32 and groups.dtype in _GATHER_GROUP_TYPES:
-        return _kernels.gathered_centroids(
-            np.ascontiguousarray(xyz),
-            np.ascontiguousarray(intensity),
-            np.ascontiguousarray(groups),
-            np.ascontiguousarray(rows, dtype=np.int64),
-            1.0 / leaf_m,
-        )
-    return None
+    scan = _scan_arrays(xyz, intensity, groups, rows)
+    return None if scan is None else _kernels.gathered_centroids(*scan, 1.0 / leaf_m)
 
 
 def _gathered(xyz: np.ndarray, intensity: np.ndarray, groups: np.ndarray, rows: np.ndarray) -> tuple:
     """The points ``rows`` as float64 coordinates, float64 intensities and int64 groups: one
     compiled gather for a scan's float32 arrays, numpy's for any other types (the same values)."""
+    scan = _scan_arrays(xyz, intensity, groups, rows)
+    if scan is not None:
+        return _kernels.gathered(*scan)
+    return xyz[rows].astype(np.float64), intensity[rows].astype(np.float64), groups[rows].astype(np.int64)
+
+
+def _scan_arrays(xyz: np.ndarray, intensity: np.ndarray, groups: np.ndarray, rows: np.ndarray) -> tuple | None:
+    """The arrays as the compiled gathers take them (float32 points and intensities, an integer
+    ring or group, int64 rows), or None for other types."""
     if xyz.dtype == np.float32 and intensity.dtype == np.float32 and groups.dtype in _GATHER_GROUP_TYPES:
-        return _kernels.gathered(
+        return (
             np.ascontiguousarray(xyz),
             np.ascontiguousarray(intensity),
             np.ascontiguousarray(groups),
             np.ascontiguousarray(rows, dtype=np.int64),
         )
-    return xyz[rows].astype(np.float64), intensity[rows].astype(np.float64), groups[rows].astype(np.int64)
+    return None
 
 
 _GATHER_GROUP_TYPES = tuple(np.dtype(t) for t in (np.int16, np.uint16, np.int32, np.uint32, np.int64))
