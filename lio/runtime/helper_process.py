@@ -161,7 +161,9 @@ def wait_exit(proc: subprocess.Popen, timeout_s: float) -> bool:
         except subprocess.TimeoutExpired:
             return False
     try:
-        if not select.select([fd], [], [], max(timeout_s, 0.0))[0]:
+        poller = select.poll()  # not select.select: a descriptor past 1023 is fine
+        poller.register(fd, select.POLLIN)
+        if not poller.poll(max(timeout_s, 0.0) * 1000.0):
             return False
     finally:
         os.close(fd)
