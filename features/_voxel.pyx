@@ -347,7 +347,6 @@ def gathered_centroids(
     cdef int64_t cap = 1024 if m < 4096 else m // 4, bits = 1
     cdef double c
     cdef double p[3]
-    cdef int64_t cell[3]
     cdef int64_t g
     cdef bint fits = True
     if m == 0:
