@@ -42,6 +42,7 @@ START_HEADINGS = 8
 START_GATE_M = 3.0
 START_REFINED = 4  # hypotheses aligned by ICP, the best scored of them
 START_ICP_ITERATIONS = 30
+INLIER_GATE_M = 0.5  # the start alignment is kept when more of the scan lies this close to the map
 # Two hypotheses whose first ICP gate ends this close (a car that starts slowly: most do) share
 # their fine gates' answer, which is then computed once. On the real KITTI scans all four land
 # together: the start alignment 0.33 -> 0.18 s.
@@ -87,7 +88,8 @@ def refine_lidar_only(
         counts["start_alignments"] = counts.get("start_alignments", 0) + 1
         if best is not None:
             again = register(info, local_map, best)
-            if again.ok and (not res.ok or _inliers(again, xyz, target) > _inliers(res, xyz, target)):
+            inlier_map = _within_map(target, INLIER_GATE_M)  # hashed once for both registrations
+            if again.ok and (not res.ok or _inliers(again, xyz, inlier_map) > _inliers(res, xyz, inlier_map)):
                 # Started from the best hypothesis: the coarse ICP below is for a registration
                 # that moved far from its guess, and this one's guess was that hypothesis.
                 res, guess = again, best
@@ -186,9 +188,10 @@ def _same_pose(T_a: np.ndarray, T_b: np.ndarray) -> bool:
     return moved_m < START_SAME_M and moved_rad < START_SAME_RAD
 
 
-def _inliers(res: RegistrationResult, xyz: np.ndarray, target: np.ndarray, gate_m: float = 0.5) -> float:
-    """Share of the scan's points within ``gate_m`` of the map at the registered pose."""
-    return _within_map(target, gate_m).count_within(geometry.transform(res.T_map_lidar, xyz)) / max(len(xyz), 1)
+def _inliers(res: RegistrationResult, xyz: np.ndarray, target: VoxelHashMap) -> float:
+    """Share of the scan's points within the radius of ``target`` (``_within_map``) at the
+    registered pose."""
+    return target.count_within(geometry.transform(res.T_map_lidar, xyz)) / max(len(xyz), 1)
 
 
 def _within_map(xyz: np.ndarray, radius_m: float) -> VoxelHashMap:
