@@ -316,3 +316,37 @@ def test_rings_from_a_measured_field_of_view_are_the_arctangents_rings():
     cloud = _points_at_elevations(rng.uniform(-14.0, 14.0, 5000), rng, np.float32)
     np.testing.assert_array_equal(rings_from_elevation(cloud, sensor, inside), _rings_by_arctangent(cloud, sensor))
     assert inside.vertical_fov_deg is None
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_the_field_of_view_check_counts_points_on_its_band_as_the_arctangent_does(dtype):
+    """The check (the share of points beyond the configured field of view and its margin)
+    shares its pass with the rings: points on the band's bounds and a hair either side decide
+    it as their elevations in degrees do, at the limit share and one point above it, and the
+    rings stay the arctangent's (points beyond the band included)."""
+    from lio.io.pointcloud import FOV_MARGIN_DEG, FOV_OUTSIDE_MAX, DecodeStats, rings_from_elevation
+
+    def elevation(xyz):
+        xyz = xyz.astype(np.float64)
+        return np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
+
+    rng = np.random.default_rng(11)
+    sensor = Sensor(n_scan=32, vertical_fov_deg=(-25.0, 15.0))
+    band = np.array([-25.0 - FOV_MARGIN_DEG, 15.0 + FOV_MARGIN_DEG])
+    n = 20000
+    edge = _points_at_elevations(np.repeat(band, 100) + rng.normal(0.0, 1e-7, 200), rng, dtype)
+    edge = np.concatenate([edge, _points_at_elevations(np.repeat(band, 100), rng, dtype)])
+    edge_beyond = int(np.count_nonzero((elevation(edge) < band[0]) | (elevation(edge) > band[1])))
+    for extra in (0, 1):  # the share at the limit (not measured), then one point over it
+        k = int(round(FOV_OUTSIDE_MAX * n)) + extra - edge_beyond
+        beyond = np.concatenate(
+            [rng.uniform(-40.0, band[0] - 0.01, k // 2), rng.uniform(band[1] + 0.01, 40.0, k - k // 2)]
+        )
+        inside = rng.uniform(band[0] + 0.01, band[1] - 0.01, n - len(edge) - k)
+        xyz = np.concatenate([edge, _points_at_elevations(np.concatenate([inside, beyond]), rng, dtype)])
+        elev = elevation(xyz)
+        assert np.count_nonzero((elev < band[0]) | (elev > band[1])) == int(round(FOV_OUTSIDE_MAX * n)) + extra
+        stats = DecodeStats()
+        rings = rings_from_elevation(xyz, sensor, stats)
+        assert (stats.vertical_fov_deg is not None) == bool(extra)
+        np.testing.assert_array_equal(rings, _rings_by_arctangent(xyz, sensor, stats.vertical_fov_deg))
