@@ -48,6 +48,11 @@ INLIER_GATE_M = 0.5  # the start alignment is kept when more of the scan lies th
 # together: the start alignment 0.33 -> 0.18 s.
 START_SAME_M = 0.01
 START_SAME_RAD = np.deg2rad(0.1)
+# The best alignment within this of where the registration from the guess converged is that
+# solution: registering again from it lands there too (within 2.5 mm on the LiDAR-only cases
+# of the accuracy score and on real KITTI), so the registration's own answer is kept.
+START_SOLUTION_M = 0.1
+START_SOLUTION_RAD = np.deg2rad(1.0)
 DESKEW_REFINEMENTS = 2
 DESKEW_REFINE_M = 0.05
 DESKEW_CHECK_RANGE_M = 20.0
@@ -86,7 +91,9 @@ def refine_lidar_only(
         target = _coarse_target(local_map)
         best = start_alignment(xyz, target, motion.T_map_lidar)
         counts["start_alignments"] = counts.get("start_alignments", 0) + 1
-        if best is not None:
+        if best is not None and res.ok and _same_pose(best, res.T_map_lidar, START_SOLUTION_M, START_SOLUTION_RAD):
+            guess = best  # the hypotheses found where the registration went: the coarse ICP below is not needed
+        elif best is not None:
             again = register(info, local_map, best)
             inlier_map = _within_map(target, INLIER_GATE_M)  # hashed once for both registrations
             if again.ok and (not res.ok or _inliers(again, xyz, inlier_map) > _inliers(res, xyz, inlier_map)):
@@ -183,9 +190,11 @@ def start_alignment(xyz: np.ndarray, target: np.ndarray, T_guess: np.ndarray) ->
     return best
 
 
-def _same_pose(T_a: np.ndarray, T_b: np.ndarray) -> bool:
+def _same_pose(
+    T_a: np.ndarray, T_b: np.ndarray, within_m: float = START_SAME_M, within_rad: float = START_SAME_RAD
+) -> bool:
     moved_m, moved_rad = geometry.pose_change(T_a, T_b)
-    return moved_m < START_SAME_M and moved_rad < START_SAME_RAD
+    return moved_m < within_m and moved_rad < within_rad
 
 
 def _inliers(res: RegistrationResult, xyz: np.ndarray, target: VoxelHashMap) -> float:

@@ -18,6 +18,7 @@ from lio.mapping.keyframes import Keyframe, KeyframeStore
 from lio.mapping.registration import (
     REASSOCIATE_DISPLACEMENT_M,
     LocalMap,
+    RegistrationResult,
     _PointMatches,
     blend_with_imu,
     match_moved,
@@ -614,3 +615,55 @@ def test_a_scan_without_its_outliers_keeps_every_other_point_in_order():
     np.testing.assert_array_equal(kept.corner_intensity, [0, 2, 3, 5])
     np.testing.assert_array_equal(kept.surf_xyz, surf)
     assert kept.stamp_ns == 5 and len(info.corner_xyz) == 6  # the original is untouched
+
+
+@pytest.mark.parametrize("best_offset_m, registers_again", [(0.05, False), (0.3, True)])
+def test_the_start_alignment_registers_again_only_from_another_solution(monkeypatch, best_offset_m, registers_again):
+    """LiDAR-only, while the motion is unknown: the best of the travel hypotheses seeds a second
+    registration, unless it lies where the registration from the guess converged already
+    (START_SOLUTION_*): that answer is then kept, and its 3 m from the guess need no coarse ICP."""
+    from types import SimpleNamespace
+
+    from lio.mapping import large_motion
+
+    rng = np.random.default_rng(2)
+    cloud = SimpleNamespace(
+        xyz=rng.uniform(-20, 20, (3000, 3)).astype(np.float32), intensity=np.zeros(3000, np.float32)
+    )
+    info = SimpleNamespace(cloud=cloud)
+    local_map = SimpleNamespace(corner_xyz=rng.uniform(-20, 20, (500, 3)), surf_xyz=rng.uniform(-20, 20, (2000, 3)))
+    T_res = np.eye(4)
+    T_res[:3, 3] = (3.0, 0.0, 0.0)
+    T_best = T_res.copy()
+    T_best[0, 3] += best_offset_m
+    monkeypatch.setattr(large_motion, "start_alignment", lambda xyz, target, guess: T_best.copy())
+    coarse = []
+    monkeypatch.setattr(large_motion.cloud_alignment, "align", lambda *a, **k: coarse.append(a) and None)
+
+    def result(T):
+        return RegistrationResult(T.copy(), False, 3, True, True, 100, 1000, "converged")
+
+    seeds = []
+
+    def register(info_, local_map_, guess):
+        seeds.append(guess.copy())
+        return result(T_res)  # converges where the first registration did
+
+    motion = SimpleNamespace(T_map_lidar=np.eye(4), times_rel_s=np.zeros(1), T_ref_pose=np.eye(4)[None])
+    odometry = SimpleNamespace(
+        last_T=np.eye(4),
+        prev_T=None,
+        last_step_m=lambda: 3.0,
+        sweep=lambda t, times, T_now: SimpleNamespace(T_ref_pose=np.eye(4)[None]),
+    )
+    scan = SimpleNamespace(stamp_s=0.0)
+    counts = {}
+    res, _ = large_motion.refine_lidar_only(
+        odometry, lambda s, m: info, register, counts, scan, motion, result(T_res), info, local_map
+    )
+    assert counts["start_alignments"] == 1
+    assert len(seeds) == int(registers_again)
+    assert len(coarse) == int(registers_again)  # not confirmed: the registration moved 3 m from its guess
+    if registers_again:
+        np.testing.assert_array_equal(seeds[0], T_best)
+    np.testing.assert_array_equal(res.T_map_lidar, T_res)
