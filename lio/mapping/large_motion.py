@@ -48,9 +48,10 @@ INLIER_GATE_M = 0.5  # the start alignment is kept when more of the scan lies th
 # together: the start alignment 0.33 -> 0.18 s.
 START_SAME_M = 0.01
 START_SAME_RAD = np.deg2rad(0.1)
-# The best alignment within this of where the registration from the guess converged is that
-# solution: registering again from it lands there too (within 2.5 mm on the LiDAR-only cases
-# of the accuracy score and on real KITTI), so the registration's own answer is kept.
+# The best alignment within this of where the registration from the guess converged confirms
+# that solution: registering again from it lands there too (within 2.5 mm on the LiDAR-only
+# cases of the accuracy score and on real KITTI), so the registration's own answer is kept, and
+# its distance from the guess (the travel the hypotheses found) asks for no coarse ICP.
 START_SOLUTION_M = 0.1
 START_SOLUTION_RAD = np.deg2rad(1.0)
 DESKEW_REFINEMENTS = 2
@@ -92,7 +93,7 @@ def refine_lidar_only(
         best = start_alignment(xyz, target, motion.T_map_lidar)
         counts["start_alignments"] = counts.get("start_alignments", 0) + 1
         if best is not None and res.ok and _same_pose(best, res.T_map_lidar, START_SOLUTION_M, START_SOLUTION_RAD):
-            guess = best  # the hypotheses found where the registration went: the coarse ICP below is not needed
+            guess = best  # confirmed (START_SOLUTION_*): the coarse ICP below is for unconfirmed moves
         elif best is not None:
             again = register(info, local_map, best)
             inlier_map = _within_map(target, INLIER_GATE_M)  # hashed once for both registrations
