@@ -30,12 +30,18 @@ def range_image(
             x, y, z = xyz[i, 0], xyz[i, 1], xyz[i, 2]
             r = sqrtf(x * x + y * y + z * z)
             rg = ring[i]
-            if not (r >= min_range_m and r <= max_range_m and rg >= 0 and rg < n_scan and rg % downsample_rate == 0):
+            if not (r >= min_range_m and r <= max_range_m and rg >= 0 and rg < n_scan):
+                continue
+            if downsample_rate != 1 and rg % downsample_rate != 0:
                 continue
             v = (angle_rad[i] * _DEG_PER_RAD - 90.0) / res_deg
             rounded = trunc(v + copysign(0.5, v))  # C's round(): halves away from zero
-            c = (-<int64_t>rounded + half) % horizon_scan
-            if c < 0:  # Python's modulo: the sign of the divisor
+            # Python's modulo (the sign of the divisor) without a division: an azimuth puts the
+            # column within a turn or so of the range, the loops are for any other value.
+            c = -<int64_t>rounded + half
+            while c >= horizon_scan:
+                c -= horizon_scan
+            while c < 0:
                 c += horizon_scan
             cell = rg * horizon_scan + c
             if image[cell] < 0:

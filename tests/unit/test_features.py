@@ -728,3 +728,52 @@ def test_features_on_simulated_scan(scene):
     assert np.mean(_dist_to_planes(surf) < 0.03) >= 0.9
     assert np.sum(np.abs(surf[:, 2] - GROUND_Z) < 0.03) > 100
     assert np.sum(_dist_to_box_wall(surf) < 0.03) > 100
+
+
+def _projection_by_numpy(xyz, intensity, ring, n_scan, horizon_scan, min_range_m, max_range_m, downsample_rate):
+    """LIO-SAM's range image written out with numpy: the first point in input order keeps its
+    (ring, column) cell; the kept points ordered by ring, then column."""
+    from lio.features.projection import azimuth_columns
+
+    x, y, z = (xyz[:, k].astype(np.float32) for k in range(3))
+    range_m = np.sqrt(x * x + y * y + z * z)
+    ok = (range_m >= min_range_m) & (range_m <= max_range_m) & (ring >= 0) & (ring < n_scan)
+    ok &= ring % downsample_rate == 0
+    column = azimuth_columns(xyz.astype(np.float64), horizon_scan)
+    where = np.flatnonzero(ok)
+    cells, first = np.unique(ring[where] * horizon_scan + column[where], return_index=True)
+    index = where[first]  # cells ascending: by ring, then column
+    rings = np.arange(n_scan)
+    return {
+        "xyz": xyz[index], "intensity": intensity[index], "ring": ring[index], "column": column[index],
+        "range_m": range_m[index], "index": index,
+        "ring_start": np.searchsorted(ring[index], rings, "left"), "ring_end": np.searchsorted(ring[index], rings, "right"),
+    }  # fmt: skip
+
+
+@pytest.mark.parametrize("downsample_rate", [1, 2, 3])
+@pytest.mark.parametrize("horizon_scan", [1800, 2083])
+def test_the_range_image_is_liosams_rule_cell_for_cell(downsample_rate, horizon_scan):
+    """Every azimuth (the wrap at the back, the forward column, points straight behind on
+    either side of -0), rings beyond N_SCAN or negative, ranges at the limits, several points
+    per cell: the compiled kernel keeps the points, columns and order the rule gives."""
+    rng = np.random.default_rng(5)
+    n = 60000
+    az = rng.uniform(-np.pi, np.pi, n)
+    h = rng.uniform(0.2, 120.0, n)
+    xyz = np.column_stack([h * np.cos(az), h * np.sin(az), rng.uniform(-3.0, 3.0, n)])
+    xyz = np.concatenate(
+        [xyz, [[-5.0, 0.0, 0.0], [-5.0, -0.0, 0.0], [5.0, 0.0, 0.0], [0.0, 5.0, 0.0], [0.0, -5.0, 0.0]]]
+    )
+    xyz = xyz.astype(np.float32)
+    ring = rng.integers(-2, N_SCAN + 3, len(xyz)).astype(np.int64)
+    ring[-5:] = 4
+    intensity = rng.uniform(0.0, 255.0, len(xyz)).astype(np.float32)
+    got = project(
+        xyz, intensity, ring, n_scan=N_SCAN, horizon_scan=horizon_scan, min_range_m=1.0, max_range_m=100.0,
+        downsample_rate=downsample_rate,
+    )  # fmt: skip
+    want = _projection_by_numpy(xyz, intensity, ring, N_SCAN, horizon_scan, 1.0, 100.0, downsample_rate)
+    assert len(got) > 0.3 * n / downsample_rate
+    for name, value in want.items():
+        np.testing.assert_array_equal(getattr(got, name), value, err_msg=name)
