@@ -35,6 +35,7 @@ beside ours.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import resource
@@ -49,6 +50,44 @@ import yaml
 
 from lio.config import LIOSAM_GPS_OFF_TOPIC
 from lio.output.evaluation import evaluate
+
+PROJECT_PACKAGES = ("lio", "features", "factors", "loop")  # what `lio run` imports from the tree
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def stale_bytecode(root: Path = ROOT) -> list[Path]:
+    """The project's modules whose cached bytecode (``__pycache__``, timestamp-checked as Python
+    writes it by default) is missing or older than their source. Where Python may not write
+    bytecode (PYTHONDONTWRITEBYTECODE, CI images), every process of every run compiles these
+    again: 24 edited modules cost 67 ms of compiling per process, inside the start-up figures."""
+    return [
+        source for package in PROJECT_PACKAGES for source in sorted((root / package).rglob("*.py")) if _stale(source)
+    ]
+
+
+def _stale(source: Path) -> bool:
+    try:
+        header = Path(importlib.util.cache_from_source(str(source))).read_bytes()[:16]
+    except OSError:
+        return True
+    if len(header) < 16 or header[:4] != importlib.util.MAGIC_NUMBER:
+        return True
+    flags, mtime, size = (int.from_bytes(header[k : k + 4], "little") for k in (4, 8, 12))
+    st = source.stat()
+    return flags == 0 and (mtime != int(st.st_mtime) & 0xFFFFFFFF or size != st.st_size & 0xFFFFFFFF)
+
+
+def warn_stale_bytecode() -> None:
+    if not (os.environ.get("PYTHONDONTWRITEBYTECODE") or sys.flags.dont_write_bytecode):
+        return  # the first run writes what it compiled
+    stale = stale_bytecode()
+    if stale:
+        print(
+            f"note: {len(stale)} of the project's modules have stale bytecode, and Python may not write it here "
+            "(PYTHONDONTWRITEBYTECODE): every process of every run compiles them again, inside the figures below. "
+            f"`python -m compileall -q {' '.join(PROJECT_PACKAGES)}` first (setup.sh does).",
+            flush=True,
+        )
 
 
 @dataclass(frozen=True)
@@ -491,6 +530,7 @@ def main(argv: list[str] | None = None) -> int:
         names = [*CASES, *REAL_CASES] if cases == "all" else [c.strip() for c in cases.split(",") if c]
         seeds = [int(v) for v in args.seeds.split(",")] if args.seeds else [args.seed]
         duration = args.duration
+    warn_stale_bytecode()
     rows = []
     for name in names:
         if name in REAL_CASES:
