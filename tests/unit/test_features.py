@@ -741,7 +741,7 @@ def _projection_by_numpy(xyz, intensity, ring, n_scan, horizon_scan, min_range_m
     ok &= ring % downsample_rate == 0
     column = azimuth_columns(xyz.astype(np.float64), horizon_scan)
     where = np.flatnonzero(ok)
-    cells, first = np.unique(ring[where] * horizon_scan + column[where], return_index=True)
+    _, first = np.unique(ring[where] * horizon_scan + column[where], return_index=True)
     index = where[first]  # cells ascending: by ring, then column
     rings = np.arange(n_scan)
     return {
@@ -754,17 +754,17 @@ def _projection_by_numpy(xyz, intensity, ring, n_scan, horizon_scan, min_range_m
 @pytest.mark.parametrize("downsample_rate", [1, 2, 3])
 @pytest.mark.parametrize("horizon_scan", [1800, 2083])
 def test_the_range_image_is_liosams_rule_cell_for_cell(downsample_rate, horizon_scan):
-    """Every azimuth (the wrap at the back, the forward column, points straight behind on
-    either side of -0), rings beyond N_SCAN or negative, ranges at the limits, several points
-    per cell: the compiled kernel keeps the points, columns and order the rule gives."""
+    """Every azimuth (the wrap, the forward column, atan2's +pi and -pi), rings beyond N_SCAN or
+    negative, ranges beyond the limits, several points per cell: the compiled kernel keeps the
+    points, columns and order the rule gives."""
     rng = np.random.default_rng(5)
     n = 60000
     az = rng.uniform(-np.pi, np.pi, n)
     h = rng.uniform(0.2, 120.0, n)
     xyz = np.column_stack([h * np.cos(az), h * np.sin(az), rng.uniform(-3.0, 3.0, n)])
     xyz = np.concatenate(
-        [xyz, [[-5.0, 0.0, 0.0], [-5.0, -0.0, 0.0], [5.0, 0.0, 0.0], [0.0, 5.0, 0.0], [0.0, -5.0, 0.0]]]
-    )
+        [xyz, [[-5.0, 0.0, 0.0], [5.0, 0.0, 0.0], [0.0, 5.0, 0.0], [0.0, -5.0, 0.0], [-0.0, -5.0, 0.0]]]
+    )  # behind, ahead, left, and right at azimuth +pi and -pi (x = +0 and -0)
     xyz = xyz.astype(np.float32)
     ring = rng.integers(-2, N_SCAN + 3, len(xyz)).astype(np.int64)
     ring[-5:] = 4
