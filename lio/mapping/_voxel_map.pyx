@@ -108,43 +108,58 @@ def insert(
     return p
 
 
+cdef struct Near:
+    int64_t cx, cy, cz  # the query's cell
+    int64_t sx, sy, sz  # the near side along each axis (-1 or 1)
+    double gx, gy, gz  # squared distance to the face on that side
+
+
+cdef inline Near _near_cells(double x, double y, double z, const Tables* t) noexcept nogil:
+    """The query's cell and, along each axis, its neighbour on the near side: a ball of at most
+    half a cell lies within these 8 cells."""
+    cdef double cell_m = t.cell_m
+    cdef double inv_cell = 1.0 / cell_m
+    cdef Near n
+    n.cx = <int64_t>floor(x * inv_cell)
+    n.cy = <int64_t>floor(y * inv_cell)
+    n.cz = <int64_t>floor(z * inv_cell)
+    cdef double lx = x - n.cx * cell_m, ly = y - n.cy * cell_m, lz = z - n.cz * cell_m  # from the lower faces
+    if lx < 0.5 * cell_m:
+        n.sx, n.gx = -1, lx * lx
+    else:
+        n.sx, n.gx = 1, (cell_m - lx) * (cell_m - lx)
+    if ly < 0.5 * cell_m:
+        n.sy, n.gy = -1, ly * ly
+    else:
+        n.sy, n.gy = 1, (cell_m - ly) * (cell_m - ly)
+    if lz < 0.5 * cell_m:
+        n.sz, n.gz = -1, lz * lz
+    else:
+        n.sz, n.gz = 1, (cell_m - lz) * (cell_m - lz)
+    return n
+
+
+cdef inline int64_t _cell_head(const Near* n, int64_t o, double limit2, const Tables* t) noexcept nogil:
+    """The first map point of near cell ``o`` (bit a set: the neighbour along axis a), or -1 when
+    the cell is empty or wholly at least sqrt(``limit2``) away."""
+    cdef int64_t bx = o & 1, by = (o >> 1) & 1, bz = (o >> 2) & 1
+    if bx * n.gx + by * n.gy + bz * n.gz >= limit2:
+        return -1
+    cdef int64_t h = _slot(t.cells, t.mask, t.shift, _key(n.cx + n.sx * bx, n.cy + n.sy * by, n.cz + n.sz * bz))
+    return -1 if t.cells[h] == _EMPTY else t.heads[h]
+
+
 cdef inline void _nearest(
     double x, double y, double z, double* dist, int64_t* idx, int64_t k, double r2, const Tables* t
 ) noexcept nogil:
     """``dist`` (squared, inf-filled, k slots) and ``idx``: the nearest map points to (x, y, z)
-    closer than sqrt(``r2``) (at most half a cell), nearest first. The ball lies in the query's
-    cell and its neighbours on the near side along each axis: 8 cells, own first; cells wholly
-    farther than the k-th neighbour found are skipped."""
-    cdef double cell_m = t.cell_m
-    cdef double inv_cell = 1.0 / cell_m
-    cdef int64_t cx = <int64_t>floor(x * inv_cell)
-    cdef int64_t cy = <int64_t>floor(y * inv_cell)
-    cdef int64_t cz = <int64_t>floor(z * inv_cell)
-    cdef double lx = x - cx * cell_m, ly = y - cy * cell_m, lz = z - cz * cell_m  # from the lower faces
-    cdef int64_t sx, sy, sz, bx, by, bz, o, h, p, s
-    cdef double gx, gy, gz, g, worst, dx, dy, dz, d2
-    if lx < 0.5 * cell_m:
-        sx, gx = -1, lx * lx
-    else:
-        sx, gx = 1, (cell_m - lx) * (cell_m - lx)
-    if ly < 0.5 * cell_m:
-        sy, gy = -1, ly * ly
-    else:
-        sy, gy = 1, (cell_m - ly) * (cell_m - ly)
-    if lz < 0.5 * cell_m:
-        sz, gz = -1, lz * lz
-    else:
-        sz, gz = 1, (cell_m - lz) * (cell_m - lz)
-    worst = r2
-    for o in range(8):  # bit a set: the neighbour along axis a
-        bx, by, bz = o & 1, (o >> 1) & 1, (o >> 2) & 1
-        g = bx * gx + by * gy + bz * gz
-        if g >= worst:
-            continue
-        h = _slot(t.cells, t.mask, t.shift, _key(cx + sx * bx, cy + sy * by, cz + sz * bz))
-        if t.cells[h] == _EMPTY:
-            continue
-        p = t.heads[h]
+    closer than sqrt(``r2``) (at most half a cell), nearest first. The 8 near cells, own first;
+    cells wholly farther than the k-th neighbour found are skipped."""
+    cdef Near n = _near_cells(x, y, z, t)
+    cdef int64_t o, p, s
+    cdef double worst = r2, dx, dy, dz, d2
+    for o in range(8):
+        p = _cell_head(&n, o, worst, t)
         while p >= 0:
             dx, dy, dz = t.xyz[3 * p] - x, t.xyz[3 * p + 1] - y, t.xyz[3 * p + 2] - z
             d2 = dx * dx + dy * dy + dz * dz
@@ -165,27 +180,11 @@ cdef inline bint _any_within(double x, double y, double z, double radius, const 
     """Whether a map point lies closer than ``radius`` (at most half a cell) to (x, y, z), by
     the distance sqrt(dx*dx + dy*dy + dz*dz) that numpy's norm of the difference gives; the
     cells in ``_nearest``'s order, stopping at the first such point."""
-    cdef double cell_m = t.cell_m
-    cdef double inv_cell = 1.0 / cell_m
-    cdef int64_t cx = <int64_t>floor(x * inv_cell)
-    cdef int64_t cy = <int64_t>floor(y * inv_cell)
-    cdef int64_t cz = <int64_t>floor(z * inv_cell)
-    cdef double lx = x - cx * cell_m, ly = y - cy * cell_m, lz = z - cz * cell_m
-    cdef int64_t sx = -1 if lx < 0.5 * cell_m else 1
-    cdef int64_t sy = -1 if ly < 0.5 * cell_m else 1
-    cdef int64_t sz = -1 if lz < 0.5 * cell_m else 1
-    cdef double gx = lx * lx if sx < 0 else (cell_m - lx) * (cell_m - lx)
-    cdef double gy = ly * ly if sy < 0 else (cell_m - ly) * (cell_m - ly)
-    cdef double gz = lz * lz if sz < 0 else (cell_m - lz) * (cell_m - lz)
-    cdef int64_t o, h, p
+    cdef Near n = _near_cells(x, y, z, t)
+    cdef int64_t o, p
     cdef double dx, dy, dz
-    for o in range(8):  # bit a set: the neighbour along axis a
-        if (o & 1) * gx + ((o >> 1) & 1) * gy + ((o >> 2) & 1) * gz >= radius * radius:
-            continue  # the whole cell is farther than the radius
-        h = _slot(t.cells, t.mask, t.shift, _key(cx + sx * (o & 1), cy + sy * ((o >> 1) & 1), cz + sz * ((o >> 2) & 1)))
-        if t.cells[h] == _EMPTY:
-            continue
-        p = t.heads[h]
+    for o in range(8):
+        p = _cell_head(&n, o, radius * radius, t)
         while p >= 0:
             dx, dy, dz = t.xyz[3 * p] - x, t.xyz[3 * p + 1] - y, t.xyz[3 * p + 2] - z
             if sqrt(dx * dx + dy * dy + dz * dz) < radius:
