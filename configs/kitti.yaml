@@ -16,7 +16,10 @@ sensor:
   type: velodyne
   n_scan: 64
   horizon_scan: 2083
-  downsample_rate: 2
+  # 64 rings to 16, as LIO-SAM's params.yaml advises for 64-beam sensors (16 = 64 / 4): its
+  # feature thresholds are set for 16 rings. Real KITTI odometry, 101 scans: ATE 0.080 -> 0.072 m
+  # at 10 Hz, 0.074 -> 0.070 m at 2 Hz against rate 2, and about 15 % less time.
+  downsample_rate: 4
   vertical_fov_deg: [-24.8, 2.0]
   min_range_m: 2.0
   max_range_m: 120.0

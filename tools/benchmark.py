@@ -269,6 +269,10 @@ def real_data(work: Path, source: Path | None) -> Path | None:
     """The folder of the real sequences (tools.real_data), written from ``source`` once."""
     folder = work / "real"
     if all((folder / seq / "metadata.json").is_file() for seq, _ in REAL_CASES.values()):
+        from tools.real_data import refresh_config
+
+        for seq, _ in REAL_CASES.values():
+            refresh_config(folder / seq)
         return folder
     if source is None:
         return None

@@ -43,7 +43,7 @@ topics:
 sensor:
   n_scan: 64
   horizon_scan: 2083
-  downsample_rate: 2
+  downsample_rate: 4  # 64 rings to 16, LIO-SAM's advice for 64 beams (see configs/kitti.yaml)
   vertical_fov_deg: [-24.8, 2.0]
   min_range_m: 2.0
   max_range_m: 120.0
@@ -51,6 +51,20 @@ sensor:
 loop:
   enable: false
 """
+
+
+def refresh_config(folder: Path) -> bool:
+    """Rewrite ``folder``'s config.yaml when an older version of this tool wrote a different one
+    (the scans do not change, the config can). The old file is kept as config.yaml.old. True
+    when it was rewritten."""
+    path = folder / "config.yaml"
+    if path.is_file() and path.read_text() == KITTI_CONFIG:
+        return False
+    if path.is_file():
+        path.replace(folder / "config.yaml.old")
+        print(f"{path}: not this version's config, rewritten (the old one is config.yaml.old)", flush=True)
+    path.write_text(KITTI_CONFIG)
+    return True
 
 
 @dataclass
@@ -106,6 +120,7 @@ def kitti_sequences(source: Source, every: list[int], out: Path) -> list[Path]:
         folder = out / name
         if (folder / "metadata.json").is_file():  # written before, whole: the data do not change
             print(f"{folder}: there already", flush=True)
+            refresh_config(folder)
             written.append(folder)
             continue
         folder.mkdir(parents=True, exist_ok=True)
