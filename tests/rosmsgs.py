@@ -222,15 +222,22 @@ def make_odometry(stamp_ns: int, position=(0.0, 0.0, 0.0), cov_diag=(1.0, 1.0, 1
 
 
 def write_bag(
-    path: str | Path, fmt: str, messages: list[tuple[str, str, int, object]], chunk_threshold: int | None = None
+    path: str | Path,
+    fmt: str,
+    messages: list[tuple[str, str, int, object]],
+    chunk_threshold: int | None = None,
+    compression: str | None = None,
 ) -> Path:
     """Write ``(topic, msgtype, record_ns, msg)`` to a ROS1 .bag (fmt 'ros1') or a ROS2 folder
-    ('ros2' sqlite3, 'mcap'). Returns the bag path (the .bag file or the folder)."""
+    ('ros2' sqlite3, 'mcap'). Returns the bag path (the .bag file or the folder). ``compression``
+    ('bz2', 'lz4'): a ROS1 bag's chunks."""
     path = Path(path)
     if fmt == "ros1":
         writer = Writer1(path)
         if chunk_threshold is not None:
             writer.chunk_threshold = chunk_threshold
+        if compression is not None:
+            writer.set_compression(Writer1.CompressionFormat[compression.upper()])
         serialize = TYPESTORE.serialize_ros1
     elif fmt in ("ros2", "mcap"):
         plugin = StoragePlugin.MCAP if fmt == "mcap" else StoragePlugin.SQLITE3

@@ -12,6 +12,7 @@ decoded to the same values both ways; any other layout goes through rosbags.
 
 from __future__ import annotations
 
+import heapq
 import logging
 import math
 import struct
@@ -24,6 +25,8 @@ import numpy as np
 import yaml
 from rosbags.highlevel import AnyReader
 from rosbags.highlevel.anyreader import AnyReaderError
+from rosbags.rosbag1 import Reader as Ros1Reader
+from rosbags.rosbag1.reader import decompressors as ros1_decompressors
 from rosbags.typesys import Stores, get_typestore
 
 from lio.config import LIOSAM_GPS_OFF_TOPIC, Sensor, Topics
@@ -42,6 +45,8 @@ LIOSAM_NAVSAT_ODOMETRY_TOPIC = "odometry/gps"
 ODOMETRY = "nav_msgs/msg/Odometry"
 GPS_TYPES = (NAVSATFIX, ODOMETRY)
 LASERSCAN = "sensor_msgs/msg/LaserScan"
+
+HEAD_BYTES = 16  # of a message, for its header stamp (bytes 4-12 in ROS1 and in CDR)
 
 # Errors of the storage layer while streaming: the bag is damaged from there on.
 _READ_ERRORS = (AnyReaderError, apsw.Error, OSError, EOFError, struct.error, ValueError, RuntimeError, KeyError)
@@ -108,6 +113,48 @@ class _AnySource:
                 return
             yield conn.topic, conn.msgtype, int(t_ns), data
 
+    def heads(self, names, start_ns=None, stop_ns=None, nbytes: int = HEAD_BYTES):
+        """As ``raw``, each message's first ``nbytes`` only (all of it when shorter). From a ROS1
+        bag whose chunks are all stored uncompressed they are read where the index puts them,
+        without reading the rest of the chunk: a stamp check over ten 128-beam scans then
+        reads bytes instead of 116 MB. Other bags, and the rest of a bag from a record that is
+        not where the index says, go through ``raw``."""
+        ros1 = _uncompressed_ros1(self._reader)
+        if ros1 is None:
+            yield from self.raw(names, start_ns, stop_ns)
+            return
+        conns = [c for c in ros1.connections if c.topic in set(names)]
+        by_id = {c.id: c for c in conns}
+        last_ns, at_last = None, 0  # raw from last_ns would yield at_last messages again
+        try:
+            with open(ros1.path, "rb") as f:
+                for entry in heapq.merge(*(ros1.indexes[c.id] for c in conns)):
+                    if start_ns is not None and entry.time < start_ns:
+                        continue
+                    if stop_ns is not None and entry.time >= stop_ns:
+                        return
+                    try:
+                        conn_id, head = _ros1_message_head(
+                            f, ros1.chunks[entry.chunk_pos].datapos + entry.offset, entry.time, nbytes
+                        )
+                        if conn_id not in by_id:
+                            raise ValueError(f"connection {conn_id} where the index has {names}")
+                    except (ValueError, struct.error):
+                        break
+                    at_last = at_last + 1 if entry.time == last_ns else 1
+                    last_ns = entry.time
+                    yield by_id[conn_id].topic, by_id[conn_id].msgtype, int(entry.time), head
+                else:
+                    return
+        except _READ_ERRORS as err:
+            self.read_error = f"{type(err).__name__}: {err}"
+            return
+        # rosbags' reader from there, in the same order (both merge the same indexes)
+        rest = self.raw(names, entry.time, stop_ns)
+        for _ in range(at_last if last_ns == entry.time else 0):
+            next(rest, None)
+        yield from rest
+
     def deserialize(self, data: bytes, msgtype: str):
         return self._reader.deserialize(data, msgtype)
 
@@ -116,6 +163,43 @@ class _AnySource:
 
 
 PEEK_MAX_STAMP_OFFSET_NS = 60 * 10**9
+_ROS1_MSGDATA = 2  # the message data record's op in the ROS1 bag format 2.0
+_ROS1_HEADER_MAX = 4096  # a message data record's header is three short fields (op, conn, time)
+
+
+def _uncompressed_ros1(reader):
+    """The rosbags ROS1 reader behind ``reader`` when it is one bag whose chunks are all stored
+    uncompressed; else None."""
+    readers = getattr(reader, "readers", [])
+    if len(readers) != 1 or not isinstance(readers[0], Ros1Reader):
+        return None
+    none = ros1_decompressors["none"]
+    return readers[0] if all(c.decompressor is none for c in readers[0].chunks.values()) else None
+
+
+def _ros1_message_head(f, pos: int, time_ns: int, nbytes: int) -> tuple[int, bytes]:
+    """(connection id, first ``nbytes`` of the data) of the message data record at file offset
+    ``pos`` (inside an uncompressed chunk, where the index points it, with the index's record
+    time ``time_ns``); ValueError when another record is there. A record is [u32 header
+    length][fields: u32 length, name=value][u32 data length][data]."""
+    f.seek(pos)
+    header_len = struct.unpack("<I", f.read(4))[0]
+    if header_len > _ROS1_HEADER_MAX:
+        raise ValueError(f"bag record at byte {pos} is not message data")
+    fields, raw = {}, f.read(header_len)
+    i = 0
+    while i + 4 <= len(raw):
+        n = struct.unpack_from("<I", raw, i)[0]
+        name, _, value = raw[i + 4 : i + 4 + n].partition(b"=")
+        fields[name] = value
+        i += 4 + n
+    data_len = struct.unpack("<I", f.read(4))[0]
+    if fields.get(b"op") != bytes([_ROS1_MSGDATA]) or len(fields.get(b"conn", b"")) != 4:
+        raise ValueError(f"bag record at byte {pos} is not message data")
+    sec, nsec = struct.unpack("<II", fields[b"time"]) if len(fields.get(b"time", b"")) == 8 else (-1, 0)
+    if sec * 1_000_000_000 + nsec != time_ns:
+        raise ValueError(f"bag record at byte {pos} is not the message the index names")
+    return struct.unpack("<I", fields[b"conn"])[0], f.read(min(nbytes, data_len))
 
 
 def _peek_stamp_ns(data: bytes, record_ns: int, cdr: bool) -> int | None:
@@ -420,7 +504,8 @@ class BagReader:
         start_ns = self._source.start_ns + (int(round(start_s * 1e9)) if start_s else 0)
         cdr = self._source.storage != "ros1"
         try:
-            for topic, _, record_ns, data in self._source.raw(topics, start_ns, start_ns + int(window_s * 1e9)):
+            read = getattr(self._source, "heads", self._source.raw)  # the first bytes are enough
+            for topic, _, record_ns, data in read(topics, start_ns, start_ns + int(window_s * 1e9)):
                 stamp = _peek_stamp_ns(data, record_ns, cdr)
                 if stamp is None and len(data) >= 12 and (not cdr or data[1] == 1):
                     sec, nsec = struct.unpack_from("<II", data, 4)  # far from the record time: still a stamp

@@ -274,3 +274,74 @@ def test_imu_read_in_place_only_where_the_first_message_agrees_with_rosbags(tmp_
             np.array_equal(a.quat_xyzw, b.quat_xyzw) and np.array_equal(a.acc_imu, b.acc_imu)
             for a, b in zip(samples, read["seq", False])
         )
+
+
+@pytest.mark.parametrize("compression", [None, "lz4", "bz2"])
+def test_message_heads_are_the_first_bytes_of_each_message_in_any_window(tmp_path, compression):
+    """The clock check reads each message's first bytes: where the index puts them in an
+    uncompressed ROS1 bag (several chunks, each with its connection records), else through
+    rosbags' reader; the same messages, the same bytes, in the same order."""
+    from lio.io.bag import HEAD_BYTES, open_source
+
+    bag = write_bag(tmp_path / "c.bag", "ros1", messages(n_scans=6), chunk_threshold=20_000, compression=compression)
+    src = open_source(bag)
+    names = list(src.topics)
+    windows = [(None, None), (src.start_ns + 150_000_000, src.start_ns + 420_000_000), (src.end_ns, None)]
+    for start_ns, stop_ns in windows:
+        whole = [(t, m, r, d[:HEAD_BYTES]) for t, m, r, d in src.raw(names, start_ns, stop_ns)]
+        heads = list(src.heads(names, start_ns, stop_ns))
+        assert [(t, m, r, bytes(d[:HEAD_BYTES])) for t, m, r, d in heads] == [
+            (t, m, r, bytes(d)) for t, m, r, d in whole
+        ]
+        if compression is None:  # read in place: no more than the head
+            assert all(len(d) <= HEAD_BYTES for *_, d in heads)
+    assert len(list(src.heads(["/points_raw"]))) == 6
+    assert src.read_error is None
+    src.close()
+
+
+def test_message_heads_go_on_through_rosbags_from_a_record_the_index_misplaces(tmp_path, monkeypatch):
+    """A record that is not message data where the index points: from it on, the messages come
+    through rosbags' reader, none twice, none left out."""
+    import lio.io.bag as bag_module
+
+    # Three records at each sweep's stamp (the IMU sample, the GPS fix, an odometry message):
+    # rosbags' reader is resumed at a time some of them were read at.
+    msgs = messages(n_scans=6) + [("/odom", ODOMETRY, T0 + k * 10**8, make_odometry(T0 + k * 10**8)) for k in range(6)]
+    bag = write_bag(tmp_path / "c.bag", "ros1", sorted(msgs, key=lambda m: m[2]), chunk_threshold=20_000)
+    src = bag_module.open_source(bag)
+    names = list(src.topics)
+    whole = [(t, m, r, bytes(d[: bag_module.HEAD_BYTES])) for t, m, r, d in src.raw(names)]
+    read = bag_module._ros1_message_head
+    for fail_at in range(len(whole)):
+        calls = [0]
+
+        def flaky(f, pos, time_ns, nbytes, fail_at=fail_at, calls=calls):
+            calls[0] += 1
+            if calls[0] > fail_at:
+                raise ValueError("not message data")
+            return read(f, pos, time_ns, nbytes)
+
+        monkeypatch.setattr(bag_module, "_ros1_message_head", flaky)
+        got = [(t, m, r, bytes(d[: bag_module.HEAD_BYTES])) for t, m, r, d in src.heads(names)]
+        assert got == whole, fail_at
+    src.close()
+
+
+def test_a_message_head_is_read_only_where_the_index_names_that_message(tmp_path):
+    import lio.io.bag as bag_module
+
+    bag = write_bag(tmp_path / "c.bag", "ros1", messages(n_scans=2), chunk_threshold=20_000)
+    src = bag_module.open_source(bag)
+    ros1 = bag_module._uncompressed_ros1(src._reader)
+    conn = next(c for c in ros1.connections if c.topic == "/points_raw")
+    entry = ros1.indexes[conn.id][1]
+    pos = ros1.chunks[entry.chunk_pos].datapos + entry.offset
+    whole = [d for t, _, r, d in src.raw(["/points_raw"]) if r == entry.time][0]
+    with open(bag, "rb") as f:
+        assert bag_module._ros1_message_head(f, pos, entry.time, 16) == (conn.id, bytes(whole[:16]))
+        with pytest.raises(ValueError, match="not the message the index names"):
+            bag_module._ros1_message_head(f, pos, entry.time + 1, 16)
+        with pytest.raises(ValueError, match="not message data"):
+            bag_module._ros1_message_head(f, ros1.chunks[entry.chunk_pos].datapos - 8, entry.time, 16)
+    src.close()
