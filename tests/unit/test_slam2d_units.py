@@ -57,6 +57,31 @@ def test_interpolate_unwraps_yaw():
     np.testing.assert_allclose(out[1], poses[2])
 
 
+def test_correspondences_are_scipys_nearest_within_the_bound():
+    """The map's tree (small_gicp's) gives each scan point the reference point scipy's cKDTree
+    gives with distance_upper_bound, including queries at a hair either side of the bound."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(4)
+    ref_xy = rng.uniform(-10.0, 10.0, (3000, 2))
+    normals = rng.normal(size=(3000, 2))
+    ref = matching.LineMap(ref_xy, normals / np.linalg.norm(normals, axis=1, keepdims=True))
+    max_dist_m = 0.3
+    direction = rng.normal(size=(200, 2))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    offsets = np.concatenate([rng.uniform(0.0, 0.6, 400), max_dist_m * np.array([1 - 1e-9, 1 + 1e-9] * 100)])
+    anchors = ref_xy[rng.integers(0, 3000, 600)]
+    world = anchors + np.concatenate([direction, direction, direction])[:600] * offsets[:, None]
+    T = np.array([0.5, -0.2, 0.3])
+    ok, idx = matching._associate(ref, world, T, max_dist_m)
+    dist, want = cKDTree(ref_xy).query(world, distance_upper_bound=max_dist_m)
+    found = np.isfinite(dist)
+    facing = np.einsum("ij,ij->i", ref.normals[np.where(found, want, 0)], T[:2] - world) > 0.0
+    assert 0 < ok.sum() < len(world)
+    np.testing.assert_array_equal(ok, found & facing)
+    np.testing.assert_array_equal(idx[ok], want[ok])
+
+
 def test_icp_recovers_an_offset_and_flags_a_corridor():
     T_true = np.array([2.0, 2.0, 0.3])
     scan = matching.scan_points(cast(T_true, ANGLES), ANGLES, 0.12, 3.5)
