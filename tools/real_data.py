@@ -55,14 +55,19 @@ loop:
 
 def refresh_config(folder: Path) -> bool:
     """Rewrite ``folder``'s config.yaml when an older version of this tool wrote a different one
-    (the scans do not change, the config can). The old file is kept as config.yaml.old. True
-    when it was rewritten."""
+    (the scans do not change, the config can). The old file is kept as config.yaml.old (.old.1,
+    ... when that is taken). True when it was rewritten."""
     path = folder / "config.yaml"
     if path.is_file() and path.read_text() == KITTI_CONFIG:
         return False
     if path.is_file():
-        path.replace(folder / "config.yaml.old")
-        print(f"{path}: not this version's config, rewritten (the old one is config.yaml.old)", flush=True)
+        kept = folder / "config.yaml.old"
+        n = 0
+        while kept.exists():
+            n += 1
+            kept = folder / f"config.yaml.old.{n}"
+        path.rename(kept)
+        print(f"{path}: not this version's config, rewritten (the old one is {kept.name})", flush=True)
     path.write_text(KITTI_CONFIG)
     return True
 

@@ -21,6 +21,15 @@ def test_a_config_from_an_older_version_is_rewritten_and_the_old_one_kept(tmp_pa
     assert (tmp_path / "config.yaml.old").read_text() == old
 
 
+def test_an_earlier_kept_config_is_not_overwritten(tmp_path):
+    (tmp_path / "config.yaml.old").write_text("first\n")
+    (tmp_path / "config.yaml").write_text("second\n")
+    assert refresh_config(tmp_path)
+    assert (tmp_path / "config.yaml.old").read_text() == "first\n"
+    assert (tmp_path / "config.yaml.old.1").read_text() == "second\n"
+    assert (tmp_path / "config.yaml").read_text() == KITTI_CONFIG
+
+
 def test_a_current_config_is_left_alone(tmp_path):
     path = tmp_path / "config.yaml"
     path.write_text(KITTI_CONFIG)
