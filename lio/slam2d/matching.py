@@ -133,11 +133,12 @@ def _xyz(points_xy: np.ndarray) -> np.ndarray:
 
 
 def _associate(ref: LineMap, world: np.ndarray, T_map_laser: np.ndarray, max_dist_m: float):
-    """Nearest reference point within ``max_dist_m`` (strictly, as cKDTree's
-    distance_upper_bound) whose face is turned towards the laser."""
+    """Nearest reference point within ``max_dist_m`` whose face is turned towards the laser.
+    The bound is cKDTree's distance_upper_bound to the bit: the squared distance, strictly below
+    the squared bound."""
     idx, _ = ref.tree.batch_nearest_neighbor_search(_xyz(world), num_threads=1)
     idx = np.asarray(idx, dtype=np.int64)
-    ok = np.sqrt(((world - ref.points[idx]) ** 2).sum(axis=1)) < max_dist_m
+    ok = ((world - ref.points[idx]) ** 2).sum(axis=1) < max_dist_m * max_dist_m
     idx = np.where(ok, idx, 0)
     facing = np.einsum("ij,ij->i", ref.normals[idx], T_map_laser[:2] - world) > 0.0
     return ok & facing, idx

@@ -59,7 +59,8 @@ def test_interpolate_unwraps_yaw():
 
 def test_correspondences_are_scipys_nearest_within_the_bound():
     """The map's tree (small_gicp's) gives each scan point the reference point scipy's cKDTree
-    gives with distance_upper_bound, including queries at a hair either side of the bound."""
+    gives with distance_upper_bound, including queries a hair either side of the bound and
+    within a few ulp of it (cKDTree compares squared distances)."""
     from scipy.spatial import cKDTree
 
     rng = np.random.default_rng(4)
@@ -80,6 +81,15 @@ def test_correspondences_are_scipys_nearest_within_the_bound():
     assert 0 < ok.sum() < len(world)
     np.testing.assert_array_equal(ok, found & facing)
     np.testing.assert_array_equal(idx[ok], want[ok])
+    # Within a few ulp of the bound, from a lone point whose normal faces every query.
+    lone = matching.LineMap(np.zeros((1, 2)), np.array([[0.0, 1.0]]))
+    angle = rng.uniform(0.1, np.pi - 0.1, 4000)
+    radius = max_dist_m * (1.0 + rng.integers(-3, 4, 4000) * 2.0**-52)
+    near = np.column_stack([radius * np.cos(angle), radius * np.sin(angle)])
+    ok, _ = matching._associate(lone, near, np.array([0.0, 5.0, 0.0]), max_dist_m)
+    dist, _ = cKDTree(np.zeros((1, 2))).query(near, distance_upper_bound=max_dist_m)
+    assert 0 < ok.sum() < len(near)
+    np.testing.assert_array_equal(ok, np.isfinite(dist))
 
 
 def test_icp_recovers_an_offset_and_flags_a_corridor():
