@@ -26,7 +26,9 @@ import yaml
 from rosbags.highlevel import AnyReader
 from rosbags.highlevel.anyreader import AnyReaderError
 from rosbags.rosbag1 import Reader as Ros1Reader
+from rosbags.rosbag1 import ReaderError as Ros1ReaderError
 from rosbags.rosbag1.reader import decompressors as ros1_decompressors
+from rosbags.rosbag2 import ReaderError as Ros2ReaderError
 from rosbags.typesys import Stores, get_typestore
 
 from lio.config import LIOSAM_GPS_OFF_TOPIC, Sensor, Topics
@@ -49,7 +51,10 @@ LASERSCAN = "sensor_msgs/msg/LaserScan"
 HEAD_BYTES = 16  # of a message, for its header stamp (bytes 4-12 in ROS1 and in CDR)
 
 # Errors of the storage layer while streaming: the bag is damaged from there on.
-_READ_ERRORS = (AnyReaderError, apsw.Error, OSError, EOFError, struct.error, ValueError, RuntimeError, KeyError)
+_READ_ERRORS = (
+    AnyReaderError, Ros1ReaderError, Ros2ReaderError, apsw.Error, OSError, EOFError, struct.error, ValueError,
+    RuntimeError, KeyError,
+)  # fmt: skip
 
 
 def header_stamp_ns(header) -> int:
@@ -114,20 +119,24 @@ class _AnySource:
             yield conn.topic, conn.msgtype, int(t_ns), data
 
     def heads(self, names, start_ns=None, stop_ns=None, nbytes: int = HEAD_BYTES):
-        """As ``raw``, each message's first ``nbytes`` only (all of it when shorter). From a ROS1
-        bag whose chunks are all stored uncompressed they are read where the index puts them,
-        without reading the rest of the chunk: a stamp check over ten 128-beam scans then
-        reads bytes instead of 116 MB. Other bags, and the rest of a bag from a record that is
-        not where the index says, go through ``raw``."""
+        """As ``raw``, with at least each message's first ``nbytes``. From a ROS1 bag whose chunks
+        are all stored uncompressed, only those bytes, read where the index puts them without
+        reading the rest of the chunk: a stamp check over ten 128-beam scans then reads bytes
+        instead of 116 MB. Other bags, and the rest of a bag from a record that is not where
+        the index says, come whole through ``raw``."""
         ros1 = _uncompressed_ros1(self._reader)
-        if ros1 is None:
+        try:
+            f = open(ros1.path, "rb") if ros1 is not None else None  # noqa: SIM115 - closed below
+        except OSError:
+            f = None
+        if f is None:
             yield from self.raw(names, start_ns, stop_ns)
             return
         conns = [c for c in ros1.connections if c.topic in set(names)]
         by_id = {c.id: c for c in conns}
         last_ns, at_last = None, 0  # raw from last_ns would yield at_last messages again
         try:
-            with open(ros1.path, "rb") as f:
+            with f:
                 for entry in heapq.merge(*(ros1.indexes[c.id] for c in conns)):
                     if start_ns is not None and entry.time < start_ns:
                         continue

@@ -345,3 +345,26 @@ def test_a_message_head_is_read_only_where_the_index_names_that_message(tmp_path
         with pytest.raises(ValueError, match="not message data"):
             bag_module._ros1_message_head(f, ros1.chunks[entry.chunk_pos].datapos - 8, entry.time, 16)
     src.close()
+
+
+def test_an_index_pointing_into_a_message_ends_the_read_as_damage_both_ways(tmp_path):
+    """rosbags' own reader errors (an index entry pointing inside a record) end the stream as a
+    damaged bag does, with the reason kept, instead of escaping; the heads read goes the same
+    way once rosbags takes over."""
+    from rosbags.rosbag1.reader import IndexData
+
+    import lio.io.bag as bag_module
+
+    bag = write_bag(tmp_path / "c.bag", "ros1", messages(n_scans=4), chunk_threshold=20_000)
+    src = bag_module.open_source(bag)
+    ros1 = bag_module._uncompressed_ros1(src._reader)
+    conn = next(c for c in ros1.connections if c.topic == "/points_raw")
+    entry = ros1.indexes[conn.id][2]
+    ros1.indexes[conn.id][2] = IndexData(entry.time, entry.chunk_pos, entry.offset + 3)
+    names = list(src.topics)
+    for read in (src.raw, src.heads):
+        got = list(read(names))
+        assert 0 < len(got) < sum(c.msgcount for c in ros1.connections)
+        assert src.read_error
+        src.read_error = None
+    src.close()
