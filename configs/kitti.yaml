@@ -18,7 +18,8 @@ sensor:
   horizon_scan: 2083
   # 64 rings to 16, as LIO-SAM's params.yaml advises for 64-beam sensors (16 = 64 / 4): its
   # feature thresholds are set for 16 rings. Real KITTI odometry, 101 scans: ATE 0.080 -> 0.072 m
-  # at 10 Hz, 0.074 -> 0.070 m at 2 Hz against rate 2, and about 15 % less time.
+  # at 10 Hz, 0.074 -> 0.070 m at 2 Hz against rate 2, and about 15 % less time. The maps keep
+  # those 16 rings' points (GlobalMap of the 101 scans: 324k -> 191k points): set 2 for denser.
   downsample_rate: 4
   vertical_fov_deg: [-24.8, 2.0]
   min_range_m: 2.0
