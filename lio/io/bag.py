@@ -27,6 +27,8 @@ from rosbags.highlevel import AnyReader
 from rosbags.highlevel.anyreader import AnyReaderError
 from rosbags.rosbag1 import Reader as Ros1Reader
 from rosbags.rosbag1 import ReaderError as Ros1ReaderError
+from rosbags.rosbag1.reader import Header as Ros1Header
+from rosbags.rosbag1.reader import RecordType as Ros1RecordType
 from rosbags.rosbag1.reader import decompressors as ros1_decompressors
 from rosbags.rosbag2 import ReaderError as Ros2ReaderError
 from rosbags.typesys import Stores, get_typestore
@@ -148,7 +150,7 @@ class _AnySource:
                         )
                         if conn_id not in by_id:
                             raise ValueError(f"connection {conn_id} where the index has {names}")
-                    except (ValueError, struct.error):
+                    except (ValueError, struct.error, Ros1ReaderError):
                         break
                     at_last = at_last + 1 if entry.time == last_ns else 1
                     last_ns = entry.time
@@ -172,7 +174,6 @@ class _AnySource:
 
 
 PEEK_MAX_STAMP_OFFSET_NS = 60 * 10**9
-_ROS1_MSGDATA = 2  # the message data record's op in the ROS1 bag format 2.0
 _ROS1_HEADER_MAX = 4096  # a message data record's header is three short fields (op, conn, time)
 
 
@@ -189,26 +190,17 @@ def _uncompressed_ros1(reader):
 def _ros1_message_head(f, pos: int, time_ns: int, nbytes: int) -> tuple[int, bytes]:
     """(connection id, first ``nbytes`` of the data) of the message data record at file offset
     ``pos`` (inside an uncompressed chunk, where the index points it, with the index's record
-    time ``time_ns``); ValueError when another record is there. A record is [u32 header
-    length][fields: u32 length, name=value][u32 data length][data]."""
+    time ``time_ns``), its header parsed by rosbags; ValueError or rosbags' ReaderError when
+    another record is there."""
     f.seek(pos)
-    header_len = struct.unpack("<I", f.read(4))[0]
-    if header_len > _ROS1_HEADER_MAX:
+    if struct.unpack("<I", f.read(4))[0] > _ROS1_HEADER_MAX:  # garbage: do not read it all
         raise ValueError(f"bag record at byte {pos} is not message data")
-    fields, raw = {}, f.read(header_len)
-    i = 0
-    while i + 4 <= len(raw):
-        n = struct.unpack_from("<I", raw, i)[0]
-        name, _, value = raw[i + 4 : i + 4 + n].partition(b"=")
-        fields[name] = value
-        i += 4 + n
+    f.seek(pos)
+    header = Ros1Header.read(f, Ros1RecordType.MSGDATA)
     data_len = struct.unpack("<I", f.read(4))[0]
-    if fields.get(b"op") != bytes([_ROS1_MSGDATA]) or len(fields.get(b"conn", b"")) != 4:
-        raise ValueError(f"bag record at byte {pos} is not message data")
-    sec, nsec = struct.unpack("<II", fields[b"time"]) if len(fields.get(b"time", b"")) == 8 else (-1, 0)
-    if sec * 1_000_000_000 + nsec != time_ns:
+    if header.get_time("time") != time_ns:
         raise ValueError(f"bag record at byte {pos} is not the message the index names")
-    return struct.unpack("<I", fields[b"conn"])[0], f.read(min(nbytes, data_len))
+    return header.get_uint32("conn"), f.read(min(nbytes, data_len))
 
 
 def _peek_stamp_ns(data: bytes, record_ns: int, cdr: bool) -> int | None:
